@@ -1,0 +1,42 @@
+"""The LIT checkpoint: a plain dict that `torch.load(weights_only=True)` can read.
+
+    {"format": "lit-checkpoint", "version": 1, "architecture": <name in lit.models.REGISTRY>,
+     "config": {...}, "input_shape": [N, C, H, W], "state_dict": {...}, "meta": {...}}
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from lit.fileio import atomic_write
+
+FORMAT_TAG = "lit-checkpoint"
+VERSION = 1
+
+
+def is_checkpoint(obj: object) -> bool:
+    return isinstance(obj, dict) and obj.get("format") == FORMAT_TAG
+
+
+def make_checkpoint(model: nn.Module, architecture: str, config: dict, input_shape, meta: dict | None = None) -> dict:
+    return {
+        "format": FORMAT_TAG,
+        "version": VERSION,
+        "architecture": architecture,
+        "config": config,
+        "input_shape": [int(d) for d in input_shape],
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "meta": dict(meta or {}),
+    }
+
+
+def save(obj: object, path: Path) -> None:
+    """torch.save through a temporary file, so a failure never leaves a half-written `path`."""
+    atomic_write(Path(path), lambda tmp: torch.save(obj, tmp))
+
+
+def save_model_checkpoint(model: nn.Module, path: Path, input_shape, meta: dict | None = None) -> None:
+    """Save one of LIT's registered architectures (it must offer ``current_config()``)."""
+    save(make_checkpoint(model, type(model).__name__, model.current_config(), input_shape, meta), path)

@@ -1,0 +1,48 @@
+"""Writing results without ever losing a file: atomic replace, inputs never overwritten."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+from lit.errors import LitError
+
+
+def derived_path(source: Path, tag: str, suffix: str | None = None) -> Path:
+    """`model.pt` -> `model.<tag>.pt` (or with another suffix) beside the source."""
+    return source.with_name(f"{source.stem}.{tag}{suffix or source.suffix}")
+
+
+def check_output(out: Path, inputs: list[Path], force: bool = False) -> None:
+    """Refuse to write over an input, and over an existing file unless forced."""
+    target = out.resolve()
+    for source in inputs:
+        if source.exists() and target == source.resolve():
+            raise LitError(f"output {out} is the input file; choose another path with -o")
+    if out.exists() and not force:
+        raise LitError(f"output {out} exists; pass --force to replace it")
+    if out.exists() and out.is_dir():
+        raise LitError(f"output {out} is a directory")
+    if not out.parent.exists():
+        raise LitError(f"output folder {out.parent} does not exist")
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it into place.
+
+    If ``write`` fails, the temporary file is removed and ``path`` is untouched."""
+    path = Path(path)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda tmp: tmp.write_text(text))

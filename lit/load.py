@@ -1,0 +1,182 @@
+"""Files -> models and weights, and the trust policy for pickles (DESIGN.md, model files).
+
+Nothing from a file runs unless the user passed ``--trust-pickle``: every torch file is
+first opened with ``weights_only=True``, whose unpickler refuses any class or function.
+"""
+from __future__ import annotations
+
+import pickle
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from lit import checkpoint, models
+from lit.errors import LitError
+from lit.layers import Layer, layers_of_module, layers_of_scripted, layers_of_state_dict
+
+TORCH_SUFFIXES = {".pt", ".pth", ".pkl", ".ckpt", ".bin", ".tar", ".ts", ".jit"}
+SUPPORTED = "LIT reads .pt/.pth/.ckpt (PyTorch, TorchScript), .safetensors and .onnx files"
+TRUST_HINT = "pass --trust-pickle only if you trust the file (unpickling runs code from it)"
+
+
+@dataclass
+class LoadedModel:
+    """A model file, opened. ``module`` is None for weights-only formats (state_dict, safetensors, ONNX)."""
+
+    path: Path
+    kind: str  # checkpoint | pickle | state_dict | safetensors | torchscript | onnx
+    module: nn.Module | None = None
+    state: dict | None = None
+    onnx_model: object = None
+    architecture: str | None = None
+    config: dict | None = None
+    input_shape: tuple[int, ...] | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def prunable(self) -> bool:
+        """Whether there is an architecture to rebuild (prune, merge, export)."""
+        return self.kind in ("checkpoint", "pickle")
+
+    def layers(self) -> list[Layer]:
+        if self.kind == "onnx":
+            from lit.onnx_io import layers_of_onnx
+
+            return layers_of_onnx(self.onnx_model)
+        if self.kind == "torchscript":
+            return layers_of_scripted(self.module)
+        if self.module is not None:
+            return layers_of_module(self.module)
+        return layers_of_state_dict(self.state or {})
+
+
+def load(path: str | Path, trust_pickle: bool = False) -> LoadedModel:
+    path = Path(path)
+    if not path.exists():
+        raise LitError(f"{path}: no such file")
+    if path.is_dir():
+        raise LitError(f"{path} is a directory, not a model file")
+    suffix = path.suffix.lower()
+    if suffix == ".onnx":
+        return _load_onnx(path)
+    if suffix == ".safetensors":
+        return _load_safetensors(path)
+    if suffix in TORCH_SUFFIXES:
+        return _load_torch(path, trust_pickle)
+    raise LitError(f"{path}: unknown file type {suffix or '(no suffix)'!r}; {SUPPORTED}")
+
+
+def require_module(model: LoadedModel, command: str) -> nn.Module:
+    if not model.prunable:
+        raise LitError(f"{model.path}: a {model.kind} file has no architecture to {command}; "
+                       "use a LIT checkpoint or a full pickled nn.Module (with --trust-pickle)")
+    return model.module
+
+
+def _load_onnx(path: Path) -> LoadedModel:
+    import onnx
+
+    try:
+        proto = onnx.load(str(path))
+    except Exception as exc:
+        raise LitError(f"{path}: not a readable ONNX file ({_short(exc)})") from exc
+    if not proto.graph.node and not proto.graph.initializer:
+        raise LitError(f"{path}: not a readable ONNX file (empty graph)")
+    return LoadedModel(path, "onnx", onnx_model=proto)
+
+
+def _load_safetensors(path: Path) -> LoadedModel:
+    from safetensors.torch import load_file
+
+    try:
+        state = load_file(str(path))
+    except Exception as exc:
+        raise LitError(f"{path}: not a readable safetensors file ({_short(exc)})") from exc
+    return LoadedModel(path, "safetensors", state=state)
+
+
+def _is_torchscript(path: Path) -> bool:
+    if not zipfile.is_zipfile(path):
+        return False
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return any(n.endswith("constants.pkl") or "/code/" in n for n in archive.namelist())
+    except (zipfile.BadZipFile, OSError):
+        return False
+
+
+def _load_torch(path: Path, trust_pickle: bool) -> LoadedModel:
+    if _is_torchscript(path):
+        try:
+            module = torch.jit.load(str(path), map_location="cpu")
+        except Exception as exc:
+            raise LitError(f"{path}: not a readable TorchScript archive ({_short(exc)})") from exc
+        return LoadedModel(path, "torchscript", module=module.eval())
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if not _needs_globals(exc):
+            raise LitError(f"{path}: not a readable PyTorch file ({_short(exc)})") from exc
+        if not trust_pickle:
+            raise LitError(f"{path} is a full pickle that needs unpickling; {TRUST_HINT}") from exc
+        obj = _load_trusted_pickle(path)
+    except Exception as exc:
+        raise LitError(f"{path}: not a readable PyTorch file ({_short(exc)})") from exc
+    return _interpret(path, obj)
+
+
+def _needs_globals(exc: pickle.UnpicklingError) -> bool:
+    """Whether the weights-only unpickler stopped at a class or function (a real pickle), not at corruption."""
+    text = str(exc).lower()
+    return "global" in text or "unsupported operand" in text
+
+
+def _load_trusted_pickle(path: Path) -> object:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise LitError(f"{path}: unpickling failed ({_short(exc)}); are its classes importable here?") from exc
+
+
+def _interpret(path: Path, obj: object) -> LoadedModel:
+    if isinstance(obj, nn.Module):
+        return LoadedModel(path, "pickle", module=obj.eval(), input_shape=_recorded_shape(obj))
+    if checkpoint.is_checkpoint(obj):
+        return _from_checkpoint(path, obj)
+    if isinstance(obj, dict):
+        state = obj.get("state_dict", obj) if isinstance(obj.get("state_dict"), dict) else obj
+        tensors = {k: v for k, v in state.items() if isinstance(k, str) and isinstance(v, torch.Tensor)}
+        if tensors:
+            return LoadedModel(path, "state_dict", state=tensors)
+    raise LitError(f"{path}: holds a {type(obj).__name__}, not a model, checkpoint or state_dict")
+
+
+def _recorded_shape(module: nn.Module) -> tuple[int, ...] | None:
+    shape = getattr(module, "input_shape", None)
+    if isinstance(shape, (tuple, list)) and shape and all(isinstance(d, int) for d in shape):
+        return tuple(shape)
+    return None
+
+
+def _from_checkpoint(path: Path, ckpt: dict) -> LoadedModel:
+    try:
+        architecture, config, state = ckpt["architecture"], dict(ckpt["config"]), ckpt["state_dict"]
+        shape = tuple(int(d) for d in ckpt["input_shape"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LitError(f"{path}: incomplete LIT checkpoint (missing or bad {exc})") from exc
+    module = models.build(architecture, config)
+    try:
+        module.load_state_dict(state, strict=True)
+    except (RuntimeError, TypeError) as exc:
+        raise LitError(f"{path}: checkpoint weights do not fit its config ({_short(exc)})") from exc
+    return LoadedModel(path, "checkpoint", module=module.eval(), architecture=architecture, config=config,
+                       input_shape=shape, meta=dict(ckpt.get("meta") or {}))
+
+
+def _short(exc: BaseException) -> str:
+    """The first line of an exception message, bounded, for one-line errors."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return text[:200]
