@@ -37,6 +37,20 @@ def save(obj: object, path: Path) -> None:
     atomic_write(Path(path), lambda tmp: torch.save(obj, tmp))
 
 
+def save_like(source_kind: str, model: nn.Module, path: Path, input_shape, meta: dict | None = None) -> None:
+    """Save a rebuilt model as the same kind of file it came from: LIT checkpoint or full pickle."""
+    if source_kind == "checkpoint":
+        save_model_checkpoint(model, path, input_shape, meta)
+    else:
+        save(model, path)
+
+
 def save_model_checkpoint(model: nn.Module, path: Path, input_shape, meta: dict | None = None) -> None:
-    """Save one of LIT's registered architectures (it must offer ``current_config()``)."""
-    save(make_checkpoint(model, type(model).__name__, model.current_config(), input_shape, meta), path)
+    """Save one of LIT's registered architectures; its ``current_config()`` must rebuild it exactly."""
+    from lit import models
+
+    architecture, config = type(model).__name__, model.current_config()
+    with torch.device("meta"):
+        rebuilt = models.build(architecture, config)
+    rebuilt.load_state_dict(model.state_dict(), strict=True, assign=True)  # raises if config and weights disagree
+    save(make_checkpoint(model, architecture, config, input_shape, meta), path)

@@ -11,7 +11,7 @@ import traceback
 from pathlib import Path
 
 from lit import __version__
-from lit.errors import CheckFailed, LitError
+from lit.errors import CheckFailed, LitError, first_line
 
 VERSION_LINE = f"lit {__version__} (layer-inspection-tool: the Layer Inspection Tool for CNNs, not LLVM's lit)"
 
@@ -59,7 +59,133 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layer", metavar="NAME", help="only this layer")
     p.add_argument("--force", action="store_true", help="replace an existing --json file")
     p.set_defaults(run=_inspect)
+
+    p = sub.add_parser("merge", help="fold BatchNorm into the preceding conv/linear layers")
+    _common(p, shape=True)
+    _output(p, "default: MODEL.merged.pt beside the input")
+    p.set_defaults(run=_merge)
+
+    p = sub.add_parser("export", help="merge BatchNorm (unless --no-merge) and export to ONNX")
+    _common(p, shape=True)
+    _output(p, "default: MODEL.onnx beside the input")
+    p.add_argument("--no-merge", action="store_true", help="export unmerged, every BatchNormalization kept")
+    p.add_argument("--opset", type=int, default=None, help="ONNX opset (default: the exporter's)")
+    p.set_defaults(run=_export)
+
+    p = sub.add_parser("check", help="compare a PyTorch model with an ONNX file in ONNX Runtime (CI gate)")
+    _common(p, shape=True)
+    p.add_argument("onnx", type=Path, help="the exported .onnx file")
+    p.add_argument("--samples", type=int, default=8, help="batch size of the seeded random inputs (default 8)")
+    p.add_argument("--inputs", type=Path, default=None, help=".npz with the input array to use instead")
+    p.add_argument("--rtol", type=float, default=1e-4, help="relative tolerance (default 1e-4)")
+    p.add_argument("--atol-scale", type=float, default=1e-4,
+                   help="absolute tolerance as a fraction of the largest reference value (default 1e-4)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random inputs")
+    p.set_defaults(run=_check)
     return parser
+
+
+def _output(parser: argparse.ArgumentParser, default_help: str) -> None:
+    parser.add_argument("-o", "--output", type=Path, default=None, help=default_help)
+    parser.add_argument("--force", action="store_true", help="replace an existing output file")
+    parser.add_argument("--allow-nonfinite", action="store_true", help="process a model with NaN/Inf weights")
+
+
+def _open_module(args, command: str):
+    """Load MODEL, insist on an architecture, refuse NaN/Inf weights, and make the example input."""
+    from lit.load import load, refuse_nonfinite, require_module
+    from lit.trace import example_input
+
+    loaded = load(args.model, args.trust_pickle)
+    module = require_module(loaded, command)
+    if not getattr(args, "allow_nonfinite", False):
+        refuse_nonfinite(module, args.model)
+    shape = args.input_shape or loaded.input_shape
+    return loaded, module, example_input(shape, str(args.model)), shape
+
+
+def _merge(args) -> int:
+    from lit.checkpoint import save_like
+    from lit.fileio import check_output, derived_path
+    from lit.merge import merge_batchnorm
+
+    out = args.output or derived_path(args.model, "merged")
+    check_output(out, [args.model], args.force)
+    loaded, module, example, shape = _open_module(args, "merge")
+    if loaded.was_training:
+        print("note: the model was saved in train mode; merged from its running statistics (eval mode)")
+    result = merge_batchnorm(module, example)
+    _print_merge(result)
+    save_like(loaded.kind, result.model, out, shape, {**loaded.meta, "merged_from": str(args.model)})
+    print(f"wrote {out}")
+    return 0
+
+
+def _print_merge(result) -> None:
+    print(f"folded {len(result.folded)} BatchNorm layers; layers {result.layers_before} -> {result.layers_after}")
+    for bn, why in result.kept:
+        print(f"  kept {bn}: {why}")
+
+
+def _export(args) -> int:
+    from lit.fileio import check_output, derived_path
+    from lit.merge import merge_batchnorm
+    from lit.onnx_io import export
+
+    out = args.output or derived_path(args.model, "merged" if not args.no_merge else "unmerged", ".onnx")
+    if out.suffix.lower() != ".onnx":
+        raise LitError(f"output {out} must end in .onnx")
+    check_output(out, [args.model], args.force)
+    loaded, module, example, _ = _open_module(args, "export")
+    if not args.no_merge:
+        result = merge_batchnorm(module, example)
+        _print_merge(result)
+        module = result.model
+    names = export(module, example, out, args.opset)
+    print(f"wrote {out} (input 'input', outputs {', '.join(names)}, dynamic batch)")
+    return 0
+
+
+def _check(args) -> int:
+    import numpy as np
+
+    from lit.onnx_io import parity_check
+
+    if args.samples < 1:
+        raise LitError("--samples must be at least 1")
+    if args.rtol < 0 or args.atol_scale < 0:
+        raise LitError("--rtol and --atol-scale must not be negative")
+    if not args.onnx.exists():
+        raise LitError(f"{args.onnx}: no such file")
+    loaded, module, example, shape = _open_module(args, "check")
+    if args.inputs is not None:
+        inputs = _read_inputs(args.inputs)
+    else:
+        generator = np.random.default_rng(args.seed)
+        inputs = generator.standard_normal((args.samples, *shape[1:])).astype(np.float32)
+    rows = parity_check(module, args.onnx, inputs, args.rtol, args.atol_scale)
+    print(f"{'output':16} {'shape':22} {'max abs err':>12} {'max rel err':>12} {'allowed abs':>12}  result")
+    for r in rows:
+        print(f"{r.name:16} {str(list(r.shape)):22} {r.max_abs_error:12.3e} {r.max_rel_error:12.3e} "
+              f"{r.tolerance:12.3e}  {'match' if r.passed else 'MISMATCH'}")
+    failed = [r.name for r in rows if not r.passed]
+    if failed:
+        raise CheckFailed(f"{args.onnx} does not match {args.model} on {', '.join(failed)}")
+    print(f"match: {args.onnx} reproduces {args.model} on inputs of shape {list(inputs.shape)}")
+    return 0
+
+
+def _read_inputs(path: Path):
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = [archive[k] for k in archive.files]
+    except Exception as exc:
+        raise LitError(f"{path}: not a readable .npz file ({first_line(exc)})") from exc
+    if len(arrays) != 1:
+        raise LitError(f"{path} holds {len(arrays)} arrays; lit check needs exactly one (the model input)")
+    return np.ascontiguousarray(arrays[0], dtype=np.float32)
 
 
 def _inspect(args) -> int:
@@ -112,6 +238,5 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # a bug or an input we did not foresee: still one line
         if debug:
             traceback.print_exc()
-        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
-        print(f"lit: error: {type(exc).__name__}: {first} (run with --debug for details)", file=sys.stderr)
+        print(f"lit: error: {type(exc).__name__}: {first_line(exc)} (run with --debug for details)", file=sys.stderr)
         return 2

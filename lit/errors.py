@@ -7,3 +7,9 @@ class LitError(Exception):
 
 class CheckFailed(Exception):
     """A check that ran and did not pass: the CLI exits 1."""
+
+
+def first_line(exc: BaseException, limit: int = 200) -> str:
+    """An exception as one bounded line, for one-line error messages."""
+    text = str(exc).strip()
+    return (text.splitlines()[0] if text else type(exc).__name__)[:limit]

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from lit import checkpoint, models
-from lit.errors import LitError
+from lit.errors import LitError, first_line
 from lit.layers import Layer, layers_of_module, layers_of_scripted, layers_of_state_dict
 
 TORCH_SUFFIXES = {".pt", ".pth", ".pkl", ".ckpt", ".bin", ".tar", ".ts", ".jit"}
@@ -35,6 +35,7 @@ class LoadedModel:
     config: dict | None = None
     input_shape: tuple[int, ...] | None = None
     meta: dict = field(default_factory=dict)
+    was_training: bool = False  # a pickled module saved in train mode (we always switch to eval)
 
     @property
     def prunable(self) -> bool:
@@ -76,13 +77,21 @@ def require_module(model: LoadedModel, command: str) -> nn.Module:
     return model.module
 
 
+def refuse_nonfinite(module: nn.Module, source: Path) -> None:
+    """Pruning, merging or exporting NaN/Inf weights would only spread them; say where they are."""
+    for name, tensor in [*module.named_parameters(), *module.named_buffers()]:
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            count = int((~torch.isfinite(tensor)).sum())
+            raise LitError(f"{source}: {name} holds {count} NaN/Inf values; pass --allow-nonfinite to go on anyway")
+
+
 def _load_onnx(path: Path) -> LoadedModel:
     import onnx
 
     try:
         proto = onnx.load(str(path))
     except Exception as exc:
-        raise LitError(f"{path}: not a readable ONNX file ({_short(exc)})") from exc
+        raise LitError(f"{path}: not a readable ONNX file ({first_line(exc)})") from exc
     if not proto.graph.node and not proto.graph.initializer:
         raise LitError(f"{path}: not a readable ONNX file (empty graph)")
     return LoadedModel(path, "onnx", onnx_model=proto)
@@ -94,7 +103,7 @@ def _load_safetensors(path: Path) -> LoadedModel:
     try:
         state = load_file(str(path))
     except Exception as exc:
-        raise LitError(f"{path}: not a readable safetensors file ({_short(exc)})") from exc
+        raise LitError(f"{path}: not a readable safetensors file ({first_line(exc)})") from exc
     return LoadedModel(path, "safetensors", state=state)
 
 
@@ -113,18 +122,18 @@ def _load_torch(path: Path, trust_pickle: bool) -> LoadedModel:
         try:
             module = torch.jit.load(str(path), map_location="cpu")
         except Exception as exc:
-            raise LitError(f"{path}: not a readable TorchScript archive ({_short(exc)})") from exc
+            raise LitError(f"{path}: not a readable TorchScript archive ({first_line(exc)})") from exc
         return LoadedModel(path, "torchscript", module=module.eval())
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         if not _needs_globals(exc):
-            raise LitError(f"{path}: not a readable PyTorch file ({_short(exc)})") from exc
+            raise LitError(f"{path}: not a readable PyTorch file ({first_line(exc)})") from exc
         if not trust_pickle:
             raise LitError(f"{path} is a full pickle that needs unpickling; {TRUST_HINT}") from exc
         obj = _load_trusted_pickle(path)
     except Exception as exc:
-        raise LitError(f"{path}: not a readable PyTorch file ({_short(exc)})") from exc
+        raise LitError(f"{path}: not a readable PyTorch file ({first_line(exc)})") from exc
     return _interpret(path, obj)
 
 
@@ -138,12 +147,13 @@ def _load_trusted_pickle(path: Path) -> object:
     try:
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:
-        raise LitError(f"{path}: unpickling failed ({_short(exc)}); are its classes importable here?") from exc
+        raise LitError(f"{path}: unpickling failed ({first_line(exc)}); are its classes importable here?") from exc
 
 
 def _interpret(path: Path, obj: object) -> LoadedModel:
     if isinstance(obj, nn.Module):
-        return LoadedModel(path, "pickle", module=obj.eval(), input_shape=_recorded_shape(obj))
+        was_training = obj.training
+        return LoadedModel(path, "pickle", module=obj.eval(), input_shape=_recorded_shape(obj), was_training=was_training)
     if checkpoint.is_checkpoint(obj):
         return _from_checkpoint(path, obj)
     if isinstance(obj, dict):
@@ -167,16 +177,11 @@ def _from_checkpoint(path: Path, ckpt: dict) -> LoadedModel:
         shape = tuple(int(d) for d in ckpt["input_shape"])
     except (KeyError, TypeError, ValueError) as exc:
         raise LitError(f"{path}: incomplete LIT checkpoint (missing or bad {exc})") from exc
-    module = models.build(architecture, config)
+    with torch.device("meta"):  # no random init, no second copy: the file's tensors are assigned
+        module = models.build(architecture, config)
     try:
-        module.load_state_dict(state, strict=True)
+        module.load_state_dict(state, strict=True, assign=True)
     except (RuntimeError, TypeError) as exc:
-        raise LitError(f"{path}: checkpoint weights do not fit its config ({_short(exc)})") from exc
+        raise LitError(f"{path}: checkpoint weights do not fit its config ({first_line(exc)})") from exc
     return LoadedModel(path, "checkpoint", module=module.eval(), architecture=architecture, config=config,
                        input_shape=shape, meta=dict(ckpt.get("meta") or {}))
-
-
-def _short(exc: BaseException) -> str:
-    """The first line of an exception message, bounded, for one-line errors."""
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-    return text[:200]

@@ -1,9 +1,19 @@
-"""ONNX: reading weights for inspection (export and the parity check join here later)."""
+"""ONNX: weights for inspection, export without hidden BatchNorm folding, and the parity check."""
 from __future__ import annotations
 
-import numpy as np
-import torch
+import contextlib
+import io
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
+import onnx
+import torch
+from onnx import helper, numpy_helper
+
+from lit.errors import CheckFailed, LitError, first_line
+from lit.fileio import atomic_write
 from lit.layers import Layer
 
 _LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
@@ -11,8 +21,6 @@ _LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
 
 def _constants(model) -> dict[str, tuple[str, np.ndarray]]:
     """Tensor name -> (layer name, array) for initializers and Constant nodes."""
-    from onnx import numpy_helper
-
     found = {init.name: (init.name, numpy_helper.to_array(init)) for init in model.graph.initializer}
     for node in model.graph.node:
         if node.op_type == "Constant" and node.output:
@@ -23,8 +31,6 @@ def _constants(model) -> dict[str, tuple[str, np.ndarray]]:
 
 
 def _attribute(node, name: str, default):
-    from onnx import helper
-
     for attr in node.attribute:
         if attr.name == name:
             return helper.get_attribute_value(attr)
@@ -55,3 +61,117 @@ def layers_of_onnx(model) -> list[Layer]:
         tensor = torch.from_numpy(np.array(weight, dtype=np.float32))
         layers.append(Layer(name, node.op_type, tensor, layout, groups, int(params)))
     return layers
+
+
+
+# --- export ------------------------------------------------------------------------------
+
+def output_names(model, example: torch.Tensor) -> list[str]:
+    with torch.no_grad():
+        out = model(example)
+    if isinstance(out, torch.Tensor):
+        return ["output"]
+    if isinstance(out, (tuple, list)) and out and all(isinstance(t, torch.Tensor) for t in out):
+        return [f"output_{i}" for i in range(len(out))]
+    raise LitError(f"the model returns {type(out).__name__}; export needs a tensor or a tuple of tensors")
+
+
+def export(model, example: torch.Tensor, path, opset: int | None = None) -> list[str]:
+    """Export with the TorchScript-based exporter and its constant folding off, so no BatchNorm is
+    folded behind our back: the file holds exactly the model it was given. Dynamic batch dimension."""
+    model = model.eval()
+    outputs = output_names(model, example)
+    axes = {name: {0: "batch"} for name in ["input", *outputs]}
+
+    def write(tmp: Path) -> None:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            torch.onnx.export(model, (example,), str(tmp), dynamo=False, do_constant_folding=False,
+                              input_names=["input"], output_names=outputs, dynamic_axes=axes,
+                              opset_version=opset)
+        onnx.checker.check_model(str(tmp))
+
+    try:
+        atomic_write(Path(path), write)
+    except LitError:
+        raise
+    except Exception as exc:
+        raise LitError(f"ONNX export failed ({first_line(exc)})") from exc
+    return outputs
+
+
+# --- the parity check --------------------------------------------------------------------
+
+@dataclass
+class OutputComparison:
+    name: str
+    shape: tuple[int, ...]
+    max_abs_error: float
+    max_rel_error: float  # max |a - b| / max |reference|
+    tolerance: float  # allowed |a - b| where the reference is 0
+    passed: bool
+
+
+def ort_session(path):
+    """ONNX Runtime on the CPU with every graph optimization off: it must not repair what we exported."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    options.log_severity_level = 3
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def _fits(array: np.ndarray, declared) -> bool:
+    dims = list(declared.shape) if declared.shape is not None else None
+    if dims is None:
+        return True
+    return len(dims) == array.ndim and all(not isinstance(d, int) or d == s for d, s in zip(dims, array.shape))
+
+
+def compare(reference: list[np.ndarray], candidate: list[np.ndarray], names: list[str],
+            rtol: float, atol_scale: float) -> list[OutputComparison]:
+    rows = []
+    for name, ref, got in zip(names, reference, candidate):
+        ref64, got64 = ref.astype(np.float64), got.astype(np.float64)
+        if ref64.shape != got64.shape:
+            rows.append(OutputComparison(name, tuple(got64.shape), float("inf"), float("inf"), 0.0, False))
+            continue
+        scale = float(np.abs(ref64).max()) if ref64.size else 0.0
+        error = np.abs(ref64 - got64)
+        atol = atol_scale * scale
+        finite = np.isfinite(ref64).all() and np.isfinite(got64).all()
+        passed = bool(finite and (error <= atol + rtol * np.abs(ref64)).all())
+        max_abs = float(error.max()) if error.size else 0.0
+        rows.append(OutputComparison(name, tuple(ref64.shape), max_abs, max_abs / scale if scale else max_abs, atol, passed))
+    return rows
+
+
+def parity_check(model, onnx_path, inputs: np.ndarray, rtol: float, atol_scale: float) -> list[OutputComparison]:
+    """Run the PyTorch model and the ONNX file on the same inputs and compare every output."""
+    try:
+        session = ort_session(onnx_path)
+    except Exception as exc:
+        raise LitError(f"{onnx_path}: ONNX Runtime cannot load it ({first_line(exc)})") from exc
+    declared = session.get_inputs()
+    if len(declared) != 1:
+        raise LitError(f"{onnx_path} has {len(declared)} inputs; lit check compares single-input models")
+    if not _fits(inputs, declared[0]):
+        raise LitError(f"{onnx_path}: input {declared[0].name!r} expects shape {declared[0].shape}, "
+                       f"got inputs of shape {list(inputs.shape)}")
+    try:
+        candidate = session.run(None, {declared[0].name: inputs})
+    except Exception as exc:
+        raise LitError(f"ONNX Runtime failed on inputs of shape {list(inputs.shape)} "
+                       f"({first_line(exc)})") from exc
+    try:
+        with torch.no_grad():
+            out = model.eval()(torch.from_numpy(inputs))
+    except Exception as exc:
+        raise LitError(f"the PyTorch model failed on inputs of shape {list(inputs.shape)} "
+                       f"({first_line(exc)})") from exc
+    reference = [t.numpy() for t in ([out] if isinstance(out, torch.Tensor) else list(out))]
+    names = [o.name for o in session.get_outputs()]
+    if len(reference) != len(candidate):
+        raise CheckFailed(f"the PyTorch model has {len(reference)} outputs, the ONNX file {len(candidate)}")
+    return compare(reference, candidate, names, rtol, atol_scale)

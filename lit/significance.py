@@ -25,7 +25,7 @@ import torch
 
 Layout = Literal["conv", "transposed", "linear"]
 DEFAULT_THRESHOLD = 0.05
-_CHUNK_ELEMENTS = 1 << 22  # bounds the temporary |W| copy to ~16 MB per step
+_CHUNK_ELEMENTS = 1 << 21  # bounds the temporary |W| copy to ~8 MB per step (and keeps it in cache)
 
 
 @dataclass(frozen=True)
@@ -68,15 +68,17 @@ def patch_activation(weight: torch.Tensor, layout: Layout, groups: int = 1) -> t
     w = w.reshape(w.shape[0], w.shape[1], -1)
     filters, channels, kernel = w.shape
     step = max(1, _CHUNK_ELEMENTS // max(1, channels * kernel))
-    activation = torch.empty((filters, channels), dtype=torch.float64)
+    fast_dtype = torch.float64 if w.dtype == torch.float64 else torch.float32
+    activation = torch.empty((filters, channels), dtype=fast_dtype)
+    for start in range(0, filters, step):  # patch sums of a few weights are exact enough in fp32
+        activation[start : start + step] = w[start : start + step].to(fast_dtype).abs().sum(dim=2)
+    activation = activation.to(torch.float64)
     nonfinite = torch.zeros((filters, channels), dtype=torch.bool)
-    for start in range(0, filters, step):
-        block = w[start : start + step].to(torch.float64)
-        bad = ~torch.isfinite(block)
-        if bad.any():
-            block = block.masked_fill(bad, 0.0)
-            nonfinite[start : start + step] = bad.any(dim=2)
-        activation[start : start + step] = block.abs_().sum(dim=2)
+    for f in torch.nonzero(~torch.isfinite(activation).all(dim=1)).flatten().tolist():
+        row = w[f].to(torch.float64)  # NaN/Inf weights (or fp32 overflow): redo this filter exactly
+        bad = ~torch.isfinite(row)
+        nonfinite[f] = bad.any(dim=1)
+        activation[f] = row.masked_fill(bad, 0.0).abs_().sum(dim=1)
     return activation.numpy(), nonfinite.numpy()
 
 

@@ -7,7 +7,8 @@ figure 7.4), a conv-BN-ReLU is ``[out]``. Paths not given use the Newell widths
 (``features`` out, half of it as bottleneck). A residual module has a skip convolution
 (the thick border of figure 7.4) when its input and output widths differ in the default
 network or in the given one, so a pruned network and ``StackedHourglass(**config)``
-built from its recorded config have the same module tree.
+built from its recorded config have the same module tree. ``batchnorm=False`` builds the
+BN-merged form (convs with bias, nn.Identity where the BatchNorms were).
 """
 from __future__ import annotations
 
@@ -18,11 +19,16 @@ from torch import nn
 DEFAULT_INPUT_SHAPE = (1, 2, 256, 256)
 
 
+def _conv_norm(cin: int, cout: int, kernel: int, stride: int, batchnorm: bool) -> tuple[nn.Conv2d, nn.Module]:
+    """Conv without bias + BN, or (a BN-merged network) conv with bias + Identity."""
+    conv = nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=not batchnorm)
+    return conv, nn.BatchNorm2d(cout) if batchnorm else nn.Identity()
+
+
 class ConvBNReLU(nn.Module):
-    def __init__(self, cin: int, cout: int, kernel: int, stride: int = 1):
+    def __init__(self, cin: int, cout: int, kernel: int, stride: int = 1, batchnorm: bool = True):
         super().__init__()
-        self.conv = nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False)
-        self.bn = nn.BatchNorm2d(cout)
+        self.conv, self.bn = _conv_norm(cin, cout, kernel, stride, batchnorm)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.relu(self.bn(self.conv(x)))
@@ -31,14 +37,14 @@ class ConvBNReLU(nn.Module):
 class Residual(nn.Module):
     """1x1 -> 3x3 -> 1x1 bottleneck plus identity or 1x1-conv skip, ReLU after the add."""
 
-    def __init__(self, cin: int, out: int, mid1: int, mid2: int, skip_conv: bool):
+    def __init__(self, cin: int, out: int, mid1: int, mid2: int, skip_conv: bool, batchnorm: bool = True):
         super().__init__()
         if not skip_conv and cin != out:
             raise ValueError(f"identity residual needs equal widths, got {cin} -> {out}")
-        self.conv1, self.bn1 = nn.Conv2d(cin, mid1, 1, bias=False), nn.BatchNorm2d(mid1)
-        self.conv2, self.bn2 = nn.Conv2d(mid1, mid2, 3, padding=1, bias=False), nn.BatchNorm2d(mid2)
-        self.conv3, self.bn3 = nn.Conv2d(mid2, out, 1, bias=False), nn.BatchNorm2d(out)
-        self.skip = nn.Sequential(nn.Conv2d(cin, out, 1, bias=False), nn.BatchNorm2d(out)) if skip_conv else None
+        self.conv1, self.bn1 = _conv_norm(cin, mid1, 1, 1, batchnorm)
+        self.conv2, self.bn2 = _conv_norm(mid1, mid2, 3, 1, batchnorm)
+        self.conv3, self.bn3 = _conv_norm(mid2, out, 1, 1, batchnorm)
+        self.skip = nn.Sequential(*_conv_norm(cin, out, 1, 1, batchnorm)) if skip_conv else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = F.relu(self.bn1(self.conv1(x)))
@@ -50,7 +56,8 @@ class Residual(nn.Module):
 class _Builder:
     """Creates modules with the configured widths, tracking actual and default widths."""
 
-    def __init__(self, widths: dict[str, list[int]]):
+    def __init__(self, widths: dict[str, list[int]], batchnorm: bool):
+        self.batchnorm = batchnorm
         self.widths = {k: [int(v) for v in vs] for k, vs in widths.items()}
         self.used: set[str] = set()
 
@@ -64,7 +71,7 @@ class _Builder:
     def residual(self, path: str, cin: tuple[int, int], out_default: int) -> tuple[Residual, tuple[int, int]]:
         out, mid1, mid2 = self._spec(path, [out_default, out_default // 2, out_default // 2])
         skip = cin[1] != out_default or cin[0] != out
-        return Residual(cin[0], out, mid1, mid2, skip), (out, out_default)
+        return Residual(cin[0], out, mid1, mid2, skip, self.batchnorm), (out, out_default)
 
     def block(self, path: str, cin: tuple[int, int], out_default: int, count: int) -> tuple[nn.Sequential, tuple[int, int]]:
         modules = []
@@ -75,7 +82,7 @@ class _Builder:
 
     def conv(self, path: str, cin: tuple[int, int], out_default: int, kernel: int, stride: int = 1):
         (out,) = self._spec(path, [out_default])
-        return ConvBNReLU(cin[0], out, kernel, stride), (out, out_default)
+        return ConvBNReLU(cin[0], out, kernel, stride, self.batchnorm), (out, out_default)
 
 
 class Hourglass(nn.Module):
@@ -102,13 +109,14 @@ class StackedHourglass(nn.Module):
     """Input (N, in_channels, H, W), H and W divisible by 4 * 2**depth; output heatmaps (N, joints, H/4, W/4)."""
 
     def __init__(self, in_channels: int = 2, joints: int = 8, stacks: int = 1, depth: int = 4,
-                 features: int = 256, blocks: int = 1, stem: int = 64, widths: dict | None = None):
+                 features: int = 256, blocks: int = 1, stem: int = 64, widths: dict | None = None,
+                 batchnorm: bool = True):
         super().__init__()
         if min(in_channels, joints, stacks, depth, features, blocks, stem) < 1:
             raise ValueError("all sizes must be positive")
         self.config = dict(in_channels=in_channels, joints=joints, stacks=stacks, depth=depth,
                            features=features, blocks=blocks, stem=stem)
-        build = _Builder(widths or {})
+        build = _Builder(widths or {}, batchnorm)
         width = (in_channels, in_channels)
         self.stem_conv, width = build.conv("stem_conv", width, stem, 7, 2)
         self.stem_res1, width = build.residual("stem_res1", width, 128)
@@ -158,5 +166,6 @@ class StackedHourglass(nn.Module):
         return found
 
     def current_config(self) -> dict:
-        """The config that rebuilds this network, widths included (also after pruning)."""
-        return {**self.config, "widths": self.widths()}
+        """The config that rebuilds this network as it is now: pruned widths, BN merged or not."""
+        batchnorm = any(isinstance(m, nn.BatchNorm2d) for m in self.modules())
+        return {**self.config, "widths": self.widths(), "batchnorm": batchnorm}

@@ -1,0 +1,117 @@
+"""`lit merge`, `lit export`, `lit check` on real files, ONNX Runtime with optimizations off."""
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import numpy_helper
+from torch import nn
+
+from lit.checkpoint import save_model_checkpoint
+from lit.cli import main
+from lit.load import load
+from lit.models.hourglass import StackedHourglass
+from lit.onnx_io import ort_session
+
+from conftest import SMALL_SHAPE, SMALL_SHG, run_lit
+from test_merge import randomize_bn
+
+
+@pytest.fixture()
+def trained_like_ckpt(tmp_path):
+    """A small SHG with random BN statistics, so folding really changes the weights."""
+    torch.manual_seed(0)
+    model = randomize_bn(StackedHourglass(**SMALL_SHG), seed=3)
+    path = tmp_path / "shg.pt"
+    save_model_checkpoint(model, path, SMALL_SHAPE)
+    return path
+
+
+def count_bn(path):
+    return sum(isinstance(m, nn.BatchNorm2d) for m in load(path).module.modules())
+
+
+def count_ops(path, op):
+    return sum(node.op_type == op for node in onnx.load(str(path)).graph.node)
+
+
+def test_merge_checkpoint_roundtrip(trained_like_ckpt, tmp_path, capsys):
+    out = tmp_path / "merged.pt"
+    assert main(["merge", str(trained_like_ckpt), "-o", str(out)]) == 0
+    assert f"folded {count_bn(trained_like_ckpt)} BatchNorm layers" in capsys.readouterr().out
+    original, merged = load(trained_like_ckpt), load(out)
+    assert merged.kind == "checkpoint" and merged.config["batchnorm"] is False
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in merged.module.modules())
+    x = torch.randn(3, *SMALL_SHAPE[1:])
+    with torch.no_grad():
+        torch.testing.assert_close(merged.module(x), original.module(x), rtol=1e-5, atol=1e-5)
+    assert main(["merge", str(trained_like_ckpt), "-o", str(out)]) == 2  # exists, no --force
+    assert main(["merge", str(trained_like_ckpt), "-o", str(trained_like_ckpt), "--force"]) == 2  # the input
+
+
+def test_export_merged_and_unmerged(trained_like_ckpt, tmp_path):
+    merged, unmerged = tmp_path / "m.onnx", tmp_path / "u.onnx"
+    assert main(["export", str(trained_like_ckpt), "-o", str(merged)]) == 0
+    assert main(["export", str(trained_like_ckpt), "-o", str(unmerged), "--no-merge"]) == 0
+    assert count_ops(unmerged, "BatchNormalization") == count_bn(trained_like_ckpt) > 0
+    assert count_ops(merged, "BatchNormalization") == 0
+    assert count_ops(merged, "Conv") == count_ops(unmerged, "Conv")
+    session = ort_session(merged)
+    assert session.get_inputs()[0].name == "input"
+    x = np.random.default_rng(0).standard_normal((3, *SMALL_SHAPE[1:])).astype(np.float32)  # dynamic batch
+    (y,) = session.run(None, {"input": x})
+    with torch.no_grad():
+        expected = load(trained_like_ckpt).module(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(y, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
+
+
+def test_check_passes_then_fails_on_one_changed_weight(trained_like_ckpt, tmp_path):
+    onnx_path = tmp_path / "m.onnx"
+    assert main(["export", str(trained_like_ckpt), "-o", str(onnx_path)]) == 0
+    result = run_lit("check", trained_like_ckpt, onnx_path)
+    assert result.returncode == 0 and "match" in result.stdout, result.stderr
+    proto = onnx.load(str(onnx_path))
+    last_conv = [n for n in proto.graph.node if n.op_type == "Conv"][-1]  # the heatmap layer: surely visible
+    target = next(i for i in proto.graph.initializer if i.name == last_conv.input[1])
+    array = numpy_helper.to_array(target).copy()
+    array.flat[0] += 0.5
+    target.CopyFrom(numpy_helper.from_array(array, target.name))
+    broken = tmp_path / "broken.onnx"
+    onnx.save(proto, str(broken))
+    result = run_lit("check", trained_like_ckpt, broken)
+    assert result.returncode == 1 and "MISMATCH" in result.stdout
+
+
+def test_check_unusable_inputs_exit_2(trained_like_ckpt, tmp_path):
+    onnx_path = tmp_path / "m.onnx"
+    assert main(["export", str(trained_like_ckpt), "-o", str(onnx_path)]) == 0
+    assert main(["check", str(trained_like_ckpt), str(onnx_path), "--input-shape", "1,3,64,64"]) == 2
+    wrong = tmp_path / "wrong.npz"
+    np.savez(wrong, x=np.zeros((2, 5, 64, 64), np.float32))
+    assert main(["check", str(trained_like_ckpt), str(onnx_path), "--inputs", str(wrong)]) == 2
+    good = tmp_path / "good.npz"
+    np.savez(good, x=np.random.default_rng(1).standard_normal((2, 2, 64, 64)).astype(np.float32))
+    assert main(["check", str(trained_like_ckpt), str(onnx_path), "--inputs", str(good)]) == 0
+    assert main(["check", str(trained_like_ckpt), str(tmp_path / "missing.onnx")]) == 2
+
+
+def test_full_pickle_merge_keeps_user_classes(tmp_path):
+    from test_merge import Functional
+
+    model = randomize_bn(Functional())
+    model.train()
+    src = tmp_path / "func.pt"
+    torch.save(model, src)
+    out = tmp_path / "func.merged.pt"
+    assert main(["merge", str(src), "--trust-pickle", "--input-shape", "1,3,9,9"]) == 0
+    merged = torch.load(out, weights_only=False)
+    assert type(merged) is Functional and isinstance(merged.bn1, nn.Identity)
+    x = torch.randn(2, 3, 9, 9)
+    with torch.no_grad():
+        torch.testing.assert_close(merged(x), model.eval()(x), rtol=1e-5, atol=1e-5)
+
+
+def test_pickle_without_input_shape_is_exit_2(tmp_path):
+    src = tmp_path / "seq.pt"
+    torch.save(nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4)), src)
+    result = run_lit("merge", src, "--trust-pickle")
+    assert result.returncode == 2 and "--input-shape" in result.stderr
