@@ -13,6 +13,7 @@ from pathlib import Path
 from lit import __version__
 from lit.errors import CheckFailed, LitError, first_line
 
+DEFAULT_ROUND_TO = 8  # measured: bench/prune_bench.py, README "Pruning"
 VERSION_LINE = f"lit {__version__} (layer-inspection-tool: the Layer Inspection Tool for CNNs, not LLVM's lit)"
 
 
@@ -60,6 +61,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing --json file")
     p.set_defaults(run=_inspect)
 
+    p = sub.add_parser("prune", help="remove unused channels (usage backtrace) and write a slimmer model")
+    _common(p, shape=True)
+    _output(p, "default: MODEL.pruned.pt beside the input")
+    p.add_argument("--thresh", type=float, default=0.05, help="unused below this significance (default 0.05)")
+    p.add_argument("--round-to", type=int, default=DEFAULT_ROUND_TO,
+                   help=f"keep widths a multiple of N (default {DEFAULT_ROUND_TO}, see README)")
+    p.add_argument("--plan", type=Path, default=None, help="write the plan (kept channels per group) as JSON")
+    p.add_argument("--dry-run", action="store_true", help="print the plan, write nothing else")
+    p.set_defaults(run=_prune)
+
     p = sub.add_parser("merge", help="fold BatchNorm into the preceding conv/linear layers")
     _common(p, shape=True)
     _output(p, "default: MODEL.merged.pt beside the input")
@@ -102,6 +113,42 @@ def _open_module(args, command: str):
         refuse_nonfinite(module, args.model)
     shape = args.input_shape or loaded.input_shape
     return loaded, module, example_input(shape, str(args.model)), shape
+
+
+def _prune(args) -> int:
+    from lit.checkpoint import save_like
+    from lit.fileio import atomic_write_text, check_output, derived_path
+    from lit.prune import prune, summary_lines, to_json
+    from lit.report import check_threshold
+
+    check_threshold(args.thresh)
+    if args.round_to < 1:
+        raise LitError(f"--round-to must be at least 1, got {args.round_to}")
+    out = args.output or derived_path(args.model, "pruned")
+    if not args.dry_run:
+        check_output(out, [args.model], args.force)
+    if args.plan:
+        check_output(args.plan, [args.model, out], args.force)
+    loaded, module, example, shape = _open_module(args, "prune")
+    result = prune(module, example, args.thresh, args.round_to)
+    print("\n".join(summary_lines(result)))
+    if args.plan:
+        atomic_write_text(args.plan, json.dumps(to_json(result, str(args.model)), indent=1))
+        print(f"wrote {args.plan}")
+    if not result.plan.removes_anything:
+        print(f"nothing unused at threshold {args.thresh}: no pruned model written")
+        return 0
+    if hasattr(result.model, "current_config") and loaded.kind == "checkpoint":
+        print("slim architecture (module: out, bottleneck widths), stored in the checkpoint config:")
+        for name, widths in result.model.current_config()["widths"].items():
+            print(f"  {name}: {'/'.join(map(str, widths))}")
+    if args.dry_run:
+        print("dry run: nothing written")
+        return 0
+    meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": args.thresh, "round_to": args.round_to}
+    save_like(loaded.kind, result.model, out, shape, meta)
+    print(f"wrote {out}")
+    return 0
 
 
 def _merge(args) -> int:

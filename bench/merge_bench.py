@@ -1,0 +1,101 @@
+"""BatchNorm merging on the default SHG: eager PyTorch and ONNX Runtime latency, as ratios.
+
+    python bench/merge_bench.py [--threads 2] [--repeats 20]
+
+Paired, interleaved runs in one process: unmerged vs merged in PyTorch (eager), and in
+ONNX Runtime with graph optimizations off (what lit check runs) vs on (ORT_ENABLE_ALL,
+which folds BatchNorm itself). Also the fp32 error of the merged model against the
+unmerged one, relative to the largest output, which sets lit check's default tolerance.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from lit.merge import merge_batchnorm
+from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
+from lit.onnx_io import export
+
+
+def randomized_shg() -> StackedHourglass:
+    """The default SHG with trained-looking BatchNorm statistics (so folding changes every weight)."""
+    torch.manual_seed(0)
+    model = StackedHourglass()
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_(0, 0.1)
+            m.running_var.uniform_(0.5, 1.5)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_(0, 0.1)
+    return model.eval()
+
+
+def paired(fns: dict, repeats: int) -> dict[str, float]:
+    """Median seconds per call, the candidates interleaved so drift hits all alike."""
+    times = {name: [] for name in fns}
+    for fn in fns.values():
+        fn()  # warm-up
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def session(path: Path, level, threads: int):
+    options = ort.SessionOptions()
+    options.graph_optimization_level = level
+    options.intra_op_num_threads = threads
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=20)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    model = randomized_shg()
+    x = torch.randn(*DEFAULT_INPUT_SHAPE)
+    result = merge_batchnorm(model, x)
+    merged = result.model
+    with torch.no_grad():
+        ref, got = model(x), merged(x)
+    rel = float((ref - got).abs().max() / ref.abs().max())
+    convs = sum(isinstance(m, torch.nn.Conv2d) for m in model.modules())
+    print(f"default SHG: {convs} convs, {len(result.folded)} BN folded, graph ops {result.layers_before} -> {result.layers_after}")
+    print(f"merged vs unmerged fp32 error: {rel:.2e} of the largest output")
+
+    with torch.no_grad():
+        eager = paired({"unmerged": lambda: model(x), "merged": lambda: merged(x)}, args.repeats)
+    print(f"PyTorch eager ({args.threads} threads): unmerged {eager['unmerged'] * 1e3:.1f} ms, "
+          f"merged {eager['merged'] * 1e3:.1f} ms, speedup {eager['unmerged'] / eager['merged']:.2f}x")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        unmerged_onnx, merged_onnx = Path(tmp) / "u.onnx", Path(tmp) / "m.onnx"
+        export(model, x, unmerged_onnx)
+        export(merged, x, merged_onnx)
+        feed = {"input": x.numpy()}
+        off, on = ort.GraphOptimizationLevel.ORT_DISABLE_ALL, ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        sessions = {
+            "unmerged, ORT opt off": session(unmerged_onnx, off, args.threads),
+            "merged, ORT opt off": session(merged_onnx, off, args.threads),
+            "unmerged, ORT opt on": session(unmerged_onnx, on, args.threads),
+            "merged, ORT opt on": session(merged_onnx, on, args.threads),
+        }
+        ort_times = paired({k: (lambda s=s: s.run(None, feed)) for k, s in sessions.items()}, args.repeats)
+    base = ort_times["unmerged, ORT opt off"]
+    for name, t in ort_times.items():
+        print(f"ONNX Runtime {name:22}: {t * 1e3:7.1f} ms   speedup vs unmerged/off {base / t:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,307 @@
+"""Usage backtrace -> plan -> rebuilt modules (DESIGN.md, pruning semantics; thesis §7.3.3).
+
+Importance is A.4 channel significance, seen from the consumers: a channel class is used
+when any dense layer reading it gives it significance >= threshold, computed over the
+filters that layer still keeps. Removing filters lowers what the layers before see, so
+the plan is iterated until nothing changes: the backtrace from the output to the input.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import fx, nn
+
+from lit.errors import LitError
+from lit.graph import ChannelGraph, LayerUse, build_channel_graph
+from lit.layers import module_layout
+from lit.significance import patch_activation, significance_from_patches
+from lit.trace import output_shape, trace
+
+
+@dataclass
+class Group:
+    """Channel spaces tied together (a residual stream, one conv's filters...), pruned as one."""
+
+    members: list[str]  # producer modules whose filters live in this group
+    width_before: int
+    width_after: int
+    kept: dict[str, list[int]]  # member -> kept filter indices
+    frozen: str | None = None  # why it could not be pruned
+
+
+@dataclass
+class PrunePlan:
+    threshold: float
+    round_to: int
+    groups: list[Group]
+    keep: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept input positions
+    keep_out: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept output positions
+
+    @property
+    def removes_anything(self) -> bool:
+        return any(g.width_after < g.width_before for g in self.groups)
+
+
+@dataclass
+class PruneResult:
+    model: nn.Module
+    plan: PrunePlan
+    params_before: int
+    params_after: int
+    macs_before: int
+    macs_after: int
+    max_output_change: float  # max |pruned - original| / max |original| on the example input
+
+
+def count_params(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def count_macs(gm: fx.GraphModule) -> int:
+    """Multiply-accumulates of every conv/linear call for one sample, from the traced shapes."""
+    total = 0
+    for node in gm.graph.nodes:
+        if node.op != "call_module":
+            continue
+        module = gm.get_submodule(node.target)
+        layout = module_layout(module)
+        out, inp = output_shape(node), output_shape(node.args[0]) if node.args else None
+        if layout is None or out is None or inp is None:
+            continue
+        w = module.weight
+        if layout == "transposed":  # every input position scatters into F/g * k outputs
+            total += math.prod(inp[1:]) * w.shape[1] * math.prod(w.shape[2:])
+        elif layout == "linear":
+            total += math.prod(out[1:]) * w.shape[1]
+        else:
+            total += math.prod(out[1:]) * w.shape[1] * math.prod(w.shape[2:])
+    return int(total)
+
+
+class _Usage:
+    """Per dense layer: its patch-activation matrix (F, C), computed once."""
+
+    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph):
+        self.graph = graph
+        self.dense = []
+        for use in graph.layers.values():
+            if use.role != "dense":
+                continue
+            module = gm.get_submodule(use.name)
+            patches, _ = patch_activation(module.weight, module_layout(module), 1)
+            self.dense.append((use, patches))
+
+    def scores(self, removed: set[int]) -> dict[int, float]:
+        """Class -> highest channel significance any consumer gives it, over the filters it keeps."""
+        find = self.graph.find
+        best: dict[int, float] = {}
+        for use, patches in self.dense:
+            kept = [f for f, i in enumerate(use.outputs) if find(i) not in removed]
+            sig = significance_from_patches(patches[kept]).channel_significance if kept else np.zeros(len(use.inputs))
+            for pos, i in enumerate(use.inputs):
+                root = find(i)
+                if sig[pos] > best.get(root, -1.0):
+                    best[root] = float(sig[pos])
+        return best
+
+
+def _all_classes(graph: ChannelGraph) -> set[int]:
+    return {graph.find(i) for use in graph.layers.values() for i in (*use.inputs, *use.outputs)}
+
+
+def backtrace(usage: _Usage, graph: ChannelGraph, threshold: float, max_rounds: int = 50) -> tuple[set[int], dict[int, float]]:
+    """Iterate to a fixed point: a class is removed when no consumer gives it significance >= threshold
+    over the filters that consumer keeps in the previous round.
+
+    Each round starts from scratch, because the max-normalization of A.4 lets a channel look unused
+    only while a stronger one (read by filters that later go) is present. Should rounds ever cycle,
+    the classes removed in every round of the cycle are removed: keeping more is always exact."""
+    candidates = _all_classes(graph) - set(graph.frozen_classes())
+    removed: set[int] = set()
+    history: list[frozenset[int]] = [frozenset()]
+    for _ in range(max_rounds):
+        scores = usage.scores(removed)
+        nxt = frozenset(c for c in candidates if scores.get(c, 0.0) < threshold)
+        if nxt == removed:
+            return set(removed), scores
+        if nxt in history:
+            cycle = history[history.index(nxt):]
+            removed = set(frozenset.intersection(*cycle))
+            return removed, usage.scores(removed)
+        history.append(nxt)
+        removed = set(nxt)
+    return removed, usage.scores(removed)
+
+
+def _groups(graph: ChannelGraph) -> list[list[str]]:
+    """Producer spaces joined when they share a class: the rows of the report."""
+    owner: dict[int, int] = {}
+    names = list(graph.spaces)
+    parent = list(range(len(names)))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for index, name in enumerate(names):
+        for i in graph.spaces[name]:
+            root = graph.find(i)
+            if root in owner:
+                parent[find(index)] = find(owner[root])
+            else:
+                owner[root] = index
+    grouped: dict[int, list[str]] = {}
+    for index, name in enumerate(names):
+        grouped.setdefault(find(index), []).append(name)
+    return list(grouped.values())
+
+
+def _round_up(graph: ChannelGraph, members: list[str], removed: set[int], scores: dict[int, float],
+              round_to: int) -> None:
+    """Give back the most significant removed classes until the group width is a multiple of round_to
+    (and at least 1): keeping more is always exact."""
+    classes = sorted({graph.find(i) for m in members for i in graph.spaces[m]})
+    kept = [c for c in classes if c not in removed]
+    target = max(1, math.ceil(len(kept) / round_to) * round_to) if kept else max(1, round_to)
+    target = min(target, len(classes))
+    spare = sorted((c for c in classes if c in removed), key=lambda c: -scores.get(c, 0.0))
+    for c in spare[: max(0, target - len(kept))]:
+        removed.discard(c)
+
+
+def plan(gm: fx.GraphModule, threshold: float, round_to: int = 1) -> PrunePlan:
+    if not 0.0 <= threshold <= 1.0:
+        raise LitError(f"--thresh must lie in [0, 1], got {threshold}")
+    if round_to < 1:
+        raise LitError(f"--round-to must be at least 1, got {round_to}")
+    graph = build_channel_graph(gm)
+    usage = _Usage(gm, graph)
+    removed, scores = backtrace(usage, graph, threshold)
+    member_sets = _groups(graph)
+    for members in member_sets:
+        _round_up(graph, members, removed, scores, round_to)
+    frozen = graph.frozen_classes()
+    find = graph.find
+    groups = []
+    for members in member_sets:
+        space = graph.spaces[members[0]]
+        reasons = sorted({frozen[find(i)] for m in members for i in graph.spaces[m] if find(i) in frozen})
+        kept = {m: [p for p, i in enumerate(graph.spaces[m]) if find(i) not in removed] for m in members}
+        groups.append(Group(members, len(space), len(kept[members[0]]), kept, "; ".join(reasons[:3]) or None))
+    keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
+    keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
+    return PrunePlan(threshold, round_to, groups, keep_in, keep_out)
+
+
+def _slice(module: nn.Module, use: LayerUse, rows: list[int], cols: list[int]) -> None:
+    """Cut one module down to the kept output positions (rows) and input positions (cols)."""
+    r, c = torch.tensor(rows, dtype=torch.long), torch.tensor(cols, dtype=torch.long)
+
+    def param(t, *index):
+        if t is None:
+            return None
+        for dim, idx in index:
+            t = t.index_select(dim, idx)
+        return nn.Parameter(t.detach().clone(), requires_grad=True)
+
+    if use.role == "per_channel":
+        if isinstance(module, nn.PReLU):
+            module.weight, module.num_parameters = param(module.weight, (0, r)), len(rows)
+            return
+        module.weight, module.bias = param(module.weight, (0, r)), param(module.bias, (0, r))
+        for buffer in ("running_mean", "running_var"):
+            if getattr(module, buffer, None) is not None:
+                setattr(module, buffer, getattr(module, buffer).index_select(0, r).clone())
+        module.num_features = len(rows)
+        return
+    layout = module_layout(module)
+    if use.role == "depthwise":
+        module.weight, module.bias = param(module.weight, (0, r)), param(module.bias, (0, r))
+        module.in_channels = module.out_channels = module.groups = len(rows)
+    elif layout == "transposed":
+        module.weight, module.bias = param(module.weight, (0, c), (1, r)), param(module.bias, (0, r))
+        module.in_channels, module.out_channels = len(cols), len(rows)
+    elif layout == "linear":
+        module.weight, module.bias = param(module.weight, (0, r), (1, c)), param(module.bias, (0, r))
+        module.in_features, module.out_features = len(cols), len(rows)
+    else:
+        module.weight, module.bias = param(module.weight, (0, r), (1, c)), param(module.bias, (0, r))
+        module.in_channels, module.out_channels = len(cols), len(rows)
+
+
+def apply(model: nn.Module, gm: fx.GraphModule, the_plan: PrunePlan) -> nn.Module:
+    """A deep copy of ``model`` with every planned module sliced; the module tree is unchanged."""
+    pruned = copy.deepcopy(model)
+    graph = build_channel_graph(gm)
+    for name, use in graph.layers.items():
+        rows, cols = the_plan.keep_out[name], the_plan.keep[name]
+        if len(rows) == len(use.outputs) and len(cols) == len(use.inputs):
+            continue
+        _slice(pruned.get_submodule(name), use, rows, cols)
+    return pruned
+
+
+def prune(model: nn.Module, example: torch.Tensor, threshold: float = 0.05, round_to: int = 1) -> PruneResult:
+    """Plan and apply; the pruned model is run on ``example`` and must give the original's output shape."""
+    model = model.eval()
+    gm = trace(model, example)
+    the_plan = plan(gm, threshold, round_to)
+    pruned = apply(model, gm, the_plan).eval()
+    with torch.no_grad():
+        reference = model(example)
+        try:
+            got = pruned(example)
+        except Exception as exc:
+            raise LitError(f"the pruned model does not run ({str(exc).splitlines()[0][:160]}); "
+                           "its forward() may hard-code channel counts") from exc
+    ref_list = [reference] if isinstance(reference, torch.Tensor) else list(reference)
+    got_list = [got] if isinstance(got, torch.Tensor) else list(got)
+    if [tuple(t.shape) for t in ref_list] != [tuple(t.shape) for t in got_list]:
+        raise LitError("the pruned model's output shape differs from the original's; nothing written")
+    change = max(float((a - b).abs().max() / a.abs().max().clamp_min(1e-12)) for a, b in zip(ref_list, got_list))
+    return PruneResult(pruned, the_plan, count_params(model), count_params(pruned), count_macs(gm),
+                       count_macs(trace(pruned, example)), change)
+
+
+def _members_text(members: list[str], limit: int = 3) -> str:
+    more = f" +{len(members) - limit} more" if len(members) > limit else ""
+    return ", ".join(members[:limit]) + more
+
+
+def summary_lines(result: PruneResult) -> list[str]:
+    """The terminal summary: one row per group, then totals."""
+    groups = result.plan.groups
+    width = max([len(_members_text(g.members)) for g in groups] + [6])
+    lines = [f"{'group (producer layers)':{width}}  {'width':>13}  note"]
+    for g in groups:
+        change = f"{g.width_before} -> {g.width_after}"
+        lines.append(f"{_members_text(g.members):{width}}  {change:>13}  {'kept: ' + g.frozen if g.frozen else ''}")
+    pct = lambda a, b: 100.0 * (a - b) / a if a else 0.0
+    lines.append(f"parameters {result.params_before:,} -> {result.params_after:,} "
+                 f"({pct(result.params_before, result.params_after):.1f}% removed)")
+    lines.append(f"MACs/sample {result.macs_before:,} -> {result.macs_after:,} "
+                 f"({pct(result.macs_before, result.macs_after):.1f}% removed)")
+    lines.append(f"output change on the example input: {result.max_output_change:.2e} of its largest value")
+    return lines
+
+
+def to_json(result: PruneResult, model_name: str) -> dict:
+    doc = {
+        "model": model_name,
+        "threshold": result.plan.threshold,
+        "round_to": result.plan.round_to,
+        "params_before": result.params_before, "params_after": result.params_after,
+        "macs_before": result.macs_before, "macs_after": result.macs_after,
+        "max_output_change": result.max_output_change,
+        "groups": [{"members": g.members, "width_before": g.width_before, "width_after": g.width_after,
+                    "kept": g.kept, "frozen": g.frozen} for g in result.plan.groups],
+    }
+    if hasattr(result.model, "current_config"):
+        doc["architecture"] = result.model.current_config()
+    return doc
