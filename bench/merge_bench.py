@@ -10,51 +10,15 @@ unmerged one, relative to the largest output, which sets lit check's default tol
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
-import numpy as np
-import onnxruntime as ort
 import torch
 
+from common import ort_session, paired, randomized_shg
 from lit.merge import merge_batchnorm
-from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
+from lit.models.hourglass import DEFAULT_INPUT_SHAPE
 from lit.onnx_io import export
-
-
-def randomized_shg() -> StackedHourglass:
-    """The default SHG with trained-looking BatchNorm statistics (so folding changes every weight)."""
-    torch.manual_seed(0)
-    model = StackedHourglass()
-    for m in model.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.normal_(0, 0.1)
-            m.running_var.uniform_(0.5, 1.5)
-            m.weight.data.uniform_(0.5, 1.5)
-            m.bias.data.normal_(0, 0.1)
-    return model.eval()
-
-
-def paired(fns: dict, repeats: int) -> dict[str, float]:
-    """Median seconds per call, the candidates interleaved so drift hits all alike."""
-    times = {name: [] for name in fns}
-    for fn in fns.values():
-        fn()  # warm-up
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t0)
-    return {name: statistics.median(ts) for name, ts in times.items()}
-
-
-def session(path: Path, level, threads: int):
-    options = ort.SessionOptions()
-    options.graph_optimization_level = level
-    options.intra_op_num_threads = threads
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
 def main() -> None:
@@ -84,12 +48,11 @@ def main() -> None:
         export(model, x, unmerged_onnx)
         export(merged, x, merged_onnx)
         feed = {"input": x.numpy()}
-        off, on = ort.GraphOptimizationLevel.ORT_DISABLE_ALL, ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         sessions = {
-            "unmerged, ORT opt off": session(unmerged_onnx, off, args.threads),
-            "merged, ORT opt off": session(merged_onnx, off, args.threads),
-            "unmerged, ORT opt on": session(unmerged_onnx, on, args.threads),
-            "merged, ORT opt on": session(merged_onnx, on, args.threads),
+            "unmerged, ORT opt off": ort_session(unmerged_onnx, args.threads, optimize=False),
+            "merged, ORT opt off": ort_session(merged_onnx, args.threads, optimize=False),
+            "unmerged, ORT opt on": ort_session(unmerged_onnx, args.threads, optimize=True),
+            "merged, ORT opt on": ort_session(merged_onnx, args.threads, optimize=True),
         }
         ort_times = paired({k: (lambda s=s: s.run(None, feed)) for k, s in sessions.items()}, args.repeats)
     base = ort_times["unmerged, ORT opt off"]
