@@ -21,6 +21,26 @@ from lit.models.hourglass import DEFAULT_INPUT_SHAPE
 from lit.onnx_io import export
 
 
+def error_vs_depth(threads: int) -> None:
+    """lit check's error (merged ONNX in ORT, optimizations off, vs unmerged PyTorch) as networks deepen."""
+    import numpy as np
+
+    print("\nfp32 error of merged ONNX vs unmerged PyTorch (lit check's measure), 8 samples of 2x128x128:")
+    print(f"{'stacks':>6} {'depth':>5} {'convs':>5} {'max |err| / max |ref|':>22}")
+    x = torch.randn(8, 2, 128, 128)
+    for stacks, depth in [(1, 1), (1, 2), (1, 4), (2, 4), (4, 4)]:
+        model = randomized_shg(stacks=stacks, depth=depth)
+        merged = merge_batchnorm(model, x[:1]).model
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "m.onnx"
+            export(merged, x[:1], path)
+            (got,) = ort_session(path, threads, optimize=False).run(None, {"input": x.numpy()})
+        with torch.no_grad():
+            ref = model(x).numpy()
+        convs = sum(isinstance(m, torch.nn.Conv2d) for m in model.modules())
+        print(f"{stacks:6d} {depth:5d} {convs:5d} {float(np.abs(got - ref).max() / np.abs(ref).max()):22.2e}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, default=2)
@@ -58,6 +78,7 @@ def main() -> None:
     base = ort_times["unmerged, ORT opt off"]
     for name, t in ort_times.items():
         print(f"ONNX Runtime {name:22}: {t * 1e3:7.1f} ms   speedup vs unmerged/off {base / t:.2f}x")
+    error_vs_depth(args.threads)
 
 
 if __name__ == "__main__":

@@ -83,6 +83,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--opset", type=int, default=None, help="ONNX opset (default: the exporter's)")
     p.set_defaults(run=_export)
 
+    p = sub.add_parser("view", help="open the viewer in the browser (Streamlit)")
+    p.add_argument("model", type=Path, nargs="?", default=None, help="model file (default: the bundled example)")
+    p.add_argument("--trust-pickle", action="store_true", help="allow unpickling a full nn.Module")
+    p.add_argument("--compare", type=Path, default=None, help="a second model to compare with")
+    p.add_argument("--port", type=int, default=8501, help="port (default 8501)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--max-upload-mb", type=int, default=200, help="largest upload accepted (default 200 MB)")
+    p.set_defaults(run=_view)
+
     p = sub.add_parser("check", help="compare a PyTorch model with an ONNX file in ONNX Runtime (CI gate)")
     _common(p, shape=True)
     p.add_argument("onnx", type=Path, help="the exported .onnx file")
@@ -220,6 +229,42 @@ def _check(args) -> int:
         raise CheckFailed(f"{args.onnx} does not match {args.model} on {', '.join(failed)}")
     print(f"match: {args.onnx} reproduces {args.model} on inputs of shape {list(inputs.shape)}")
     return 0
+
+
+def _view(args) -> int:
+    import os
+    import subprocess
+
+    from lit.load import load
+
+    for path in (args.model, args.compare):
+        if path is not None:
+            load(path, args.trust_pickle)  # fail here, with exit 2, before any server starts
+    if not 0 < args.port < 65536:
+        raise LitError(f"--port must be 1-65535, got {args.port}")
+    if args.max_upload_mb < 1:
+        raise LitError("--max-upload-mb must be at least 1")
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"warning: binding {args.host}: anyone who can reach this address can open the viewer "
+              "and upload files to it", file=sys.stderr)
+    app = Path(__file__).resolve().parent.parent / "lit_app" / "app.py"
+    app_args = [str(args.model)] if args.model else []
+    if args.trust_pickle:
+        app_args.append("--trust-pickle")
+    if args.compare:
+        app_args += ["--compare", str(args.compare)]
+    app_args += ["--max-upload-mb", str(args.max_upload_mb)]
+    command = [sys.executable, "-m", "streamlit", "run", str(app), "--server.port", str(args.port),
+               "--server.address", args.host, "--server.headless", "true", "--browser.gatherUsageStats", "false",
+               "--server.maxUploadSize", str(args.max_upload_mb), "--global.developmentMode", "false",
+               "--client.toolbarMode", "minimal", "--", *app_args]
+    host = f"[{args.host}]" if ":" in args.host else args.host
+    print(f"LIT viewer: http://{host}:{args.port}  (Ctrl-C to stop)", flush=True)
+    env = {**os.environ, "STREAMLIT_BROWSER_GATHER_USAGE_STATS": "false"}
+    try:
+        return subprocess.call(command, env=env)
+    except KeyboardInterrupt:
+        return 0
 
 
 def _read_inputs(path: Path):

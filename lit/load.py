@@ -107,7 +107,7 @@ def _load_safetensors(path: Path) -> LoadedModel:
     return LoadedModel(path, "safetensors", state=state)
 
 
-def _is_torchscript(path: Path) -> bool:
+def is_torchscript(path: Path) -> bool:
     if not zipfile.is_zipfile(path):
         return False
     try:
@@ -118,7 +118,7 @@ def _is_torchscript(path: Path) -> bool:
 
 
 def _load_torch(path: Path, trust_pickle: bool) -> LoadedModel:
-    if _is_torchscript(path):
+    if is_torchscript(path):
         try:
             module = torch.jit.load(str(path), map_location="cpu")
         except Exception as exc:

@@ -31,3 +31,20 @@ def small_ckpt(tmp_path, small_shg) -> Path:
     path = tmp_path / "shg.pt"
     save_model_checkpoint(small_shg, path, SMALL_SHAPE)
     return path
+
+
+GRADED_LAYER = "stem_res1.conv1"  # its channel c has significance (c + 1) / 16
+
+
+@pytest.fixture()
+def graded_ckpt(tmp_path) -> Path:
+    """A small SHG whose GRADED_LAYER makes unused counts depend on the threshold in a known way."""
+    torch.manual_seed(0)
+    model = StackedHourglass(**SMALL_SHG).eval()
+    conv = model.get_submodule(GRADED_LAYER)
+    with torch.no_grad():
+        grades = (torch.arange(conv.in_channels) + 1.0) / conv.in_channels
+        conv.weight.copy_(grades.reshape(1, -1, 1, 1).expand_as(conv.weight))
+    path = tmp_path / "graded.pt"
+    save_model_checkpoint(model, path, SMALL_SHAPE)
+    return path

@@ -1,0 +1,256 @@
+"""LIT viewer: `lit view [MODEL]` serves this page (streamlit run lit_app/app.py -- MODEL ...)."""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import sys
+
+import streamlit as st
+
+from lit.errors import LitError
+from lit.report import analyze
+from lit.significance import significance
+from lit_app import data, figures
+
+DEFAULT_UPLOAD_MB = 200
+VIEWS = ["Layer", "Overview", "Prune preview", "Compare", "Report"]
+
+
+def app_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="lit-viewer")
+    parser.add_argument("model", nargs="?")
+    parser.add_argument("--trust-pickle", action="store_true")
+    parser.add_argument("--compare", default=None)
+    parser.add_argument("--max-upload-mb", type=int, default=DEFAULT_UPLOAD_MB)
+    return parser.parse_known_args(argv)[0]
+
+
+@st.cache_resource(max_entries=6, show_spinner="Loading model…")
+def cached_path_model(path: str, key: str, trust_pickle: bool) -> data.OpenedModel:
+    return data.open_path(path, trust_pickle)
+
+
+@st.cache_resource(max_entries=1)
+def cached_default_model() -> data.OpenedModel:
+    return data.open_default()
+
+
+@st.cache_resource(max_entries=6, show_spinner="Reading upload…")
+def cached_upload(name: str, digest: str, _payload: bytes) -> data.OpenedModel:
+    return data.open_upload(name, _payload)
+
+
+@st.cache_data(max_entries=256, show_spinner=False)
+def layer_pngs(model_key: str, name: str, threshold: float, _opened: data.OpenedModel) -> dict:
+    layer = next(l for l in _opened.loaded.layers() if l.name == name)
+    sig = significance(layer.weight, layer.layout, layer.groups)
+    image = cached_image(model_key, name, _opened)
+    return {
+        "matrix": figures.to_png(figures.layer_figure(layer, sig, threshold, image)),
+        "channels": figures.to_png(figures.usage_histogram(sig.channel_significance, threshold, "channels", "F")),
+        "filters": figures.to_png(figures.usage_histogram(sig.filter_significance, threshold, "filters", "H")),
+        "weights": cached_distribution(model_key, name, _opened),
+        "unused_channels": len(sig.unused_channels(threshold)),
+        "unused_filters": len(sig.unused_filters(threshold)),
+        "nonfinite": sig.nonfinite_weights,
+        "block": image.block,
+        "pixels": image.pixels.shape,
+    }
+
+
+@st.cache_data(max_entries=32, show_spinner=False)
+def cached_image(model_key: str, name: str, _opened: data.OpenedModel) -> figures.MatrixImage:
+    layer = next(l for l in _opened.loaded.layers() if l.name == name)
+    return figures.weight_image(layer)
+
+
+@st.cache_data(max_entries=64, show_spinner=False)
+def cached_distribution(model_key: str, name: str, _opened: data.OpenedModel) -> bytes:
+    layer = next(l for l in _opened.loaded.layers() if l.name == name)
+    return figures.to_png(figures.weight_distribution(layer.weight))
+
+
+@st.cache_data(max_entries=32, show_spinner="Analyzing all layers…")
+def cached_reports(model_key: str, threshold: float, _opened: data.OpenedModel):
+    return analyze(_opened.loaded.layers(), threshold)
+
+
+@st.cache_data(max_entries=16, show_spinner="Planning the pruned model…")
+def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.OpenedModel) -> data.PrunePreview:
+    return data.prune_preview(_opened.loaded, threshold, round_to)
+
+
+def open_main(args) -> data.OpenedModel:
+    upload = st.session_state.get("upload")
+    if upload is not None:
+        payload = upload.getvalue()
+        return cached_upload(upload.name, hashlib.sha256(payload).hexdigest(), payload)
+    if args.model:
+        return cached_path_model(args.model, data.open_path_key(args.model, args.trust_pickle), args.trust_pickle)
+    return cached_default_model()
+
+
+def fail(message: str) -> None:
+    st.error(message)
+    st.stop()
+
+
+def sidebar(args) -> tuple[float, int]:
+    with st.sidebar:
+        st.header("LIT")
+        threshold = st.slider("Unused below significance", 0.0, 1.0, 0.05, 0.01, key="threshold",
+                              help="A.4: a channel or filter is unused when its significance is below this")
+        round_to = st.number_input("Prune: round widths to a multiple of", 1, 256, 8, key="round_to")
+        st.file_uploader(f"Open another model (max {args.max_upload_mb} MB)", type=[s.lstrip(".") for s in data.SAFE_UPLOAD_SUFFIXES],
+                         key="upload", max_upload_size=args.max_upload_mb,
+                         help="LIT checkpoints, state_dicts, .safetensors and .onnx; never unpickled")
+        st.caption(f"Uploads: up to {args.max_upload_mb} MB, read without unpickling.")
+    return threshold, int(round_to)
+
+
+def step_layer(names: list[str], delta: int) -> None:
+    current = st.session_state.get("layer", names[0])
+    index = names.index(current) if current in names else 0
+    st.session_state["layer"] = names[(index + delta) % len(names)]
+
+
+def layer_view(opened: data.OpenedModel, threshold: float) -> None:
+    layers = opened.loaded.layers()
+    names = [l.name for l in layers]
+    if st.session_state.get("layer") not in names:
+        st.session_state["layer"] = names[0]
+    left, prev, nxt = st.columns([6, 1, 1], vertical_alignment="bottom")
+    left.selectbox("Layer (type to search)", names, key="layer")
+    prev.button("◀ previous", on_click=step_layer, args=(names, -1), use_container_width=True)
+    nxt.button("next ▶", on_click=step_layer, args=(names, 1), use_container_width=True)
+    name = st.session_state["layer"]
+    layer = layers[names.index(name)]
+    shown = layer_pngs(opened.key, name, threshold, opened)
+    kh_kw = "x".join(map(str, layer.kernel))
+    used_c, used_f = layer.channels - shown["unused_channels"], layer.filters - shown["unused_filters"]
+    st.subheader(f"(A) {name}")
+    st.markdown(f"**{layer.type}** ({layer.channels}, {layer.filters}, {kh_kw}) — "
+                f"used channels → used filters: **{used_c}/{layer.channels} → {used_f}/{layer.filters}**"
+                f" · groups {layer.groups} · {layer.params:,} parameters")
+    if shown["nonfinite"]:
+        st.warning(f"{shown['nonfinite']} NaN/Inf weights in this layer (left out of the sums; never marked unused)")
+    if shown["block"] != (1, 1):
+        st.info(f"Large layer: the weight matrix is shown max-|w| pooled in blocks of "
+                f"{shown['block'][0]}x{shown['block'][1]} weights to fit the screen "
+                f"({shown['pixels'][0]}x{shown['pixels'][1]} pixels); significance uses every weight.")
+    st.image(shown["matrix"], caption="(B) weights · (C) colour key · (D) channel and (E) filter significance")
+    st.download_button("weight matrix PNG", shown["matrix"], f"{name}_matrix.png", "image/png", on_click="ignore")
+    cols = st.columns(3)
+    for col, key, caption in zip(cols, ["channels", "weights", "filters"],
+                                 ["(F) channel usage", "(G) weight distribution", "(H) filter usage"]):
+        col.image(shown[key], caption=caption)
+        col.download_button(f"{caption} PNG", shown[key], f"{name}_{key}.png", "image/png", on_click="ignore")
+
+
+def open_selected_row() -> None:
+    state = st.session_state.get("overview_table")
+    rows = state.selection.rows if state is not None else []
+    if rows:
+        st.session_state["layer"] = st.session_state["overview_names"][rows[0]]
+        st.session_state["view"] = "Layer"
+
+
+def overview_view(opened: data.OpenedModel, threshold: float) -> None:
+    reports = cached_reports(opened.key, threshold, opened)
+    rows = data.overview_rows(reports)
+    st.session_state["overview_names"] = [r["layer"] for r in rows]
+    total_c = sum(r["channels"] for r in rows)
+    unused_c = total_c - sum(r["used channels"] for r in rows)
+    st.markdown(f"**{len(rows)} layers**, {sum(r['params'] for r in rows):,} parameters, "
+                f"{unused_c} of {total_c} input channels unused at threshold {threshold:.2f}. "
+                "Click a column to sort, a row to open that layer.")
+    st.dataframe(rows, key="overview_table", on_select=open_selected_row, selection_mode="single-row",
+                 hide_index=True)
+    chart = figures.to_png(figures.unused_fraction_chart(
+        [r["layer"] for r in rows], [r["unused channels %"] / 100 for r in rows],
+        [r["unused filters %"] / 100 for r in rows]))
+    st.image(chart, caption="unused fraction per layer")
+    st.download_button("chart PNG", chart, "unused_fraction.png", "image/png", on_click="ignore")
+
+
+def prune_view(opened: data.OpenedModel, threshold: float, round_to: int) -> None:
+    if not opened.loaded.prunable:
+        st.info(f"A {opened.loaded.kind} file has no architecture to prune: open a LIT checkpoint "
+                "or a full pickled model (lit view MODEL --trust-pickle).")
+        return
+    try:
+        preview = cached_prune(opened.key, threshold, round_to, opened)
+    except LitError as exc:
+        st.error(str(exc))
+        return
+    (p0, p1), (m0, m1) = preview.params, preview.macs
+    a, b, c = st.columns(3)
+    a.metric("parameters", f"{p1:,}", f"{100 * (p1 - p0) / p0:.1f}% of {p0:,}")
+    b.metric("MACs / sample", f"{m1 / 1e9:.2f} G", f"{100 * (m1 - m0) / m0:.1f}% of {m0 / 1e9:.2f} G")
+    c.metric("output change", f"{preview.output_change:.1e}", help="max |pruned − original| / max |original|")
+    if not preview.removes_anything:
+        st.success(f"Nothing unused at threshold {threshold:.2f}.")
+    st.dataframe(preview.groups, hide_index=True)
+    stem = opened.loaded.path.stem
+    if preview.model_bytes:
+        st.download_button("pruned model (.pt)", preview.model_bytes, f"{stem}.pruned.pt", on_click="ignore")
+    st.download_button("plan (.json)", preview.plan_json, f"{stem}.plan.json", "application/json", on_click="ignore")
+
+
+def compare_view(opened: data.OpenedModel, args, threshold: float) -> None:
+    other = None
+    upload = st.file_uploader("Model B (safe formats only)", type=[s.lstrip(".") for s in data.SAFE_UPLOAD_SUFFIXES],
+                              key="compare_upload", max_upload_size=args.max_upload_mb)
+    try:
+        if upload is not None:
+            payload = upload.getvalue()
+            other = cached_upload(upload.name, hashlib.sha256(payload).hexdigest(), payload)
+        elif args.compare:
+            other = cached_path_model(args.compare, data.open_path_key(args.compare, args.trust_pickle),
+                                      args.trust_pickle)
+    except LitError as exc:
+        st.error(str(exc))
+        return
+    if other is None:
+        st.info("Upload model B (for example the pruned model), or start with `lit view A --compare B`.")
+        return
+    st.markdown(f"A: **{opened.label}** · B: **{other.label}**")
+    rows = data.compare_rows(cached_reports(opened.key, threshold, opened), cached_reports(other.key, threshold, other))
+    st.dataframe(rows, hide_index=True)
+
+
+def report_view(opened: data.OpenedModel, threshold: float) -> None:
+    text = data.report_json(opened.label, opened.loaded.layers(), threshold)
+    st.download_button("report (.json)", text, f"{opened.loaded.path.stem}.lit.json", "application/json",
+                       on_click="ignore")
+    st.code(text[:4000] + ("\n…" if len(text) > 4000 else ""), language="json")
+
+
+def main() -> None:
+    st.set_page_config(page_title="LIT — Layer Inspection Tool", layout="wide")
+    args = app_args(sys.argv[1:])
+    threshold, round_to = sidebar(args)
+    try:
+        opened = open_main(args)
+        if not opened.loaded.layers():
+            fail(f"{opened.label}: no convolution or linear layers to inspect")
+    except LitError as exc:
+        fail(str(exc))
+    st.title("LIT — Layer Inspection Tool")
+    st.caption(f"{opened.label} · {opened.loaded.kind}")
+    if opened.note:
+        st.warning(opened.note)
+    view = st.segmented_control("View", VIEWS, default="Layer", key="view", label_visibility="collapsed") or "Layer"
+    if view == "Layer":
+        layer_view(opened, threshold)
+    elif view == "Overview":
+        overview_view(opened, threshold)
+    elif view == "Prune preview":
+        prune_view(opened, threshold, round_to)
+    elif view == "Compare":
+        compare_view(opened, args, threshold)
+    else:
+        report_view(opened, threshold)
+
+
+main()

@@ -1,0 +1,151 @@
+"""What the viewer shows, computed without Streamlit: overview rows, comparisons, prune previews,
+and opening models (uploads only in formats that never unpickle)."""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from lit.checkpoint import make_checkpoint
+from lit.errors import LitError
+from lit.layers import Layer
+from lit.load import LoadedModel, is_torchscript, load
+from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
+from lit.report import LayerReport, analyze, to_json
+
+SAFE_UPLOAD_SUFFIXES = (".pt", ".pth", ".ckpt", ".safetensors", ".onnx")
+BUNDLED_EXAMPLE = Path(__file__).resolve().parent.parent / "lit" / "data" / "example_shg.pt"
+
+
+@dataclass
+class OpenedModel:
+    loaded: LoadedModel
+    label: str
+    key: str  # identifies the content, for caches
+    note: str | None = None  # shown prominently, e.g. "untrained"
+
+
+def open_path(path: str | Path, trust_pickle: bool = False) -> OpenedModel:
+    loaded = load(path, trust_pickle)
+    return OpenedModel(loaded, str(path), open_path_key(path, trust_pickle))
+
+
+def open_default() -> OpenedModel:
+    """The bundled trained example, or, where it is missing, a freshly built default SHG."""
+    if BUNDLED_EXAMPLE.exists():
+        opened = open_path(BUNDLED_EXAMPLE)
+        opened.label = f"bundled example: {BUNDLED_EXAMPLE.name}"
+        return opened
+    torch.manual_seed(0)
+    model = StackedHourglass().eval()
+    loaded = LoadedModel(Path("untrained-shg.pt"), "checkpoint", module=model, architecture="StackedHourglass",
+                         config=model.current_config(), input_shape=DEFAULT_INPUT_SHAPE)
+    return OpenedModel(loaded, "default Stacked Hourglass", "default-untrained",
+                       note="UNTRAINED: freshly initialized default SHG (no example checkpoint found)")
+
+
+def open_upload(name: str, data: bytes) -> OpenedModel:
+    """Open uploaded bytes without ever unpickling: `trust_pickle` is always False here."""
+    suffix = Path(name).suffix.lower()
+    if suffix not in SAFE_UPLOAD_SUFFIXES:
+        raise LitError(f"{name}: uploads must be one of {', '.join(SAFE_UPLOAD_SUFFIXES)}")
+    digest = hashlib.sha256(data).hexdigest()[:16]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / f"upload{suffix}"
+        path.write_bytes(data)
+        if is_torchscript(path):
+            raise LitError(f"{name}: TorchScript is not accepted as an upload; run `lit view {name}` instead")
+        loaded = load(path, trust_pickle=False)  # everything is read into memory here
+    loaded.path = Path(name)
+    return OpenedModel(loaded, f"upload: {name}", f"upload:{digest}")
+
+
+def overview_rows(reports: list[LayerReport]) -> list[dict]:
+    rows = []
+    for r in reports:
+        layer = r.layer
+        used_c, used_f = layer.channels - len(r.unused_channels), layer.filters - len(r.unused_filters)
+        rows.append({
+            "layer": layer.name, "type": layer.type, "channels": layer.channels, "filters": layer.filters,
+            "kernel": "x".join(map(str, layer.kernel)), "groups": layer.groups,
+            "used channels": used_c, "used filters": used_f,
+            "unused channels %": round(100.0 * (1 - used_c / layer.channels), 1) if layer.channels else 0.0,
+            "unused filters %": round(100.0 * (1 - used_f / layer.filters), 1) if layer.filters else 0.0,
+            "params": layer.params,
+        })
+    return rows
+
+
+def compare_rows(a: list[LayerReport], b: list[LayerReport]) -> list[dict]:
+    """Layer by layer, matched by name (the pruner and the merger keep names)."""
+    by_name = {r.layer.name: r for r in b}
+    rows = []
+    for r in a:
+        other = by_name.get(r.layer.name)
+        row = {"layer": r.layer.name, "A channels": r.layer.channels, "A filters": r.layer.filters,
+               "A used filters": r.layer.filters - len(r.unused_filters), "A params": r.layer.params}
+        if other is None:
+            row.update({"B channels": None, "B filters": None, "B used filters": None, "B params": None})
+        else:
+            row.update({"B channels": other.layer.channels, "B filters": other.layer.filters,
+                        "B used filters": other.layer.filters - len(other.unused_filters),
+                        "B params": other.layer.params})
+        rows.append(row)
+    names_a = {r.layer.name for r in a}
+    for r in b:
+        if r.layer.name not in names_a:
+            rows.append({"layer": r.layer.name, "A channels": None, "A filters": None, "A used filters": None,
+                         "A params": None, "B channels": r.layer.channels, "B filters": r.layer.filters,
+                         "B used filters": r.layer.filters - len(r.unused_filters), "B params": r.layer.params})
+    return rows
+
+
+def report_json(label: str, layers: list[Layer], threshold: float) -> str:
+    return json.dumps(to_json(label, analyze(layers, threshold), threshold), indent=1)
+
+
+@dataclass
+class PrunePreview:
+    groups: list[dict]
+    params: tuple[int, int]
+    macs: tuple[int, int]
+    output_change: float
+    model_bytes: bytes | None
+    plan_json: str
+    removes_anything: bool
+
+
+def prune_preview(loaded: LoadedModel, threshold: float, round_to: int) -> PrunePreview:
+    from lit.prune import prune, to_json as plan_json
+    from lit.trace import example_input
+
+    if not loaded.prunable:
+        raise LitError(f"a {loaded.kind} file has no architecture to prune")
+    result = prune(loaded.module, example_input(loaded.input_shape, loaded.path.name), threshold, round_to)
+    buffer = io.BytesIO()
+    if loaded.kind == "checkpoint":
+        torch.save(make_checkpoint(result.model, type(result.model).__name__, result.model.current_config(),
+                                   loaded.input_shape, {"pruned_from": loaded.path.name}), buffer)
+    else:
+        torch.save(result.model, buffer)
+    groups = [{"members": ", ".join(g.members[:3]) + (f" +{len(g.members) - 3}" if len(g.members) > 3 else ""),
+               "before": g.width_before, "after": g.width_after, "kept because": g.frozen or ""}
+              for g in result.plan.groups]
+    return PrunePreview(groups, (result.params_before, result.params_after), (result.macs_before, result.macs_after),
+                        result.max_output_change, buffer.getvalue() if result.plan.removes_anything else None,
+                        json.dumps(plan_json(result, loaded.path.name), indent=1), result.plan.removes_anything)
+
+
+def open_path_key(path: str | Path, trust_pickle: bool) -> str:
+    """Cache key of a file: changes when the file does."""
+    path = Path(path)
+    try:
+        stat = path.stat()
+    except OSError:
+        return f"{path}:missing"
+    return f"{path.resolve()}:{stat.st_mtime_ns}:{stat.st_size}:{trust_pickle}"

@@ -1,0 +1,104 @@
+"""Widget logic of the viewer through Streamlit's AppTest (the real app script, in process)."""
+import os
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from streamlit.testing.v1 import AppTest
+
+from lit.errors import LitError
+from lit_app import data
+
+from conftest import GRADED_LAYER
+
+APP = str(Path(__file__).resolve().parent.parent / "lit_app" / "app.py")
+
+
+def start(monkeypatch, *argv) -> AppTest:
+    monkeypatch.setattr(sys, "argv", [APP, *map(str, argv)])
+    app = AppTest.from_file(APP, default_timeout=120)
+    app.run()
+    assert not app.exception, app.exception
+    return app
+
+
+def header(app) -> str:
+    return next(m.value for m in app.markdown if "used channels → used filters" in m.value)
+
+
+def test_threshold_slider_changes_unused_counts(monkeypatch, graded_ckpt):
+    app = start(monkeypatch, graded_ckpt)
+    app.selectbox(key="layer").set_value(GRADED_LAYER).run()
+    assert app.subheader[0].value == f"(A) {GRADED_LAYER}"
+    assert "16/16 →" in header(app)
+    app.slider(key="threshold").set_value(0.3).run()
+    assert "12/16 →" in header(app)  # channels 0-3 have significance 1/16 .. 4/16 < 0.3
+    app.slider(key="threshold").set_value(0.0).run()
+    assert "16/16 →" in header(app)
+
+
+def test_previous_next_navigation(monkeypatch, graded_ckpt):
+    app = start(monkeypatch, graded_ckpt)
+    names = app.selectbox(key="layer").options
+    assert app.selectbox(key="layer").value == names[0]
+    next_button = next(b for b in app.button if "next" in b.label)
+    next_button.click().run()
+    assert app.selectbox(key="layer").value == names[1]
+    prev_button = next(b for b in app.button if "previous" in b.label)
+    prev_button.click().run()
+    prev_button = next(b for b in app.button if "previous" in b.label)
+    prev_button.click().run()
+    assert app.selectbox(key="layer").value == names[-1]  # wraps around
+
+
+def test_overview_and_prune_preview(monkeypatch, graded_ckpt):
+    app = start(monkeypatch, graded_ckpt)
+    app.session_state["view"] = "Overview"
+    app.run()
+    assert any("layers" in m.value and "input channels unused" in m.value for m in app.markdown)
+    app.slider(key="threshold").set_value(0.3).run()
+    app.session_state["view"] = "Prune preview"
+    app.run()
+    assert not app.exception
+    labels = [m.label for m in app.metric]
+    assert labels == ["parameters", "MACs / sample", "output change"]
+    assert app.metric[0].value != f"{0:,}"
+
+
+def test_broken_model_shows_a_message_not_a_trace(monkeypatch, tmp_path):
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"PK\x03\x04 not really a zip")
+    app = start(monkeypatch, broken)
+    assert app.error and "not a readable PyTorch file" in app.error[0].value
+
+
+def test_default_model_without_argument(monkeypatch):
+    app = start(monkeypatch)
+    assert app.subheader[0].value.startswith("(A) ")
+    label = app.caption[0].value
+    assert "bundled example" in label or any("UNTRAINED" in w.value for w in app.warning)
+
+
+class Marker:
+    def __init__(self, target):
+        self.target = target
+
+    def __reduce__(self):
+        return (os.makedirs, (self.target,))
+
+
+def test_upload_never_unpickles(tmp_path):
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "evil.pt"
+    torch.save({"weights": Marker(str(marker))}, evil)
+    with pytest.raises(LitError, match="--trust-pickle"):
+        data.open_upload("evil.pt", evil.read_bytes())
+    assert not marker.exists()
+    with pytest.raises(LitError, match="uploads must be"):
+        data.open_upload("evil.pkl", evil.read_bytes())
+
+
+def test_upload_of_a_checkpoint_opens(graded_ckpt):
+    opened = data.open_upload("graded.pt", graded_ckpt.read_bytes())
+    assert opened.loaded.kind == "checkpoint" and GRADED_LAYER in [l.name for l in opened.loaded.layers()]

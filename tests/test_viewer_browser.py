@@ -1,0 +1,107 @@
+"""The real thing: `lit view` serving the app, driven in headless Chromium through Playwright."""
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from conftest import GRADED_LAYER, TESTS
+
+CHROMIUM = "/usr/bin/chromium"
+ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
+if not Path(CHROMIUM).exists():
+    if os.environ.get("CI"):
+        raise RuntimeError("CI needs Debian's chromium for the browser tests (.ci/run installs it)")
+    pytest.skip("Debian's chromium is not installed (apt-get install chromium)", allow_module_level=True)
+
+from playwright.sync_api import expect, sync_playwright  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Viewer:
+    def __init__(self, *args):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}/"
+        self.process = subprocess.Popen([sys.executable, "-m", "lit", "view", *map(str, args), "--port", str(self.port)],
+                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                        env={**os.environ, "PYTHONPATH": TESTS})
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"lit view exited: {self.process.stdout.read()}")
+            try:
+                urllib.request.urlopen(self.url + "_stcore/health", timeout=2)
+                return
+            except OSError:
+                time.sleep(0.3)
+        self.close()
+        raise RuntimeError("lit view did not come up within 90 s")
+
+    def close(self):
+        self.process.terminate()
+        try:
+            self.process.wait(10)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM,
+                              args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"])
+        yield b
+        b.close()
+
+
+def settle(page, timeout=60_000):
+    """Wait until Streamlit has finished re-running: it marks elements still being redrawn stale."""
+    page.wait_for_function("() => document.querySelectorAll('[data-stale=\"true\"]').length === 0", timeout=timeout)
+
+
+def header(page):
+    return page.get_by_text("used channels → used filters")
+
+
+def test_pick_layer_and_move_threshold(browser, graded_ckpt):
+    viewer = Viewer(graded_ckpt)
+    try:
+        page = browser.new_page(viewport={"width": 1400, "height": 1400})
+        page.goto(viewer.url)
+        expect(header(page)).to_be_visible(timeout=90_000)
+        page.get_by_role("combobox").first.click()
+        page.keyboard.type(GRADED_LAYER)
+        page.keyboard.press("Enter")
+        expect(page.get_by_role("heading", name=f"(A) {GRADED_LAYER}")).to_be_visible(timeout=60_000)
+        expect(header(page)).to_contain_text("16/16 →", timeout=60_000)
+        slider = page.get_by_role("slider").first
+        slider.focus()
+        for _ in range(25):  # 0.05 -> 0.30 in steps of 0.01
+            page.keyboard.press("ArrowRight")
+        expect(slider).to_have_value("0.3", timeout=30_000)
+        expect(header(page)).to_contain_text("12/16 →", timeout=60_000)
+        settle(page)
+        images = page.locator("img")
+        expect(images.first).to_be_visible(timeout=30_000)
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "viewer.png"))
+        assert (ARTIFACTS / "viewer.png").stat().st_size > 10_000
+    finally:
+        viewer.close()
+
+
+def test_cli_refuses_a_broken_model_before_serving(tmp_path):
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(b"garbage")
+    result = subprocess.run([sys.executable, "-m", "lit", "view", str(broken), "--port", str(free_port())],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "ONNX" in result.stderr and "LIT viewer" not in result.stdout
