@@ -16,6 +16,7 @@ from torch import nn
 from lit import checkpoint, models
 from lit.errors import LitError, first_line
 from lit.layers import Layer, layers_of_module, layers_of_scripted, layers_of_state_dict
+from lit.significance import all_finite
 
 TORCH_SUFFIXES = {".pt", ".pth", ".pkl", ".ckpt", ".bin", ".tar", ".ts", ".jit"}
 SUPPORTED = "LIT reads .pt/.pth/.ckpt (PyTorch, TorchScript), .safetensors and .onnx files"
@@ -80,7 +81,7 @@ def require_module(model: LoadedModel, command: str) -> nn.Module:
 def refuse_nonfinite(module: nn.Module, source: Path) -> None:
     """Pruning, merging or exporting NaN/Inf weights would only spread them; say where they are."""
     for name, tensor in [*module.named_parameters(), *module.named_buffers()]:
-        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+        if not all_finite(tensor):
             count = int((~torch.isfinite(tensor)).sum())
             raise LitError(f"{source}: {name} holds {count} NaN/Inf values; pass --allow-nonfinite to go on anyway")
 

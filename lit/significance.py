@@ -49,6 +49,14 @@ class Significance:
         return np.flatnonzero((self.filter_significance < threshold) & ~self.nonfinite_filters)
 
 
+def all_finite(tensor: torch.Tensor) -> bool:
+    """True when no NaN/Inf: min and max carry them, in one pass and without a mask copy."""
+    if tensor.numel() == 0 or not tensor.is_floating_point():
+        return True
+    low, high = torch.aminmax(tensor.detach())
+    return bool(torch.isfinite(low) and torch.isfinite(high))
+
+
 def filter_major(weight: torch.Tensor, layout: Layout, groups: int = 1) -> torch.Tensor:
     """Return the weight as (F, C // groups, *kernel) whatever the layer kind."""
     if layout == "linear":

@@ -19,15 +19,16 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from matplotlib.colors import LinearSegmentedColormap  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.patches import StepPatch  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from lit.layers import Layer  # noqa: E402
-from lit.significance import Significance, filter_major  # noqa: E402
+from lit.significance import Significance, all_finite, filter_major  # noqa: E402
 
 # odd N: the middle entry, where 0 lands with symmetric limits, is exactly white
 WEIGHT_CMAP = LinearSegmentedColormap.from_list("lit_weights", [(0.13, 0.35, 0.80), (1, 1, 1), (0.80, 0.10, 0.10)], N=255)
 USED, UNUSED = "#4c72b0", "#dd8452"
-MAX_PIXELS = 1024  # per axis of the weight matrix image; beyond it, max-|w| pooling
+MAX_PIXELS = 768  # per axis: about what the matrix axes show on screen; beyond it, max-|w| pooling
 
 
 @dataclass
@@ -66,23 +67,30 @@ def full_patches(layer: Layer) -> torch.Tensor:
 def weight_image(layer: Layer, max_pixels: int = MAX_PIXELS) -> MatrixImage:
     w = full_patches(layer)
     filters, channels, kh, kw = w.shape
-    pixels = w.permute(1, 2, 0, 3).reshape(channels * kh, filters * kw)
-    finite = torch.nan_to_num(pixels, nan=0.0, posinf=0.0, neginf=0.0)
-    block = (max(1, math.ceil(pixels.shape[0] / max_pixels)), max(1, math.ceil(pixels.shape[1] / max_pixels)))
-    if block != (1, 1):  # keep each block's strongest weight, with its sign
-        x = finite[None, None]
-        high = F.max_pool2d(x, block, ceil_mode=True)[0, 0]
-        low = -F.max_pool2d(-x, block, ceil_mode=True)[0, 0]
-        finite = torch.where(high >= -low, high, low)
-    limit = float(finite.abs().max()) or 1.0
-    return MatrixImage(finite.numpy(), channels, filters, (kh, kw), block, limit)
+    if not all_finite(w):
+        w = torch.nan_to_num(w, nan=0.0, posinf=0.0, neginf=0.0)
+    if channels * kh <= max_pixels and filters * kw <= max_pixels:
+        pixels = w.permute(1, 2, 0, 3).reshape(channels * kh, filters * kw)
+        block = (1, 1)
+    else:  # one pixel per block of patches: its strongest weight, with its sign (max-|w| pooling)
+        bc, bf = math.ceil(channels * kh / max_pixels), math.ceil(filters * kw / max_pixels)
+        bc, bf = math.ceil(bc / kh) if kh > 1 else bc, math.ceil(bf / kw) if kw > 1 else bf
+        bc, bf = max(bc, 1), max(bf, 1)
+        padded = F.pad(w, (0, 0, 0, 0, 0, (-channels) % bc, 0, (-filters) % bf))
+        blocks = padded.reshape(padded.shape[0] // bf, bf, padded.shape[1] // bc, bc, kh * kw)
+        high, low = blocks.amax(dim=(1, 3, 4)), blocks.amin(dim=(1, 3, 4))
+        pixels = torch.where(high >= -low, high, low).T  # (channel blocks, filter blocks)
+        block = (bc * kh, bf * kw)  # in weights per pixel, for the page's note
+    limit = float(pixels.abs().max()) or 1.0
+    return MatrixImage(pixels.contiguous().numpy(), channels, filters, (kh, kw), block, limit)
 
 
 def layer_figure(layer: Layer, sig: Significance, threshold: float, image: MatrixImage | None = None) -> Figure:
     """(B) weight matrix with (C) colour key, (D) channel bars beside its rows, (E) filter bars below its columns."""
     image = image or weight_image(layer)
-    fig = plt.figure(figsize=(10, 8), layout="constrained")
-    grid = fig.add_gridspec(2, 3, width_ratios=[5, 1.2, 0.25], height_ratios=[5, 1.2])
+    fig = plt.figure(figsize=(10, 8))  # fixed margins: constrained layout costs more than the drawing
+    grid = fig.add_gridspec(2, 3, width_ratios=[5, 1.2, 0.25], height_ratios=[5, 1.2], left=0.08, right=0.92,
+                            bottom=0.07, top=0.94, wspace=0.08, hspace=0.1)
     ax_b = fig.add_subplot(grid[0, 0])
     ax_d = fig.add_subplot(grid[0, 1], sharey=ax_b)
     ax_e = fig.add_subplot(grid[1, 0], sharex=ax_b)
@@ -92,21 +100,20 @@ def layer_figure(layer: Layer, sig: Significance, threshold: float, image: Matri
     ax_b.set_ylabel("input channel")
     ax_b.set_title("(B) weights" + (f" — max-|w| pooled {image.block[0]}x{image.block[1]}" if image.downsampled else ""))
     ax_b.tick_params(labelbottom=False)
-    fig.colorbar(shown, cax=ax_c, label="(C) weight")
+    fig.colorbar(shown, cax=ax_c).set_label("(C) weight")
 
     edges_c, edges_f = np.arange(image.channels + 1), np.arange(image.filters + 1)
     unused_c = sig.unused_channels(threshold)
     unused_f = sig.unused_filters(threshold)
-    ax_d.stairs(sig.channel_significance, edges_c, orientation="horizontal", fill=True, color=USED)
-    ax_d.stairs(_only(sig.channel_significance, unused_c, 1.0), edges_c, orientation="horizontal", fill=True,
-                color=UNUSED, alpha=0.5)
+    _stairs(ax_d, sig.channel_significance, edges_c, "horizontal", USED)
+    _stairs(ax_d, _only(sig.channel_significance, unused_c, 1.0), edges_c, "horizontal", UNUSED, alpha=0.5)
     ax_d.axvline(threshold, color="k", lw=0.8, ls="--")
     ax_d.set_xlim(0, 1)
     ax_d.set_title(f"(D) channels\n{len(unused_c)} unused", fontsize=9)
     ax_d.tick_params(labelleft=False)
 
-    ax_e.stairs(sig.filter_significance, edges_f, fill=True, color=USED)
-    ax_e.stairs(_only(sig.filter_significance, unused_f, 1.0), edges_f, fill=True, color=UNUSED, alpha=0.5)
+    _stairs(ax_e, sig.filter_significance, edges_f, "vertical", USED)
+    _stairs(ax_e, _only(sig.filter_significance, unused_f, 1.0), edges_f, "vertical", UNUSED, alpha=0.5)
     ax_e.axhline(threshold, color="k", lw=0.8, ls="--")
     ax_e.set_ylim(1, 0)
     ax_e.set_xlabel(f"filter (output channel) — (E) significance, {len(unused_f)} unused")
@@ -117,6 +124,12 @@ def layer_figure(layer: Layer, sig: Significance, threshold: float, image: Matri
     return fig
 
 
+def _stairs(ax, values, edges, orientation: str, colour: str, alpha: float = 1.0) -> None:
+    """One filled step path per bar series: one artist for thousands of bars. Added without
+    autoscaling (the limits are set from the matrix), which is what makes large layers fast."""
+    ax.add_artist(StepPatch(values, edges, orientation=orientation, fill=True, color=colour, alpha=alpha))
+
+
 def _only(values: np.ndarray, indices: np.ndarray, fill: float) -> np.ndarray:
     """A full-height marker at the given indices (the unused ones), zero elsewhere."""
     marked = np.zeros_like(values)
@@ -124,9 +137,15 @@ def _only(values: np.ndarray, indices: np.ndarray, fill: float) -> np.ndarray:
     return marked
 
 
+def _small_figure():
+    fig, ax = plt.subplots(figsize=(4.5, 3))
+    fig.subplots_adjust(left=0.16, right=0.97, bottom=0.17, top=0.88)
+    return fig, ax
+
+
 def usage_histogram(significance: np.ndarray, threshold: float, what: str, letter: str) -> Figure:
     """(F)/(H): how many channels or filters have each significance; bins start at the threshold."""
-    fig, ax = plt.subplots(figsize=(4.5, 3), layout="constrained")
+    fig, ax = _small_figure()
     edges = usage_bins(threshold)
     counts, _ = np.histogram(np.clip(significance, 0.0, 1.0), bins=edges)
     colours = [UNUSED] + [USED] * (len(counts) - 1) if threshold > 0 else [USED] * len(counts)
@@ -149,24 +168,40 @@ def usage_bins(threshold: float, width: float = 0.05) -> np.ndarray:
 
 def weight_distribution(weight: torch.Tensor) -> Figure:
     """(G) histogram of |w| with a fitted normal (red dotted), as in the thesis."""
-    values = weight.detach().float().abs().flatten()
-    if not torch.isfinite(values).all():  # masking copies: only when there is something to drop
-        values = values[torch.isfinite(values)]
-    fig, ax = plt.subplots(figsize=(4.5, 3), layout="constrained")
-    if values.numel():
-        top = float(values.max()) or 1.0
-        counts = torch.histc(values, bins=60, min=0.0, max=top).numpy()  # one pass, also for 10^8 weights
-        edges = np.linspace(0.0, top, 61)
+    fig, ax = _small_figure()
+    stats = _abs_histogram(weight.detach().reshape(-1), bins=60)
+    if stats is not None:
+        counts, edges, mean, std, count = stats
         ax.bar(edges[:-1], counts, width=np.diff(edges), align="edge", color="#8c8c8c")
-        mean, std = float(values.mean()), float(values.std()) if values.numel() > 1 else 0.0
         if std > 0:
-            x = np.linspace(0.0, top, 200)
+            x = np.linspace(edges[0], edges[-1], 200)
             pdf = np.exp(-0.5 * ((x - mean) / std) ** 2) / (std * math.sqrt(2 * math.pi))
-            ax.plot(x, pdf * values.numel() * (edges[1] - edges[0]), "r:", lw=2, label=f"N({mean:.3g}, {std:.3g}²)")
+            ax.plot(x, pdf * count * (edges[1] - edges[0]), "r:", lw=2, label=f"N({mean:.3g}, {std:.3g}²)")
             ax.legend(fontsize=8)
     ax.set_title("(G) weight distribution |w|", fontsize=10)
     ax.set_xlabel("|w|")
     return fig
+
+
+def _abs_histogram(flat: torch.Tensor, bins: int, chunk: int = 1 << 21):
+    """Histogram, mean and std of the finite |w|, one pass in cache-sized chunks (no full |W| copy)."""
+    flat = flat.float()
+    if not all_finite(flat):  # rare: drop NaN/Inf once, up front
+        flat = flat[torch.isfinite(flat)]
+    if flat.numel() == 0:
+        return None
+    low, high = torch.aminmax(flat)
+    top = max(-float(low), float(high)) or 1.0
+    counts = torch.zeros(bins, dtype=torch.float64)
+    total = total_sq = 0.0
+    for start in range(0, flat.numel(), chunk):
+        part = flat[start : start + chunk].abs()
+        counts += torch.histc(part, bins=bins, min=0.0, max=top).double()
+        total += float(part.sum(dtype=torch.float64))
+        total_sq += float(torch.dot(part, part))
+    mean = total / flat.numel()
+    std = math.sqrt(max(total_sq / flat.numel() - mean * mean, 0.0))
+    return counts.numpy(), np.linspace(0.0, top, bins + 1), mean, std, flat.numel()
 
 
 def unused_fraction_chart(names: list[str], channel_fraction: list[float], filter_fraction: list[float]) -> Figure:
