@@ -1,11 +1,7 @@
-"""Shared by the benchmarks: the default SHG with trained-looking statistics, planted dead channels,
-paired timing, ONNX Runtime sessions."""
+"""Shared by the benchmarks: the default SHG with trained-looking statistics, planted dead channels.
+Paired timing is lit.timing.paired; timing sessions are lit.onnx_io.ort_session(..., optimize, threads)."""
 from __future__ import annotations
 
-import statistics
-import time
-
-import onnxruntime as ort
 import torch
 from torch import nn
 
@@ -45,27 +41,3 @@ def plant_dead_channels(model: StackedHourglass, fraction: float = 0.5, seed: in
         for conv in readers:
             conv.weight[:, stream_dead] = 0.0
     return model
-
-
-def paired(fns: dict, repeats: int) -> dict[str, float]:
-    """Median seconds per call, candidates interleaved so machine drift hits all alike."""
-    times = {name: [] for name in fns}
-    for fn in fns.values():
-        fn()
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t0)
-    return {name: statistics.median(ts) for name, ts in times.items()}
-
-
-def ort_session(path, threads: int = 2, optimize: bool = True) -> ort.InferenceSession:
-    options = ort.SessionOptions()
-    options.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimize
-                                        else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    # idle pool threads of one session must not spin while the next session runs (paired timing)
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])

@@ -15,10 +15,11 @@ from pathlib import Path
 
 import torch
 
-from common import ort_session, paired, randomized_shg
+from common import randomized_shg
 from lit.merge import merge_batchnorm
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE
-from lit.onnx_io import export
+from lit.onnx_io import export, ort_session
+from lit.timing import paired
 
 
 def error_vs_depth(threads: int) -> None:
@@ -34,7 +35,7 @@ def error_vs_depth(threads: int) -> None:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "m.onnx"
             export(merged, x[:1], path)
-            (got,) = ort_session(path, threads, optimize=False).run(None, {"input": x.numpy()})
+            (got,) = ort_session(path, optimize=False, threads=threads).run(None, {"input": x.numpy()})
         with torch.no_grad():
             ref = model(x).numpy()
         convs = sum(isinstance(m, torch.nn.Conv2d) for m in model.modules())
@@ -69,10 +70,10 @@ def main() -> None:
         export(merged, x, merged_onnx)
         feed = {"input": x.numpy()}
         sessions = {
-            "unmerged, ORT opt off": ort_session(unmerged_onnx, args.threads, optimize=False),
-            "merged, ORT opt off": ort_session(merged_onnx, args.threads, optimize=False),
-            "unmerged, ORT opt on": ort_session(unmerged_onnx, args.threads, optimize=True),
-            "merged, ORT opt on": ort_session(merged_onnx, args.threads, optimize=True),
+            "unmerged, ORT opt off": ort_session(unmerged_onnx, optimize=False, threads=args.threads),
+            "merged, ORT opt off": ort_session(merged_onnx, optimize=False, threads=args.threads),
+            "unmerged, ORT opt on": ort_session(unmerged_onnx, optimize=True, threads=args.threads),
+            "merged, ORT opt on": ort_session(merged_onnx, optimize=True, threads=args.threads),
         }
         ort_times = paired({k: (lambda s=s: s.run(None, feed)) for k, s in sessions.items()}, args.repeats)
     base = ort_times["unmerged, ORT opt off"]

@@ -16,9 +16,10 @@ from pathlib import Path
 
 import torch
 
-from common import ort_session, paired, plant_dead_channels, randomized_shg
+from common import plant_dead_channels, randomized_shg
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE
-from lit.onnx_io import export
+from lit.onnx_io import export, ort_session
+from lit.timing import paired
 from lit.prune import count_macs, count_params, prune
 from lit.trace import trace
 
@@ -35,7 +36,7 @@ def ort_latencies(models: dict, x: torch.Tensor, threads: int, repeats: int) -> 
         for name, model in models.items():
             path = Path(tmp) / f"{len(sessions)}.onnx"
             export(model, x, path)
-            sessions[name] = ort_session(path, threads)
+            sessions[name] = ort_session(path, optimize=True, threads=threads)
         feed = {"input": x.numpy()}
         return paired({n: (lambda s=s: s.run(None, feed)) for n, s in sessions.items()}, repeats)
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from lit import __version__
 from lit.errors import CheckFailed, LitError, first_line
+from lit.significance import DEFAULT_THRESHOLD
 
 DEFAULT_ROUND_TO = 8  # measured: bench/prune_bench.py, README "Pruning"
 VERSION_LINE = f"lit {__version__} (layer-inspection-tool: the Layer Inspection Tool for CNNs, not LLVM's lit)"
@@ -37,6 +38,11 @@ def _common(parser: argparse.ArgumentParser, shape: bool = False) -> None:
                             help="example input shape, e.g. 1,2,256,256 (default: the shape the checkpoint records)")
 
 
+def _threshold(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--thresh", type=float, default=DEFAULT_THRESHOLD,
+                        help=f"unused below this significance (default {DEFAULT_THRESHOLD})")
+
+
 def parse_shape(text: str) -> tuple[int, ...]:
     try:
         shape = tuple(int(d) for d in text.replace("x", ",").split(","))
@@ -55,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("inspect", help="channel and filter significance of every conv/linear layer")
     _common(p)
-    p.add_argument("--thresh", type=float, default=0.05, help="unused below this significance (default 0.05)")
+    _threshold(p)
     p.add_argument("--json", metavar="PATH", help="write the report as JSON (- for stdout)")
     p.add_argument("--layer", metavar="NAME", help="only this layer")
     p.add_argument("--force", action="store_true", help="replace an existing --json file")
@@ -64,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("prune", help="remove unused channels (usage backtrace) and write a slimmer model")
     _common(p, shape=True)
     _output(p, "default: MODEL.pruned.pt beside the input")
-    p.add_argument("--thresh", type=float, default=0.05, help="unused below this significance (default 0.05)")
+    _threshold(p)
     p.add_argument("--round-to", type=int, default=DEFAULT_ROUND_TO,
                    help=f"keep widths a multiple of N (default {DEFAULT_ROUND_TO}, see README)")
     p.add_argument("--plan", type=Path, default=None, help="write the plan (kept channels per group) as JSON")
@@ -237,16 +243,16 @@ def _view(args) -> int:
 
     from lit.load import load
 
-    for path in (args.model, args.compare):
-        if path is not None:
-            load(path, args.trust_pickle)  # fail here, with exit 2, before any server starts
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"warning: binding {args.host}: anyone who can reach this address can open the viewer "
+              "and upload files to it", file=sys.stderr)
     if not 0 < args.port < 65536:
         raise LitError(f"--port must be 1-65535, got {args.port}")
     if args.max_upload_mb < 1:
         raise LitError("--max-upload-mb must be at least 1")
-    if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"warning: binding {args.host}: anyone who can reach this address can open the viewer "
-              "and upload files to it", file=sys.stderr)
+    for path in (args.model, args.compare):
+        if path is not None:
+            load(path, args.trust_pickle)  # fail here, with exit 2, before any server starts
     app = Path(__file__).resolve().parent.parent / "lit_app" / "app.py"
     app_args = [str(args.model)] if args.model else []
     if args.trust_pickle:

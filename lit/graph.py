@@ -168,7 +168,7 @@ class _Builder:
     def _layer(self, node, module, layout, x_ids) -> list[int] | None:
         name, groups = node.target, getattr(module, "groups", 1)
         in_shape = self._shape(node.args[0])
-        if layout == "linear" and (in_shape is None or len(in_shape) != 2):
+        if layout == "linear" and (in_shape is None or len(in_shape) != 2 or len(x_ids) != module.in_features):
             return self.unknown(node, f"{name}: Linear over a non-channel dimension")
         if layout != "linear" and len(x_ids) != (module.in_channels):
             return self.unknown(node, f"{name}: input channels differ from in_channels")

@@ -112,13 +112,19 @@ class OutputComparison:
     passed: bool
 
 
-def ort_session(path):
-    """ONNX Runtime on the CPU with every graph optimization off: it must not repair what we exported."""
+def ort_session(path, optimize: bool = False, threads: int | None = None):
+    """ONNX Runtime on the CPU. By default every graph optimization is off: the parity check must not
+    let ORT repair what we exported. ``optimize=True`` is the deployment setting, for timing."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    options.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimize
+                                        else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
     options.log_severity_level = 3
+    if threads:
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+        # idle pool threads of one session must not spin while another session runs (paired timing)
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 

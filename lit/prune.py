@@ -18,7 +18,7 @@ from torch import fx, nn
 from lit.errors import LitError
 from lit.graph import ChannelGraph, LayerUse, build_channel_graph
 from lit.layers import module_layout
-from lit.significance import patch_activation, significance_from_patches
+from lit.significance import DEFAULT_THRESHOLD, patch_activation, significance_from_patches
 from lit.trace import output_shape, trace
 
 
@@ -247,7 +247,7 @@ def apply(model: nn.Module, gm: fx.GraphModule, the_plan: PrunePlan) -> nn.Modul
     return pruned
 
 
-def prune(model: nn.Module, example: torch.Tensor, threshold: float = 0.05, round_to: int = 1) -> PruneResult:
+def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1) -> PruneResult:
     """Plan and apply; the pruned model is run on ``example`` and must give the original's output shape."""
     model = model.eval()
     gm = trace(model, example)

@@ -9,7 +9,7 @@ import streamlit as st
 
 from lit.errors import LitError
 from lit.report import analyze
-from lit.significance import significance
+from lit.significance import DEFAULT_THRESHOLD, significance
 from lit_app import data, figures
 
 DEFAULT_UPLOAD_MB = 200
@@ -98,7 +98,7 @@ def fail(message: str) -> None:
 def sidebar(args) -> tuple[float, int]:
     with st.sidebar:
         st.header("LIT")
-        threshold = st.slider("Unused below significance", 0.0, 1.0, 0.05, 0.01, key="threshold",
+        threshold = st.slider("Unused below significance", 0.0, 1.0, DEFAULT_THRESHOLD, 0.01, key="threshold",
                               help="A.4: a channel or filter is unused when its significance is below this")
         round_to = st.number_input("Prune: round widths to a multiple of", 1, 256, 8, key="round_to")
         st.file_uploader(f"Open another model (max {args.max_upload_mb} MB)", type=[s.lstrip(".") for s in data.SAFE_UPLOAD_SUFFIXES],

@@ -48,3 +48,13 @@ def graded_ckpt(tmp_path) -> Path:
     path = tmp_path / "graded.pt"
     save_model_checkpoint(model, path, SMALL_SHAPE)
     return path
+
+
+class Marker:
+    """Unpickling this creates a directory: proof that code from a file ran."""
+
+    def __init__(self, target):
+        self.target = target
+
+    def __reduce__(self):
+        return (os.makedirs, (self.target,))

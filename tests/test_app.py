@@ -1,5 +1,4 @@
 """Widget logic of the viewer through Streamlit's AppTest (the real app script, in process)."""
-import os
 import sys
 from pathlib import Path
 
@@ -10,7 +9,7 @@ from streamlit.testing.v1 import AppTest
 from lit.errors import LitError
 from lit_app import data
 
-from conftest import GRADED_LAYER
+from conftest import GRADED_LAYER, Marker
 
 APP = str(Path(__file__).resolve().parent.parent / "lit_app" / "app.py")
 
@@ -78,14 +77,6 @@ def test_default_model_without_argument(monkeypatch):
     assert app.subheader[0].value.startswith("(A) ")
     label = app.caption[0].value
     assert "bundled example" in label or any("UNTRAINED" in w.value for w in app.warning)
-
-
-class Marker:
-    def __init__(self, target):
-        self.target = target
-
-    def __reduce__(self):
-        return (os.makedirs, (self.target,))
 
 
 def test_upload_never_unpickles(tmp_path):

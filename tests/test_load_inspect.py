@@ -1,6 +1,5 @@
 """Every model format through `lit inspect`, the JSON schema, and the pickle trust policy."""
 import json
-import os
 
 import numpy as np
 import onnx
@@ -13,7 +12,7 @@ from torch import nn
 from lit.cli import main
 from lit.load import load
 
-from conftest import run_lit
+from conftest import Marker, run_lit
 
 LAYER_KEYS = {"name", "type", "channels", "filters", "kernel", "groups", "params", "channel_significance",
               "filter_significance", "unused_channels", "unused_filters"}
@@ -130,16 +129,6 @@ def test_layer_filter_and_json_file(tmp_path, capsys):
     assert "up" in capsys.readouterr().out
     assert main(["inspect", str(path), "--json", str(out)]) == 2  # exists: needs --force
     assert main(["inspect", str(path), "--layer", "nope"]) == 2
-
-
-class Marker:
-    """Unpickling this creates a directory: proof that code from the file ran."""
-
-    def __init__(self, target):
-        self.target = target
-
-    def __reduce__(self):
-        return (os.makedirs, (self.target,))
 
 
 def test_pickle_refused_without_trust_and_nothing_runs(tmp_path):

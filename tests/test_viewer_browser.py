@@ -105,3 +105,40 @@ def test_cli_refuses_a_broken_model_before_serving(tmp_path):
     result = subprocess.run([sys.executable, "-m", "lit", "view", str(broken), "--port", str(free_port())],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "ONNX" in result.stderr and "LIT viewer" not in result.stdout
+
+
+def test_two_sessions_do_not_share_state_and_uploads_are_limited(browser, graded_ckpt, tmp_path):
+    import torch
+
+    import zoo
+
+    other = tmp_path / "unet.pt"
+    torch.save(zoo.TinyUNet().state_dict(), other)  # a safe format: a plain state_dict
+    too_big = tmp_path / "big.safetensors"
+    too_big.write_bytes(b"\0" * (2 * 1024 * 1024 + 10))
+    viewer = Viewer(graded_ckpt, "--max-upload-mb", "1")
+    try:
+        a = browser.new_context().new_page()
+        b = browser.new_context().new_page()
+        for page in (a, b):
+            page.goto(viewer.url)
+            expect(header(page)).to_be_visible(timeout=90_000)
+        a.locator("input[type=file]").first.set_input_files(str(other))
+        expect(a.get_by_text("upload: unet.pt")).to_be_visible(timeout=60_000)
+        expect(a.get_by_role("heading", name="(A) enc1.0")).to_be_visible(timeout=60_000)
+        slider = a.get_by_role("slider").first
+        slider.focus()
+        for _ in range(10):
+            a.keyboard.press("ArrowRight")
+        expect(slider).to_have_value("0.15", timeout=30_000)
+        settle(a)
+        b.reload()
+        expect(header(b)).to_be_visible(timeout=90_000)
+        expect(b.get_by_text("upload: unet.pt")).to_have_count(0)
+        expect(b.get_by_text(str(graded_ckpt))).to_be_visible()
+        expect(b.get_by_role("slider").first).to_have_value("0.05")
+        b.locator("input[type=file]").first.set_input_files(str(too_big))
+        expect(b.get_by_text("1.0MB or smaller", exact=False)).to_be_visible(timeout=30_000)
+        expect(b.get_by_text(str(graded_ckpt))).to_be_visible()  # still showing its own model
+    finally:
+        viewer.close()

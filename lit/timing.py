@@ -1,0 +1,19 @@
+"""Paired latency measurement: candidates interleaved in one process, so machine drift hits all alike."""
+from __future__ import annotations
+
+import statistics
+import time
+from typing import Callable
+
+
+def paired(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median seconds per call of each function, after one warm-up call each."""
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for fn in fns.values():
+        fn()
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(ts) for name, ts in times.items()}
