@@ -1,5 +1,6 @@
 """Bad files, faults, untrusted models: nothing crashes, nothing runs, nothing is lost."""
 import io
+import signal
 import time
 
 import numpy as np
@@ -60,6 +61,14 @@ def damaged(draw):
     return suffix, bytes(data)
 
 
+class Hung(BaseException):
+    """Not an Exception, so the CLI's catch-all cannot turn a hang into a tidy exit 2."""
+
+
+def _hung(signum, frame):
+    raise Hung("loading a damaged file hung for 30 s")
+
+
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(case=damaged())
 def test_damaged_files_end_in_exit_2_with_one_line(case, tmp_path_factory, capsys):
@@ -67,7 +76,12 @@ def test_damaged_files_end_in_exit_2_with_one_line(case, tmp_path_factory, capsy
     path = tmp_path_factory.mktemp("fuzz") / f"model{suffix}"
     path.write_bytes(data)
     t0 = time.monotonic()
-    code = main(["inspect", str(path)])
+    signal.signal(signal.SIGALRM, _hung)
+    signal.alarm(30)  # a hang fails the test instead of blocking it
+    try:
+        code = main(["inspect", str(path)])
+    finally:
+        signal.alarm(0)
     elapsed = time.monotonic() - t0
     err = capsys.readouterr().err
     assert code in (0, 2), code  # a flipped byte inside tensor data can leave a valid file
