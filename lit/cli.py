@@ -239,7 +239,6 @@ def _check(args) -> int:
 
 def _view(args) -> int:
     import os
-    import subprocess
 
     from lit.load import load
 
@@ -267,10 +266,8 @@ def _view(args) -> int:
     host = f"[{args.host}]" if ":" in args.host else args.host
     print(f"LIT viewer: http://{host}:{args.port}  (Ctrl-C to stop)", flush=True)
     env = {**os.environ, "STREAMLIT_BROWSER_GATHER_USAGE_STATS": "false"}
-    try:
-        return subprocess.call(command, env=env)
-    except KeyboardInterrupt:
-        return 0
+    # become the server: signals (Ctrl-C, a supervisor's SIGTERM) then reach it, and no orphan is left
+    os.execve(sys.executable, command, env)
 
 
 def _read_inputs(path: Path):

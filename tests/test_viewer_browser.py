@@ -142,3 +142,11 @@ def test_two_sessions_do_not_share_state_and_uploads_are_limited(browser, graded
         expect(b.get_by_text(str(graded_ckpt))).to_be_visible()  # still showing its own model
     finally:
         viewer.close()
+
+
+def test_stopping_lit_view_stops_the_server(graded_ckpt):
+    viewer = Viewer(graded_ckpt)
+    viewer.close()
+    time.sleep(1)
+    with pytest.raises(OSError):  # nothing left listening: no orphaned Streamlit server
+        urllib.request.urlopen(viewer.url + "_stcore/health", timeout=2)
