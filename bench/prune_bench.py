@@ -10,16 +10,13 @@ from __future__ import annotations
 
 import argparse
 import copy
-import tempfile
 import time
-from pathlib import Path
 
 import torch
 
 from common import plant_dead_channels, randomized_shg
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE
-from lit.onnx_io import export, ort_session
-from lit.timing import paired
+from lit.timing import ort_latencies
 from lit.prune import count_macs, count_params, prune
 from lit.trace import trace
 
@@ -28,17 +25,6 @@ def output_error(reference: torch.nn.Module, candidate: torch.nn.Module, x: torc
     with torch.no_grad():
         a, b = reference(x), candidate(x)
     return float((a - b).abs().max() / a.abs().max())
-
-
-def ort_latencies(models: dict, x: torch.Tensor, threads: int, repeats: int) -> dict[str, float]:
-    with tempfile.TemporaryDirectory() as tmp:
-        sessions = {}
-        for name, model in models.items():
-            path = Path(tmp) / f"{len(sessions)}.onnx"
-            export(model, x, path)
-            sessions[name] = ort_session(path, optimize=True, threads=threads)
-        feed = {"input": x.numpy()}
-        return paired({n: (lambda s=s: s.run(None, feed)) for n, s in sessions.items()}, repeats)
 
 
 def torch_pruning_at_budget(model, x, target_params: int):

@@ -26,26 +26,13 @@ from examples.synthetic_pose import batch  # noqa: E402
 from examples.train_shg import train  # noqa: E402
 from lit.load import load  # noqa: E402
 from lit.merge import merge_batchnorm  # noqa: E402
-from lit.onnx_io import export, ort_session, parity_check  # noqa: E402
+from lit.onnx_io import export, parity_check  # noqa: E402
 from lit.prune import count_macs, count_params, prune, summary_lines  # noqa: E402
 from lit.report import analyze  # noqa: E402
-from lit.timing import paired  # noqa: E402
+from lit.timing import ort_latencies  # noqa: E402
 from lit.trace import trace  # noqa: E402
 
 BUNDLED = ROOT / "lit" / "data" / "example_shg.pt"
-
-
-def ort_latencies_ms(models: dict, example: torch.Tensor, repeats: int, threads: int = 2) -> dict[str, float]:
-    """ONNX Runtime (optimizations on, as deployed) median latency of one sample, all stages paired."""
-    with tempfile.TemporaryDirectory() as tmp:
-        sessions = {}
-        for name, model in models.items():
-            path = Path(tmp) / f"{name}.onnx"
-            export(model, example, path)
-            sessions[name] = ort_session(path, optimize=True, threads=threads)
-        feed = {"input": example.numpy()}
-        seconds = paired({name: (lambda s=s: s.run(None, feed)) for name, s in sessions.items()}, repeats)
-    return {name: round(t * 1e3, 3) for name, t in seconds.items()}
 
 
 def measure(model, example, samples: int) -> tuple[dict, np.ndarray]:
@@ -95,8 +82,8 @@ def main() -> int:
     print(f"merge: folded {len(merge.folded)} BatchNorm, graph ops {merge.layers_before} -> {merge.layers_after}")
     rows["merged"], errors["merged"] = measure(merge.model, example, samples)
     models = {"original": model, "pruned": pruned.model, "finetuned": finetuned, "merged": merge.model}
-    for stage, ms in ort_latencies_ms(models, example, repeats).items():
-        rows[stage]["ort_ms"] = ms
+    for stage, seconds in ort_latencies(models, example, repeats).items():
+        rows[stage]["ort_ms"] = round(seconds * 1e3, 3)
 
     with tempfile.TemporaryDirectory() as tmp:
         onnx_path = Path(tmp) / "final.onnx"

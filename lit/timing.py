@@ -17,3 +17,20 @@ def paired(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, floa
             fn()
             times[name].append(time.perf_counter() - t0)
     return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def ort_latencies(models: dict, example, repeats: int, threads: int = 2) -> dict[str, float]:
+    """Median seconds of one ONNX Runtime run (optimizations on, as deployed) for each model, paired."""
+    import tempfile
+    from pathlib import Path
+
+    from lit.onnx_io import export, ort_session
+
+    with tempfile.TemporaryDirectory() as tmp:
+        sessions = {}
+        for index, (name, model) in enumerate(models.items()):
+            path = Path(tmp) / f"{index}.onnx"
+            export(model, example, path)
+            sessions[name] = ort_session(path, optimize=True, threads=threads)
+        feed = {"input": example.numpy()}
+        return paired({name: (lambda s=s: s.run(None, feed)) for name, s in sessions.items()}, repeats)

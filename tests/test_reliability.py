@@ -4,7 +4,6 @@ import signal
 import time
 
 import numpy as np
-import onnx
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
