@@ -70,7 +70,7 @@ def layers_of_scripted(model: torch.jit.ScriptModule) -> list[Layer]:
         weight = getattr(module, "weight", None) if layout else None
         if not isinstance(weight, torch.Tensor):
             continue
-        groups = int(getattr(module, "groups", 1)) if hasattr(module, "groups") else 1
+        groups = int(getattr(module, "groups", 1))
         bias = getattr(module, "bias", None)
         params = weight.numel() + (bias.numel() if isinstance(bias, torch.Tensor) else 0)
         layers.append(Layer(name, kind, weight.detach(), layout, groups, params))

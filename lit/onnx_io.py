@@ -63,7 +63,6 @@ def layers_of_onnx(model) -> list[Layer]:
     return layers
 
 
-
 # --- export ------------------------------------------------------------------------------
 
 def output_names(model, example: torch.Tensor) -> list[str]:

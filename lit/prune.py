@@ -38,6 +38,7 @@ class PrunePlan:
     threshold: float
     round_to: int
     groups: list[Group]
+    layers: dict[str, LayerUse] = field(repr=False, default_factory=dict)  # the modules to slice
     keep: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept input positions
     keep_out: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept output positions
 
@@ -196,7 +197,7 @@ def plan(gm: fx.GraphModule, threshold: float, round_to: int = 1) -> PrunePlan:
         groups.append(Group(members, len(space), len(kept[members[0]]), kept, "; ".join(reasons[:3]) or None))
     keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
     keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
-    return PrunePlan(threshold, round_to, groups, keep_in, keep_out)
+    return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out)
 
 
 def _slice(module: nn.Module, use: LayerUse, rows: list[int], cols: list[int]) -> None:
@@ -235,11 +236,10 @@ def _slice(module: nn.Module, use: LayerUse, rows: list[int], cols: list[int]) -
         module.in_channels, module.out_channels = len(cols), len(rows)
 
 
-def apply(model: nn.Module, gm: fx.GraphModule, the_plan: PrunePlan) -> nn.Module:
+def apply(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
     """A deep copy of ``model`` with every planned module sliced; the module tree is unchanged."""
     pruned = copy.deepcopy(model)
-    graph = build_channel_graph(gm)
-    for name, use in graph.layers.items():
+    for name, use in the_plan.layers.items():
         rows, cols = the_plan.keep_out[name], the_plan.keep[name]
         if len(rows) == len(use.outputs) and len(cols) == len(use.inputs):
             continue
@@ -252,7 +252,7 @@ def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_TH
     model = model.eval()
     gm = trace(model, example)
     the_plan = plan(gm, threshold, round_to)
-    pruned = apply(model, gm, the_plan).eval()
+    pruned = apply(model, the_plan).eval()
     with torch.no_grad():
         reference = model(example)
         try:
