@@ -12,9 +12,9 @@ from pathlib import Path
 
 from lit import __version__
 from lit.errors import CheckFailed, LitError, first_line
+from lit.prune import DEFAULT_ROUND_TO
 from lit.significance import DEFAULT_THRESHOLD
 
-DEFAULT_ROUND_TO = 8  # measured: bench/prune_bench.py, README "Pruning"
 VERSION_LINE = f"lit {__version__} (layer-inspection-tool: the Layer Inspection Tool for CNNs, not LLVM's lit)"
 
 

@@ -37,6 +37,7 @@ class LoadedModel:
     input_shape: tuple[int, ...] | None = None
     meta: dict = field(default_factory=dict)
     was_training: bool = False  # a pickled module saved in train mode (we always switch to eval)
+    _layers: list[Layer] | None = field(default=None, repr=False)
 
     @property
     def prunable(self) -> bool:
@@ -44,15 +45,19 @@ class LoadedModel:
         return self.kind in ("checkpoint", "pickle")
 
     def layers(self) -> list[Layer]:
-        if self.kind == "onnx":
-            from lit.onnx_io import layers_of_onnx
+        """The weighted layers, read once (for ONNX this converts every initializer)."""
+        if self._layers is None:
+            if self.kind == "onnx":
+                from lit.onnx_io import layers_of_onnx
 
-            return layers_of_onnx(self.onnx_model)
-        if self.kind == "torchscript":
-            return layers_of_scripted(self.module)
-        if self.module is not None:
-            return layers_of_module(self.module)
-        return layers_of_state_dict(self.state or {})
+                self._layers = layers_of_onnx(self.onnx_model)
+            elif self.kind == "torchscript":
+                self._layers = layers_of_scripted(self.module)
+            elif self.module is not None:
+                self._layers = layers_of_module(self.module)
+            else:
+                self._layers = layers_of_state_dict(self.state or {})
+        return self._layers
 
 
 def load(path: str | Path, trust_pickle: bool = False) -> LoadedModel:

@@ -21,6 +21,8 @@ from lit.layers import module_layout
 from lit.significance import DEFAULT_THRESHOLD, patch_activation, significance_from_patches
 from lit.trace import output_shape, trace
 
+DEFAULT_ROUND_TO = 8  # measured, bench/prune_bench.py: multiples of 8 turn 87% of the MAC saving into speed
+
 
 @dataclass
 class Group:
