@@ -93,3 +93,32 @@ def test_upload_never_unpickles(tmp_path):
 def test_upload_of_a_checkpoint_opens(graded_ckpt):
     opened = data.open_upload("graded.pt", graded_ckpt.read_bytes())
     assert opened.loaded.kind == "checkpoint" and GRADED_LAYER in [l.name for l in opened.loaded.layers()]
+
+
+def test_onnx_model_and_compare_view(monkeypatch, graded_ckpt, tmp_path):
+    from lit.checkpoint import save_model_checkpoint
+    from lit.cli import main
+    from lit.prune import prune
+
+    from conftest import SMALL_SHAPE
+
+    onnx_path, pruned_path = tmp_path / "graded.onnx", tmp_path / "pruned.pt"
+    assert main(["export", str(graded_ckpt), "-o", str(onnx_path), "--no-merge"]) == 0
+    app = start(monkeypatch, onnx_path)
+    assert not app.error, app.error[0].value
+    assert app.caption[0].value.endswith("onnx") and app.subheader[0].value.startswith("(A) ")
+
+    with torch.no_grad():  # model B: the stem conv's filters 0-2 read by nobody, then pruned away
+        model = data.open_path(graded_ckpt).loaded.module
+        model.stem_res1.conv1.weight[:, :3] = 0.0
+        model.stem_res1.skip[0].weight[:, :3] = 0.0
+    save_model_checkpoint(prune(model, torch.randn(*SMALL_SHAPE), 0.05, 1).model, pruned_path, SMALL_SHAPE)
+    app = start(monkeypatch, graded_ckpt, "--compare", pruned_path)
+    app.session_state["view"] = "Compare"
+    app.run()
+    assert not app.exception and not app.error
+    rows = app.dataframe[0].value
+    first = rows[rows["layer"] == "stem_conv.conv"].iloc[0]
+    assert (first["A filters"], first["B filters"]) == (16, 13)
+    graded = rows[rows["layer"] == GRADED_LAYER].iloc[0]
+    assert (graded["A channels"], graded["B channels"]) == (16, 13)

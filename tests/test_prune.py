@@ -130,11 +130,15 @@ def test_unet_concat_segments():
     zero_columns(model.dec2[0], [16 + 0])  # e2's filter 0 (second half of the first concat)
     zero_columns(model.enc2[0], [3])  # ... and their other readers
     zero_columns(model.mid[0], [0])
+    zero_columns(model.dec2[0], [0, 1])  # the transposed conv's filters 0, 1
+    zero_columns(model.up, [5])  # ConvTranspose weight (C, F, k): mid's filter 5 is read by nobody else
     x = torch.randn(2, 3, 16, 16)
     result = prune(model, x[:1], 0.05)
     pruned = result.model
     assert pruned.dec2[0].out_channels == 14 and pruned.enc1[0].out_channels == 7
     assert pruned.enc2[0].out_channels == 15 and pruned.dec1[0].in_channels == 14 + 7
+    assert (pruned.up.in_channels, pruned.up.out_channels) == (15, 14) and pruned.mid[0].out_channels == 15
+    assert pruned.dec2[0].in_channels == 14 + 15
     assert_same_output(model, pruned, x)
 
 
