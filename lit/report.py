@@ -36,8 +36,7 @@ class LayerReport:
             "filter_significance": [round(float(v), 6) for v in sig.filter_significance],
             "unused_channels": self.unused_channels,
             "unused_filters": self.unused_filters,
-            "nonfinite_weights": sig.nonfinite_weights,
-        }
+        }  # exactly the schema of issue 2; NaN/Inf counts are in the table and the viewer
 
 
 def check_threshold(threshold: float) -> float:

@@ -42,7 +42,7 @@ def inspect_json(path, *extra, capsys):
 def assert_schema(doc):
     assert set(doc) == {"model", "threshold", "layers"}
     for layer in doc["layers"]:
-        assert LAYER_KEYS <= set(layer)
+        assert set(layer) == LAYER_KEYS
         assert len(layer["channel_significance"]) == layer["channels"]
         assert len(layer["filter_significance"]) == layer["filters"]
         assert all(0.0 <= v <= 1.0 for v in layer["channel_significance"] + layer["filter_significance"])
