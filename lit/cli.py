@@ -117,7 +117,7 @@ def _output(parser: argparse.ArgumentParser, default_help: str) -> None:
     parser.add_argument("--allow-nonfinite", action="store_true", help="process a model with NaN/Inf weights")
 
 
-def _open_module(args, command: str):
+def _open_module(args, command: str, need_example: bool = True):
     """Load MODEL, insist on an architecture, refuse NaN/Inf weights, and make the example input."""
     from lit.load import load, refuse_nonfinite, require_module
     from lit.trace import example_input
@@ -127,7 +127,7 @@ def _open_module(args, command: str):
     if not getattr(args, "allow_nonfinite", False):
         refuse_nonfinite(module, args.model)
     shape = args.input_shape or loaded.input_shape
-    return loaded, module, example_input(shape, str(args.model)), shape
+    return loaded, module, example_input(shape, str(args.model)) if need_example else None, shape
 
 
 def _prune(args) -> int:
@@ -212,6 +212,7 @@ def _check(args) -> int:
     import numpy as np
 
     from lit.onnx_io import parity_check
+    from lit.trace import require_shape
 
     if args.samples < 1:
         raise LitError("--samples must be at least 1")
@@ -219,10 +220,11 @@ def _check(args) -> int:
         raise LitError("--rtol and --atol-scale must not be negative")
     if not args.onnx.exists():
         raise LitError(f"{args.onnx}: no such file")
-    loaded, module, example, shape = _open_module(args, "check")
+    _, module, _, shape = _open_module(args, "check", need_example=False)
     if args.inputs is not None:
         inputs = _read_inputs(args.inputs)
     else:
+        shape = require_shape(shape, str(args.model))
         generator = np.random.default_rng(args.seed)
         inputs = generator.standard_normal((args.samples, *shape[1:])).astype(np.float32)
     rows = parity_check(module, args.onnx, inputs, args.rtol, args.atol_scale)

@@ -8,11 +8,15 @@ from torch.fx.passes.shape_prop import ShapeProp
 from lit.errors import LitError, first_line
 
 
-def example_input(shape: tuple[int, ...] | None, source: str, seed: int = 0) -> torch.Tensor:
+def require_shape(shape: tuple[int, ...] | None, source: str) -> tuple[int, ...]:
     if shape is None:
         raise LitError(f"{source} records no input shape; pass --input-shape, e.g. --input-shape 1,3,224,224")
+    return shape
+
+
+def example_input(shape: tuple[int, ...] | None, source: str, seed: int = 0) -> torch.Tensor:
     generator = torch.Generator().manual_seed(seed)
-    return torch.randn(*shape, generator=generator)
+    return torch.randn(*require_shape(shape, source), generator=generator)
 
 
 def trace(model: nn.Module, example: torch.Tensor) -> fx.GraphModule:

@@ -115,3 +115,13 @@ def test_pickle_without_input_shape_is_exit_2(tmp_path):
     torch.save(nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4)), src)
     result = run_lit("merge", src, "--trust-pickle")
     assert result.returncode == 2 and "--input-shape" in result.stderr
+
+
+def test_check_with_inputs_needs_no_input_shape(tmp_path):
+    model = randomize_bn(nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4), nn.ReLU()))
+    src, onnx_path, inputs = tmp_path / "seq.pt", tmp_path / "seq.onnx", tmp_path / "x.npz"
+    torch.save(model, src)
+    assert main(["export", str(src), "--trust-pickle", "--input-shape", "1,3,8,8", "-o", str(onnx_path)]) == 0
+    np.savez(inputs, x=np.random.default_rng(0).standard_normal((3, 3, 8, 8)).astype(np.float32))
+    assert main(["check", str(src), str(onnx_path), "--trust-pickle", "--inputs", str(inputs)]) == 0
+    assert main(["check", str(src), str(onnx_path), "--trust-pickle"]) == 2  # random inputs need a shape
