@@ -66,14 +66,13 @@ class LayerUse:
     outputs: list[int]
 
 
-@dataclass
-class ChannelGraph:
-    parent: list[int] = field(default_factory=list)  # union-find over channel ids
-    frozen: dict[int, str] = field(default_factory=dict)  # id -> why it must be kept
-    layers: dict[str, LayerUse] = field(default_factory=dict)
-    spaces: dict[str, list[int]] = field(default_factory=dict)  # producer module -> its filters' ids
+class UnionFind:
+    """Disjoint sets over 0..n-1; the smallest member is each set's root."""
 
-    def fresh(self, count: int) -> list[int]:
+    def __init__(self, size: int = 0):
+        self.parent = list(range(size))
+
+    def add(self, count: int) -> list[int]:
         start = len(self.parent)
         self.parent.extend(range(start, start + count))
         return list(range(start, start + count))
@@ -84,11 +83,28 @@ class ChannelGraph:
             i = self.parent[i]
         return i
 
+    def union(self, a: int, b: int) -> None:
+        ra, rb = self.find(a), self.find(b)
+        if ra != rb:
+            self.parent[max(ra, rb)] = min(ra, rb)
+
+
+@dataclass
+class ChannelGraph:
+    ids: UnionFind = field(default_factory=UnionFind)  # every channel id; tied ids share a class
+    frozen: dict[int, str] = field(default_factory=dict)  # id -> why it must be kept
+    layers: dict[str, LayerUse] = field(default_factory=dict)
+    spaces: dict[str, list[int]] = field(default_factory=dict)  # producer module -> its filters' ids
+
+    def fresh(self, count: int) -> list[int]:
+        return self.ids.add(count)
+
+    def find(self, i: int) -> int:
+        return self.ids.find(i)
+
     def tie(self, a: list[int], b: list[int]) -> None:
         for x, y in zip(a, b):
-            rx, ry = self.find(x), self.find(y)
-            if rx != ry:
-                self.parent[max(rx, ry)] = min(rx, ry)
+            self.ids.union(x, y)
 
     def freeze(self, ids: list[int], why: str) -> None:
         for i in ids:

@@ -16,7 +16,7 @@ import torch
 from torch import fx, nn
 
 from lit.errors import LitError
-from lit.graph import ChannelGraph, LayerUse, build_channel_graph
+from lit.graph import ChannelGraph, LayerUse, UnionFind, build_channel_graph
 from lit.layers import module_layout
 from lit.significance import DEFAULT_THRESHOLD, patch_activation, significance_from_patches
 from lit.trace import output_shape, trace
@@ -142,26 +142,14 @@ def backtrace(usage: _Usage, graph: ChannelGraph, threshold: float, max_rounds: 
 
 def _groups(graph: ChannelGraph) -> list[list[str]]:
     """Producer spaces joined when they share a class: the rows of the report."""
-    owner: dict[int, int] = {}
     names = list(graph.spaces)
-    parent = list(range(len(names)))
-
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
+    spaces, owner = UnionFind(len(names)), {}
     for index, name in enumerate(names):
         for i in graph.spaces[name]:
-            root = graph.find(i)
-            if root in owner:
-                parent[find(index)] = find(owner[root])
-            else:
-                owner[root] = index
+            spaces.union(index, owner.setdefault(graph.find(i), index))
     grouped: dict[int, list[str]] = {}
     for index, name in enumerate(names):
-        grouped.setdefault(find(index), []).append(name)
+        grouped.setdefault(spaces.find(index), []).append(name)
     return list(grouped.values())
 
 
