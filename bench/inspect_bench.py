@@ -32,7 +32,7 @@ def _status(key: str) -> int:
     raise KeyError(key)
 
 
-def measure(path: Path, repeats: int = 3) -> dict:
+def measure(path: Path, repeats: int = 7) -> dict:
     loads, analyses, peaks = [], [], []
     for _ in range(repeats):
         gc.collect()
@@ -48,7 +48,7 @@ def measure(path: Path, repeats: int = 3) -> dict:
         analyses.append(t2 - t1)
         del model, layers
     size = path.stat().st_size
-    load_s, analysis_s, peak = min(loads), min(analyses), min(peaks)
+    load_s, analysis_s, peak = min(loads), min(analyses), max(peaks)  # best times, worst memory
     return dict(file_mb=size / 2**20, load_s=load_s, analysis_s=analysis_s,
                 analysis_over_load=analysis_s / load_s, peak_over_file=peak / size)
 

@@ -78,10 +78,16 @@ def patch_activation(weight: torch.Tensor, layout: Layout, groups: int = 1) -> t
     step = max(1, _CHUNK_ELEMENTS // max(1, channels * kernel))
     fast_dtype = torch.float64 if w.dtype == torch.float64 else torch.float32
     activation = torch.empty((filters, channels), dtype=fast_dtype)
+    scratch = torch.empty((min(step, filters), channels, kernel), dtype=fast_dtype)  # reused: stays in cache
     for start in range(0, filters, step):  # patch sums of a few weights are exact enough in fp32
-        activation[start : start + step] = w[start : start + step].to(fast_dtype).abs().sum(dim=2)
+        block = w[start : start + step]
+        magnitude = scratch[: block.shape[0]]
+        torch.abs(block.to(fast_dtype), out=magnitude)
+        torch.sum(magnitude, dim=2, out=activation[start : start + step])
     activation = activation.to(torch.float64)
     nonfinite = torch.zeros((filters, channels), dtype=torch.bool)
+    if all_finite(activation):
+        return activation.numpy(), nonfinite.numpy()
     for f in torch.nonzero(~torch.isfinite(activation).all(dim=1)).flatten().tolist():
         row = w[f].to(torch.float64)  # NaN/Inf weights (or fp32 overflow): redo this filter exactly
         bad = ~torch.isfinite(row)
