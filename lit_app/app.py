@@ -41,9 +41,13 @@ def cached_upload(name: str, digest: str, _payload: bytes) -> data.OpenedModel:
     return data.open_upload(name, _payload)
 
 
+def layer_named(opened: data.OpenedModel, name: str):
+    return next(layer for layer in opened.loaded.layers() if layer.name == name)
+
+
 @st.cache_data(max_entries=256, show_spinner=False)
 def layer_pngs(model_key: str, name: str, threshold: float, _opened: data.OpenedModel) -> dict:
-    layer = next(l for l in _opened.loaded.layers() if l.name == name)
+    layer = layer_named(_opened, name)
     sig = significance(layer.weight, layer.layout, layer.groups)
     image = cached_image(model_key, name, _opened)
     return {
@@ -61,13 +65,13 @@ def layer_pngs(model_key: str, name: str, threshold: float, _opened: data.Opened
 
 @st.cache_data(max_entries=32, show_spinner=False)
 def cached_image(model_key: str, name: str, _opened: data.OpenedModel) -> figures.MatrixImage:
-    layer = next(l for l in _opened.loaded.layers() if l.name == name)
+    layer = layer_named(_opened, name)
     return figures.weight_image(layer)
 
 
 @st.cache_data(max_entries=64, show_spinner=False)
 def cached_distribution(model_key: str, name: str, _opened: data.OpenedModel) -> bytes:
-    layer = next(l for l in _opened.loaded.layers() if l.name == name)
+    layer = layer_named(_opened, name)
     return figures.to_png(figures.weight_distribution(layer.weight))
 
 
