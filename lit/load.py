@@ -163,11 +163,23 @@ def _interpret(path: Path, obj: object) -> LoadedModel:
     if checkpoint.is_checkpoint(obj):
         return _from_checkpoint(path, obj)
     if isinstance(obj, dict):
-        state = obj.get("state_dict", obj) if isinstance(obj.get("state_dict"), dict) else obj
-        tensors = {k: v for k, v in state.items() if isinstance(k, str) and isinstance(v, torch.Tensor)}
+        modules = [v for v in obj.values() if isinstance(v, nn.Module)]
+        if len(modules) == 1:  # {"model": model, "epoch": ...}, a common training-script layout
+            return _interpret(path, modules[0])
+        tensors = _largest_state_dict(obj)
         if tensors:
             return LoadedModel(path, "state_dict", state=tensors)
     raise LitError(f"{path}: holds a {type(obj).__name__}, not a model, checkpoint or state_dict")
+
+
+def _largest_state_dict(obj: dict) -> dict[str, torch.Tensor]:
+    """The tensors of a state_dict, also when it is nested one level ({"state_dict": ...},
+    {"model_state_dict": ..., "optimizer": ...}): the dict of named tensors with the most entries."""
+    def tensors_of(d: dict) -> dict[str, torch.Tensor]:
+        return {k: v for k, v in d.items() if isinstance(k, str) and isinstance(v, torch.Tensor)}
+
+    candidates = [tensors_of(obj)] + [tensors_of(v) for v in obj.values() if isinstance(v, dict)]
+    return max(candidates, key=len)
 
 
 def _recorded_shape(module: nn.Module) -> tuple[int, ...] | None:

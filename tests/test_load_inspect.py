@@ -142,3 +142,14 @@ def test_pickle_refused_without_trust_and_nothing_runs(tmp_path):
     # the same file with --trust-pickle does run its code: the refusal above is what protected us
     result = run_lit("inspect", evil, "--trust-pickle")
     assert marker.exists() and result.returncode == 2
+
+
+def test_training_script_layouts(tmp_path, capsys):
+    net = Net()
+    nested = tmp_path / "nested.pt"
+    torch.save({"epoch": 3, "model_state_dict": net.state_dict(), "optimizer": {"lr": 0.1}}, nested)
+    doc = inspect_json(nested, capsys=capsys)
+    assert [l["name"] for l in doc["layers"]] == ["conv", "dw", "up", "fc"]
+    wrapped = tmp_path / "wrapped.pt"
+    torch.save({"model": net, "epoch": 3}, wrapped)
+    assert load(wrapped, trust_pickle=True).kind == "pickle"
