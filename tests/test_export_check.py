@@ -125,3 +125,10 @@ def test_check_with_inputs_needs_no_input_shape(tmp_path):
     np.savez(inputs, x=np.random.default_rng(0).standard_normal((3, 3, 8, 8)).astype(np.float32))
     assert main(["check", str(src), str(onnx_path), "--trust-pickle", "--inputs", str(inputs)]) == 0
     assert main(["check", str(src), str(onnx_path), "--trust-pickle"]) == 2  # random inputs need a shape
+
+
+def test_export_opset_and_output_suffix(trained_like_ckpt, tmp_path):
+    out = tmp_path / "m17.onnx"
+    assert main(["export", str(trained_like_ckpt), "-o", str(out), "--opset", "17"]) == 0
+    assert {o.domain: o.version for o in onnx.load(str(out)).opset_import}[""] == 17
+    assert main(["export", str(trained_like_ckpt), "-o", str(tmp_path / "m.pt")]) == 2  # not .onnx
