@@ -225,7 +225,7 @@ def compare_view(opened: data.OpenedModel, args, threshold: float) -> None:
 
 
 def report_view(opened: data.OpenedModel, threshold: float) -> None:
-    text = data.report_json(opened.label, opened.loaded.layers(), threshold)
+    text = data.report_json(opened.label, cached_reports(opened.key, threshold, opened), threshold)
     st.download_button("report (.json)", text, f"{opened.loaded.path.stem}.lit.json", "application/json",
                        on_click="ignore")
     st.code(text[:4000] + ("\n…" if len(text) > 4000 else ""), language="json")

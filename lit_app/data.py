@@ -13,10 +13,9 @@ import torch
 
 from lit.checkpoint import make_checkpoint
 from lit.errors import LitError
-from lit.layers import Layer
 from lit.load import LoadedModel, is_torchscript, load
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
-from lit.report import LayerReport, analyze, to_json
+from lit.report import LayerReport, to_json
 
 SAFE_UPLOAD_SUFFIXES = (".pt", ".pth", ".ckpt", ".safetensors", ".onnx")
 BUNDLED_EXAMPLE = Path(__file__).resolve().parent.parent / "lit" / "data" / "example_shg.pt"
@@ -105,8 +104,8 @@ def compare_rows(a: list[LayerReport], b: list[LayerReport]) -> list[dict]:
     return rows
 
 
-def report_json(label: str, layers: list[Layer], threshold: float) -> str:
-    return json.dumps(to_json(label, analyze(layers, threshold), threshold), indent=1)
+def report_json(label: str, reports: list[LayerReport], threshold: float) -> str:
+    return json.dumps(to_json(label, reports, threshold), indent=1)
 
 
 @dataclass

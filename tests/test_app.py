@@ -122,3 +122,13 @@ def test_onnx_model_and_compare_view(monkeypatch, graded_ckpt, tmp_path):
     assert (first["A filters"], first["B filters"]) == (16, 13)
     graded = rows[rows["layer"] == GRADED_LAYER].iloc[0]
     assert (graded["A channels"], graded["B channels"]) == (16, 13)
+
+
+def test_report_view_shows_the_inspect_json_at_the_chosen_threshold(monkeypatch, graded_ckpt):
+    app = start(monkeypatch, graded_ckpt)
+    app.slider(key="threshold").set_value(0.3).run()
+    app.session_state["view"] = "Report"
+    app.run()
+    assert not app.exception
+    text = app.code[0].value
+    assert '"threshold": 0.3' in text and '"name": "stem_conv.conv"' in text
