@@ -37,20 +37,26 @@ def save(obj: object, path: Path) -> None:
     atomic_write(Path(path), lambda tmp: torch.save(obj, tmp))
 
 
+def like_source(source_kind: str, model: nn.Module, input_shape, meta: dict | None = None) -> object:
+    """What to torch.save so a rebuilt model is the same kind of file its source was:
+    a LIT checkpoint for a checkpoint, the module itself for a full pickle."""
+    return model_checkpoint(model, input_shape, meta) if source_kind == "checkpoint" else model
+
+
 def save_like(source_kind: str, model: nn.Module, path: Path, input_shape, meta: dict | None = None) -> None:
-    """Save a rebuilt model as the same kind of file it came from: LIT checkpoint or full pickle."""
-    if source_kind == "checkpoint":
-        save_model_checkpoint(model, path, input_shape, meta)
-    else:
-        save(model, path)
+    save(like_source(source_kind, model, input_shape, meta), path)
 
 
-def save_model_checkpoint(model: nn.Module, path: Path, input_shape, meta: dict | None = None) -> None:
-    """Save one of LIT's registered architectures; its ``current_config()`` must rebuild it exactly."""
+def model_checkpoint(model: nn.Module, input_shape, meta: dict | None = None) -> dict:
+    """The checkpoint of one of LIT's registered architectures; its ``current_config()`` must rebuild it exactly."""
     from lit import models
 
     architecture, config = type(model).__name__, model.current_config()
     with torch.device("meta"):
         rebuilt = models.build(architecture, config)
     rebuilt.load_state_dict(model.state_dict(), strict=True, assign=True)  # raises if config and weights disagree
-    save(make_checkpoint(model, architecture, config, input_shape, meta), path)
+    return make_checkpoint(model, architecture, config, input_shape, meta)
+
+
+def save_model_checkpoint(model: nn.Module, path: Path, input_shape, meta: dict | None = None) -> None:
+    save(model_checkpoint(model, input_shape, meta), path)

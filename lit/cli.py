@@ -133,12 +133,11 @@ def _open_module(args, command: str, need_example: bool = True):
 def _prune(args) -> int:
     from lit.checkpoint import save_like
     from lit.fileio import atomic_write_text, check_output, derived_path
-    from lit.prune import prune, summary_lines, to_json
+    from lit.prune import check_round_to, prune, summary_lines, to_json
     from lit.report import check_threshold
 
-    check_threshold(args.thresh)
-    if args.round_to < 1:
-        raise LitError(f"--round-to must be at least 1, got {args.round_to}")
+    check_threshold(args.thresh)  # before loading anything: bad arguments fail fast
+    check_round_to(args.round_to)
     out = args.output or derived_path(args.model, "pruned")
     if not args.dry_run:
         check_output(out, [args.model], args.force)

@@ -18,6 +18,7 @@ from torch import fx, nn
 from lit.errors import LitError
 from lit.graph import ChannelGraph, LayerUse, UnionFind, build_channel_graph
 from lit.layers import module_layout
+from lit.report import check_threshold
 from lit.significance import DEFAULT_THRESHOLD, patch_activation, significance_from_patches
 from lit.trace import output_shape, trace
 
@@ -166,11 +167,15 @@ def _round_up(graph: ChannelGraph, members: list[str], removed: set[int], scores
         removed.discard(c)
 
 
-def plan(gm: fx.GraphModule, threshold: float, round_to: int = 1) -> PrunePlan:
-    if not 0.0 <= threshold <= 1.0:
-        raise LitError(f"--thresh must lie in [0, 1], got {threshold}")
+def check_round_to(round_to: int) -> int:
     if round_to < 1:
         raise LitError(f"--round-to must be at least 1, got {round_to}")
+    return round_to
+
+
+def plan(gm: fx.GraphModule, threshold: float, round_to: int = 1) -> PrunePlan:
+    check_threshold(threshold)
+    check_round_to(round_to)
     graph = build_channel_graph(gm)
     usage = _Usage(gm, graph)
     removed, scores = backtrace(usage, graph, threshold)
@@ -259,7 +264,7 @@ def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_TH
                        count_macs(trace(pruned, example)), change)
 
 
-def _members_text(members: list[str], limit: int = 3) -> str:
+def members_text(members: list[str], limit: int = 3) -> str:
     more = f" +{len(members) - limit} more" if len(members) > limit else ""
     return ", ".join(members[:limit]) + more
 
@@ -267,11 +272,11 @@ def _members_text(members: list[str], limit: int = 3) -> str:
 def summary_lines(result: PruneResult) -> list[str]:
     """The terminal summary: one row per group, then totals."""
     groups = result.plan.groups
-    width = max([len(_members_text(g.members)) for g in groups] + [6])
+    width = max([len(members_text(g.members)) for g in groups] + [6])
     lines = [f"{'group (producer layers)':{width}}  {'width':>13}  note"]
     for g in groups:
         change = f"{g.width_before} -> {g.width_after}"
-        lines.append(f"{_members_text(g.members):{width}}  {change:>13}  {'kept: ' + g.frozen if g.frozen else ''}")
+        lines.append(f"{members_text(g.members):{width}}  {change:>13}  {'kept: ' + g.frozen if g.frozen else ''}")
     pct = lambda a, b: 100.0 * (a - b) / a if a else 0.0
     lines.append(f"parameters {result.params_before:,} -> {result.params_after:,} "
                  f"({pct(result.params_before, result.params_after):.1f}% removed)")

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from lit.checkpoint import make_checkpoint
+from lit.checkpoint import like_source
 from lit.errors import LitError
 from lit.load import LoadedModel, is_torchscript, load
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
@@ -120,20 +120,15 @@ class PrunePreview:
 
 
 def prune_preview(loaded: LoadedModel, threshold: float, round_to: int) -> PrunePreview:
-    from lit.prune import prune, to_json as plan_json
+    from lit.prune import members_text, prune, to_json as plan_json
     from lit.trace import example_input
 
     if not loaded.prunable:
         raise LitError(f"a {loaded.kind} file has no architecture to prune")
     result = prune(loaded.module, example_input(loaded.input_shape, loaded.path.name), threshold, round_to)
     buffer = io.BytesIO()
-    if loaded.kind == "checkpoint":
-        torch.save(make_checkpoint(result.model, type(result.model).__name__, result.model.current_config(),
-                                   loaded.input_shape, {"pruned_from": loaded.path.name}), buffer)
-    else:
-        torch.save(result.model, buffer)
-    groups = [{"members": ", ".join(g.members[:3]) + (f" +{len(g.members) - 3}" if len(g.members) > 3 else ""),
-               "before": g.width_before, "after": g.width_after, "kept because": g.frozen or ""}
+    torch.save(like_source(loaded.kind, result.model, loaded.input_shape, {"pruned_from": loaded.path.name}), buffer)
+    groups = [{"members": members_text(g.members), "before": g.width_before, "after": g.width_after, "kept because": g.frozen or ""}
               for g in result.plan.groups]
     return PrunePreview(groups, (result.params_before, result.params_after), (result.macs_before, result.macs_after),
                         result.max_output_change, buffer.getvalue() if result.plan.removes_anything else None,
