@@ -9,8 +9,8 @@ import streamlit as st
 
 from lit.errors import LitError
 from lit.prune import DEFAULT_ROUND_TO
-from lit.report import analyze
-from lit.significance import DEFAULT_THRESHOLD, significance
+from lit.report import LayerReport, check_threshold
+from lit.significance import DEFAULT_THRESHOLD, Significance, significance
 from lit_app import data, figures
 
 DEFAULT_UPLOAD_MB = 200
@@ -45,10 +45,17 @@ def layer_named(opened: data.OpenedModel, name: str):
     return next(layer for layer in opened.loaded.layers() if layer.name == name)
 
 
+@st.cache_resource(max_entries=4096, show_spinner=False)
+def cached_significance(model_key: str, name: str, _opened: data.OpenedModel) -> Significance:
+    """A.4 does not depend on the threshold: computed once per layer, shared read-only (no copy per hit)."""
+    layer = layer_named(_opened, name)
+    return significance(layer.weight, layer.layout, layer.groups)
+
+
 @st.cache_data(max_entries=256, show_spinner=False)
 def layer_pngs(model_key: str, name: str, threshold: float, _opened: data.OpenedModel) -> dict:
     layer = layer_named(_opened, name)
-    sig = significance(layer.weight, layer.layout, layer.groups)
+    sig = cached_significance(model_key, name, _opened)
     image = cached_image(model_key, name, _opened)
     return {
         "matrix": figures.to_png(figures.layer_figure(layer, sig, threshold, image)),
@@ -75,9 +82,10 @@ def cached_distribution(model_key: str, name: str, _opened: data.OpenedModel) ->
     return figures.to_png(figures.weight_distribution(layer.weight))
 
 
-@st.cache_data(max_entries=32, show_spinner="Analyzing all layers…")
-def cached_reports(model_key: str, threshold: float, _opened: data.OpenedModel):
-    return analyze(_opened.loaded.layers(), threshold)
+def layer_reports(model_key: str, threshold: float, _opened: data.OpenedModel) -> list[LayerReport]:
+    check_threshold(threshold)
+    return [LayerReport(layer, cached_significance(model_key, layer.name, _opened), threshold)
+            for layer in _opened.loaded.layers()]
 
 
 @st.cache_data(max_entries=16, show_spinner="Planning the pruned model…")
@@ -161,7 +169,7 @@ def open_selected_row() -> None:
 
 
 def overview_view(opened: data.OpenedModel, threshold: float) -> None:
-    reports = cached_reports(opened.key, threshold, opened)
+    reports = layer_reports(opened.key, threshold, opened)
     rows = data.overview_rows(reports)
     st.session_state["overview_names"] = [r["layer"] for r in rows]
     total_c = sum(r["channels"] for r in rows)
@@ -220,12 +228,12 @@ def compare_view(opened: data.OpenedModel, args, threshold: float) -> None:
         st.info("Upload model B (for example the pruned model), or start with `lit view A --compare B`.")
         return
     st.markdown(f"A: **{opened.label}** · B: **{other.label}**")
-    rows = data.compare_rows(cached_reports(opened.key, threshold, opened), cached_reports(other.key, threshold, other))
+    rows = data.compare_rows(layer_reports(opened.key, threshold, opened), layer_reports(other.key, threshold, other))
     st.dataframe(rows, hide_index=True)
 
 
 def report_view(opened: data.OpenedModel, threshold: float) -> None:
-    text = data.report_json(opened.label, cached_reports(opened.key, threshold, opened), threshold)
+    text = data.report_json(opened.label, layer_reports(opened.key, threshold, opened), threshold)
     st.download_button("report (.json)", text, f"{opened.loaded.path.stem}.lit.json", "application/json",
                        on_click="ignore")
     st.code(text[:4000] + ("\n…" if len(text) > 4000 else ""), language="json")
