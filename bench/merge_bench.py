@@ -18,14 +18,12 @@ import torch
 from common import randomized_shg
 from lit.merge import merge_batchnorm
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE
-from lit.onnx_io import export, ort_session
+from lit.onnx_io import export, ort_session, parity_check
 from lit.timing import paired
 
 
-def error_vs_depth(threads: int) -> None:
-    """lit check's error (merged ONNX in ORT, optimizations off, vs unmerged PyTorch) as networks deepen."""
-    import numpy as np
-
+def error_vs_depth() -> None:
+    """lit check's own measure (merged ONNX in ORT, optimizations off, vs unmerged PyTorch) as networks deepen."""
     print("\nfp32 error of merged ONNX vs unmerged PyTorch (lit check's measure), 8 samples of 2x128x128:")
     print(f"{'stacks':>6} {'depth':>5} {'convs':>5} {'max |err| / max |ref|':>22}")
     x = torch.randn(8, 2, 128, 128)
@@ -35,11 +33,9 @@ def error_vs_depth(threads: int) -> None:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "m.onnx"
             export(merged, x[:1], path)
-            (got,) = ort_session(path, optimize=False, threads=threads).run(None, {"input": x.numpy()})
-        with torch.no_grad():
-            ref = model(x).numpy()
+            (row,) = parity_check(model, path, x.numpy(), rtol=1e-4, atol_scale=1e-4)
         convs = sum(isinstance(m, torch.nn.Conv2d) for m in model.modules())
-        print(f"{stacks:6d} {depth:5d} {convs:5d} {float(np.abs(got - ref).max() / np.abs(ref).max()):22.2e}")
+        print(f"{stacks:6d} {depth:5d} {convs:5d} {row.max_rel_error:22.2e}")
 
 
 def main() -> None:
@@ -79,7 +75,7 @@ def main() -> None:
     base = ort_times["unmerged, ORT opt off"]
     for name, t in ort_times.items():
         print(f"ONNX Runtime {name:22}: {t * 1e3:7.1f} ms   speedup vs unmerged/off {base / t:.2f}x")
-    error_vs_depth(args.threads)
+    error_vs_depth()
 
 
 if __name__ == "__main__":
