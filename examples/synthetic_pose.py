@@ -15,7 +15,9 @@ import numpy as np
 import torch
 
 JOINTS = ["head", "neck", "r_shoulder", "l_shoulder", "r_elbow", "l_elbow", "r_hand", "l_hand"]
-LIMBS = [(0, 1), (1, 2), (1, 3), (2, 4), (3, 5), (4, 6), (5, 7)]
+# (joint, joint, radius in metres, clothed): head-neck, neck-shoulders, upper arms, forearms
+LIMBS = [(0, 1, 0.06, False), (1, 2, 0.09, True), (1, 3, 0.09, True), (2, 4, 0.05, True), (3, 5, 0.05, True),
+         (4, 6, 0.04, False), (5, 7, 0.04, False)]
 JOINT_SCALE = np.array([1.2, 0.8, 1.0, 1.0, 0.9, 0.9, 1.0, 1.0])  # blob size per joint (A.3.4 "scaling")
 MAX_DEPTH = 4.5  # metres mapped to 1.0
 IR_CLIP = 0.9  # IR intensity clip before normalization (the thesis clips at 7,000 raw units)
@@ -107,9 +109,8 @@ def render(index: int, seed: int = 0, size: int = 128) -> Sample:
     neck2d = joints2d[1]
     hips = neck2d + [0, 0.75 * px_per_m]
     canvas.capsule(neck2d + [0, 0.12 * px_per_m], hips, z[1] + 0.05, z[1] + 0.08, 0.17 * px_per_m, cloth, m_per_px)
-    for a, b in LIMBS:
-        radius = {0: 0.06, 1: 0.09}.get(a, 0.05 if a in (1, 2, 3) else 0.04)
-        canvas.capsule(joints2d[a], joints2d[b], z[a], z[b], radius * px_per_m, cloth if a in (1, 2, 3) else skin, m_per_px)
+    for a, b, radius, clothed in LIMBS:
+        canvas.capsule(joints2d[a], joints2d[b], z[a], z[b], radius * px_per_m, cloth if clothed else skin, m_per_px)
     canvas.capsule(joints2d[0], joints2d[0], z[0], z[0], 0.1 * px_per_m, skin, m_per_px)  # head
     for hand in (6, 7):
         canvas.capsule(joints2d[hand], joints2d[hand], z[hand], z[hand], 0.05 * px_per_m, skin, m_per_px)
