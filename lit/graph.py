@@ -175,7 +175,7 @@ class _Builder:
             return x_ids
         if isinstance(module, _PASS_MODULES):
             return x_ids
-        if isinstance(module, (nn.Softmax, nn.LogSoftmax)) and module.dim not in (1, -len(self._shape(x) or ())):
+        if isinstance(module, (nn.Softmax, nn.LogSoftmax)) and _acts_off_channels(module.dim, self._shape(x)):
             return x_ids
         if isinstance(module, nn.Flatten):
             return self._reshape(node, x)
@@ -293,6 +293,11 @@ class _Builder:
             if ids is not None:
                 self.ids[node] = ids
         return self.graph
+
+
+def _acts_off_channels(dim: int | None, shape: tuple[int, ...] | None) -> bool:
+    """Whether an op along `dim` leaves channels independent (None: PyTorch's implicit dim, often 1)."""
+    return dim is not None and shape is not None and len(shape) > 1 and dim % len(shape) != 1
 
 
 def _channel_count(module: nn.Module) -> int:

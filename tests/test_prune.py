@@ -207,3 +207,22 @@ def test_untraceable_model_is_exit_2(tmp_path):
     torch.save(zoo.DataDependent(), src)
     result = run_lit("prune", src, "--trust-pickle", "--input-shape", "1,3,8,8")
     assert result.returncode == 2 and "trace" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("dim,prunable", [(-3, False), (1, False), (None, False), (-1, True)])
+def test_softmax_over_channels_freezes(dim, prunable):
+    class Attn(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv, self.soft, self.head = nn.Conv2d(3, 6, 1), nn.Softmax(dim=dim), nn.Conv2d(6, 2, 1)
+
+        def forward(self, x):
+            return self.head(self.soft(self.conv(x)))
+
+    model = Attn().eval()
+    zero_columns(model.head, [0, 1])
+    result = prune(model, torch.randn(1, 3, 4, 4), 0.05, 1)
+    group = next(g for g in result.plan.groups if g.members == ["conv"])
+    assert (group.width_after < 6) == prunable, group
+    if prunable:
+        assert_same_output(model, result.model, torch.randn(2, 3, 4, 4))
