@@ -1,7 +1,7 @@
 """The `lit` command: argparse subcommands, and the mapping of failures to exit codes.
 
-0 success, 1 a check that ran and failed, 2 bad usage or input (one line, no traceback
-unless --debug)."""
+0 success, 1 a check that ran and failed, 2 bad usage or input, 3 a bug in LIT (each one line,
+no traceback unless --debug)."""
 from __future__ import annotations
 
 import argparse
@@ -11,7 +11,7 @@ import traceback
 from pathlib import Path
 
 from lit import __version__
-from lit.errors import CheckFailed, LitError, first_line
+from lit.errors import CheckFailed, LitBug, LitError, first_line
 from lit.prune import DEFAULT_ROUND_TO
 from lit.significance import DEFAULT_THRESHOLD
 
@@ -331,8 +331,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("lit: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:  # a bug or an input we did not foresee: still one line
+    except Exception as exc:  # LitBug, or anything we did not foresee: a bug in LIT, still one line
         if debug:
             traceback.print_exc()
-        print(f"lit: error: {type(exc).__name__}: {first_line(exc)} (run with --debug for details)", file=sys.stderr)
-        return 2
+        what = first_line(exc) if isinstance(exc, LitBug) else f"{type(exc).__name__}: {first_line(exc)}"
+        print(f"lit: internal error (a bug in LIT, please report it): {what} (--debug shows the traceback)",
+              file=sys.stderr)
+        return 3

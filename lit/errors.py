@@ -1,4 +1,4 @@
-"""The two kinds of failure every command distinguishes (see DESIGN.md, exit codes)."""
+"""The kinds of failure every command distinguishes (see DESIGN.md, exit codes)."""
 
 
 class LitError(Exception):
@@ -7,6 +7,10 @@ class LitError(Exception):
 
 class CheckFailed(Exception):
     """A check that ran and did not pass: the CLI exits 1."""
+
+
+class LitBug(Exception):
+    """LIT itself went wrong (for example the pruner's self-check failed): the CLI exits 3."""
 
 
 def first_line(exc: BaseException, limit: int = 200) -> str:

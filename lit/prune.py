@@ -15,9 +15,10 @@ import numpy as np
 import torch
 from torch import fx, nn
 
-from lit.errors import LitError
+from lit.errors import LitBug, LitError, first_line
 from lit.graph import ChannelGraph, LayerUse, UnionFind, build_channel_graph
 from lit.layers import module_layout
+from lit.outputs import max_relative_change, same_structure
 from lit.report import check_threshold
 from lit.significance import DEFAULT_THRESHOLD, patch_activation, significance_from_patches
 from lit.trace import output_shape, trace
@@ -59,6 +60,7 @@ class PruneResult:
     macs_before: int
     macs_after: int
     max_output_change: float  # max |pruned - original| / max |original| on the example input
+    self_check_error: float = 0.0  # max |pruned - masked original| / max |masked original|: the proof, ~0
 
 
 def count_params(model: nn.Module) -> int:
@@ -242,8 +244,112 @@ def apply(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
     return pruned
 
 
+SELF_CHECK_TOLERANCE = 1e-5  # of the largest output; float32 rounding of a sound prune stays far below
+_DOUBLE_TOLERANCE = 1e-9  # the same comparison in float64, to tell rounding from a wrong graph
+
+
+@dataclass
+class SelfCheck:
+    """Translation validation of one prune: the pruned model against the *masked original* (the original
+    with every removed channel's input columns zeroed in every dense reader, nothing else changed).
+    If the channel graph is sound they compute the same function."""
+
+    max_error: float  # max |pruned - masked| / max |masked| over the inputs and output leaves (float32)
+    passed: bool
+    first_divergence: str | None = None  # the first planned layer whose kept activations differ
+
+
+def _zero_input_columns(module: nn.Module, positions: list[int]) -> None:
+    index = torch.tensor(positions, dtype=torch.long)
+    with torch.no_grad():
+        if module_layout(module) == "transposed":  # (C, F/g, *k)
+            module.weight.index_fill_(0, index, 0.0)
+        else:  # conv (F, C/g, *k), linear (F, C)
+            module.weight.index_fill_(1, index, 0.0)
+
+
+def masked_original(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
+    """A copy of ``model`` in which every dense layer ignores the channels the plan removes."""
+    masked = copy.deepcopy(model).eval()
+    for name, use in the_plan.layers.items():
+        kept = set(the_plan.keep[name])
+        removed = [p for p in range(len(use.inputs)) if p not in kept]
+        if use.role == "dense" and removed:
+            _zero_input_columns(masked.get_submodule(name), removed)
+    return masked
+
+
+def _run_all(model: nn.Module, inputs: list[torch.Tensor]) -> list:
+    with torch.no_grad():
+        return [model(x) for x in inputs]
+
+
+def _worst_change(references: list, candidates: list) -> float:
+    return max(max_relative_change(a, b) for a, b in zip(references, candidates))
+
+
+def _in_double(masked: nn.Module, pruned: nn.Module, inputs: list[torch.Tensor]) -> float | None:
+    """The same comparison in float64; None where the model cannot run in double."""
+    try:
+        doubles = [x.double() for x in inputs]
+        return _worst_change(_run_all(copy.deepcopy(masked).double(), doubles),
+                             _run_all(copy.deepcopy(pruned).double(), doubles))
+    except Exception:
+        return None
+
+
+def first_divergence(masked: nn.Module, pruned: nn.Module, the_plan: PrunePlan, x: torch.Tensor,
+                     tolerance: float = SELF_CHECK_TOLERANCE) -> str | None:
+    """The first planned layer (in graph order) whose output, at the positions it keeps, differs."""
+    seen: dict[str, list[torch.Tensor]] = {}
+    hooks = []
+    for name in the_plan.layers:
+        for model in (masked, pruned):
+            record = lambda _m, _i, out, name=name: seen.setdefault(name, []).append(out)
+            hooks.append(model.get_submodule(name).register_forward_hook(record))
+    try:
+        with torch.no_grad():
+            masked(x)
+            pruned(x)
+    except Exception:
+        return None
+    finally:
+        for hook in hooks:
+            hook.remove()
+    for name in the_plan.layers:
+        outs = seen.get(name, [])
+        if len(outs) != 2 or not all(isinstance(t, torch.Tensor) for t in outs):
+            continue
+        reference = outs[0].index_select(1, torch.tensor(the_plan.keep_out[name], dtype=torch.long))
+        if max_relative_change(reference, outs[1]) > tolerance:
+            return name
+    return None
+
+
+def self_check(model: nn.Module, pruned: nn.Module, the_plan: PrunePlan, inputs: list[torch.Tensor],
+               tolerance: float = SELF_CHECK_TOLERANCE) -> SelfCheck:
+    masked = masked_original(model, the_plan)
+    try:
+        error = _worst_change(_run_all(masked, inputs), _run_all(pruned, inputs))
+    except Exception:
+        return SelfCheck(float("inf"), False, first_divergence(masked, pruned, the_plan, inputs[0], tolerance))
+    if error <= tolerance:
+        return SelfCheck(error, True)
+    double_error = _in_double(masked, pruned, inputs)
+    if double_error is not None and double_error <= _DOUBLE_TOLERANCE:
+        return SelfCheck(error, True)  # float32 rounding amplified by the network, not a wrong graph
+    return SelfCheck(error, False, first_divergence(masked, pruned, the_plan, inputs[0], tolerance))
+
+
+def second_input(example: torch.Tensor, seed: int = 1) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    return torch.randn(example.shape, generator=generator, dtype=example.dtype)
+
+
 def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1) -> PruneResult:
-    """Plan and apply; the pruned model is run on ``example`` and must give the original's output shape."""
+    """Plan, apply and prove: the pruned model must compute what the masked original computes, on
+    ``example`` and on a second seeded input (``SelfCheck``); otherwise LitBug is raised and nothing
+    is returned. ``max_output_change`` is what the threshold cost (pruned vs the original)."""
     model = model.eval()
     gm = trace(model, example)
     the_plan = plan(gm, threshold, round_to)
@@ -253,15 +359,17 @@ def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_TH
         try:
             got = pruned(example)
         except Exception as exc:
-            raise LitError(f"the pruned model does not run ({str(exc).splitlines()[0][:160]}); "
-                           "its forward() may hard-code channel counts") from exc
-    ref_list = [reference] if isinstance(reference, torch.Tensor) else list(reference)
-    got_list = [got] if isinstance(got, torch.Tensor) else list(got)
-    if [tuple(t.shape) for t in ref_list] != [tuple(t.shape) for t in got_list]:
-        raise LitError("the pruned model's output shape differs from the original's; nothing written")
-    change = max(float((a - b).abs().max() / a.abs().max().clamp_min(1e-12)) for a, b in zip(ref_list, got_list))
+            raise LitBug(f"the pruned model does not run ({first_line(exc, 160)}): an op rule of the channel "
+                         "graph is wrong for this model; nothing written") from exc
+    if not same_structure(reference, got):
+        raise LitBug("the pruned model's outputs differ in structure or shape from the original's; nothing written")
+    proof = self_check(model, pruned, the_plan, [example, second_input(example)])
+    if not proof.passed:
+        where = f", first at layer {proof.first_divergence}" if proof.first_divergence else ""
+        raise LitBug(f"self-check failed: the pruned model differs from the masked original by "
+                     f"{proof.max_error:.2e} of its largest output{where}; nothing written")
     return PruneResult(pruned, the_plan, count_params(model), count_params(pruned), count_macs(gm),
-                       count_macs(trace(pruned, example)), change)
+                       count_macs(trace(pruned, example)), max_relative_change(reference, got), proof.max_error)
 
 
 def members_text(members: list[str], limit: int = 3) -> str:
@@ -283,6 +391,7 @@ def summary_lines(result: PruneResult) -> list[str]:
     lines.append(f"MACs/sample {result.macs_before:,} -> {result.macs_after:,} "
                  f"({pct(result.macs_before, result.macs_after):.1f}% removed)")
     lines.append(f"output change on the example input: {result.max_output_change:.2e} of its largest value")
+    lines.append(f"self-check (pruned vs masked original, 2 inputs): {result.self_check_error:.1e} - exact")
     return lines
 
 
@@ -294,6 +403,7 @@ def to_json(result: PruneResult, model_name: str) -> dict:
         "params_before": result.params_before, "params_after": result.params_after,
         "macs_before": result.macs_before, "macs_after": result.macs_after,
         "max_output_change": result.max_output_change,
+        "self_check_error": result.self_check_error,
         "groups": [{"members": g.members, "width_before": g.width_before, "width_after": g.width_after,
                     "kept": g.kept, "frozen": g.frozen} for g in result.plan.groups],
     }

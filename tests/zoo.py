@@ -127,3 +127,25 @@ class DataDependent(nn.Module):
         if x.sum() > 0:
             return self.conv(x)
         return -self.conv(x)
+
+
+class ClampNet(nn.Module):
+    """Issue 14's model: the clamp's tensor bound is b's only reader, in several spellings."""
+
+    def __init__(self, form: str = "kwarg"):
+        super().__init__()
+        self.form = form
+        self.a, self.b = nn.Conv2d(3, 16, 3, padding=1), nn.Conv2d(3, 16, 3, padding=1)
+        self.c = nn.Conv2d(16, 4, 1)
+
+    def forward(self, x):
+        a, b = self.a(x), self.b(x)
+        if self.form == "kwarg":
+            clamped = torch.clamp(a, min=b)
+        elif self.form == "positional":
+            clamped = torch.clamp(a, b)
+        elif self.form == "method":
+            clamped = a.clamp(max=b)
+        else:
+            clamped = torch.clip(a, b, None)
+        return self.c(clamped)

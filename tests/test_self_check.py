@@ -1,0 +1,133 @@
+"""The pruner proves every prune (issue 14): the pruned model must compute what the masked original
+computes. Tensor operands of channel-wise ops (clamp bounds) are tied or kept, never ignored; a
+deliberately broken rule is caught; hundreds of random architectures prune with the proof passing."""
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings, strategies as st
+from torch import nn
+
+import random_nets
+from zoo import ClampNet
+from conftest import TESTS, run_lit
+from lit import graph
+from lit.errors import LitBug
+from lit.prune import masked_original, prune, self_check
+
+
+@pytest.mark.parametrize("form", ["kwarg", "positional", "method", "clip"])
+def test_clamp_bounds_are_tied_not_ignored(form):
+    torch.manual_seed(0)
+    model = ClampNet(form).eval()
+    with torch.no_grad():
+        model.c.weight[:, :6] = 0.0  # channels 0-5 of the clamp are dead: prunable in a and b together
+    x = torch.randn(2, 3, 16, 16)
+    result = prune(model, x[:1], 0.05, round_to=1)
+    assert result.model.a.out_channels == result.model.b.out_channels == 10
+    with torch.no_grad():
+        torch.testing.assert_close(result.model(x), model(x), rtol=1e-5, atol=1e-5)
+
+
+def test_clamp_through_the_cli_is_exact(tmp_path):
+    torch.manual_seed(0)
+    src = tmp_path / "clamp.pt"
+    model = ClampNet().eval()
+    with torch.no_grad():
+        model.c.weight[:, 10:] = 0.0
+    torch.save(model, src)
+    result = run_lit("prune", src, "--trust-pickle", "--input-shape", "1,3,16,16", "--round-to", "1")
+    assert result.returncode == 0, result.stderr
+    assert "self-check" in result.stdout
+    pruned = torch.load(tmp_path / "clamp.pruned.pt", weights_only=False)
+    assert pruned.b.out_channels == 10
+    x = torch.randn(2, 3, 16, 16)
+    with torch.no_grad():
+        assert float((pruned(x) - model(x)).abs().max() / model(x).abs().max()) < 1e-5
+
+
+def _old_pass_through(b, node):
+    """The rule before issue 14: pass the first operand's channels, ignore every other operand."""
+    x = node.args[0]
+    return b.ids[x] if x in b.ids else b.keep(node, "x")
+
+
+def test_positive_control_broken_rule_is_caught(monkeypatch, tmp_path):
+    monkeypatch.setitem(graph.FUNCTION_RULES, torch.clamp, _old_pass_through)
+    torch.manual_seed(0)
+    model = ClampNet().eval()
+    with pytest.raises(LitBug, match="self-check failed.*first at layer"):
+        prune(model, torch.randn(1, 3, 16, 16), 0.05, round_to=1)
+
+
+def test_positive_control_broken_tie_is_caught_on_random_nets(monkeypatch):
+    """Break the residual tie (an add passes its first operand only) and the proof must fail somewhere."""
+    def untied_add(b, node):
+        return _old_pass_through(b, node)
+
+    import operator
+    monkeypatch.setitem(graph.FUNCTION_RULES, operator.add, untied_add)
+    caught = 0
+    for seed in range(200):
+        model = random_nets.build(seed, 8)
+        try:
+            prune(model, random_nets.example(seed)[:1], 0.05, 1)
+        except LitBug:
+            caught += 1
+    assert caught > 0
+
+
+def test_cli_exit_3_when_the_self_check_fails(tmp_path):
+    """A real `lit` process with a broken rule (installed through a sitecustomize) exits 3, writes nothing."""
+    torch.manual_seed(0)
+    src = tmp_path / "clamp.pt"
+    torch.save(ClampNet().eval(), src)
+    (tmp_path / "sitecustomize.py").write_text(
+        "import torch\nfrom lit import graph\n"
+        "def broken(b, node):\n    x = node.args[0]\n    return b.ids[x]\n"
+        "graph.FUNCTION_RULES[torch.clamp] = broken\n")
+    import os
+    import subprocess
+    import sys
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{TESTS}"}
+    result = subprocess.run([sys.executable, "-m", "lit", "prune", str(src), "--trust-pickle", "--input-shape",
+                             "1,3,16,16", "--round-to", "1"], capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode == 3, result.stderr
+    assert "a bug in LIT" in result.stderr and "self-check failed" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "clamp.pruned.pt").exists()
+
+
+def test_masked_original_only_zeroes_removed_columns():
+    torch.manual_seed(0)
+    model = ClampNet().eval()
+    with torch.no_grad():
+        model.c.weight[:, :6] *= 1e-3  # small, not zero: removed at 0.05, so the output changes a little
+    x = torch.randn(1, 3, 16, 16)
+    result = prune(model, x, 0.05, round_to=1)
+    masked = masked_original(model, result.plan)
+    assert torch.equal(masked.c.weight[:, 6:], model.c.weight[:, 6:]) and not masked.c.weight[:, :6].any()
+    assert torch.equal(masked.a.weight, model.a.weight)
+    assert result.max_output_change > 1e-4  # what the threshold cost ...
+    assert result.self_check_error < 1e-5  # ... and the proof that nothing else changed
+    assert self_check(model, result.model, result.plan, [x]).passed
+
+
+@settings(max_examples=220, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(seed=st.integers(0, 10**6), length=st.integers(3, 12), threshold=st.sampled_from([0.05, 0.1, 0.3]),
+       round_to=st.sampled_from([1, 2, 4]))
+def test_random_architectures_prune_with_the_proof_passing(seed, length, threshold, round_to):
+    model = random_nets.build(seed, length)
+    x = random_nets.example(seed)
+    result = prune(model, x[:1], threshold, round_to)  # LitBug here would be a wrong graph
+    masked = masked_original(model, result.plan).double()
+    with torch.no_grad():  # independently of the self-check: in float64, on the batch of 2
+        reference, got = masked(x.double()), result.model.double()(x.double())
+    pairs = zip(reference.values(), got.values()) if isinstance(reference, dict) else [(reference, got)]
+    for a, b in pairs:
+        assert float((a - b).abs().max()) <= 1e-9 * max(float(a.abs().max()), 1e-12)
+
+
+def test_random_architectures_do_prune():
+    """The property above is not vacuous: a good share of the random networks lose channels."""
+    pruned = sum(prune(random_nets.build(seed, 8), random_nets.example(seed)[:1], 0.05, 1).plan.removes_anything
+                 for seed in range(60))
+    assert pruned >= 20, pruned
