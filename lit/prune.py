@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import fx, nn
 
 from lit.errors import LitBug, LitError, first_line
@@ -21,7 +22,7 @@ from lit.layers import module_layout
 from lit.outputs import max_relative_change, same_structure
 from lit.report import check_threshold
 from lit.significance import DEFAULT_THRESHOLD, patch_activation, significance_from_patches
-from lit.trace import output_shape, trace
+from lit.trace import output_shape, source_module, trace
 
 DEFAULT_ROUND_TO = 8  # measured, bench/prune_bench.py: multiples of 8 turn 87% of the MAC saving into speed
 
@@ -68,24 +69,40 @@ def count_params(model: nn.Module) -> int:
 
 
 def count_macs(gm: fx.GraphModule) -> int:
-    """Multiply-accumulates of every conv/linear call for one sample, from the traced shapes."""
+    """Multiply-accumulates of every conv/linear call for one sample, from the traced shapes (module calls
+    and functional calls on a module's own weight alike)."""
     total = 0
     for node in gm.graph.nodes:
-        if node.op != "call_module":
+        weight, layout = _layer_weight(gm, node)
+        if weight is None:
             continue
+        out, inp = output_shape(node), output_shape(node.args[0]) if isinstance(node.args[0], fx.Node) else None
+        if out is None or inp is None:
+            continue
+        if layout == "transposed":  # every input position scatters into F/g * k outputs
+            total += math.prod(inp[1:]) * weight.shape[1] * math.prod(weight.shape[2:])
+        elif layout == "linear":
+            total += math.prod(out[1:]) * weight.shape[1]
+        else:
+            total += math.prod(out[1:]) * weight.shape[1] * math.prod(weight.shape[2:])
+    return int(total)
+
+
+_FUNCTIONAL_LAYOUTS = {F.linear: "linear", F.conv1d: "conv", F.conv2d: "conv", F.conv3d: "conv",
+                       F.conv_transpose1d: "transposed", F.conv_transpose2d: "transposed",
+                       F.conv_transpose3d: "transposed"}
+
+
+def _layer_weight(gm: fx.GraphModule, node: fx.Node):
+    if node.op == "call_module":
         module = gm.get_submodule(node.target)
         layout = module_layout(module)
-        out, inp = output_shape(node), output_shape(node.args[0]) if node.args else None
-        if layout is None or out is None or inp is None:
-            continue
-        w = module.weight
-        if layout == "transposed":  # every input position scatters into F/g * k outputs
-            total += math.prod(inp[1:]) * w.shape[1] * math.prod(w.shape[2:])
-        elif layout == "linear":
-            total += math.prod(out[1:]) * w.shape[1]
-        else:
-            total += math.prod(out[1:]) * w.shape[1] * math.prod(w.shape[2:])
-    return int(total)
+        return (module.weight, layout) if layout is not None and node.args else (None, None)
+    if node.op == "call_function" and node.target in _FUNCTIONAL_LAYOUTS and len(node.args) > 1:
+        weight = node.args[1]
+        if isinstance(weight, fx.Node) and isinstance(output_shape(weight), tuple):
+            return torch.empty(output_shape(weight), device="meta"), _FUNCTIONAL_LAYOUTS[node.target]
+    return None, None
 
 
 class _Usage:
@@ -97,7 +114,7 @@ class _Usage:
         for use in graph.layers.values():
             if use.role != "dense":
                 continue
-            module = gm.get_submodule(use.name)
+            module = source_module(gm, use.name)
             patches, _ = patch_activation(module.weight, module_layout(module), 1)
             self.dense.append((use, patches))
 
@@ -320,7 +337,8 @@ def first_divergence(masked: nn.Module, pruned: nn.Module, the_plan: PrunePlan, 
         outs = seen.get(name, [])
         if len(outs) != 2 or not all(isinstance(t, torch.Tensor) for t in outs):
             continue
-        reference = outs[0].index_select(1, torch.tensor(the_plan.keep_out[name], dtype=torch.long))
+        index = torch.tensor(the_plan.keep_out[name], dtype=torch.long)
+        reference = outs[0].index_select(the_plan.layers[name].dim, index)
         if max_relative_change(reference, outs[1]) > tolerance:
             return name
     return None

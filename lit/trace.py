@@ -27,6 +27,7 @@ def trace(model: nn.Module, example: torch.Tensor) -> fx.GraphModule:
         raise LitError(f"cannot trace {type(model).__name__} with torch.fx ({first_line(exc)}); "
                        "data-dependent control flow or untraceable Python in forward()") from exc
     module = fx.GraphModule(model, graph)
+    module.meta["source"] = model  # get_attr-only owners (a BN read through F.batch_norm) are plain Modules in gm
     try:
         with torch.no_grad():
             ShapeProp(module).propagate(example)
@@ -34,6 +35,11 @@ def trace(model: nn.Module, example: torch.Tensor) -> fx.GraphModule:
         raise LitError(f"the model does not run on an input of shape {tuple(example.shape)} "
                        f"({first_line(exc)}); pass the right --input-shape") from exc
     return module
+
+
+def source_module(gm: fx.GraphModule, name: str) -> nn.Module:
+    """The model's own submodule ``name`` (with its class), not GraphModule's attribute holder."""
+    return gm.meta.get("source", gm).get_submodule(name)
 
 
 def output_shape(node: fx.Node) -> tuple[int, ...] | None:

@@ -158,21 +158,62 @@ def test_mobilenet_depthwise_and_inverted_residuals():
     assert_same_output(model, pruned, x)
 
 
-def test_reshape_over_channels_freezes_with_reason():
+@pytest.mark.parametrize("spelling,prunable", [("flatten", True), ("view_computed", True), ("view_literal", False)])
+def test_flatten_of_a_spatial_map_maps_channels_unless_the_size_is_literal(spelling, prunable):
     class Flat(nn.Module):
         def __init__(self):
             super().__init__()
             self.conv, self.fc = nn.Conv2d(3, 4, 3), nn.Linear(4 * 4 * 4, 2)
 
         def forward(self, x):
-            return self.fc(self.conv(x).flatten(1))
+            y = self.conv(x)
+            if spelling == "flatten":
+                flat = y.flatten(1)
+            elif spelling == "view_computed":
+                flat = y.view(y.size(0), -1)
+            else:
+                flat = y.view(-1, 64)  # a literal: would not fit 3 channels
+            return self.fc(flat)
 
     model = Flat().eval()
     with torch.no_grad():
-        model.fc.weight[:, :16] = 0.0  # conv filter 0 is unused, but only a flatten knows it
+        model.fc.weight[:, :16] = 0.0  # conv filter 0 (channel-major: columns 0-15) is unused
     result = prune(model, torch.randn(1, 3, 6, 6), 0.05)
     conv_group = next(g for g in result.plan.groups if g.members == ["conv"])
-    assert conv_group.width_after == 4 and "reshape over channels" in conv_group.frozen
+    assert (conv_group.width_after == 3) == prunable, conv_group
+    if prunable:
+        assert result.model.fc.in_features == 48
+        assert_same_output(model, result.model, torch.randn(3, 3, 6, 6))
+    else:
+        assert "literal" in conv_group.frozen
+
+
+def test_channels_last_linear_mlp_prunes_its_hidden_width():
+    class Block(nn.Module):  # ConvNeXt-style: dwconv, permute, LayerNorm, Linear-GELU-Linear, permute back
+        def __init__(self, c=8):
+            super().__init__()
+            self.dw, self.norm = nn.Conv2d(c, c, 3, padding=1, groups=c), nn.LayerNorm(c)
+            self.fc1, self.fc2 = nn.Linear(c, 4 * c), nn.Linear(4 * c, c)
+
+        def forward(self, x):
+            y = self.norm(self.dw(x).permute(0, 2, 3, 1))
+            return x + self.fc2(torch.nn.functional.gelu(self.fc1(y))).permute(0, 3, 1, 2)
+
+    class Net(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.stem, self.block, self.head = nn.Conv2d(3, 8, 1), Block(), nn.Conv2d(8, 2, 1)
+
+        def forward(self, x):
+            return self.head(self.block(self.stem(x)))
+
+    model = Net().eval()
+    with torch.no_grad():
+        model.block.fc2.weight[:, ::2] = 0.0  # half of the hidden width is dead
+    result = prune(model, torch.randn(1, 3, 6, 6), 0.05, round_to=1)
+    assert result.model.block.fc1.out_features == 16 and result.model.block.fc2.in_features == 16
+    assert result.model.stem.out_channels == 8  # the stream feeds a LayerNorm: kept
+    assert_same_output(model, result.model, torch.randn(2, 3, 6, 6))
 
 
 def test_lit_checkpoint_prune_records_slim_architecture(planted_shg, tmp_path):

@@ -9,7 +9,7 @@ from torch import nn
 import random_nets
 from zoo import ClampNet
 from conftest import TESTS, run_lit
-from lit import graph
+from lit import rules
 from lit.errors import LitBug
 from lit.prune import masked_original, prune, self_check
 
@@ -47,11 +47,11 @@ def test_clamp_through_the_cli_is_exact(tmp_path):
 def _old_pass_through(b, node):
     """The rule before issue 14: pass the first operand's channels, ignore every other operand."""
     x = node.args[0]
-    return b.ids[x] if x in b.ids else b.keep(node, "x")
+    return b.chans[x] if x in b.chans else b.keep(node, "x")
 
 
 def test_positive_control_broken_rule_is_caught(monkeypatch, tmp_path):
-    monkeypatch.setitem(graph.FUNCTION_RULES, torch.clamp, _old_pass_through)
+    monkeypatch.setitem(rules.FUNCTION_RULES, torch.clamp, _old_pass_through)
     torch.manual_seed(0)
     model = ClampNet().eval()
     with pytest.raises(LitBug, match="self-check failed.*first at layer"):
@@ -64,7 +64,7 @@ def test_positive_control_broken_tie_is_caught_on_random_nets(monkeypatch):
         return _old_pass_through(b, node)
 
     import operator
-    monkeypatch.setitem(graph.FUNCTION_RULES, operator.add, untied_add)
+    monkeypatch.setitem(rules.FUNCTION_RULES, operator.add, untied_add)
     caught = 0
     for seed in range(200):
         model = random_nets.build(seed, 8)
@@ -81,9 +81,9 @@ def test_cli_exit_3_when_the_self_check_fails(tmp_path):
     src = tmp_path / "clamp.pt"
     torch.save(ClampNet().eval(), src)
     (tmp_path / "sitecustomize.py").write_text(
-        "import torch\nfrom lit import graph\n"
-        "def broken(b, node):\n    x = node.args[0]\n    return b.ids[x]\n"
-        "graph.FUNCTION_RULES[torch.clamp] = broken\n")
+        "import torch\nfrom lit import rules\n"
+        "def broken(b, node):\n    x = node.args[0]\n    return b.chans[x]\n"
+        "rules.FUNCTION_RULES[torch.clamp] = broken\n")
     import os
     import subprocess
     import sys
