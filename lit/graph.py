@@ -26,7 +26,7 @@ class LayerUse:
     """A module the pruner may slice, with the channel ids at each position of its input and output."""
 
     name: str
-    role: str  # "dense" (conv/linear, groups=1) | "depthwise" | "per_channel" (BN, PReLU...)
+    role: str  # "dense" (conv/linear, groups=1) | "grouped" (conv, 1 < groups) | "depthwise" | "per_channel"
     inputs: list[int]
     outputs: list[int]
     dim: int = 1  # the dimension of its input/output that holds the channels (Linear on (N, L, C): 2)
@@ -69,6 +69,7 @@ class ChannelGraph:
     frozen: dict[int, str] = field(default_factory=dict)  # id -> why it must be kept
     layers: dict[str, LayerUse] = field(default_factory=dict)
     spaces: dict[str, list[int]] = field(default_factory=dict)  # producer module -> its filters' ids
+    equal: list[list[list[int]]] = field(default_factory=list)  # segments that must keep equal widths (groups)
 
     def fresh(self, count: int) -> list[int]:
         return self.ids.add(count)

@@ -24,6 +24,7 @@ from lit.report import check_threshold
 from lit.significance import DEFAULT_THRESHOLD, patch_activation, significance_from_patches
 from lit.trace import output_shape, source_module, trace
 
+READERS = ("dense", "grouped")  # roles whose weight has a column per input channel
 DEFAULT_ROUND_TO = 8  # measured, bench/prune_bench.py: multiples of 8 turn 87% of the MAC saving into speed
 
 
@@ -110,21 +111,27 @@ class _Usage:
 
     def __init__(self, gm: fx.GraphModule, graph: ChannelGraph):
         self.graph = graph
-        self.dense = []
+        self.dense = []  # (use, patches (F, C/groups), groups): every layer that reads channels with a weight
         for use in graph.layers.values():
-            if use.role != "dense":
+            if use.role not in READERS:
                 continue
             module = source_module(gm, use.name)
-            patches, _ = patch_activation(module.weight, module_layout(module), 1)
-            self.dense.append((use, patches))
+            groups = getattr(module, "groups", 1) if use.role == "grouped" else 1
+            patches, _ = patch_activation(module.weight, module_layout(module), groups)
+            self.dense.append((use, patches, groups))
 
     def scores(self, removed: set[int]) -> dict[int, float]:
         """Class -> highest channel significance any consumer gives it, over the filters it keeps."""
         find = self.graph.find
         best: dict[int, float] = {}
-        for use, patches in self.dense:
-            kept = [f for f, i in enumerate(use.outputs) if find(i) not in removed]
-            sig = significance_from_patches(patches[kept]).channel_significance if kept else np.zeros(len(use.inputs))
+        for use, patches, groups in self.dense:
+            kept = np.array([find(i) not in removed for i in use.outputs])
+            if not kept.any():
+                sig = np.zeros(len(use.inputs))
+            elif groups == 1:
+                sig = significance_from_patches(patches[kept]).channel_significance
+            else:  # a filter reads only its group's channels: zero the removed filters' patches instead
+                sig = significance_from_patches(patches * kept[:, None], groups).channel_significance
             for pos, i in enumerate(use.inputs):
                 root = find(i)
                 if sig[pos] > best.get(root, -1.0):
@@ -186,6 +193,27 @@ def _round_up(graph: ChannelGraph, members: list[str], removed: set[int], scores
         removed.discard(c)
 
 
+def _equalize(graph: ChannelGraph, removed: set[int], scores: dict[int, float]) -> None:
+    """Grouped convolutions keep the same width in every group: give back the most significant removed
+    classes of the narrower groups until every constraint holds (keeping more is always exact; it ends,
+    at the latest, with everything kept)."""
+    find = graph.find
+    changed = True
+    while changed:
+        changed = False
+        for segments in graph.equal:
+            counts = [sum(find(i) not in removed for i in seg) for seg in segments]
+            target = max(counts)
+            for seg, count in zip(segments, counts):
+                spare = sorted({find(i) for i in seg if find(i) in removed}, key=lambda c: -scores.get(c, 0.0))
+                for cls in spare:
+                    if count >= target:
+                        break
+                    removed.discard(cls)
+                    count += sum(find(i) == cls for i in seg)
+                    changed = True
+
+
 def check_round_to(round_to: int) -> int:
     if round_to < 1:
         raise LitError(f"--round-to must be at least 1, got {round_to}")
@@ -201,6 +229,7 @@ def plan(gm: fx.GraphModule, threshold: float, round_to: int = 1) -> PrunePlan:
     member_sets = _groups(graph)
     for members in member_sets:
         _round_up(graph, members, removed, scores, round_to)
+    _equalize(graph, removed, scores)
     frozen = graph.frozen_classes()
     find = graph.find
     groups = []
@@ -236,7 +265,10 @@ def _slice(module: nn.Module, use: LayerUse, rows: list[int], cols: list[int]) -
         module.num_features = len(rows)
         return
     layout = module_layout(module)
-    if use.role == "depthwise":
+    if use.role == "grouped":
+        module.weight, module.bias = _grouped_weight(module, rows, cols), param(module.bias, (0, r))
+        module.in_channels, module.out_channels = len(cols), len(rows)
+    elif use.role == "depthwise":
         module.weight, module.bias = param(module.weight, (0, r)), param(module.bias, (0, r))
         module.in_channels = module.out_channels = module.groups = len(rows)
     elif layout == "transposed":
@@ -248,6 +280,18 @@ def _slice(module: nn.Module, use: LayerUse, rows: list[int], cols: list[int]) -
     else:
         module.weight, module.bias = param(module.weight, (0, r), (1, c)), param(module.bias, (0, r))
         module.in_channels, module.out_channels = len(cols), len(rows)
+
+
+def _grouped_weight(conv: nn.Module, rows: list[int], cols: list[int]) -> nn.Parameter:
+    """Group g keeps its rows (filters) and its columns (input channels, local to the group)."""
+    groups, weight = conv.groups, conv.weight.detach()
+    per_in, per_out = conv.in_channels // groups, conv.out_channels // groups
+    blocks = []
+    for g in range(groups):
+        filters = [f for f in rows if f // per_out == g]
+        local = [c - g * per_in for c in cols if c // per_in == g]
+        blocks.append(weight[filters][:, local])
+    return nn.Parameter(torch.cat(blocks).clone(), requires_grad=True)
 
 
 def apply(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
@@ -276,13 +320,16 @@ class SelfCheck:
     first_divergence: str | None = None  # the first planned layer whose kept activations differ
 
 
-def _zero_input_columns(module: nn.Module, positions: list[int]) -> None:
-    index = torch.tensor(positions, dtype=torch.long)
+def zero_input_columns(module: nn.Module, positions: list[int]) -> None:
+    groups = getattr(module, "groups", 1)
     with torch.no_grad():
         if module_layout(module) == "transposed":  # (C, F/g, *k)
-            module.weight.index_fill_(0, index, 0.0)
-        else:  # conv (F, C/g, *k), linear (F, C)
-            module.weight.index_fill_(1, index, 0.0)
+            module.weight.index_fill_(0, torch.tensor(positions, dtype=torch.long), 0.0)
+            return
+        per_in, per_out = module.weight.shape[1], module.weight.shape[0] // groups  # conv (F, C/g, *k), linear
+        for c in positions:
+            g = c // per_in
+            module.weight[g * per_out:(g + 1) * per_out, c - g * per_in] = 0.0
 
 
 def masked_original(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
@@ -291,8 +338,8 @@ def masked_original(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
     for name, use in the_plan.layers.items():
         kept = set(the_plan.keep[name])
         removed = [p for p in range(len(use.inputs)) if p not in kept]
-        if use.role == "dense" and removed:
-            _zero_input_columns(masked.get_submodule(name), removed)
+        if use.role in READERS and removed:
+            zero_input_columns(masked.get_submodule(name), removed)
     return masked
 
 

@@ -190,7 +190,16 @@ def _dense(b: Builder, node: fx.Node, name: str, x: fx.Node) -> Channels | None:
     if layout == "conv" and groups == module.in_channels == module.out_channels:
         b.record(name, "depthwise", chans.ids, chans.ids)
         return chans
-    return b.keep(node, f"{name}: grouped convolution (groups={groups})")
+    if layout != "conv":
+        return b.keep(node, f"{name}: grouped transposed convolution (groups={groups})")
+    # grouped: pruned within each group, every group keeping the same width (in and out)
+    out_ids = b.graph.spaces.get(name) or b.graph.fresh(width)
+    b.graph.spaces[name] = out_ids
+    b.record(name, "grouped", chans.ids, out_ids)
+    for ids in (chans.ids, out_ids):
+        size = len(ids) // groups
+        b.graph.equal.append([ids[g * size:(g + 1) * size] for g in range(groups)])
+    return Channels(out_ids, 1)
 
 
 def dense_module(b: Builder, node: fx.Node) -> Channels | None:
@@ -443,6 +452,12 @@ def flatten_module(b: Builder, node: fx.Node) -> Channels | None:
     return reshape(b, node)
 
 
+def untraced_module(b: Builder, node: fx.Node) -> Channels | None:
+    """A submodule torch.fx could not trace: run whole, its inputs and outputs kept."""
+    why = b.gm.meta["untraced"][node.target]
+    return b.keep(node, f"{node.target}: {type(b.module(node.target)).__name__} could not be traced ({why})")
+
+
 def keep_norm(b: Builder, node: fx.Node) -> Channels | None:
     """LayerNorm, GroupNorm, normalize: a zero channel still changes the mean and variance of the
     others, so removing it changes the output. The channels they normalize are kept (same layout out)."""
@@ -539,6 +554,8 @@ def _exact_type(module: nn.Module) -> type | None:
 def rule_for(b: Builder, node: fx.Node) -> tuple[Rule | None, str]:
     if node.op == "call_module":
         module = b.module(node.target)
+        if node.target in b.gm.meta.get("untraced", {}):
+            return untraced_module, node.target
         return MODULE_RULES.get(_exact_type(module)), f"{node.target}: {type(module).__name__}"
     if node.op == "call_method":
         return METHOD_RULES.get(node.target), f"{node.name}: .{node.target}()"

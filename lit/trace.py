@@ -19,15 +19,51 @@ def example_input(shape: tuple[int, ...] | None, source: str, seed: int = 0) -> 
     return torch.randn(*require_shape(shape, source), generator=generator)
 
 
+class _PartialTracer(fx.Tracer):
+    """torch.fx's tracer, with some submodules kept whole (leaves), and a note of the innermost module
+    whose forward() failed to trace."""
+
+    def __init__(self, leaves: set[str]):
+        super().__init__()
+        self.leaves = leaves
+        self.culprit: str | None = None
+
+    def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
+        return qualname in self.leaves or super().is_leaf_module(m, qualname)
+
+    def call_module(self, m, forward, args, kwargs):
+        qualname = self.path_of_module(m)
+        try:
+            return super().call_module(m, forward, args, kwargs)
+        except Exception:
+            if self.culprit is None and not self.is_leaf_module(m, qualname):
+                self.culprit = qualname
+            raise
+
+
+def _trace_graph(model: nn.Module, max_leaves: int = 200) -> tuple[fx.Graph, dict[str, str]]:
+    """Trace; a submodule that cannot be traced becomes a leaf (kept whole), and tracing starts over.
+    Only a model whose own forward() cannot be traced is refused."""
+    untraced: dict[str, str] = {}
+    for _ in range(max_leaves):
+        tracer = _PartialTracer(set(untraced))
+        try:
+            return tracer.trace(model), untraced
+        except Exception as exc:
+            if tracer.culprit is None or tracer.culprit in untraced:
+                raise LitError(f"cannot trace {type(model).__name__} with torch.fx ({first_line(exc)}); "
+                               "data-dependent control flow or untraceable Python in forward()") from exc
+            untraced[tracer.culprit] = first_line(exc, 120)
+    raise LitError(f"cannot trace {type(model).__name__} with torch.fx: more than {max_leaves} untraceable submodules")
+
+
 def trace(model: nn.Module, example: torch.Tensor) -> fx.GraphModule:
-    """Symbolically trace ``model`` (torch.nn layers stay leaves) and record every node's output shape."""
-    try:
-        graph = fx.Tracer().trace(model)
-    except Exception as exc:
-        raise LitError(f"cannot trace {type(model).__name__} with torch.fx ({first_line(exc)}); "
-                       "data-dependent control flow or untraceable Python in forward()") from exc
+    """Symbolically trace ``model`` (torch.nn layers stay leaves, and so do submodules that cannot be
+    traced: ``gm.meta["untraced"]`` names them) and record every node's output shape."""
+    graph, untraced = _trace_graph(model)
     module = fx.GraphModule(model, graph)
     module.meta["source"] = model  # get_attr-only owners (a BN read through F.batch_norm) are plain Modules in gm
+    module.meta["untraced"] = untraced
     try:
         with torch.no_grad():
             ShapeProp(module).propagate(example)

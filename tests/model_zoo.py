@@ -68,7 +68,7 @@ ZOO: dict[str, tuple] = {
     "tv/shufflenet_v2_x1_0": (_tv("shufflenet_v2_x1_0"), S), "tv/squeezenet1_1": (_tv("squeezenet1_1"), S),
     "tv/mnasnet1_0": (_tv("mnasnet1_0"), S), "tv/convnext_tiny": (_tv("convnext_tiny"), S),
     "tv/swin_t": (_tv("swin_t"), S), "tv/vit_b_16": (_tv("vit_b_16", image_size=64), S),
-    "tv/maxvit_t": (_tv("maxvit_t"), (1, 3, 64, 64)),
+    "tv/maxvit_t": (_tv("maxvit_t"), (1, 3, 224, 224)),
     "tv/fcn_resnet50": (_tv_seg("fcn_resnet50", num_classes=4, aux_loss=True), S),
     "tv/deeplabv3_mobilenet_v3_large": (_tv_seg("deeplabv3_mobilenet_v3_large", num_classes=4), S),
     "tv/lraspp_mobilenet_v3_large": (_tv_seg("lraspp_mobilenet_v3_large", num_classes=4), S),
@@ -90,9 +90,13 @@ ZOO: dict[str, tuple] = {
 
 
 def randomize_norms(model: nn.Module, seed: int = 0) -> nn.Module:
-    """Trained-looking BatchNorm statistics, so slicing and folding move real numbers."""
+    """Trained-looking BatchNorm statistics, so slicing and folding move real numbers; weights that
+    start at zero (ViT heads, zero-init gammas) get random values, so the output depends on them."""
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
+        for p in model.parameters():
+            if p.dim() >= 1 and p.numel() > 1 and not p.any():
+                p.copy_(torch.randn(p.shape, generator=generator) * 0.05)
         for m in model.modules():
             if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.running_mean is not None:
                 n = m.num_features
@@ -109,7 +113,7 @@ def plant_dead_channels(model: nn.Module, example: torch.Tensor, fraction: float
     class of LIT's channel graph: those channels become exactly unused. Returns how many classes died.
     (The graph only chooses *what* to plant; the zoo asserts exactness on the outputs.)"""
     from lit.graph import build_channel_graph
-    from lit.layers import module_layout
+    from lit.prune import READERS, zero_input_columns
     from lit.trace import trace
 
     graph = build_channel_graph(trace(model, example))
@@ -117,17 +121,10 @@ def plant_dead_channels(model: nn.Module, example: torch.Tensor, fraction: float
     classes = sorted({graph.find(i) for use in graph.layers.values() for i in use.inputs} - set(frozen))
     generator = torch.Generator().manual_seed(seed)
     dead = {c for c, roll in zip(classes, torch.rand(len(classes), generator=generator).tolist()) if roll < fraction}
-    with torch.no_grad():
-        for use in graph.layers.values():
-            if use.role != "dense":
-                continue
-            module = model.get_submodule(use.name)
-            columns = [p for p, i in enumerate(use.inputs) if graph.find(i) in dead]
-            if columns:
-                if module_layout(module) == "transposed":
-                    module.weight[columns] = 0.0
-                else:
-                    module.weight[:, columns] = 0.0
+    for use in graph.layers.values():
+        columns = [p for p, i in enumerate(use.inputs) if graph.find(i) in dead]
+        if use.role in READERS and columns:
+            zero_input_columns(model.get_submodule(use.name), columns)
     return len(dead)
 
 
