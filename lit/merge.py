@@ -3,8 +3,11 @@
 In eval mode BN computes ``y = gamma * (x - mean) / sqrt(var + eps) + beta``. Folded into
 the layer before it: ``s = gamma / sqrt(var + eps)``, ``W' = W * s[f]``,
 ``b' = (b - mean) * s + beta``. A BN is folded only when the graph shows it directly
-reads a Conv/ConvTranspose/Linear whose output nothing else reads; the folded BN is
-replaced by nn.Identity, so the user's module tree and forward code stay as they are.
+reads a Conv/ConvTranspose/Linear whose output nothing else reads. A folded BN module
+called as a module is replaced by nn.Identity, so the user's module tree and forward code
+stay as they are; one applied by its own forward() through F.batch_norm (timm's
+BatchNormAct2d, which also applies an activation) becomes an exact identity (mean 0,
+var 1, gamma 1, beta 0, eps 0) and keeps the rest of its forward; the ONNX export drops it.
 """
 from __future__ import annotations
 
@@ -14,10 +17,12 @@ from dataclasses import dataclass, field
 import torch
 from torch import fx, nn
 
+from lit.errors import LitBug
 from lit.layers import module_layout
-from lit.trace import call_sites, compute_nodes, output_shape, trace
+from lit.outputs import max_relative_change
+from lit.trace import batch_norm_owner, compute_nodes, layer_owner, output_shape, trace
 
-_BATCHNORM = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)
+MERGE_TOLERANCE = 1e-4  # of the largest output; folding in float64 stays orders of magnitude below
 
 
 @dataclass
@@ -27,6 +32,7 @@ class MergeResult:
     kept: list[tuple[str, str]] = field(default_factory=list)  # (batchnorm, why)
     layers_before: int = 0
     layers_after: int = 0
+    max_output_change: float = 0.0  # merged vs unmerged on the example input
 
 
 def fold_scale_shift(bn: nn.modules.batchnorm._BatchNorm) -> tuple[torch.Tensor, torch.Tensor]:
@@ -57,45 +63,91 @@ def fold_into(layer: nn.Module, bn: nn.modules.batchnorm._BatchNorm) -> None:
     layer.bias = nn.Parameter((bias * scale + shift).to(dtype))
 
 
-def _why_not_foldable(gm: fx.GraphModule, bn_node: fx.Node, sites: dict[str, list[fx.Node]]) -> str | None:
-    bn = gm.get_submodule(bn_node.target)
+def make_identity(bn: nn.modules.batchnorm._BatchNorm) -> None:
+    """BN parameters that make F.batch_norm return its input exactly: (x - 0) / sqrt(1 + 0) * 1 + 0."""
+    with torch.no_grad():
+        bn.running_mean.zero_()
+        bn.running_var.fill_(1.0)
+        if bn.weight is not None:
+            bn.weight.fill_(1.0)
+        if bn.bias is not None:
+            bn.bias.zero_()
+    bn.eps = 0.0
+
+
+def _uses(gm: fx.GraphModule) -> dict[str, int]:
+    """How many graph nodes apply each layer or BatchNorm (module calls and functional forms)."""
+    counts: dict[str, int] = {}
+    for node in gm.graph.nodes:
+        for owner in (layer_owner(gm, node), batch_norm_owner(gm, node)):
+            if owner is not None:
+                counts[owner] = counts.get(owner, 0) + 1
+    return counts
+
+
+def _reads_only_metadata(node: fx.Node) -> bool:
+    """x.shape, x.ndim, x.size(): no values (timm's BatchNormAct2d checks x.ndim before the BN)."""
+    return (node.op == "call_function" and node.target is getattr) or \
+        (node.op == "call_method" and node.target in ("size", "dim"))
+
+
+def _why_not_foldable(gm: fx.GraphModule, bn_node: fx.Node, bn_name: str, uses: dict[str, int]) -> str | None:
+    from lit.trace import source_module
+
+    bn = source_module(gm, bn_name)
     if bn.running_mean is None or bn.running_var is None:
         return "no running statistics (track_running_stats=False)"
-    if len(sites[bn_node.target]) > 1:
+    if uses[bn_name] > 1:
         return "module is called more than once"
     source = bn_node.args[0] if bn_node.args else None
-    if not isinstance(source, fx.Node) or source.op != "call_module":
-        return f"input is not a layer output ({getattr(source, 'name', source)})"
-    layer = gm.get_submodule(source.target)
-    layout = module_layout(layer)
-    if layout is None:
-        return f"follows {type(layer).__name__}, not a conv or linear layer"
-    if len(sites[source.target]) > 1:
-        return f"{source.target} is called more than once"
-    if len(source.users) != 1:
-        return f"{source.target}'s output is also read elsewhere"
+    layer_name = layer_owner(gm, source) if isinstance(source, fx.Node) else None
+    if layer_name is None:
+        what = type(gm.get_submodule(source.target)).__name__ if isinstance(source, fx.Node) and \
+            source.op == "call_module" else getattr(source, "name", source)
+        return f"follows {what}, not a conv or linear layer"
+    if uses[layer_name] > 1:
+        return f"{layer_name} is called more than once"
+    if len([u for u in source.users if not _reads_only_metadata(u)]) != 1:
+        return f"{layer_name}'s output is also read elsewhere"
     shape = output_shape(source)
-    if layout == "linear" and (shape is None or len(shape) != 2):
+    if module_layout(source_module(gm, layer_name)) == "linear" and (shape is None or len(shape) != 2):
         return "Linear output is not (N, features), so BN's channel is not the Linear's feature"
     return None
 
 
 def merge_batchnorm(model: nn.Module, example: torch.Tensor) -> MergeResult:
-    """Return a folded deep copy of ``model`` (in eval mode); ``model`` itself is untouched."""
+    """Return a folded deep copy of ``model`` (in eval mode); ``model`` itself is untouched. Every
+    BatchNorm the graph shows is folded or listed with the reason; the merged model is checked
+    against the original on ``example``."""
     merged = copy.deepcopy(model).eval()
     gm = trace(merged, example)
-    sites = call_sites(gm)
+    uses = _uses(gm)
     result = MergeResult(merged, layers_before=len(compute_nodes(gm)))
     for node in gm.graph.nodes:
-        if node.op != "call_module" or not isinstance(gm.get_submodule(node.target), _BATCHNORM):
+        bn_name = batch_norm_owner(gm, node)
+        if bn_name is None:
             continue
-        why = _why_not_foldable(gm, node, sites)
+        why = _why_not_foldable(gm, node, bn_name, uses)
         if why:
-            result.kept.append((node.target, why))
+            result.kept.append((bn_name, why))
             continue
-        layer_name = node.args[0].target
-        fold_into(merged.get_submodule(layer_name), merged.get_submodule(node.target))
-        merged.set_submodule(node.target, nn.Identity())
-        result.folded.append((layer_name, node.target))
-    result.layers_after = len(compute_nodes(trace(merged, example)))
+        layer_name = layer_owner(gm, node.args[0])
+        bn = merged.get_submodule(bn_name)
+        fold_into(merged.get_submodule(layer_name), bn)
+        if node.op == "call_module":
+            merged.set_submodule(bn_name, nn.Identity())
+        else:
+            make_identity(bn)
+        result.folded.append((layer_name, bn_name))
+    for leaf, why in gm.meta.get("untraced", {}).items():
+        for name, module in merged.get_submodule(leaf).named_modules():
+            if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                result.kept.append((f"{leaf}.{name}" if name else leaf, f"inside {leaf}, which could not be traced"))
+    after, folded_bns = trace(merged, example), {bn for _, bn in result.folded}
+    identities = sum(n.op == "call_function" and batch_norm_owner(after, n) in folded_bns for n in after.graph.nodes)
+    result.layers_after = len(compute_nodes(after)) - identities  # identity BNs: the export drops them
+    with torch.no_grad():
+        result.max_output_change = max_relative_change(model.eval()(example), merged(example))
+    if result.max_output_change > MERGE_TOLERANCE:
+        raise LitBug(f"merging changed the output by {result.max_output_change:.2e} of its largest value")
     return result

@@ -15,6 +15,7 @@ from onnx import helper, numpy_helper
 from lit.errors import CheckFailed, LitError, first_line
 from lit.fileio import atomic_write
 from lit.layers import Layer
+from lit.outputs import leaves, named_leaves
 
 _LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
 
@@ -66,13 +67,42 @@ def layers_of_onnx(model) -> list[Layer]:
 # --- export ------------------------------------------------------------------------------
 
 def output_names(model, example: torch.Tensor) -> list[str]:
+    """One ONNX output per tensor leaf of the model's output: ``output``, ``output_0``..., dict keys."""
     with torch.no_grad():
-        out = model(example)
-    if isinstance(out, torch.Tensor):
-        return ["output"]
-    if isinstance(out, (tuple, list)) and out and all(isinstance(t, torch.Tensor) for t in out):
-        return [f"output_{i}" for i in range(len(out))]
-    raise LitError(f"the model returns {type(out).__name__}; export needs a tensor or a tuple of tensors")
+        names = [name for name, _ in named_leaves(model(example))]
+    if not names:
+        raise LitError("the model's output holds no tensor; nothing to export")
+    return names
+
+
+def drop_identity_batchnorms(proto) -> int:
+    """Remove BatchNormalization nodes that compute their input exactly (mean 0, var 1, scale 1, bias 0,
+    epsilon 0: what merging leaves of a BN applied inside its module's own forward). Returns how many."""
+    constants = {init.name: numpy_helper.to_array(init) for init in proto.graph.initializer}
+    for node in proto.graph.node:  # the exporter shares equal initializers through Identity nodes
+        if node.op_type == "Identity" and node.input[0] in constants:
+            constants[node.output[0]] = constants[node.input[0]]
+    graph_outputs = {o.name for o in proto.graph.output}
+    renames: dict[str, str] = {}
+    dropped = []
+    for node in proto.graph.node:
+        if node.op_type != "BatchNormalization" or len(node.output) != 1 or node.output[0] in graph_outputs:
+            continue
+        values = [constants.get(name) for name in node.input[1:5]]
+        if any(v is None for v in values) or _attribute(node, "epsilon", 1e-5) != 0.0:
+            continue
+        scale, bias, mean, var = values
+        if (scale == 1).all() and (bias == 0).all() and (mean == 0).all() and (var == 1).all():
+            renames[node.output[0]] = node.input[0]
+            dropped.append(node)
+    for node in dropped:
+        proto.graph.node.remove(node)
+    for node in proto.graph.node:
+        for i, name in enumerate(node.input):
+            while name in renames:
+                name = renames[name]
+            node.input[i] = name
+    return len(dropped)
 
 
 def export(model, example: torch.Tensor, path, opset: int | None = None) -> list[str]:
@@ -88,6 +118,9 @@ def export(model, example: torch.Tensor, path, opset: int | None = None) -> list
             torch.onnx.export(model, (example,), str(tmp), dynamo=False, do_constant_folding=False,
                               input_names=["input"], output_names=outputs, dynamic_axes=axes,
                               opset_version=opset)
+        proto = onnx.load(str(tmp))
+        if drop_identity_batchnorms(proto):
+            onnx.save(proto, str(tmp))
         onnx.checker.check_model(str(tmp))
 
     try:
@@ -175,7 +208,7 @@ def parity_check(model, onnx_path, inputs: np.ndarray, rtol: float, atol_scale: 
     except Exception as exc:
         raise LitError(f"the PyTorch model failed on inputs of shape {list(inputs.shape)} "
                        f"({first_line(exc)})") from exc
-    reference = [t.numpy() for t in ([out] if isinstance(out, torch.Tensor) else list(out))]
+    reference = [t.numpy() for t in leaves(out)]
     names = [o.name for o in session.get_outputs()]
     if len(reference) != len(candidate):
         raise CheckFailed(f"the PyTorch model has {len(reference)} outputs, the ONNX file {len(candidate)}")

@@ -18,18 +18,13 @@ from torch import fx, nn
 
 from lit.graph import Builder, Channels
 from lit.layers import module_layout
+from lit.trace import batch_norm_owner, layer_owner, node_arg
 
 Rule = Callable[[Builder, fx.Node], "Channels | None"]
 
 
 def _norm(dim: int, rank: int) -> int:
     return dim % rank
-
-
-def _arg(node: fx.Node, index: int, name: str, default=None):
-    if len(node.args) > index:
-        return node.args[index]
-    return node.kwargs.get(name, default)
 
 
 # -- pointwise and elementwise ------------------------------------------------------------------
@@ -93,7 +88,7 @@ def spatial(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def pad(b: Builder, node: fx.Node) -> Channels | None:
-    amounts = _arg(node, 1, "pad")
+    amounts = node_arg(node, 1, "pad")
     shape = b.shape(node.args[0]) if node.args else None
     if not isinstance(amounts, (list, tuple)) or shape is None or len(amounts) > 2 * (len(shape) - 2):
         return b.keep(node, f"{node.name}: padding over channels")
@@ -107,14 +102,14 @@ def _along_channels(dim, chans: Channels | None, shape) -> bool:
 
 def softmax_function(b: Builder, node: fx.Node) -> Channels | None:
     x = node.args[0] if node.args else None
-    if _along_channels(_arg(node, 1, "dim"), b.chans.get(x), b.shape(x)):
+    if _along_channels(node_arg(node, 1, "dim"), b.chans.get(x), b.shape(x)):
         return b.keep(node, f"{node.name}: softmax over channels")
     return elementwise(b, node)
 
 
 def eval_identity(b: Builder, node: fx.Node) -> Channels | None:
     """stochastic_depth(x, p, mode, training): x itself when training is False."""
-    if _arg(node, 3, "training", True) is not False:
+    if node_arg(node, 3, "training", True) is not False:
         return b.keep(node, f"{node.name}: active in training mode")
     x = node.args[0] if node.args else None
     return b.chans[x] if x in b.chans else b.keep(node, f"{node.name}: unusual arguments")
@@ -210,56 +205,26 @@ def dense_module(b: Builder, node: fx.Node) -> Channels | None:
 
 # -- functional forms on a module's own parameters -----------------------------------------------
 
-def _owner(b: Builder, node: fx.Node, params: list, kind: tuple[type, ...], names: tuple[str, ...]) -> str | None:
-    """The module whose own parameters/buffers (get_attr nodes, named ``names``) these are, if all are."""
-    owner = None
-    for value, expected in zip(params, names):
-        if value is None:
-            continue
-        if not isinstance(value, fx.Node) or value.op != "get_attr":
-            return None
-        module_name, _, attr = value.target.rpartition(".")
-        if attr != expected or owner not in (None, module_name):
-            return None
-        owner = module_name
-    if owner is None or not isinstance(b.module(owner), kind):
-        return None
-    return owner
-
-
 def batch_norm_function(b: Builder, node: fx.Node) -> Channels | None:
     """F.batch_norm(x, running_mean, running_var, weight, bias, ...) on one BatchNorm module's own
     tensors (timm's BatchNormAct2d and other BN subclasses that call it): sliced like the module."""
-    params = [_arg(node, i, n) for i, n in ((1, "running_mean"), (2, "running_var"), (3, "weight"), (4, "bias"))]
-    owner = _owner(b, node, params, (nn.modules.batchnorm._BatchNorm,), ("running_mean", "running_var", "weight", "bias"))
+    owner = batch_norm_owner(b.gm, node)
     if owner is None or not node.args:
         return b.keep(node, f"{node.name}: batch_norm on tensors that are not one BatchNorm's own")
-    chans = _per_channel(b, node, owner, node.args[0])
-    if owner in b.graph.layers:
-        b.param_readers.add(node)
-    return chans
+    return _claimed(b, node, owner, _per_channel(b, node, owner, node.args[0]))
 
 
-def linear_function(b: Builder, node: fx.Node) -> Channels | None:
-    """F.linear(x, weight, bias) on one nn.Linear's own parameters (Linear subclasses that call it)."""
-    params = [_arg(node, 1, "weight"), _arg(node, 2, "bias")]
-    owner = _owner(b, node, params, (nn.Linear,), ("weight", "bias"))
-    if owner is None or params[0] is None:
-        return b.keep(node, f"{node.name}: linear with a weight that is not one Linear's own")
-    chans = _dense(b, node, owner, node.args[0])
-    if owner in b.graph.layers:
-        b.param_readers.add(node)
-    return chans
+def layer_function(b: Builder, node: fx.Node) -> Channels | None:
+    """F.linear / F.conv*d on one Linear's or Conv's own parameters, with its own groups (subclasses
+    that call them, like timm's Linear or Conv2dSame, which pads first). A computed weight is kept."""
+    owner = layer_owner(b.gm, node)
+    if owner is None or (node.target is not F.linear and nodenode_arg(node, 6, "groups", 1) != b.module(owner).groups):
+        return b.keep(node, f"{node.name}: a weight that is not one layer's own")
+    return _claimed(b, node, owner, _dense(b, node, owner, node.args[0]))
 
 
-def conv_function(b: Builder, node: fx.Node) -> Channels | None:
-    """F.conv{1,2,3}d(x, weight, bias, stride, padding, dilation, groups) on one Conv's own
-    parameters with its own groups (Conv subclasses that pad first, like timm's Conv2dSame)."""
-    params = [_arg(node, 1, "weight"), _arg(node, 2, "bias")]
-    owner = _owner(b, node, params, (nn.Conv1d, nn.Conv2d, nn.Conv3d), ("weight", "bias"))
-    if owner is None or params[0] is None or _arg(node, 6, "groups", 1) != b.module(owner).groups:
-        return b.keep(node, f"{node.name}: convolution with a weight that is not one Conv's own")
-    chans = _dense(b, node, owner, node.args[0])
+def _claimed(b: Builder, node: fx.Node, owner: str, chans: Channels | None) -> Channels | None:
+    """The parameters ``node`` read are accounted for, where its owner became a sliceable layer."""
     if owner in b.graph.layers:
         b.param_readers.add(node)
     return chans
@@ -270,7 +235,7 @@ def conv_function(b: Builder, node: fx.Node) -> Channels | None:
 def permute(b: Builder, node: fx.Node) -> Channels | None:
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
-    order = node.args[1:] if node.op == "call_method" else _arg(node, 1, "dims")
+    order = node.args[1:] if node.op == "call_method" else node_arg(node, 1, "dims")
     if order and len(order) == 1 and isinstance(order[0], (list, tuple)):
         order = order[0]
     if chans is None or shape is None or not order or not all(isinstance(d, int) for d in order):
@@ -282,7 +247,7 @@ def permute(b: Builder, node: fx.Node) -> Channels | None:
 def transpose(b: Builder, node: fx.Node) -> Channels | None:
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
-    d0, d1 = _arg(node, 1, "dim0"), _arg(node, 2, "dim1")
+    d0, d1 = node_arg(node, 1, "dim0"), node_arg(node, 2, "dim1")
     if chans is None or shape is None or not isinstance(d0, int) or not isinstance(d1, int):
         return b.keep(node, f"{node.name}: transpose not understood")
     d0, d1 = _norm(d0, len(shape)), _norm(d1, len(shape))
@@ -293,7 +258,7 @@ def transpose(b: Builder, node: fx.Node) -> Channels | None:
 def movedim(b: Builder, node: fx.Node) -> Channels | None:
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
-    source, dest = _arg(node, 1, "source"), _arg(node, 2, "destination")
+    source, dest = node_arg(node, 1, "source"), node_arg(node, 2, "destination")
     if chans is None or shape is None or not isinstance(source, int) or not isinstance(dest, int):
         return b.keep(node, f"{node.name}: movedim not understood")
     order = list(range(len(shape)))
@@ -351,7 +316,7 @@ def _literal_sizes(node: fx.Node):
 def reduction(b: Builder, node: fx.Node) -> Channels | None:
     """mean/sum/amax over other dims keep each channel apart; over the channels or the batch: keep."""
     x = node.args[0] if node.args else None
-    dims = _arg(node, 1, "dim")
+    dims = node_arg(node, 1, "dim")
     chans, shape_in, shape_out = b.chans.get(x), b.shape(x), b.shape(node)
     if chans is None or dims is None or shape_in is None or shape_out is None or len(b.tensor_operands(node)) != 1:
         return b.keep(node, f"{node.name}: reduction over channels")
@@ -366,8 +331,8 @@ def reduction(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def concat(b: Builder, node: fx.Node) -> Channels | None:
-    tensors = _arg(node, 0, "tensors")
-    dim = _arg(node, 1, "dim", 0)
+    tensors = node_arg(node, 0, "tensors")
+    dim = node_arg(node, 1, "dim", 0)
     out = b.shape(node)
     if (not isinstance(tensors, (list, tuple)) or not isinstance(dim, int) or out is None or len(out) < 2
             or any(t not in b.chans or len(b.shape(t) or ()) != len(out) for t in tensors)):
@@ -391,7 +356,7 @@ def split(b: Builder, node: fx.Node) -> Channels | None:
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
     name = node.target if node.op == "call_method" else node.target.__name__
-    dim = _arg(node, 1 if name == "unbind" else 2, "dim", 0)
+    dim = node_arg(node, 1 if name == "unbind" else 2, "dim", 0)
     pieces = node.meta.get("tensor_meta")
     if chans is None or shape is None or not isinstance(dim, int) or not isinstance(pieces, (list, tuple)):
         b.keep(node, f"{node.name}: {name} not understood")
@@ -521,8 +486,8 @@ FUNCTION_RULES: dict[Callable, Rule] = {
     torch.flatten: reshape, torch.reshape: reshape, torch.squeeze: reshape, torch.unsqueeze: reshape,
     torch.permute: permute, torch.transpose: transpose, torch.swapaxes: transpose, torch.movedim: movedim,
     torch.mean: reduction, torch.sum: reduction, torch.amax: reduction,
-    F.batch_norm: batch_norm_function, F.linear: linear_function,
-    F.conv1d: conv_function, F.conv2d: conv_function, F.conv3d: conv_function,
+    F.batch_norm: batch_norm_function, F.linear: layer_function,
+    F.conv1d: layer_function, F.conv2d: layer_function, F.conv3d: layer_function,
     F.layer_norm: keep_norm, F.group_norm: keep_norm, F.normalize: keep_norm,
 }
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import fx, nn
 from torch.fx.passes.shape_prop import ShapeProp
 
@@ -76,6 +77,62 @@ def trace(model: nn.Module, example: torch.Tensor) -> fx.GraphModule:
 def source_module(gm: fx.GraphModule, name: str) -> nn.Module:
     """The model's own submodule ``name`` (with its class), not GraphModule's attribute holder."""
     return gm.meta.get("source", gm).get_submodule(name)
+
+
+def param_owner(gm: fx.GraphModule, params: list, names: tuple[str, ...], kind: tuple[type, ...]) -> str | None:
+    """The module (of one of ``kind``) whose own tensors ``params`` are: get_attr nodes named
+    ``<owner>.<name>`` in order (None entries skipped). None if they are anything else."""
+    owner = None
+    for value, expected in zip(params, names):
+        if value is None:
+            continue
+        if not isinstance(value, fx.Node) or value.op != "get_attr":
+            return None
+        module_name, _, attr = value.target.rpartition(".")
+        if attr != expected or owner not in (None, module_name):
+            return None
+        owner = module_name
+    if owner is None or not isinstance(source_module(gm, owner), kind):
+        return None
+    return owner
+
+
+def node_arg(node: fx.Node, index: int, name: str, default=None):
+    """A call's argument by position or keyword."""
+    if len(node.args) > index:
+        return node.args[index]
+    return node.kwargs.get(name, default)
+
+
+BN_TENSORS = ("running_mean", "running_var", "weight", "bias")
+
+
+def batch_norm_owner(gm: fx.GraphModule, node: fx.Node) -> str | None:
+    """The BatchNorm module a node applies: a call of it, or F.batch_norm on its own tensors."""
+    if node.op == "call_module":
+        module = gm.get_submodule(node.target)
+        return node.target if isinstance(module, nn.modules.batchnorm._BatchNorm) else None
+    if node.op == "call_function" and node.target is F.batch_norm:
+        params = [node_arg(node, i + 1, n) for i, n in enumerate(BN_TENSORS)]
+        return param_owner(gm, params, BN_TENSORS, (nn.modules.batchnorm._BatchNorm,))
+    return None
+
+
+_LAYER_FUNCTIONS = {F.linear: (nn.Linear,), F.conv1d: (nn.Conv1d,), F.conv2d: (nn.Conv2d,), F.conv3d: (nn.Conv3d,)}
+
+
+def layer_owner(gm: fx.GraphModule, node: fx.Node) -> str | None:
+    """The conv/linear module a node applies: a call of it, or F.conv*/F.linear on its own weight and bias."""
+    from lit.layers import module_layout
+
+    if node.op == "call_module":
+        return node.target if module_layout(gm.get_submodule(node.target)) is not None else None
+    if node.op == "call_function" and node.target in _LAYER_FUNCTIONS:
+        params = [node_arg(node, 1, "weight"), node_arg(node, 2, "bias")]
+        if params[0] is None:
+            return None
+        return param_owner(gm, params, ("weight", "bias"), _LAYER_FUNCTIONS[node.target])
+    return None
 
 
 def output_shape(node: fx.Node) -> tuple[int, ...] | None:

@@ -90,13 +90,14 @@ ZOO: dict[str, tuple] = {
 
 
 def randomize_norms(model: nn.Module, seed: int = 0) -> nn.Module:
-    """Trained-looking BatchNorm statistics, so slicing and folding move real numbers; weights that
-    start at zero (ViT heads, zero-init gammas) get random values, so the output depends on them."""
+    """Trained-looking BatchNorm statistics, so slicing and folding move real numbers; parameters that
+    start constant (zero ViT heads, layer scales of 1e-6) get random values, so the output depends on
+    every block."""
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for p in model.parameters():
-            if p.dim() >= 1 and p.numel() > 1 and not p.any():
-                p.copy_(torch.randn(p.shape, generator=generator) * 0.05)
+            if p.numel() > 1 and bool((p == p.flatten()[0]).all()):
+                p.copy_(torch.randn(p.shape, generator=generator) * 0.05 + (1.0 if p.flatten()[0] != 0 else 0.0))
         for m in model.modules():
             if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.running_mean is not None:
                 n = m.num_features

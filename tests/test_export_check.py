@@ -132,3 +132,25 @@ def test_export_opset_and_output_suffix(trained_like_ckpt, tmp_path):
     assert main(["export", str(trained_like_ckpt), "-o", str(out), "--opset", "17"]) == 0
     assert {o.domain: o.version for o in onnx.load(str(out)).opset_import}[""] == 17
     assert main(["export", str(trained_like_ckpt), "-o", str(tmp_path / "m.pt")]) == 2  # not .onnx
+
+
+def test_dict_output_model_through_prune_merge_export_check(tmp_path):
+    import zoo
+
+    torch.manual_seed(0)
+    model = zoo.DictSegNet().eval()
+    with torch.no_grad():
+        model.head.weight[:, :6] = 0.0
+        model.aux.weight[:, :6] = 0.0
+    src = tmp_path / "seg.pt"
+    torch.save(model, src)
+    shape = ["--trust-pickle", "--input-shape", "1,3,16,16"]
+    for command in (["prune", src, "--round-to", "1", *shape], ["merge", tmp_path / "seg.pruned.pt", *shape],
+                    ["export", tmp_path / "seg.pruned.merged.pt", "-o", tmp_path / "seg.onnx", *shape],
+                    ["check", tmp_path / "seg.pruned.pt", tmp_path / "seg.onnx", *shape]):
+        result = run_lit(*command)
+        assert result.returncode == 0, (command, result.stderr)
+    assert [o.name for o in onnx.load(str(tmp_path / "seg.onnx")).graph.output] == ["out", "aux"]
+    assert "out" in result.stdout and "aux" in result.stdout and "match" in result.stdout
+    pruned = torch.load(tmp_path / "seg.pruned.pt", weights_only=False)
+    assert pruned.body[3].out_channels == 10

@@ -103,3 +103,24 @@ def test_original_model_is_untouched(small_shg):
     merge_batchnorm(small_shg, torch.randn(1, 2, 64, 64))
     after = small_shg.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_batchnorm_subclass_with_activation_folds_and_keeps_its_activation(tmp_path):
+    import onnx
+
+    import zoo
+    from lit.onnx_io import export
+
+    model = randomize_bn(zoo.PartlyTraceable())
+    x = torch.randn(2, 3, 8, 8)
+    with torch.no_grad():
+        expected = model(x)
+    result = merge_batchnorm(model, x[:1])
+    assert sorted(result.folded) == [("conv1", "bn1"), ("conv2", "bn2")] and result.kept == []
+    assert isinstance(result.model.bn1, zoo.BatchNormAct)  # the class and its ReLU stay
+    with torch.no_grad():
+        torch.testing.assert_close(result.model(x), expected, rtol=1e-5, atol=1e-5 * expected.abs().max().item())
+    path = tmp_path / "m.onnx"
+    export(result.model, x[:1], path)
+    ops = [n.op_type for n in onnx.load(str(path)).graph.node]
+    assert "BatchNormalization" not in ops and ops.count("Relu") == 2

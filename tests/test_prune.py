@@ -267,3 +267,17 @@ def test_softmax_over_channels_freezes(dim, prunable):
     assert (group.width_after < 6) == prunable, group
     if prunable:
         assert_same_output(model, result.model, torch.randn(2, 3, 4, 4))
+
+
+def test_untraceable_submodule_is_kept_and_the_rest_prunes():
+    torch.manual_seed(0)
+    model = randomize_bn(zoo.PartlyTraceable())
+    zero_columns(model.head, range(6))  # conv2's filters 0-5: behind the untraceable gate, still prunable
+    zero_columns(model.conv2, range(4))  # conv1's filters 0-3: they feed the gate, which is kept whole
+    x = torch.randn(2, 3, 8, 8)
+    result = prune(model, x[:1], 0.05, round_to=1)
+    assert result.model.conv2.out_channels == 10 and result.model.bn2.num_features == 10
+    assert result.model.conv1.out_channels == 16
+    gate_group = next(g for g in result.plan.groups if g.members == ["conv1"])
+    assert "could not be traced" in gate_group.frozen
+    assert_same_output(model, result.model, x)

@@ -149,3 +149,45 @@ class ClampNet(nn.Module):
         else:
             clamped = torch.clip(a, b, None)
         return self.c(clamped)
+
+
+class DictSegNet(nn.Module):
+    """A segmentation net that returns a dict with a main and an auxiliary head, like torchvision's."""
+
+    def __init__(self):
+        super().__init__()
+        self.body = nn.Sequential(nn.Conv2d(3, 16, 3, padding=1), nn.BatchNorm2d(16), nn.ReLU(),
+                                  nn.Conv2d(16, 16, 3, padding=1), nn.BatchNorm2d(16), nn.ReLU())
+        self.head, self.aux = nn.Conv2d(16, 4, 1), nn.Conv2d(16, 4, 1)
+
+    def forward(self, x):
+        features = self.body(x)
+        return {"out": self.head(features), "aux": self.aux(features)}
+
+
+class BatchNormAct(nn.BatchNorm2d):
+    """Like timm's BatchNormAct2d: a BatchNorm2d subclass whose forward calls F.batch_norm, then an activation."""
+
+    def forward(self, x):
+        torch._assert(x.ndim == 4, "expected a 4-D input")  # traceable, as timm writes it
+        x = F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps)
+        return F.relu(x)
+
+
+class Gate(nn.Module):
+    """Data-dependent control flow: torch.fx cannot trace it."""
+
+    def forward(self, x):
+        return x * 2 if x.sum() > 0 else x
+
+
+class PartlyTraceable(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.conv1, self.bn1 = nn.Conv2d(3, 16, 3, padding=1), BatchNormAct(16)
+        self.gate = Gate()
+        self.conv2, self.bn2 = nn.Conv2d(16, 16, 3, padding=1), BatchNormAct(16)
+        self.head = nn.Conv2d(16, 4, 1)
+
+    def forward(self, x):
+        return self.head(self.bn2(self.conv2(self.gate(self.bn1(self.conv1(x))))))
