@@ -16,6 +16,7 @@ from torch import nn
 from lit import checkpoint, models
 from lit.errors import LitError, first_line
 from lit.layers import Layer, layers_of_module, layers_of_scripted, layers_of_state_dict
+from lit.security import untrusted_files_refused_reason
 from lit.significance import all_finite
 
 TORCH_SUFFIXES = {".pt", ".pth", ".pkl", ".ckpt", ".bin", ".tar", ".ts", ".jit"}
@@ -60,18 +61,25 @@ class LoadedModel:
         return self._layers
 
 
-def load(path: str | Path, trust_pickle: bool = False) -> LoadedModel:
+def load(path: str | Path, trust_pickle: bool = False, upload: bool = False) -> LoadedModel:
+    """Open a model file. ``upload``: bytes from the viewer's upload widget (never unpickled beyond
+    weights_only, never resolving ONNX external data, refused outright on unsafe library versions)."""
     path = Path(path)
     if not path.exists():
         raise LitError(f"{path}: no such file")
     if path.is_dir():
         raise LitError(f"{path} is a directory, not a model file")
     suffix = path.suffix.lower()
+    unsafe = untrusted_files_refused_reason()
+    if unsafe and upload:
+        raise LitError(f"uploads are refused: {unsafe}")
     if suffix == ".onnx":
-        return _load_onnx(path)
+        return _load_onnx(path, upload)
     if suffix == ".safetensors":
         return _load_safetensors(path)
     if suffix in TORCH_SUFFIXES:
+        if unsafe and not trust_pickle:
+            raise LitError(f"{path}: refused: {unsafe}")
         return _load_torch(path, trust_pickle)
     raise LitError(f"{path}: unknown file type {suffix or '(no suffix)'!r}; {SUPPORTED}")
 
@@ -91,16 +99,57 @@ def refuse_nonfinite(module: nn.Module, source: Path) -> None:
             raise LitError(f"{source}: {name} holds {count} NaN/Inf values; pass --allow-nonfinite to go on anyway")
 
 
-def _load_onnx(path: Path) -> LoadedModel:
+def _load_onnx(path: Path, upload: bool = False) -> LoadedModel:
     import onnx
 
     try:
-        proto = onnx.load(str(path))
+        proto = onnx.load(str(path), load_external_data=False)
     except Exception as exc:
         raise LitError(f"{path}: not a readable ONNX file ({first_line(exc)})") from exc
+    external = _external_locations(proto)
+    if external and upload:
+        raise LitError(f"{path.name}: references external data ({external[0]}); uploads must be one self-contained file")
+    if external:
+        _check_external_locations(path, external)
+        try:
+            from onnx.external_data_helper import load_external_data_for_model
+
+            load_external_data_for_model(proto, str(path.parent))
+        except Exception as exc:
+            raise LitError(f"{path}: its external data cannot be read ({first_line(exc)})") from exc
     if not proto.graph.node and not proto.graph.initializer:
         raise LitError(f"{path}: not a readable ONNX file (empty graph)")
     return LoadedModel(path, "onnx", onnx_model=proto)
+
+
+def _external_locations(proto) -> list[str]:
+    import onnx
+
+    tensors = list(proto.graph.initializer)
+    tensors += [a.t for n in proto.graph.node for a in n.attribute if a.type == onnx.AttributeProto.TENSOR]
+    locations = []
+    for tensor in tensors:
+        if tensor.data_location == onnx.TensorProto.EXTERNAL:
+            entry = {e.key: e.value for e in tensor.external_data}
+            locations.append(entry.get("location", ""))
+    return locations
+
+
+def _check_external_locations(path: Path, locations: list[str]) -> None:
+    """External data is read only from plain files inside the model's own folder: no absolute paths,
+    no '..', no symbolic links on the way."""
+    folder = path.parent.resolve()
+    for location in locations:
+        relative = Path(location)
+        if not location or relative.is_absolute() or ".." in relative.parts:
+            raise LitError(f"{path}: external data location {location!r} is outside the model's folder")
+        current = folder
+        for part in relative.parts:
+            current = current / part
+            if current.is_symlink():
+                raise LitError(f"{path}: external data location {location!r} goes through a symbolic link")
+        if not current.resolve().is_relative_to(folder) or not current.is_file():
+            raise LitError(f"{path}: external data file {location!r} is missing or outside the model's folder")
 
 
 def _load_safetensors(path: Path) -> LoadedModel:

@@ -59,7 +59,7 @@ def open_upload(name: str, data: bytes) -> OpenedModel:
         path.write_bytes(data)
         if is_torchscript(path):
             raise LitError(f"{name}: TorchScript is not accepted as an upload; run `lit view {name}` instead")
-        loaded = load(path, trust_pickle=False)  # everything is read into memory here
+        loaded = load(path, trust_pickle=False, upload=True)  # everything is read into memory here
     loaded.path = Path(name)
     return OpenedModel(loaded, f"upload: {name}", f"upload:{digest}")
 
