@@ -1,3 +1,36 @@
-"""LIT, the Layer Inspection Tool: weight significance, pruning and BatchNorm merging for CNNs."""
+"""LIT, the Layer Inspection Tool: weight significance, pruning and BatchNorm merging for CNNs.
+
+The public API (the CLI is a thin layer over it)::
+
+    import lit
+    loaded = lit.load("model.pt")                        # LoadedModel: .module, .input_shape, .layers()
+    reports = lit.analyze(loaded)                        # [LayerReport]: A.4 significance per layer
+    result = lit.prune(model, example, 0.05, round_to=8) # PruneResult, proved exact by its self-check
+    model2 = lit.apply_plan(MyNet(), result.plan)        # reshape your own model to load pruned weights
+    merged = lit.merge(result.model, example)            # MergeResult: BatchNorm folded
+    lit.export_onnx(merged.model, example, "m.onnx")     # exporter folding off, dynamic batch
+    rows = lit.check_onnx(result.model, "m.onnx")        # [OutputComparison], like `lit check`
+"""
 
 __version__ = "0.1.0"
+
+# The functions named like their modules (lit.load, lit.prune, lit.merge) are bound after the modules
+# are imported, so `lit.prune` is always the function; the modules stay importable as lit.prune etc.
+from lit.api import EXAMPLE_MODEL, analyze, check_onnx  # noqa: E402
+from lit.checkpoint import save_model_checkpoint as save_checkpoint  # noqa: E402
+from lit.errors import CheckFailed, LitBug, LitError  # noqa: E402
+from lit.load import LoadedModel, build_architecture, load, with_architecture  # noqa: E402
+from lit.merge import MergeResult, merge_batchnorm as merge  # noqa: E402
+from lit.onnx_io import OutputComparison, export as export_onnx  # noqa: E402
+from lit.prune import PrunePlan, PruneResult, SelfCheck, apply_plan, count_params, prune  # noqa: E402
+from lit.report import LayerReport  # noqa: E402
+from lit.significance import Significance, significance  # noqa: E402
+
+__all__ = [
+    "__version__", "EXAMPLE_MODEL",
+    "load", "LoadedModel", "build_architecture", "with_architecture", "save_checkpoint",
+    "analyze", "LayerReport", "significance", "Significance",
+    "prune", "apply_plan", "PruneResult", "PrunePlan", "SelfCheck", "count_params",
+    "merge", "MergeResult", "export_onnx", "check_onnx", "OutputComparison",
+    "LitError", "LitBug", "CheckFailed",
+]

@@ -39,12 +39,22 @@ def save(obj: object, path: Path) -> None:
 
 def like_source(source_kind: str, model: nn.Module, input_shape, meta: dict | None = None) -> object:
     """What to torch.save so a rebuilt model is the same kind of file its source was:
-    a LIT checkpoint for a checkpoint, the module itself for a full pickle."""
-    return model_checkpoint(model, input_shape, meta) if source_kind == "checkpoint" else model
+    a LIT checkpoint for a checkpoint, a state_dict for a state_dict, the module itself for a full pickle."""
+    if source_kind == "checkpoint":
+        return model_checkpoint(model, input_shape, meta)
+    if source_kind in ("state_dict", "safetensors"):
+        return {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    return model
 
 
 def save_like(source_kind: str, model: nn.Module, path: Path, input_shape, meta: dict | None = None) -> None:
-    save(like_source(source_kind, model, input_shape, meta), path)
+    obj = like_source(source_kind, model, input_shape, meta)
+    if source_kind == "safetensors":
+        from safetensors.torch import save_file
+
+        atomic_write(Path(path), lambda tmp: save_file({k: v.contiguous().clone() for k, v in obj.items()}, str(tmp)))
+        return
+    save(obj, path)
 
 
 def model_checkpoint(model: nn.Module, input_shape, meta: dict | None = None) -> dict:

@@ -36,6 +36,28 @@ def _common(parser: argparse.ArgumentParser, shape: bool = False) -> None:
     if shape:
         parser.add_argument("--input-shape", type=parse_shape, default=None,
                             help="example input shape, e.g. 1,2,256,256 (default: the shape the checkpoint records)")
+        parser.add_argument("--arch", metavar="MODULE:CALLABLE", default=None,
+                            help="build the model with your own code (e.g. torchvision.models:resnet18) and fill it "
+                                 "with MODEL's state_dict; nothing from the file runs")
+        parser.add_argument("--arch-kwargs", metavar="JSON", type=_json_object, default=None,
+                            help='keyword arguments for --arch, e.g. \'{"num_classes": 10}\'')
+        parser.add_argument("--arch-plan", metavar="PLAN.json", type=Path, default=None,
+                            help="reshape the --arch model to this prune plan first (for pruned state_dicts)")
+
+
+def _json_object(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({exc.msg}): {text!r}")
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object like {{\"num_classes\": 10}}, got {text!r}")
+    return value
+
+
+def _json_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", metavar="PATH", default=None,
+                        help="write the result as JSON (- for stdout; the table then goes to stderr)")
 
 
 def _threshold(parser: argparse.ArgumentParser) -> None:
@@ -73,13 +95,17 @@ def build_parser() -> argparse.ArgumentParser:
     _threshold(p)
     p.add_argument("--round-to", type=int, default=DEFAULT_ROUND_TO,
                    help=f"keep widths a multiple of N (default {DEFAULT_ROUND_TO}, see README)")
-    p.add_argument("--plan", type=Path, default=None, help="write the plan (kept channels per group) as JSON")
+    p.add_argument("--plan", type=Path, default=None,
+                   help="write the plan (kept channels per module) as JSON; always written for state_dict inputs "
+                        "(default OUT.plan.json), where it is what reshapes your model to load the weights")
     p.add_argument("--dry-run", action="store_true", help="print the plan, write nothing else")
+    _json_flag(p)
     p.set_defaults(run=_prune)
 
     p = sub.add_parser("merge", help="fold BatchNorm into the preceding conv/linear layers")
     _common(p, shape=True)
     _output(p, "default: MODEL.merged.pt beside the input")
+    _json_flag(p)
     p.set_defaults(run=_merge)
 
     p = sub.add_parser("export", help="merge BatchNorm (unless --no-merge) and export to ONNX")
@@ -107,6 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--atol-scale", type=float, default=1e-4,
                    help="absolute tolerance as a fraction of the largest reference value (default 1e-4)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random inputs")
+    _json_flag(p)
     p.set_defaults(run=_check)
     return parser
 
@@ -123,11 +150,42 @@ def _open_module(args, command: str, need_example: bool = True):
     from lit.trace import example_input
 
     loaded = load(args.model, args.trust_pickle)
+    if getattr(args, "arch", None):
+        from lit.load import build_architecture, with_architecture
+
+        plan = json.loads(_read_text(args.arch_plan)) if args.arch_plan else None
+        loaded = with_architecture(loaded, build_architecture(args.arch, args.arch_kwargs), plan)
+    elif getattr(args, "arch_plan", None) or getattr(args, "arch_kwargs", None):
+        raise LitError("--arch-plan and --arch-kwargs go with --arch MODULE:CALLABLE")
     module = require_module(loaded, command)
     if not getattr(args, "allow_nonfinite", False):
         refuse_nonfinite(module, args.model)
     shape = args.input_shape or loaded.input_shape
     return loaded, module, example_input(shape, str(args.model)) if need_example else None, shape
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text()
+    except OSError as exc:
+        raise LitError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+
+
+def _reporter(args):
+    """print, or with --json - (JSON on stdout) print to stderr."""
+    if getattr(args, "json", None) == "-":
+        return lambda *parts: print(*parts, file=sys.stderr)
+    return print
+
+
+def _write_json(args, document: dict) -> None:
+    from lit.fileio import atomic_write_text, check_output
+
+    if args.json == "-":
+        print(json.dumps(document))
+    elif args.json:
+        check_output(Path(args.json), [args.model], getattr(args, "force", False))
+        atomic_write_text(Path(args.json), json.dumps(document, indent=1))
 
 
 def _prune(args) -> int:
@@ -136,32 +194,37 @@ def _prune(args) -> int:
     from lit.prune import check_round_to, prune, summary_lines, to_json
     from lit.report import check_threshold
 
+    say = _reporter(args)
     check_threshold(args.thresh)  # before loading anything: bad arguments fail fast
     check_round_to(args.round_to)
     out = args.output or derived_path(args.model, "pruned")
+    plan_path = args.plan or (out.with_name(out.name + ".plan.json") if args.arch and not args.dry_run else None)
     if not args.dry_run:
         check_output(out, [args.model], args.force)
-    if args.plan:
-        check_output(args.plan, [args.model, out], args.force)
+    if plan_path:
+        check_output(plan_path, [args.model, out], args.force)
     loaded, module, example, shape = _open_module(args, "prune")
     result = prune(module, example, args.thresh, args.round_to)
-    print("\n".join(summary_lines(result)))
-    if args.plan:
-        atomic_write_text(args.plan, json.dumps(to_json(result, str(args.model)), indent=1))
-        print(f"wrote {args.plan}")
-    if not result.plan.removes_anything:
-        print(f"nothing unused at threshold {args.thresh}: no pruned model written")
-        return 0
-    if hasattr(result.model, "current_config") and loaded.kind == "checkpoint":
-        print("slim architecture (module: out, bottleneck widths), stored in the checkpoint config:")
+    say("\n".join(summary_lines(result)))
+    document = to_json(result, str(args.model))
+    if plan_path:
+        atomic_write_text(plan_path, json.dumps(document, indent=1))
+        say(f"wrote {plan_path}")
+    if hasattr(result.model, "current_config") and loaded.kind == "checkpoint" and result.plan.removes_anything:
+        say("slim architecture (module: out, bottleneck widths), stored in the checkpoint config:")
         for name, widths in result.model.current_config()["widths"].items():
-            print(f"  {name}: {'/'.join(map(str, widths))}")
+            say(f"  {name}: {'/'.join(map(str, widths))}")
     if args.dry_run:
-        print("dry run: nothing written")
-        return 0
-    meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": args.thresh, "round_to": args.round_to}
-    save_like(loaded.kind, result.model, out, shape, meta)
-    print(f"wrote {out}")
+        say("dry run: nothing written")
+    else:
+        meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": args.thresh, "round_to": args.round_to}
+        save_like(loaded.kind, result.model, out, shape, meta)
+        if result.plan.removes_anything:
+            say(f"wrote {out}")
+        else:
+            say(f"nothing unused at threshold {args.thresh}: wrote {out} unchanged")
+    document["output"] = None if args.dry_run else str(out)
+    _write_json(args, document)
     return 0
 
 
@@ -170,22 +233,28 @@ def _merge(args) -> int:
     from lit.fileio import check_output, derived_path
     from lit.merge import merge_batchnorm
 
+    say = _reporter(args)
     out = args.output or derived_path(args.model, "merged")
     check_output(out, [args.model], args.force)
     loaded, module, example, shape = _open_module(args, "merge")
     if loaded.was_training:
-        print("note: the model was saved in train mode; merged from its running statistics (eval mode)")
+        say("note: the model was saved in train mode; merged from its running statistics (eval mode)")
     result = merge_batchnorm(module, example)
-    _print_merge(result)
+    _print_merge(result, say)
     save_like(loaded.kind, result.model, out, shape, {**loaded.meta, "merged_from": str(args.model)})
-    print(f"wrote {out}")
+    say(f"wrote {out}")
+    _write_json(args, {"model": str(args.model), "output": str(out),
+                       "folded": [{"layer": l, "batchnorm": b} for l, b in result.folded],
+                       "kept": [{"batchnorm": b, "why": w} for b, w in result.kept],
+                       "layers_before": result.layers_before, "layers_after": result.layers_after,
+                       "max_output_change": result.max_output_change})
     return 0
 
 
-def _print_merge(result) -> None:
-    print(f"folded {len(result.folded)} BatchNorm layers; layers {result.layers_before} -> {result.layers_after}")
+def _print_merge(result, say=print) -> None:
+    say(f"folded {len(result.folded)} BatchNorm layers; layers {result.layers_before} -> {result.layers_after}")
     for bn, why in result.kept:
-        print(f"  kept {bn}: {why}")
+        say(f"  kept {bn}: {why}")
 
 
 def _export(args) -> int:
@@ -226,15 +295,22 @@ def _check(args) -> int:
         shape = require_shape(shape, str(args.model))
         generator = np.random.default_rng(args.seed)
         inputs = generator.standard_normal((args.samples, *shape[1:])).astype(np.float32)
+    say = _reporter(args)
     rows = parity_check(module, args.onnx, inputs, args.rtol, args.atol_scale)
-    print(f"{'output':16} {'shape':22} {'max abs err':>12} {'max rel err':>12} {'allowed abs':>12}  result")
+    say(f"{'output':16} {'shape':22} {'max abs err':>12} {'max rel err':>12} {'allowed abs':>12}  result")
     for r in rows:
-        print(f"{r.name:16} {str(list(r.shape)):22} {r.max_abs_error:12.3e} {r.max_rel_error:12.3e} "
-              f"{r.tolerance:12.3e}  {'match' if r.passed else 'MISMATCH'}")
+        say(f"{r.name:16} {str(list(r.shape)):22} {r.max_abs_error:12.3e} {r.max_rel_error:12.3e} "
+            f"{r.tolerance:12.3e}  {'match' if r.passed else 'MISMATCH'}")
     failed = [r.name for r in rows if not r.passed]
+    _write_json(args, {"model": str(args.model), "onnx": str(args.onnx), "inputs_shape": list(inputs.shape),
+                       "passed": not failed, "outputs": [{"name": r.name, "shape": list(r.shape),
+                                                          "max_abs_error": r.max_abs_error,
+                                                          "max_rel_error": r.max_rel_error,
+                                                          "allowed_abs": r.tolerance, "passed": r.passed}
+                                                         for r in rows]})
     if failed:
         raise CheckFailed(f"{args.onnx} does not match {args.model} on {', '.join(failed)}")
-    print(f"match: {args.onnx} reproduces {args.model} on inputs of shape {list(inputs.shape)}")
+    say(f"match: {args.onnx} reproduces {args.model} on inputs of shape {list(inputs.shape)}")
     return 0
 
 

@@ -52,6 +52,34 @@ class PrunePlan:
     def removes_anything(self) -> bool:
         return any(g.width_after < g.width_before for g in self.groups)
 
+    def layers_json(self) -> dict:
+        """Per sliced module: its role, channel dim, full widths and kept positions (what apply_plan needs)."""
+        return {name: {"role": use.role, "dim": use.dim, "inputs": len(use.inputs), "outputs": len(use.outputs),
+                       "keep_in": self.keep[name], "keep_out": self.keep_out[name]}
+                for name, use in self.layers.items()}
+
+    def to_json(self) -> dict:
+        """threshold, round_to, groups and layers: what `lit prune --plan` writes (with the totals)."""
+        return {"threshold": self.threshold, "round_to": self.round_to,
+                "groups": [{"members": g.members, "width_before": g.width_before, "width_after": g.width_after,
+                            "kept": g.kept, "frozen": g.frozen} for g in self.groups],
+                "layers": self.layers_json()}
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "PrunePlan":
+        """The plan as `lit prune --plan` writes it (or ``to_json``): enough to reshape a fresh model."""
+        try:
+            layers, keep, keep_out = {}, {}, {}
+            for name, entry in doc["layers"].items():
+                layers[name] = LayerUse(name, entry["role"], list(range(int(entry["inputs"]))),
+                                        list(range(int(entry["outputs"]))), int(entry.get("dim", 1)))
+                keep[name], keep_out[name] = [int(i) for i in entry["keep_in"]], [int(i) for i in entry["keep_out"]]
+            groups = [Group(g["members"], g["width_before"], g["width_after"], g["kept"], g.get("frozen"))
+                      for g in doc.get("groups", [])]
+            return cls(float(doc.get("threshold", 0.0)), int(doc.get("round_to", 1)), groups, layers, keep, keep_out)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise LitError(f"not a LIT prune plan (missing or bad {exc}); write one with `lit prune --plan`") from exc
+
 
 @dataclass
 class PruneResult:
@@ -294,6 +322,30 @@ def _grouped_weight(conv: nn.Module, rows: list[int], cols: list[int]) -> nn.Par
     return nn.Parameter(torch.cat(blocks).clone(), requires_grad=True)
 
 
+def apply_plan(model: nn.Module, the_plan: "PrunePlan | dict") -> nn.Module:
+    """Reshape a freshly built ``model`` (your own ``MyNet()``) to a saved plan, so that the pruned
+    state_dict loads into it with ``strict=True``. Returns a sliced copy; ``model`` is untouched."""
+    if isinstance(the_plan, dict):
+        the_plan = PrunePlan.from_json(the_plan)
+    for name, use in the_plan.layers.items():
+        try:
+            module = model.get_submodule(name)
+        except AttributeError as exc:
+            raise LitError(f"the plan names {name!r}, which this model does not have") from exc
+        if _width(module, use, "in") != len(use.inputs) or _width(module, use, "out") != len(use.outputs):
+            raise LitError(f"the plan's {name} ({len(use.inputs)} -> {len(use.outputs)} channels) does not fit "
+                           f"this model's {type(module).__name__}; build the model the plan was made from")
+    return apply(model, the_plan)
+
+
+def _width(module: nn.Module, use: LayerUse, side: str) -> int:
+    if use.role == "per_channel":
+        return module.num_parameters if isinstance(module, nn.PReLU) else module.num_features
+    if module_layout(module) == "linear":
+        return module.in_features if side == "in" else module.out_features
+    return module.in_channels if side == "in" else module.out_channels
+
+
 def apply(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
     """A deep copy of ``model`` with every planned module sliced; the module tree is unchanged."""
     pruned = copy.deepcopy(model)
@@ -461,16 +513,14 @@ def summary_lines(result: PruneResult) -> list[str]:
 
 
 def to_json(result: PruneResult, model_name: str) -> dict:
+    plan = result.plan.to_json()
     doc = {
-        "model": model_name,
-        "threshold": result.plan.threshold,
-        "round_to": result.plan.round_to,
+        "model": model_name, "threshold": plan.pop("threshold"), "round_to": plan.pop("round_to"),
         "params_before": result.params_before, "params_after": result.params_after,
         "macs_before": result.macs_before, "macs_after": result.macs_after,
         "max_output_change": result.max_output_change,
         "self_check_error": result.self_check_error,
-        "groups": [{"members": g.members, "width_before": g.width_before, "width_after": g.width_after,
-                    "kept": g.kept, "frozen": g.frozen} for g in result.plan.groups],
+        **plan,
     }
     if hasattr(result.model, "current_config"):
         doc["architecture"] = result.model.current_config()

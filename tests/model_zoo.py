@@ -59,7 +59,7 @@ ZOO: dict[str, tuple] = {
     # torchvision
     "tv/resnet18": (_tv("resnet18"), S), "tv/resnet50": (_tv("resnet50"), S),
     "tv/resnext50_32x4d": (_tv("resnext50_32x4d"), S), "tv/wide_resnet50_2": (_tv("wide_resnet50_2"), S),
-    "tv/vgg11_bn": (_tv("vgg11_bn"), S), "tv/alexnet": (_tv("alexnet"), M),
+    "tv/vgg11_bn": (_tv("vgg11_bn"), (1, 3, 224, 224)), "tv/alexnet": (_tv("alexnet"), (1, 3, 224, 224)),
     "tv/densenet121": (_tv("densenet121"), S), "tv/googlenet": (_tv("googlenet", aux_logits=False, init_weights=True), S),
     "tv/inception_v3": (_tv("inception_v3", aux_logits=False, init_weights=True), (1, 3, 96, 96)),
     "tv/mobilenet_v2": (_tv("mobilenet_v2"), S), "tv/mobilenet_v3_large": (_tv("mobilenet_v3_large"), S),
