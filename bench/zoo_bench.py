@@ -5,14 +5,14 @@ every reader, pruned at a threshold only exact zeros pass; one row per architect
     python bench/zoo_bench.py [--export] [--only NAME ...]
 
 Prints per architecture: parameters removed, the pruned output's error against the planted
-model (exact: < 1e-4 of the largest output), prune time, and the main reasons channels were kept;
+model (exact: < 1e-4 of the largest output), prune time (lit.prune: trace, plan, slice and
+self-check), and the main reasons channels were kept;
 then the summary line: exact / wrong / refused / removing >= 20%.
 """
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 import traceback
 from pathlib import Path
 
@@ -34,7 +34,6 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     rows, wrong, refused = [], [], []
     for name in names:
-        start = time.perf_counter()
         try:
             row = model_zoo.evaluate(name, with_export=args.export)
         except LitError as exc:
@@ -46,7 +45,7 @@ def main() -> None:
             print(f"| {name} | | ERROR | | | | | {type(exc).__name__}: {str(exc)[:120]} |", flush=True)
             traceback.print_exc(file=sys.stderr)
             continue
-        seconds = time.perf_counter() - start
+        seconds = row.prune_seconds
         rows.append(row)
         if row.error >= 1e-4:
             wrong.append(name)

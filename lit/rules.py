@@ -30,12 +30,14 @@ def _norm(dim: int, rank: int) -> int:
 # -- pointwise and elementwise ------------------------------------------------------------------
 
 def metadata(b: Builder, node: fx.Node) -> Channels | None:
-    """x.shape, x.size(2), x.dim(): reads no channel values."""
+    """x.shape, x.size(2), x.dim(): read no channel values."""
     return None
 
 
 def elementwise(b: Builder, node: fx.Node) -> Channels | None:
-    """Output channel c depends on channel c of each operand: ties every operand that carries the
+    """Elementwise ops (add, mul, clamp...): operands carrying the output's channels are tied position by position.
+
+    Output channel c depends on channel c of each operand: ties every operand that carries the
     output's channels on the same (broadcast-aligned) dimension. An operand that broadcasts across
     channels keeps its own channels; a per-channel operand without ids (a constant of shape (C,1,1))
     is not sliced, so the output keeps its channels."""
@@ -68,7 +70,7 @@ def elementwise(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def first_operand(b: Builder, node: fx.Node) -> Channels | None:
-    """Values of the first operand only (dtype/device casts: x.to(y), x.type_as(y) read y's dtype)."""
+    """Casts and copies: the first operand's channels (x.to(y), x.type_as(y) read only y's dtype)."""
     x = node.args[0] if node.args else None
     x_shape, out = b.shape(x), b.shape(node)
     if x in b.chans and x_shape and out and out == x_shape:
@@ -77,7 +79,7 @@ def first_operand(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def spatial(b: Builder, node: fx.Node) -> Channels | None:
-    """Pooling, upsampling, padding: per channel, over the dims after the channel dim 1 (NC...)."""
+    """Pooling, upsampling, padding over the dims after the channels (N, C, ...): channels stay."""
     x = node.args[0] if node.args else None
     chans, shape, out = b.chans.get(x), b.shape(x), b.shape(node)
     if chans is None or chans.dim != 1 or shape is None or out is None or len(out) < 3 or out[:2] != shape[:2]:
@@ -88,6 +90,7 @@ def spatial(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def pad(b: Builder, node: fx.Node) -> Channels | None:
+    """F.pad over spatial dims only: as spatial; padding the channels: keep."""
     amounts = node_arg(node, 1, "pad")
     shape = b.shape(node.args[0]) if node.args else None
     if not isinstance(amounts, (list, tuple)) or shape is None or len(amounts) > 2 * (len(shape) - 2):
@@ -101,6 +104,7 @@ def _along_channels(dim, chans: Channels | None, shape) -> bool:
 
 
 def softmax_function(b: Builder, node: fx.Node) -> Channels | None:
+    """softmax along another dim: elementwise for channels; along the channels: keep."""
     x = node.args[0] if node.args else None
     if _along_channels(node_arg(node, 1, "dim"), b.chans.get(x), b.shape(x)):
         return b.keep(node, f"{node.name}: softmax over channels")
@@ -108,7 +112,7 @@ def softmax_function(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def eval_identity(b: Builder, node: fx.Node) -> Channels | None:
-    """stochastic_depth(x, p, mode, training): x itself when training is False."""
+    """Eval-mode identities (stochastic_depth with training=False): x itself."""
     if node_arg(node, 3, "training", True) is not False:
         return b.keep(node, f"{node.name}: active in training mode")
     x = node.args[0] if node.args else None
@@ -122,18 +126,21 @@ def _one_tensor_call(b: Builder, node: fx.Node) -> bool:
 
 
 def pointwise_module(b: Builder, node: fx.Node) -> Channels | None:
+    """Activations, dropout, identity: each channel stays where it is."""
     if not _one_tensor_call(b, node):
         return b.keep(node, f"{node.target}: called with unusual arguments")
     return elementwise(b, node)
 
 
 def spatial_module(b: Builder, node: fx.Node) -> Channels | None:
+    """Pooling, upsampling, padding over the dims after the channels: each channel stays where it is."""
     if not _one_tensor_call(b, node):
         return b.keep(node, f"{node.target}: called with unusual arguments")
     return spatial(b, node)
 
 
 def softmax_module(b: Builder, node: fx.Node) -> Channels | None:
+    """Softmax along another dim passes channels; along the channels: keep."""
     module = b.module(node.target)
     x = node.args[0] if node.args else None
     if not _one_tensor_call(b, node) or _along_channels(module.dim, b.chans.get(x), b.shape(x)):
@@ -155,6 +162,7 @@ def _per_channel(b: Builder, node: fx.Node, owner: str, x: fx.Node) -> Channels 
 
 
 def per_channel_module(b: Builder, node: fx.Node) -> Channels | None:
+    """BatchNorm, InstanceNorm, PReLU: sliced with the channels they scale."""
     if not _one_tensor_call(b, node):
         return b.keep(node, f"{node.target}: called with unusual arguments")
     return _per_channel(b, node, node.target, node.args[0])
@@ -198,6 +206,8 @@ def _dense(b: Builder, node: fx.Node, name: str, x: fx.Node) -> Channels | None:
 
 
 def dense_module(b: Builder, node: fx.Node) -> Channels | None:
+    """Conv, ConvTranspose, Linear: read channels (columns), make a new prunable space (filters); depthwise
+    ties in and out, grouped prunes per group with equal widths."""
     if not _one_tensor_call(b, node):
         return b.keep(node, f"{node.target}: called with unusual arguments")
     return _dense(b, node, node.target, node.args[0])
@@ -206,8 +216,7 @@ def dense_module(b: Builder, node: fx.Node) -> Channels | None:
 # -- functional forms on a module's own parameters -----------------------------------------------
 
 def batch_norm_function(b: Builder, node: fx.Node) -> Channels | None:
-    """F.batch_norm(x, running_mean, running_var, weight, bias, ...) on one BatchNorm module's own
-    tensors (timm's BatchNormAct2d and other BN subclasses that call it): sliced like the module."""
+    """F.batch_norm on one BatchNorm's own tensors (timm's BatchNormAct2d): sliced like the module."""
     owner = batch_norm_owner(b.gm, node)
     if owner is None or not node.args:
         return b.keep(node, f"{node.name}: batch_norm on tensors that are not one BatchNorm's own")
@@ -215,8 +224,7 @@ def batch_norm_function(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def layer_function(b: Builder, node: fx.Node) -> Channels | None:
-    """F.linear / F.conv*d on one Linear's or Conv's own parameters, with its own groups (subclasses
-    that call them, like timm's Linear or Conv2dSame, which pads first). A computed weight is kept."""
+    """F.linear / F.conv*d on one layer's own weight (timm's Linear, Conv2dSame): as the module; computed weights: keep."""
     owner = layer_owner(b.gm, node)
     if owner is None or (node.target is not F.linear and nodenode_arg(node, 6, "groups", 1) != b.module(owner).groups):
         return b.keep(node, f"{node.name}: a weight that is not one layer's own")
@@ -233,6 +241,7 @@ def _claimed(b: Builder, node: fx.Node, owner: str, chans: Channels | None) -> C
 # -- moving and cutting the channel dimension ----------------------------------------------------
 
 def permute(b: Builder, node: fx.Node) -> Channels | None:
+    """permute: the channels move to their new dimension."""
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
     order = node.args[1:] if node.op == "call_method" else node_arg(node, 1, "dims")
@@ -245,6 +254,7 @@ def permute(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def transpose(b: Builder, node: fx.Node) -> Channels | None:
+    """transpose/swapaxes: the channels move with their dimension."""
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
     d0, d1 = node_arg(node, 1, "dim0"), node_arg(node, 2, "dim1")
@@ -256,6 +266,7 @@ def transpose(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def movedim(b: Builder, node: fx.Node) -> Channels | None:
+    """movedim: the channels move with their dimension."""
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
     source, dest = node_arg(node, 1, "source"), node_arg(node, 2, "destination")
@@ -285,8 +296,10 @@ def _reshaped_ids(before: tuple, after: tuple, chans: Channels) -> tuple[list[in
 
 
 def reshape(b: Builder, node: fx.Node) -> Channels | None:
-    """view/reshape/flatten/squeeze/unsqueeze: the channels land where row-major order puts them. A
-    literal size for that dimension would stop fitting once channels go, so it keeps them."""
+    """view/reshape/flatten/(un)squeeze: channels land where row-major order puts them; a literal channel count: keep.
+
+    A flatten of (N, C, H, W) into (N, C*H*W) maps channel c to its H*W positions (a Linear after it
+    prunes whole channels). A literal size for that dimension would stop fitting once channels go."""
     x = node.args[0] if node.args else None
     chans, before, after = b.chans.get(x), b.shape(x), b.shape(node)
     if chans is None or before is None or after is None or len(after) < 1:
@@ -314,7 +327,7 @@ def _literal_sizes(node: fx.Node):
 
 
 def reduction(b: Builder, node: fx.Node) -> Channels | None:
-    """mean/sum/amax over other dims keep each channel apart; over the channels or the batch: keep."""
+    """mean/sum/amax over other dims: channels stay apart; over the channels or the batch: keep."""
     x = node.args[0] if node.args else None
     dims = node_arg(node, 1, "dim")
     chans, shape_in, shape_out = b.chans.get(x), b.shape(x), b.shape(node)
@@ -331,6 +344,7 @@ def reduction(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def concat(b: Builder, node: fx.Node) -> Channels | None:
+    """cat along the channels concatenates the id lists (U-Net skips); along another dim it ties the parts."""
     tensors = node_arg(node, 0, "tensors")
     dim = node_arg(node, 1, "dim", 0)
     out = b.shape(node)
@@ -351,8 +365,9 @@ def concat(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def split(b: Builder, node: fx.Node) -> Channels | None:
-    """split/chunk/unbind/tensor_split. Along another dim, each part carries all the channels. Along the
-    channels, the sizes are numbers in the user's forward() that must keep fitting: the channels are kept."""
+    """split/chunk/unbind/tensor_split along another dim: every part carries the channels; along them: keep.
+
+    Along the channels, the sizes are numbers in the user's forward() that must keep fitting."""
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
     name = node.target if node.op == "call_method" else node.target.__name__
@@ -374,8 +389,10 @@ def split(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def getitem(b: Builder, node: fx.Node) -> Channels | None:
-    """A part of a split, or basic indexing x[..., a:b, None]: dims that an int removes or None adds
-    move the channels; slicing the channel dim itself keeps them (its bounds are fixed in forward())."""
+    """x[...]: a part of a split, or basic indexing that leaves the channel dim whole; slicing the channels: keep.
+
+    Dims that an int removes or None adds move the channels; the channel dim's own bounds are fixed
+    numbers in forward()."""
     source, index = node.args[0], node.args[1]
     if source in b.parts:
         parts = b.parts[source]
@@ -412,6 +429,7 @@ def getitem(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def flatten_module(b: Builder, node: fx.Node) -> Channels | None:
+    """nn.Flatten: as reshape."""
     if not _one_tensor_call(b, node):
         return b.keep(node, f"{node.target}: called with unusual arguments")
     return reshape(b, node)
@@ -424,8 +442,10 @@ def untraced_module(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def keep_norm(b: Builder, node: fx.Node) -> Channels | None:
-    """LayerNorm, GroupNorm, normalize: a zero channel still changes the mean and variance of the
-    others, so removing it changes the output. The channels they normalize are kept (same layout out)."""
+    """LayerNorm, GroupNorm, normalize: keep (a zero channel still changes the others' mean and variance).
+
+    Removing a channel from their input changes their output, so the channels they normalize are kept
+    (the output has the input's layout)."""
     x = node.args[0] if node.args else None
     chans = b.keep(node, f"{node.name}: normalizes across channels")
     if x in b.chans and b.shape(x) == b.shape(node):
@@ -530,7 +550,7 @@ def rule_for(b: Builder, node: fx.Node) -> tuple[Rule | None, str]:
 
 
 def supported_ops_markdown() -> str:
-    """The rule tables as a markdown table (README's supported-op list is generated from this)."""
+    """The rule tables as a markdown table: docs/supported_ops.md is this (python -m lit.rules)."""
     by_rule: dict[str, list[str]] = {}
     for cls, rule in MODULE_RULES.items():
         by_rule.setdefault(_rule_name(rule), []).append(f"nn.{cls.__name__}")
@@ -542,7 +562,7 @@ def supported_ops_markdown() -> str:
         by_rule.setdefault(_rule_name(rule), []).append(f".{name}()")
     lines = ["| rule | what it does to channels | ops |", "|---|---|---|"]
     for rule_name, ops in by_rule.items():
-        doc = (_RULES_BY_NAME[rule_name].__doc__ or "").strip().split("\n")[0]
+        doc = " ".join((_RULES_BY_NAME[rule_name].__doc__ or "").strip().split("\n\n")[0].split())
         lines.append(f"| {rule_name} | {doc} | {', '.join(f'`{o}`' for o in ops)} |")
     return "\n".join(lines)
 
@@ -552,10 +572,19 @@ def _rule_name(rule: Rule) -> str:
 
 
 def _function_name(fn) -> str:
-    module = getattr(fn, "__module__", "") or ""
-    prefix = "F." if "functional" in module else "operator." if module == "_operator" else "torch."
-    return prefix + getattr(fn, "__name__", str(fn))
+    name = getattr(fn, "__name__", str(fn))
+    if getattr(F, name, None) is fn:
+        return f"F.{name}"
+    if getattr(operator, name, None) is fn:
+        return f"operator.{name}"
+    return f"torch.{name}" if getattr(torch, name, None) is fn else name
 
 
 _RULES_BY_NAME = {_rule_name(r): r for r in (*MODULE_RULES.values(), *FUNCTION_RULES.values(),
                                              *NAMED_FUNCTION_RULES.values(), *METHOD_RULES.values())}
+
+
+if __name__ == "__main__":
+    print("# Ops the channel graph understands\n\nGenerated from the rule tables in `lit/rules.py` by "
+          "`python -m lit.rules > docs/supported_ops.md`; anything else keeps its channels.\n")
+    print(supported_ops_markdown())

@@ -10,6 +10,7 @@ import contextlib
 import importlib
 import math
 import sys
+import time
 from dataclasses import dataclass
 
 import torch
@@ -136,6 +137,7 @@ class ZooRow:
     params_after: int
     error: float  # max |pruned - planted| / max |planted|, every output leaf, a second input
     frozen: list[str]  # the most common reasons channels were kept
+    prune_seconds: float = 0.0  # lit.prune alone: trace, plan, slice, self-check
     merged_folded: int = 0
     merged_kept: int = 0
     check_passed: bool | None = None
@@ -161,14 +163,16 @@ def evaluate(name: str, with_export: bool = False, seed: int = 0) -> ZooRow:
     model = randomize_norms(builder().eval(), seed)
     example = torch.randn(*shape, generator=torch.Generator().manual_seed(seed))
     plant_dead_channels(model, example, seed=seed)
+    start = time.perf_counter()
     result = prune(model, example, threshold=1e-6, round_to=1)
+    seconds = time.perf_counter() - start
     other = torch.randn(2, *shape[1:], generator=torch.Generator().manual_seed(seed + 1))
     with torch.no_grad():
         error = max_relative_change(model(other), result.model(other))
     graph = build_channel_graph(trace(model, example))
     reasons = Counter(why.split(": ", 1)[-1] for why in graph.frozen_classes().values())
     row = ZooRow(name, count_params(model), count_params(result.model), error,
-                 [f"{why} ({n})" for why, n in reasons.most_common(3)])
+                 [f"{why} ({n})" for why, n in reasons.most_common(3)], seconds)
     if with_export:
         row.merged_folded, row.merged_kept, row.check_passed = _merge_and_check(result.model, example)
     return row

@@ -131,3 +131,13 @@ def test_random_architectures_do_prune():
     pruned = sum(prune(random_nets.build(seed, 8), random_nets.example(seed)[:1], 0.05, 1).plan.removes_anything
                  for seed in range(60))
     assert pruned >= 20, pruned
+
+
+def test_supported_ops_doc_is_generated_from_the_rule_tables():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "supported_ops.md").read_text()
+    generated = subprocess.run([sys.executable, "-m", "lit.rules"], capture_output=True, text=True, check=True).stdout
+    assert doc == generated, "regenerate: python -m lit.rules > docs/supported_ops.md"
