@@ -99,6 +99,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the plan (kept channels per module) as JSON; always written for state_dict inputs "
                         "(default OUT.plan.json), where it is what reshapes your model to load the weights")
     p.add_argument("--dry-run", action="store_true", help="print the plan, write nothing else")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--target-macs", type=float, default=None, metavar="FRACTION",
+                        help="find the lowest threshold that leaves at most this share of the MACs (e.g. 0.5)")
+    budget.add_argument("--target-params", type=float, default=None, metavar="FRACTION",
+                        help="the same for the parameter count")
     _json_flag(p)
     p.set_defaults(run=_prune)
 
@@ -204,7 +209,10 @@ def _prune(args) -> int:
     if plan_path:
         check_output(plan_path, [args.model, out], args.force)
     loaded, module, example, shape = _open_module(args, "prune")
-    result = prune(module, example, args.thresh, args.round_to)
+    result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params)
+    if args.target_macs is not None or args.target_params is not None:
+        which = "MACs" if args.target_macs is not None else "parameters"
+        say(f"budget {args.target_macs or args.target_params:.0%} of the {which}: threshold {result.plan.threshold:.4g}")
     say("\n".join(summary_lines(result)))
     document = to_json(result, str(args.model))
     if plan_path:
@@ -217,7 +225,8 @@ def _prune(args) -> int:
     if args.dry_run:
         say("dry run: nothing written")
     else:
-        meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": args.thresh, "round_to": args.round_to}
+        meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": result.plan.threshold,
+                "round_to": args.round_to}
         save_like(loaded.kind, result.model, out, shape, meta)
         if result.plan.removes_anything:
             say(f"wrote {out}")

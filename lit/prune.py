@@ -22,7 +22,7 @@ from lit.layers import module_layout
 from lit.outputs import max_relative_change, same_structure
 from lit.report import check_threshold
 from lit.significance import DEFAULT_THRESHOLD, patch_activation, significance_from_patches
-from lit.trace import output_shape, source_module, trace
+from lit.trace import layer_owner, output_shape, source_module, trace
 
 READERS = ("dense", "grouped")  # roles whose weight has a column per input channel
 DEFAULT_ROUND_TO = 8  # measured, bench/prune_bench.py: multiples of 8 turn 87% of the MAC saving into speed
@@ -100,21 +100,21 @@ def count_params(model: nn.Module) -> int:
 def count_macs(gm: fx.GraphModule) -> int:
     """Multiply-accumulates of every conv/linear call for one sample, from the traced shapes (module calls
     and functional calls on a module's own weight alike)."""
-    total = 0
-    for node in gm.graph.nodes:
-        weight, layout = _layer_weight(gm, node)
-        if weight is None:
-            continue
-        out, inp = output_shape(node), output_shape(node.args[0]) if isinstance(node.args[0], fx.Node) else None
-        if out is None or inp is None:
-            continue
-        if layout == "transposed":  # every input position scatters into F/g * k outputs
-            total += math.prod(inp[1:]) * weight.shape[1] * math.prod(weight.shape[2:])
-        elif layout == "linear":
-            total += math.prod(out[1:]) * weight.shape[1]
-        else:
-            total += math.prod(out[1:]) * weight.shape[1] * math.prod(weight.shape[2:])
-    return int(total)
+    return int(sum(_node_macs(gm, node) for node in gm.graph.nodes))
+
+
+def _node_macs(gm: fx.GraphModule, node: fx.Node) -> int:
+    weight, layout = _layer_weight(gm, node)
+    if weight is None:
+        return 0
+    out, inp = output_shape(node), output_shape(node.args[0]) if isinstance(node.args[0], fx.Node) else None
+    if out is None or inp is None:
+        return 0
+    if layout == "transposed":  # every input position scatters into F/g * k outputs
+        return math.prod(inp[1:]) * weight.shape[1] * math.prod(weight.shape[2:])
+    if layout == "linear":
+        return math.prod(out[1:]) * weight.shape[1]
+    return math.prod(out[1:]) * weight.shape[1] * math.prod(weight.shape[2:])
 
 
 _FUNCTIONAL_LAYOUTS = {F.linear: "linear", F.conv1d: "conv", F.conv2d: "conv", F.conv3d: "conv",
@@ -248,27 +248,90 @@ def check_round_to(round_to: int) -> int:
     return round_to
 
 
+class Planner:
+    """The channel graph and every reader's patch activations of one traced model, computed once; plans
+    for any threshold come from them (the budget search asks for many)."""
+
+    def __init__(self, gm: fx.GraphModule):
+        self.gm = gm
+        self.graph = build_channel_graph(gm)
+        self.usage = _Usage(gm, self.graph)
+        self.member_sets = _groups(self.graph)
+
+    def plan(self, threshold: float, round_to: int = 1) -> PrunePlan:
+        check_threshold(threshold)
+        check_round_to(round_to)
+        graph = self.graph
+        removed, scores = backtrace(self.usage, graph, threshold)
+        for members in self.member_sets:
+            _round_up(graph, members, removed, scores, round_to)
+        _equalize(graph, removed, scores)
+        frozen = graph.frozen_classes()
+        find = graph.find
+        groups = []
+        for members in self.member_sets:
+            space = graph.spaces[members[0]]
+            reasons = sorted({frozen[find(i)] for m in members for i in graph.spaces[m] if find(i) in frozen})
+            kept = {m: [p for p, i in enumerate(graph.spaces[m]) if find(i) not in removed] for m in members}
+            groups.append(Group(members, len(space), len(kept[members[0]]), kept, "; ".join(reasons[:3]) or None))
+        keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
+        keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
+        return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out)
+
+    def for_budget(self, target: float, measure: str = "macs", round_to: int = 1) -> PrunePlan:
+        """The plan with the lowest threshold whose MACs (or parameters) are at most ``target`` of the
+        original's: bisection over the threshold (plans are cheap), to the resolution one channel makes."""
+        if not 0 < target <= 1:
+            raise LitError(f"the budget must be a fraction in (0, 1], got {target}")
+        size = (lambda p: plan_macs(self.gm, p)) if measure == "macs" else (lambda p: plan_params(self.gm, p))
+        full = size(self.plan(0.0, round_to))
+        low, high = 0.0, 1.0
+        best = self.plan(high, round_to)
+        if size(best) > target * full:
+            raise LitError(f"no threshold reaches {target:.0%} of the {measure}: even threshold 1 leaves "
+                           f"{size(best) / full:.0%} (the rest is kept: frozen channels, see the plan)")
+        for _ in range(30):
+            middle = (low + high) / 2
+            candidate = self.plan(middle, round_to)
+            if size(candidate) <= target * full:
+                high, best = middle, candidate
+            else:
+                low = middle
+        return best
+
+
 def plan(gm: fx.GraphModule, threshold: float, round_to: int = 1) -> PrunePlan:
-    check_threshold(threshold)
-    check_round_to(round_to)
-    graph = build_channel_graph(gm)
-    usage = _Usage(gm, graph)
-    removed, scores = backtrace(usage, graph, threshold)
-    member_sets = _groups(graph)
-    for members in member_sets:
-        _round_up(graph, members, removed, scores, round_to)
-    _equalize(graph, removed, scores)
-    frozen = graph.frozen_classes()
-    find = graph.find
-    groups = []
-    for members in member_sets:
-        space = graph.spaces[members[0]]
-        reasons = sorted({frozen[find(i)] for m in members for i in graph.spaces[m] if find(i) in frozen})
-        kept = {m: [p for p, i in enumerate(graph.spaces[m]) if find(i) not in removed] for m in members}
-        groups.append(Group(members, len(space), len(kept[members[0]]), kept, "; ".join(reasons[:3]) or None))
-    keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
-    keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
-    return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out)
+    return Planner(gm).plan(threshold, round_to)
+
+
+def _planned_fraction(the_plan: PrunePlan, name: str | None) -> float:
+    if name is None or name not in the_plan.layers:
+        return 1.0
+    use = the_plan.layers[name]
+    kept_in = len(the_plan.keep[name]) / max(1, len(use.inputs))
+    kept_out = len(the_plan.keep_out[name]) / max(1, len(use.outputs))
+    return kept_out if use.role in ("depthwise", "per_channel") else kept_in * kept_out
+
+
+def plan_macs(gm: fx.GraphModule, the_plan: PrunePlan) -> int:
+    """The MACs a model pruned by ``the_plan`` would have, without building it (exact: each layer's
+    MACs scale with its kept inputs and outputs)."""
+    total = 0.0
+    for node in gm.graph.nodes:
+        macs = _node_macs(gm, node)
+        if macs:
+            total += macs * _planned_fraction(the_plan, layer_owner(gm, node))
+    return int(round(total))
+
+
+def plan_params(gm: fx.GraphModule, the_plan: PrunePlan) -> int:
+    """The parameter count a model pruned by ``the_plan`` would have, without building it."""
+    model = gm.meta.get("source", gm)
+    total = 0.0
+    for name, module in model.named_modules():
+        own = sum(p.numel() for p in module.parameters(recurse=False))
+        total += own * _planned_fraction(the_plan, name) if own else 0
+    return int(round(total))
 
 
 def _slice(module: nn.Module, use: LayerUse, rows: list[int], cols: list[int]) -> None:
@@ -463,13 +526,24 @@ def second_input(example: torch.Tensor, seed: int = 1) -> torch.Tensor:
     return torch.randn(example.shape, generator=generator, dtype=example.dtype)
 
 
-def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1) -> PruneResult:
+def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
+          target_macs: float | None = None, target_params: float | None = None) -> PruneResult:
     """Plan, apply and prove: the pruned model must compute what the masked original computes, on
     ``example`` and on a second seeded input (``SelfCheck``); otherwise LitBug is raised and nothing
-    is returned. ``max_output_change`` is what the threshold cost (pruned vs the original)."""
+    is returned. ``max_output_change`` is what the threshold cost (pruned vs the original).
+
+    With ``target_macs`` (or ``target_params``), a fraction of the original's, the threshold is the
+    lowest that meets the budget (``result.plan.threshold``) and ``threshold`` is ignored."""
     model = model.eval()
     gm = trace(model, example)
-    the_plan = plan(gm, threshold, round_to)
+    planner = Planner(gm)
+    if target_macs is not None and target_params is not None:
+        raise LitError("give one budget: --target-macs or --target-params")
+    if target_macs is not None or target_params is not None:
+        measure = "macs" if target_macs is not None else "params"
+        the_plan = planner.for_budget(target_macs if target_macs is not None else target_params, measure, round_to)
+    else:
+        the_plan = planner.plan(threshold, round_to)
     pruned = apply(model, the_plan).eval()
     with torch.no_grad():
         reference = model(example)
