@@ -68,7 +68,7 @@ def main() -> int:
     rows, errors = {}, {}
     rows["original"], errors["original"] = measure(model, example, samples)
     pruned = prune(model, example, args.thresh, args.round_to)
-    print("\n".join(summary_lines(pruned)[-3:]))
+    print("\n".join(summary_lines(pruned)[-4:]))
     rows["pruned"], errors["pruned"] = measure(pruned.model, example, samples)
 
     finetuned = copy.deepcopy(pruned.model)

@@ -240,41 +240,50 @@ def _claimed(b: Builder, node: fx.Node, owner: str, chans: Channels | None) -> C
 
 # -- moving and cutting the channel dimension ----------------------------------------------------
 
-def permute(b: Builder, node: fx.Node) -> Channels | None:
-    """permute: the channels move to their new dimension."""
+def _moved(b: Builder, node: fx.Node, what: str, make_order) -> Channels | None:
+    """The channels of a dim permutation: ``make_order(rank)`` gives the new order of the input dims
+    (None when the arguments are not plain ints)."""
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
-    order = node.args[1:] if node.op == "call_method" else node_arg(node, 1, "dims")
-    if order and len(order) == 1 and isinstance(order[0], (list, tuple)):
-        order = order[0]
-    if chans is None or shape is None or not order or not all(isinstance(d, int) for d in order):
-        return b.keep(node, f"{node.name}: permute not understood")
-    order = [_norm(d, len(shape)) for d in order]
+    order = make_order(len(shape)) if chans is not None and shape is not None else None
+    if order is None:
+        return b.keep(node, f"{node.name}: {what} not understood")
     return Channels(chans.ids, order.index(chans.dim))
+
+
+def permute(b: Builder, node: fx.Node) -> Channels | None:
+    """permute: the channels move to their new dimension."""
+    dims = node.args[1:] if node.op == "call_method" else node_arg(node, 1, "dims")
+    if dims and len(dims) == 1 and isinstance(dims[0], (list, tuple)):
+        dims = dims[0]
+    ints = bool(dims) and all(isinstance(d, int) for d in dims)
+    return _moved(b, node, "permute", lambda rank: [_norm(d, rank) for d in dims] if ints else None)
 
 
 def transpose(b: Builder, node: fx.Node) -> Channels | None:
     """transpose/swapaxes: the channels move with their dimension."""
-    x = node.args[0] if node.args else None
-    chans, shape = b.chans.get(x), b.shape(x)
     d0, d1 = node_arg(node, 1, "dim0"), node_arg(node, 2, "dim1")
-    if chans is None or shape is None or not isinstance(d0, int) or not isinstance(d1, int):
-        return b.keep(node, f"{node.name}: transpose not understood")
-    d0, d1 = _norm(d0, len(shape)), _norm(d1, len(shape))
-    swap = {d0: d1, d1: d0}
-    return Channels(chans.ids, swap.get(chans.dim, chans.dim))
+
+    def order(rank):
+        if not isinstance(d0, int) or not isinstance(d1, int):
+            return None
+        swapped = list(range(rank))
+        swapped[_norm(d0, rank)], swapped[_norm(d1, rank)] = _norm(d1, rank), _norm(d0, rank)
+        return swapped
+    return _moved(b, node, "transpose", order)
 
 
 def movedim(b: Builder, node: fx.Node) -> Channels | None:
     """movedim: the channels move with their dimension."""
-    x = node.args[0] if node.args else None
-    chans, shape = b.chans.get(x), b.shape(x)
     source, dest = node_arg(node, 1, "source"), node_arg(node, 2, "destination")
-    if chans is None or shape is None or not isinstance(source, int) or not isinstance(dest, int):
-        return b.keep(node, f"{node.name}: movedim not understood")
-    order = list(range(len(shape)))
-    order.insert(_norm(dest, len(shape)), order.pop(_norm(source, len(shape))))
-    return Channels(chans.ids, order.index(chans.dim))
+
+    def order(rank):
+        if not isinstance(source, int) or not isinstance(dest, int):
+            return None
+        moved = list(range(rank))
+        moved.insert(_norm(dest, rank), moved.pop(_norm(source, rank)))
+        return moved
+    return _moved(b, node, "movedim", order)
 
 
 def _reshaped_ids(before: tuple, after: tuple, chans: Channels) -> tuple[list[int], int] | None:

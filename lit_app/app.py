@@ -7,7 +7,7 @@ import sys
 
 import streamlit as st
 
-from lit.errors import LitError
+from lit.errors import LitBug, LitError
 from lit.prune import DEFAULT_ROUND_TO
 from lit.report import LayerReport, check_threshold
 from lit.significance import DEFAULT_THRESHOLD, Significance, significance
@@ -89,8 +89,9 @@ def layer_reports(model_key: str, threshold: float, _opened: data.OpenedModel) -
 
 
 @st.cache_data(max_entries=16, show_spinner="Planning the pruned model…")
-def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.OpenedModel) -> data.PrunePreview:
-    return data.prune_preview(_opened.loaded, threshold, round_to)
+def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.OpenedModel,
+                 target_macs: float | None = None) -> data.PrunePreview:
+    return data.prune_preview(_opened.loaded, threshold, round_to, target_macs)
 
 
 def open_main(args) -> data.OpenedModel:
@@ -191,16 +192,24 @@ def prune_view(opened: data.OpenedModel, threshold: float, round_to: int) -> Non
         st.info(f"A {opened.loaded.kind} file has no architecture to prune: open a LIT checkpoint "
                 "or a full pickled model (lit view MODEL --trust-pickle).")
         return
+    target = None
+    if st.toggle("prune to a MACs budget instead of the threshold", key="use_budget"):
+        target = st.slider("MACs left (share of the original)", 0.05, 1.0, 0.5, 0.05, key="budget")
     try:
-        preview = cached_prune(opened.key, threshold, round_to, opened)
-    except LitError as exc:
+        preview = cached_prune(opened.key, threshold, round_to, opened, target)
+    except (LitError, LitBug) as exc:
         st.error(str(exc))
         return
     (p0, p1), (m0, m1) = preview.params, preview.macs
-    a, b, c = st.columns(3)
+    a, b, c, d = st.columns(4)
     a.metric("parameters", f"{p1:,}", f"{100 * (p1 - p0) / p0:.1f}% of {p0:,}")
     b.metric("MACs / sample", f"{m1 / 1e9:.2f} G", f"{100 * (m1 - m0) / m0:.1f}% of {m0 / 1e9:.2f} G")
     c.metric("output change", f"{preview.output_change:.1e}", help="max |pruned − original| / max |original|")
+    d.metric("self-check", f"{preview.self_check_error:.0e}",
+             help="max |pruned − masked original|: the proof that the pruned model computes the same function "
+                  "as the original with the removed channels zeroed")
+    if target is not None:
+        st.caption(f"threshold {preview.threshold:.4g} is the lowest that leaves at most {target:.0%} of the MACs")
     if not preview.removes_anything:
         st.success(f"Nothing unused at threshold {threshold:.2f}.")
     st.dataframe(preview.groups, hide_index=True)

@@ -117,22 +117,27 @@ class PrunePreview:
     model_bytes: bytes | None
     plan_json: str
     removes_anything: bool
+    threshold: float = 0.0  # the threshold used (found by the budget search when a budget was given)
+    self_check_error: float = 0.0
 
 
-def prune_preview(loaded: LoadedModel, threshold: float, round_to: int) -> PrunePreview:
+def prune_preview(loaded: LoadedModel, threshold: float, round_to: int,
+                  target_macs: float | None = None) -> PrunePreview:
     from lit.prune import members_text, prune, to_json as plan_json
     from lit.trace import example_input
 
     if not loaded.prunable:
         raise LitError(f"a {loaded.kind} file has no architecture to prune")
-    result = prune(loaded.module, example_input(loaded.input_shape, loaded.path.name), threshold, round_to)
+    result = prune(loaded.module, example_input(loaded.input_shape, loaded.path.name), threshold, round_to,
+                   target_macs=target_macs)
     buffer = io.BytesIO()
     torch.save(like_source(loaded.kind, result.model, loaded.input_shape, {"pruned_from": loaded.path.name}), buffer)
     groups = [{"members": members_text(g.members), "before": g.width_before, "after": g.width_after, "kept because": g.frozen or ""}
               for g in result.plan.groups]
     return PrunePreview(groups, (result.params_before, result.params_after), (result.macs_before, result.macs_after),
                         result.max_output_change, buffer.getvalue() if result.plan.removes_anything else None,
-                        json.dumps(plan_json(result, loaded.path.name), indent=1), result.plan.removes_anything)
+                        json.dumps(plan_json(result, loaded.path.name), indent=1), result.plan.removes_anything,
+                        result.plan.threshold, result.self_check_error)
 
 
 def open_path_key(path: str | Path, trust_pickle: bool) -> str:

@@ -61,8 +61,20 @@ def test_overview_and_prune_preview(monkeypatch, graded_ckpt):
     app.run()
     assert not app.exception
     labels = [m.label for m in app.metric]
-    assert labels == ["parameters", "MACs / sample", "output change"]
+    assert labels == ["parameters", "MACs / sample", "output change", "self-check"]
     assert app.metric[0].value != f"{0:,}"
+
+
+def test_prune_preview_to_a_macs_budget(monkeypatch, small_ckpt):
+    app = start(monkeypatch, small_ckpt)
+    app.session_state["view"] = "Prune preview"
+    app.run()
+    app.toggle(key="use_budget").set_value(True).run()
+    app.slider(key="budget").set_value(0.5).run()
+    assert not app.exception and not app.error
+    macs = app.metric[1]
+    assert float(macs.delta.split("%")[0]) <= -50.0  # at most half the MACs left
+    assert any("lowest that leaves at most 50%" in c.value for c in app.caption)
 
 
 def test_broken_model_shows_a_message_not_a_trace(monkeypatch, tmp_path):

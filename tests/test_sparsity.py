@@ -1,17 +1,16 @@
 """Issue 11: channel-class sparsity training (lit.sparsity) and the budget mode."""
+import json
 import os
-import socket
+import subprocess
+import sys
 
-import pytest
 import torch
-import torch.distributed as dist
-import torch.multiprocessing as mp
 import torch.nn.functional as F
 from torch import nn
 
 import lit
 import zoo
-from conftest import run_lit
+from conftest import TESTS, run_lit
 from lit.sparsity import ChannelSparsity
 
 
@@ -77,29 +76,17 @@ def test_producers_option_zeroes_filters_and_bn_too():
     assert not model.a[0].weight.any() and not model.a[1].weight.any() and not model.a[1].bias.any()
 
 
-def _ddp_worker(rank: int, port: int, results):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    dist.init_process_group("gloo", rank=rank, world_size=2)
-    torch.manual_seed(0)  # same init on both ranks, as DDP expects
-    model = ResNetLike()
-    ddp = nn.parallel.DistributedDataParallel(model)
-    sparsity = ChannelSparsity(ddp, torch.randn(1, 3, 8, 8), strength=0.3)
-    train(ddp, sparsity, steps=60, seed=rank)  # each rank its own data
-    flat = torch.cat([p.detach().flatten() for p in model.parameters()])
-    gathered = [torch.empty_like(flat) for _ in range(2)]
-    dist.all_gather(gathered, flat)
-    results[rank] = (bool(torch.equal(gathered[0], gathered[1])), int((flat == 0).sum()))
-    dist.destroy_process_group()
-
-
-def test_ddp_ranks_stay_bit_identical():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    results = mp.Manager().dict()
-    mp.spawn(_ddp_worker, args=(port, results), nprocs=2, join=True)
-    assert results[0][0] and results[1][0], dict(results)  # bit-identical
-    assert results[0][1] > 0, dict(results)  # and the proximal step did zero whole classes
+def test_ddp_ranks_stay_bit_identical(tmp_path):
+    """Two CPU processes under torchrun (gloo), each on its own data: the parameters stay bit-identical."""
+    out = tmp_path / "ddp.json"
+    env = {**os.environ, "PYTHONPATH": TESTS, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                             os.path.join(TESTS, "ddp_check.py"), str(out)],
+                            capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["identical"], report
+    assert report["zero_classes"] > 0, report  # and the proximal step did zero whole classes
 
 
 def test_budget_mode_hits_the_target_within_one_round_to_step():
@@ -120,6 +107,5 @@ def test_budget_mode_cli_on_a_full_pickle(tmp_path):
                      "--round-to", "4", "--json", tmp_path / "plan.json")
     assert result.returncode == 0, result.stderr
     assert "budget 60% of the parameters: threshold" in result.stdout
-    import json
     doc = json.loads((tmp_path / "plan.json").read_text())
     assert doc["params_after"] <= 0.6 * doc["params_before"]
