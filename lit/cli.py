@@ -127,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8501, help="port (default 8501)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--max-upload-mb", type=int, default=200, help="largest upload accepted (default 200 MB)")
+    p.add_argument("--arch", metavar="MODULE:CALLABLE", default=None,
+                   help="for a state_dict MODEL: build it with your code (as for prune), so previews work")
+    p.add_argument("--arch-kwargs", metavar="JSON", type=_json_object, default=None)
+    p.add_argument("--arch-plan", metavar="PLAN.json", type=Path, default=None)
+    p.add_argument("--input-shape", type=parse_shape, default=None, help="example input shape for the preview")
     p.set_defaults(run=_view)
 
     p = sub.add_parser("check", help="compare a PyTorch model with an ONNX file in ONNX Runtime (CI gate)")
@@ -335,6 +340,16 @@ def _view(args) -> int:
         raise LitError(f"--port must be 1-65535, got {args.port}")
     if args.max_upload_mb < 1:
         raise LitError("--max-upload-mb must be at least 1")
+    arch = None
+    if args.arch:
+        if args.model is None:
+            raise LitError("--arch needs a MODEL (the state_dict to fill)")
+        arch = {"spec": args.arch, "kwargs": args.arch_kwargs,
+                "plan": str(args.arch_plan.resolve()) if args.arch_plan else None,
+                "input_shape": list(args.input_shape) if args.input_shape else None}
+        from lit_app.data import open_path
+
+        open_path(args.model, args.trust_pickle, arch)  # fail here, with exit 2, before any server starts
     for path in (args.model, args.compare):
         if path is not None:
             load(path, args.trust_pickle)  # fail here, with exit 2, before any server starts
@@ -344,6 +359,8 @@ def _view(args) -> int:
         app_args.append("--trust-pickle")
     if args.compare:
         app_args += ["--compare", str(args.compare)]
+    if arch:
+        app_args += ["--arch", json.dumps(arch)]
     app_args += ["--max-upload-mb", str(args.max_upload_mb)]
     command = [sys.executable, "-m", "streamlit", "run", str(app), "--server.port", str(args.port),
                "--server.address", args.host, "--server.headless", "true", "--browser.gatherUsageStats", "false",

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import sys
 
 import streamlit as st
@@ -23,12 +24,13 @@ def app_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--trust-pickle", action="store_true")
     parser.add_argument("--compare", default=None)
     parser.add_argument("--max-upload-mb", type=int, default=DEFAULT_UPLOAD_MB)
+    parser.add_argument("--arch", default=None, help="JSON: spec, kwargs, plan, input_shape (from lit view --arch)")
     return parser.parse_known_args(argv)[0]
 
 
 @st.cache_resource(max_entries=6, show_spinner="Loading model…")
-def cached_path_model(path: str, key: str, trust_pickle: bool) -> data.OpenedModel:
-    return data.open_path(path, trust_pickle)
+def cached_path_model(path: str, key: str, trust_pickle: bool, arch: str | None = None) -> data.OpenedModel:
+    return data.open_path(path, trust_pickle, json.loads(arch) if arch else None)
 
 
 @st.cache_resource(max_entries=1)
@@ -100,7 +102,8 @@ def open_main(args) -> data.OpenedModel:
         payload = upload.getvalue()
         return cached_upload(upload.name, hashlib.sha256(payload).hexdigest(), payload)
     if args.model:
-        return cached_path_model(args.model, data.open_path_key(args.model, args.trust_pickle), args.trust_pickle)
+        return cached_path_model(args.model, data.open_path_key(args.model, args.trust_pickle), args.trust_pickle,
+                                 args.arch)
     return cached_default_model()
 
 

@@ -29,9 +29,18 @@ class OpenedModel:
     note: str | None = None  # shown prominently, e.g. "untrained"
 
 
-def open_path(path: str | Path, trust_pickle: bool = False) -> OpenedModel:
+def open_path(path: str | Path, trust_pickle: bool = False, arch: dict | None = None) -> OpenedModel:
+    """``arch``: {"spec": "pkg.mod:Net", "kwargs": {...}, "plan": path or None, "input_shape": [...]}, for
+    state_dicts (lit view --arch): the user's code builds the model, the file fills it."""
     loaded = load(path, trust_pickle)
-    return OpenedModel(loaded, str(path), open_path_key(path, trust_pickle))
+    if arch:
+        from lit.load import build_architecture, with_architecture
+
+        plan = json.loads(Path(arch["plan"]).read_text()) if arch.get("plan") else None
+        loaded = with_architecture(loaded, build_architecture(arch["spec"], arch.get("kwargs")), plan)
+        if arch.get("input_shape"):
+            loaded.input_shape = tuple(arch["input_shape"])
+    return OpenedModel(loaded, str(path), open_path_key(path, trust_pickle) + (json.dumps(arch) if arch else ""))
 
 
 def open_default() -> OpenedModel:

@@ -144,3 +144,25 @@ def test_report_view_shows_the_inspect_json_at_the_chosen_threshold(monkeypatch,
     assert not app.exception
     text = app.code[0].value
     assert '"threshold": 0.3' in text and '"name": "stem_conv.conv"' in text
+
+
+def test_state_dict_with_arch_gets_a_prune_preview(monkeypatch, tmp_path):
+    """lit view unet.pt --arch zoo:TinyUNet --input-shape ...: the viewer prunes a state_dict."""
+    import json
+
+    import torch
+
+    import zoo
+
+    torch.manual_seed(0)
+    model = zoo.TinyUNet()
+    with torch.no_grad():
+        model.up.weight[:8] = 0.0  # half of mid's filters feed nobody: prunable at the default round-to 8
+    torch.save(model.state_dict(), tmp_path / "unet.pt")
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    arch = json.dumps({"spec": "zoo:TinyUNet", "kwargs": None, "plan": None, "input_shape": [1, 3, 16, 16]})
+    app = start(monkeypatch, tmp_path / "unet.pt", "--arch", arch)
+    app.session_state["view"] = "Prune preview"
+    app.run()
+    assert not app.exception and not app.error
+    assert app.metric[0].label == "parameters" and "-" in app.metric[0].delta
