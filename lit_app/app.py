@@ -96,6 +96,11 @@ def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.
     return data.prune_preview(_opened.loaded, threshold, round_to, target_macs)
 
 
+@st.cache_data(max_entries=8, show_spinner="Computing the pruning curve…")
+def cached_curve(model_key: str, round_to: int, _opened: data.OpenedModel) -> list[dict]:
+    return data.pruning_curve(_opened.loaded, round_to)
+
+
 def open_main(args) -> data.OpenedModel:
     upload = st.session_state.get("upload")
     if upload is not None:
@@ -215,6 +220,13 @@ def prune_view(opened: data.OpenedModel, threshold: float, round_to: int) -> Non
         st.caption(f"threshold {preview.threshold:.4g} is the lowest that leaves at most {target:.0%} of the MACs")
     if not preview.removes_anything:
         st.success(f"Nothing unused at threshold {threshold:.2f}.")
+    curve = cached_curve(opened.key, round_to, opened)
+    curve_png = figures.to_png(figures.pruning_curve(curve, preview.threshold))
+    st.image(curve_png, caption="pruning curve: what each threshold leaves, and what it costs")
+    st.download_button("curve PNG", curve_png, "pruning_curve.png", "image/png", on_click="ignore")
+    st.download_button("curve CSV", data.curve_csv(curve), "pruning_curve.csv", "text/csv", on_click="ignore")
+    profile_png = figures.to_png(figures.width_profile(preview.groups))
+    st.image(profile_png, caption="width profile: each channel group before and after (the slim architecture)")
     st.dataframe(preview.groups, hide_index=True)
     stem = opened.loaded.path.stem
     if preview.model_bytes:
@@ -222,7 +234,7 @@ def prune_view(opened: data.OpenedModel, threshold: float, round_to: int) -> Non
     st.download_button("plan (.json)", preview.plan_json, f"{stem}.plan.json", "application/json", on_click="ignore")
 
 
-def compare_view(opened: data.OpenedModel, args, threshold: float) -> None:
+def compare_view(opened: data.OpenedModel, args, threshold: float, round_to: int) -> None:
     other = None
     upload = st.file_uploader("Model B (safe formats only)", type=[s.lstrip(".") for s in data.SAFE_UPLOAD_SUFFIXES],
                               key="compare_upload", max_upload_size=args.max_upload_mb)
@@ -236,8 +248,16 @@ def compare_view(opened: data.OpenedModel, args, threshold: float) -> None:
     except LitError as exc:
         st.error(str(exc))
         return
+    if other is None and st.button("Compare with the pruned preview", key="compare_preview"):
+        try:
+            preview = cached_prune(opened.key, threshold, round_to, opened)
+        except (LitError, LitBug) as exc:
+            st.error(str(exc))
+            return
+        other = data.preview_as_model(opened, preview) if opened.loaded.prunable else None
     if other is None:
-        st.info("Upload model B (for example the pruned model), or start with `lit view A --compare B`.")
+        st.info("Upload model B, compare with the pruned preview (the button), or start with "
+                "`lit view A --compare B`.")
         return
     st.markdown(f"A: **{opened.label}** · B: **{other.label}**")
     rows = data.compare_rows(layer_reports(opened.key, threshold, opened), layer_reports(other.key, threshold, other))
@@ -273,7 +293,7 @@ def main() -> None:
     elif view == "Prune preview":
         prune_view(opened, threshold, round_to)
     elif view == "Compare":
-        compare_view(opened, args, threshold)
+        compare_view(opened, args, threshold, round_to)
     else:
         report_view(opened, threshold)
 

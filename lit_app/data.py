@@ -128,6 +128,7 @@ class PrunePreview:
     removes_anything: bool
     threshold: float = 0.0  # the threshold used (found by the budget search when a budget was given)
     self_check_error: float = 0.0
+    pruned: object = None  # the pruned nn.Module, for comparing with the original in one click
 
 
 def prune_preview(loaded: LoadedModel, threshold: float, round_to: int,
@@ -146,7 +147,48 @@ def prune_preview(loaded: LoadedModel, threshold: float, round_to: int,
     return PrunePreview(groups, (result.params_before, result.params_after), (result.macs_before, result.macs_after),
                         result.max_output_change, buffer.getvalue() if result.plan.removes_anything else None,
                         json.dumps(plan_json(result, loaded.path.name), indent=1), result.plan.removes_anything,
-                        result.plan.threshold, result.self_check_error)
+                        result.plan.threshold, result.self_check_error, result.model)
+
+
+CURVE_THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
+
+
+def pruning_curve(loaded: LoadedModel, round_to: int, thresholds=CURVE_THRESHOLDS) -> list[dict]:
+    """Per threshold: share of parameters and MACs left (exact, from the plan) and the output change on
+    the example input (the plan applied and run). One trace and one channel graph for all of them."""
+    from lit.outputs import max_relative_change
+    from lit.prune import Planner, apply, plan_macs, plan_params
+    from lit.trace import example_input, trace
+
+    model = loaded.module.eval()
+    example = example_input(loaded.input_shape, loaded.path.name)
+    gm = trace(model, example)
+    planner = Planner(gm)
+    full = planner.plan(0.0, 1)
+    macs0, params0 = plan_macs(gm, full), sum(p.numel() for p in model.parameters())
+    with torch.no_grad():
+        reference = model(example)
+    rows = []
+    for threshold in thresholds:
+        the_plan = planner.plan(threshold, round_to)
+        with torch.no_grad():
+            change = max_relative_change(reference, apply(model, the_plan).eval()(example))
+        rows.append({"threshold": threshold, "params_left": plan_params(gm, the_plan) / params0,
+                     "macs_left": plan_macs(gm, the_plan) / macs0, "output_change": change})
+    return rows
+
+
+def curve_csv(rows: list[dict]) -> str:
+    keys = ["threshold", "params_left", "macs_left", "output_change"]
+    return "\n".join([",".join(keys)] + [",".join(f"{r[k]:.6g}" for k in keys) for r in rows]) + "\n"
+
+
+def preview_as_model(opened: OpenedModel, preview: PrunePreview) -> OpenedModel:
+    """The pruned preview as model B of the compare view (in memory: nothing is unpickled)."""
+    loaded = LoadedModel(Path(f"{opened.loaded.path.stem}.pruned"), opened.loaded.kind, module=preview.pruned,
+                         input_shape=opened.loaded.input_shape)
+    return OpenedModel(loaded, f"pruned preview of {opened.label} (threshold {preview.threshold:.3g})",
+                       f"{opened.key}:preview:{preview.threshold}")
 
 
 def open_path_key(path: str | Path, trust_pickle: bool) -> str:

@@ -219,6 +219,43 @@ def unused_fraction_chart(names: list[str], channel_fraction: list[float], filte
     return fig
 
 
+def pruning_curve(rows: list[dict], threshold: float) -> Figure:
+    """Parameters and MACs left, and the output change, against the threshold; the current one marked."""
+    fig, ax = plt.subplots(figsize=(7, 3.2), layout="constrained")
+    x = [r["threshold"] for r in rows]
+    ax.plot(x, [r["params_left"] for r in rows], color=USED, label="parameters left")
+    ax.plot(x, [r["macs_left"] for r in rows], color=UNUSED, label="MACs left")
+    ax.set_xlabel("threshold")
+    ax.set_ylabel("share of the original")
+    ax.set_ylim(0, 1.02)
+    ax.axvline(threshold, color="black", linewidth=1, linestyle="--", label=f"threshold {threshold:.3g}")
+    change = ax.twinx()
+    change.plot(x, [max(r["output_change"], 1e-9) for r in rows], color="grey", linestyle=":", label="output change")
+    change.set_yscale("log")
+    change.set_ylabel("output change (max rel.)")
+    lines = ax.get_lines() + change.get_lines()
+    ax.legend(lines, [line.get_label() for line in lines], fontsize=8, loc="lower left")
+    return fig
+
+
+def width_profile(groups: list[dict]) -> Figure:
+    """Per channel group in network order: width before (outline) and after (filled); kept groups hatched."""
+    fig, ax = plt.subplots(figsize=(10, 3.2), layout="constrained")
+    x = np.arange(len(groups))
+    ax.bar(x, [g["before"] for g in groups], 0.8, facecolor="none", edgecolor="grey", label="before")
+    kept = [bool(g["kept because"]) for g in groups]
+    ax.bar(x, [g["after"] for g in groups], 0.8, color=[UNUSED if k else USED for k in kept],
+           hatch=None, label="after")
+    ax.bar([i for i, k in zip(x, kept) if k], [g["after"] for g, k in zip(groups, kept) if k], 0.8,
+           facecolor="none", edgecolor="black", hatch="//", label="kept (see the table)")
+    ax.set_xlabel("channel group (network order)")
+    ax.set_ylabel("width")
+    ax.legend(fontsize=8)
+    if len(groups) <= 40:
+        ax.set_xticks(x, [g["members"].split(",")[0] for g in groups], rotation=90, fontsize=6)
+    return fig
+
+
 def to_png(fig: Figure, dpi: int = 100) -> bytes:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=dpi)

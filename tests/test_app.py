@@ -63,6 +63,30 @@ def test_overview_and_prune_preview(monkeypatch, graded_ckpt):
     labels = [m.label for m in app.metric]
     assert labels == ["parameters", "MACs / sample", "output change", "self-check"]
     assert app.metric[0].value != f"{0:,}"
+    assert len(app.get("image")) == 2  # the pruning curve and the width profile
+    assert [b.label for b in app.get("download_button")][:2] == ["curve PNG", "curve CSV"]
+
+
+def test_pruning_curve_is_monotone_and_exact_where_nothing_goes(small_ckpt):
+    from lit.load import load
+    from lit_app import data
+
+    rows = data.pruning_curve(load(small_ckpt), round_to=1)
+    assert rows[0]["threshold"] == 0.0 and rows[0]["params_left"] == 1.0 and rows[0]["output_change"] == 0.0
+    assert all(a["macs_left"] >= b["macs_left"] for a, b in zip(rows, rows[1:]))
+    assert rows[-1]["macs_left"] < 1.0 and rows[-1]["output_change"] > 0
+    assert data.curve_csv(rows).splitlines()[0] == "threshold,params_left,macs_left,output_change"
+
+
+def test_compare_with_the_pruned_preview_in_one_click(monkeypatch, graded_ckpt):
+    app = start(monkeypatch, graded_ckpt)
+    app.slider(key="threshold").set_value(0.3).run()
+    app.session_state["view"] = "Compare"
+    app.run()
+    app.button(key="compare_preview").click().run()
+    assert not app.exception and not app.error
+    assert any("pruned preview of" in m.value for m in app.markdown)
+    assert app.dataframe and len(app.dataframe[0].value) > 0
 
 
 def test_prune_preview_to_a_macs_budget(monkeypatch, small_ckpt):
