@@ -2,11 +2,11 @@
 
     python bench/view_bench.py
 
-For the default SHG and for a single 2048x2048x3x3 layer (goal: under 2 s). "cold" is the
-first visit after the server started (Python imports, model load, analysis, figures);
+For the default SHG and for two 2048x2048x3x3 layers. "first visit" is from the moment
+`lit view` prints its URL to a settled page (model load, analysis, figures; `lit view` has
+done the heavy imports before printing), median of 5 fresh servers (goals: 2.5 s and 3 s);
 "warm" a new browser context afterwards (Streamlit's caches hold the results); "next
-layer" is pressing next on a settled page, to a layer never drawn before: the time to
-render one layer, which is what the 2 s goal is about.
+layer" is pressing next on a settled page, to a layer never drawn before (goal 1 s).
 """
 from __future__ import annotations
 
@@ -34,18 +34,42 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def serve(model: Path) -> tuple[subprocess.Popen, str]:
+def serve(model: Path) -> tuple[subprocess.Popen, str, float]:
+    """Start `lit view`; returns when it has printed its URL (and that moment)."""
     port = free_port()
     process = subprocess.Popen([sys.executable, "-m", "lit", "view", str(model), "--port", str(port)],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}/"
-    for _ in range(300):
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    for line in process.stdout:
+        if line.startswith("LIT viewer:"):
+            return process, f"http://127.0.0.1:{port}/", time.perf_counter()
+    raise RuntimeError("viewer did not start")
+
+
+def wait_until_up(url: str) -> None:
+    for _ in range(1200):
         try:
             urllib.request.urlopen(url + "_stcore/health", timeout=1)
-            return process, url
+            return
         except OSError:
-            time.sleep(0.2)
-    raise RuntimeError("viewer did not start")
+            time.sleep(0.05)
+    raise RuntimeError("viewer did not come up")
+
+
+def first_visit(browser, model: Path) -> float:
+    process, url, printed = serve(model)
+    try:
+        wait_until_up(url)
+        context = browser.new_context(viewport={"width": 1400, "height": 1400})
+        page = context.new_page()
+        page.goto(url)
+        page.get_by_text("used channels → used filters").wait_for(timeout=120_000)
+        page.wait_for_function(SETTLED, timeout=120_000)
+        seconds = time.perf_counter() - printed
+        context.close()
+        return seconds
+    finally:
+        process.terminate()
+        process.wait(30)
 
 
 def visit(browser, url: str, step: bool) -> tuple[float, float | None]:
@@ -81,17 +105,19 @@ def main() -> None:
             browser = p.chromium.launch(executable_path="/usr/bin/chromium",
                                         args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"])
             for name, model in [("default SHG", shg), ("2048x2048x3x3 layers", big)]:
-                process, url = serve(model)
+                firsts = sorted(first_visit(browser, model) for _ in range(5))
+                process, url, _ = serve(model)
                 try:
-                    cold, _ = visit(browser, url, step=False)
+                    wait_until_up(url)
+                    visit(browser, url, step=False)
                     warm, next_layer = visit(browser, url, step=True)
                 finally:
                     process.terminate()
-                rows.append((name, cold, warm, next_layer))
+                rows.append((name, firsts[2], firsts[0], firsts[-1], warm, next_layer))
             browser.close()
-    print(f"{'model':24} {'cold open s':>12} {'warm open s':>12} {'next layer s':>13}")
-    for name, cold, warm, next_layer in rows:
-        print(f"{name:24} {cold:12.2f} {warm:12.2f} {next_layer:13.2f}")
+    print(f"{'model':24} {'first visit s (median of 5, range)':>36} {'warm open s':>12} {'next layer s':>13}")
+    for name, median, low, high, warm, next_layer in rows:
+        print(f"{name:24} {median:18.2f} ({low:.2f}-{high:.2f}) {warm:17.2f} {next_layer:13.2f}")
 
 
 if __name__ == "__main__":

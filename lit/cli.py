@@ -362,15 +362,33 @@ def _view(args) -> int:
     if arch:
         app_args += ["--arch", json.dumps(arch)]
     app_args += ["--max-upload-mb", str(args.max_upload_mb)]
-    command = [sys.executable, "-m", "streamlit", "run", str(app), "--server.port", str(args.port),
-               "--server.address", args.host, "--server.headless", "true", "--browser.gatherUsageStats", "false",
-               "--server.maxUploadSize", str(args.max_upload_mb), "--global.developmentMode", "false",
-               "--client.toolbarMode", "minimal", "--", *app_args]
+    _prepare_viewer_imports()  # before the URL is printed: the first page no longer pays for them
+    from streamlit import config as streamlit_config
+    from streamlit.web import bootstrap
+
+    flags = {"server_port": args.port, "server_address": args.host, "server_headless": True,
+             "browser_gatherUsageStats": False, "server_maxUploadSize": args.max_upload_mb,
+             "global_developmentMode": False, "client_toolbarMode": "minimal"}
+    os.environ["STREAMLIT_BROWSER_GATHER_USAGE_STATS"] = "false"
+    streamlit_config._main_script_path = str(app)
+    bootstrap.load_config_options(flag_options=flags)
     host = f"[{args.host}]" if ":" in args.host else args.host
     print(f"LIT viewer: http://{host}:{args.port}  (Ctrl-C to stop)", flush=True)
-    env = {**os.environ, "STREAMLIT_BROWSER_GATHER_USAGE_STATS": "false"}
-    # become the server: signals (Ctrl-C, a supervisor's SIGTERM) then reach it, and no orphan is left
-    os.execve(sys.executable, command, env)
+    # the server runs in this process (signals stop it; no child to orphan), with the imports done
+    bootstrap.run(str(app), False, app_args, flags)
+    return 0
+
+
+def _prepare_viewer_imports() -> None:
+    """What the viewer's first script run would otherwise import (torch, matplotlib, the page's modules)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+    import lit_app.data  # noqa: F401
+    import lit_app.figures  # noqa: F401
+    import lit.prune  # noqa: F401
 
 
 def _read_inputs(path: Path):

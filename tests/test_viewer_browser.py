@@ -150,3 +150,29 @@ def test_stopping_lit_view_stops_the_server(graded_ckpt):
     time.sleep(1)
     with pytest.raises(OSError):  # nothing left listening: no orphaned Streamlit server
         urllib.request.urlopen(viewer.url + "_stcore/health", timeout=2)
+
+
+def view_tab(page, name: str):
+    """One option of the view switch (a segmented control) at the top of the page."""
+    return page.locator("[data-testid='stButtonGroup']").get_by_text(name, exact=True)
+
+
+def test_each_view_in_the_browser(browser, graded_ckpt):
+    """Overview chart, prune preview's pruning curve and width profile, compare with the preview."""
+    viewer = Viewer(graded_ckpt)
+    try:
+        page = browser.new_page(viewport={"width": 1400, "height": 1400})
+        page.goto(viewer.url)
+        expect(header(page)).to_be_visible(timeout=90_000)
+        view_tab(page, "Overview").click()
+        expect(page.get_by_text("unused fraction per layer")).to_be_visible(timeout=60_000)
+        view_tab(page, "Prune preview").click()
+        expect(page.get_by_text("pruning curve:")).to_be_visible(timeout=90_000)
+        expect(page.get_by_text("width profile:")).to_be_visible(timeout=60_000)
+        settle(page)
+        assert page.locator("img").count() >= 2
+        view_tab(page, "Compare").click()
+        page.get_by_role("button", name="Compare with the pruned preview").click()
+        expect(page.get_by_text("pruned preview of")).to_be_visible(timeout=90_000)
+    finally:
+        viewer.close()
