@@ -10,6 +10,10 @@ The public API (the CLI is a thin layer over it)::
     merged = lit.merge(result.model, example)            # MergeResult: BatchNorm folded
     lit.export_onnx(merged.model, example, "m.onnx")     # exporter folding off, dynamic batch
     rows = lit.check_onnx(result.model, "m.onnx")        # [OutputComparison], like `lit check`
+    sparsity = lit.ChannelSparsity(model, example)       # training: .step(lr) after optimizer.step()
+
+`lit.prune`, `lit.merge` and `lit.load` are the functions; their modules are still importable
+(`from lit.prune import Planner`), but `import lit.prune as m` binds the function.
 """
 
 __version__ = "0.1.0"
@@ -25,6 +29,7 @@ from lit.onnx_io import OutputComparison, export as export_onnx  # noqa: E402
 from lit.prune import PrunePlan, PruneResult, SelfCheck, apply_plan, count_params, prune  # noqa: E402
 from lit.report import LayerReport  # noqa: E402
 from lit.significance import Significance, significance  # noqa: E402
+from lit.sparsity import ChannelSparsity, SparsitySummary  # noqa: E402
 
 __all__ = [
     "__version__", "EXAMPLE_MODEL",
@@ -32,5 +37,6 @@ __all__ = [
     "analyze", "LayerReport", "significance", "Significance",
     "prune", "apply_plan", "PruneResult", "PrunePlan", "SelfCheck", "count_params",
     "merge", "MergeResult", "export_onnx", "check_onnx", "OutputComparison",
+    "ChannelSparsity", "SparsitySummary",
     "LitError", "LitBug", "CheckFailed",
 ]
