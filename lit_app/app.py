@@ -96,6 +96,43 @@ def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.
     return data.prune_preview(_opened.loaded, threshold, round_to, target_macs)
 
 
+@st.cache_resource(max_entries=6, show_spinner="Tracing the channel graph…")
+def cached_channel_groups(model_key: str, _opened: data.OpenedModel) -> dict:
+    return data.channel_groups(_opened.loaded)
+
+
+def go_to_layer(name: str) -> None:
+    st.session_state["layer"] = name
+
+
+def channel_group_panel(opened: data.OpenedModel, name: str) -> None:
+    """Which layers share this layer's input channels: why a channel unused here may still be kept."""
+    if not opened.loaded.prunable:
+        return
+    try:
+        group = cached_channel_groups(opened.key, opened).get(name)
+    except LitError as exc:
+        st.caption(f"channel group: {exc}")
+        return
+    if group is None:
+        return
+    with st.expander(f"Channel group of this layer's input: {len(group.producers)} producer(s), "
+                     f"{len(group.readers)} other reader(s){' · kept' if group.kept else ''}"):
+        if group.kept:
+            st.markdown(f"**Kept because:** {group.kept}")
+        elif group.readers:
+            st.markdown("A channel goes only when **every** reader below leaves it unused.")
+        for title, names in (("Produced by", group.producers), ("Also read by", group.readers)):
+            if names:
+                st.markdown(f"**{title}:**")
+                cols = st.columns(4)
+                for i, other in enumerate(names[:16]):
+                    cols[i % 4].button(other, key=f"goto:{title}:{other}", on_click=go_to_layer, args=(other,),
+                                       use_container_width=True)
+                if len(names) > 16:
+                    st.caption(f"… and {len(names) - 16} more")
+
+
 @st.cache_data(max_entries=8, show_spinner="Computing the pruning curve…")
 def cached_curve(model_key: str, round_to: int, _opened: data.OpenedModel) -> list[dict]:
     return data.pruning_curve(_opened.loaded, round_to)
@@ -154,6 +191,7 @@ def layer_view(opened: data.OpenedModel, threshold: float) -> None:
     st.markdown(f"**{layer.type}** ({layer.channels}, {layer.filters}, {kh_kw}) — "
                 f"used channels → used filters: **{used_c}/{layer.channels} → {used_f}/{layer.filters}**"
                 f" · groups {layer.groups} · {layer.params:,} parameters")
+    channel_group_panel(opened, name)
     if shown["nonfinite"]:
         st.warning(f"{shown['nonfinite']} NaN/Inf weights in this layer (left out of the sums; never marked unused)")
     if shown["block"] != (1, 1):

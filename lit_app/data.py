@@ -150,6 +150,43 @@ def prune_preview(loaded: LoadedModel, threshold: float, round_to: int,
                         result.plan.threshold, result.self_check_error, result.model)
 
 
+@dataclass
+class ChannelGroup:
+    """The channel group a layer's input belongs to: who produces those channels, who else reads them."""
+
+    producers: list[str]
+    readers: list[str]  # the other layers reading any of these channels
+    kept: str | None  # why these channels are never removed, if they are not
+
+
+def channel_groups(loaded: LoadedModel) -> dict[str, ChannelGroup]:
+    """Per layer that reads channels (conv, linear): its input's channel group, from the channel graph."""
+    from lit.graph import build_channel_graph
+    from lit.trace import example_input, trace
+
+    graph = build_channel_graph(trace(loaded.module.eval(), example_input(loaded.input_shape, loaded.path.name)))
+    find, frozen = graph.find, graph.frozen_classes()
+    producers_of: dict[int, list[str]] = {}
+    for name, ids in graph.spaces.items():
+        for cls in {find(i) for i in ids}:
+            producers_of.setdefault(cls, []).append(name)
+    readers_of: dict[int, list[str]] = {}
+    for name, use in graph.layers.items():
+        if use.role != "per_channel":
+            for cls in {find(i) for i in use.inputs}:
+                readers_of.setdefault(cls, []).append(name)
+    groups = {}
+    for name, use in graph.layers.items():
+        if use.role == "per_channel":
+            continue
+        classes = {find(i) for i in use.inputs}
+        producers = sorted({p for c in classes for p in producers_of.get(c, [])})
+        readers = sorted({r for c in classes for r in readers_of.get(c, [])} - {name})
+        reasons = sorted({frozen[c] for c in classes if c in frozen})
+        groups[name] = ChannelGroup(producers, readers, "; ".join(reasons[:2]) or None)
+    return groups
+
+
 CURVE_THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
 
 

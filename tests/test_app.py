@@ -190,3 +190,22 @@ def test_state_dict_with_arch_gets_a_prune_preview(monkeypatch, tmp_path):
     app.run()
     assert not app.exception and not app.error
     assert app.metric[0].label == "parameters" and "-" in app.metric[0].delta
+
+
+def test_channel_group_of_a_residual_stream_and_navigation(monkeypatch, small_ckpt):
+    """A layer reading the SHG's residual stream: its producers and other readers, clickable."""
+    from lit.load import load
+    from lit_app import data
+
+    groups = data.channel_groups(load(small_ckpt))
+    stream_reader = next(n for n, g in groups.items() if len(g.producers) > 1 and len(g.readers) > 1)
+    group = groups[stream_reader]
+    assert all(p in groups or p.endswith("conv") or "." in p for p in group.producers)
+    assert groups["stem_conv.conv"].kept and "model input" in groups["stem_conv.conv"].kept
+    app = start(monkeypatch, small_ckpt)
+    app.session_state["layer"] = stream_reader
+    app.run()
+    assert any("Channel group of this layer's input" in e.label for e in app.expander)
+    target = group.readers[0]
+    app.button(key=f"goto:Also read by:{target}").click().run()
+    assert app.session_state["layer"] == target and app.subheader[0].value == f"(A) {target}"
