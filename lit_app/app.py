@@ -226,9 +226,7 @@ def overview_view(opened: data.OpenedModel, threshold: float) -> None:
                 "Click a column to sort, a row to open that layer.")
     st.dataframe(rows, key="overview_table", on_select=open_selected_row, selection_mode="single-row",
                  hide_index=True)
-    chart = figures.to_png(figures.unused_fraction_chart(
-        [r["layer"] for r in rows], [r["unused channels %"] / 100 for r in rows],
-        [r["unused filters %"] / 100 for r in rows]))
+    chart = unused_chart(rows)
     st.image(chart, caption="unused fraction per layer")
     st.download_button("chart PNG", chart, "unused_fraction.png", "image/png", on_click="ignore")
 
@@ -302,11 +300,32 @@ def compare_view(opened: data.OpenedModel, args, threshold: float, round_to: int
     st.dataframe(rows, hide_index=True)
 
 
-def report_view(opened: data.OpenedModel, threshold: float) -> None:
-    text = data.report_json(opened.label, layer_reports(opened.key, threshold, opened), threshold)
-    st.download_button("report (.json)", text, f"{opened.loaded.path.stem}.lit.json", "application/json",
-                       on_click="ignore")
-    st.code(text[:4000] + ("\n…" if len(text) > 4000 else ""), language="json")
+def unused_chart(rows: list[dict]) -> bytes:
+    return figures.to_png(figures.unused_fraction_chart(
+        [r["layer"] for r in rows], [r["unused channels %"] / 100 for r in rows],
+        [r["unused filters %"] / 100 for r in rows]))
+
+
+def report_view(opened: data.OpenedModel, threshold: float, round_to: int) -> None:
+    """The report as a document on the page, and the same as one self-contained HTML file."""
+    reports = layer_reports(opened.key, threshold, opened)
+    rows = data.overview_rows(reports)
+    pictures, preview = {"unused": unused_chart(rows)}, None
+    if opened.loaded.prunable:
+        try:
+            preview = cached_prune(opened.key, threshold, round_to, opened)
+            pictures["curve"] = figures.to_png(figures.pruning_curve(cached_curve(opened.key, round_to, opened),
+                                                                     preview.threshold))
+            pictures["profile"] = figures.to_png(figures.width_profile(preview.groups))
+        except (LitError, LitBug) as exc:
+            st.error(str(exc))
+    page = data.report_html(opened.label, rows, threshold, pictures, preview)
+    stem = opened.loaded.path.stem
+    left, right = st.columns(2)
+    left.download_button("report (.html)", page, f"{stem}.lit.html", "text/html", on_click="ignore")
+    right.download_button("report (.json)", data.report_json(opened.label, reports, threshold), f"{stem}.lit.json",
+                          "application/json", on_click="ignore")
+    st.html(page)
 
 
 def main() -> None:
@@ -333,7 +352,7 @@ def main() -> None:
     elif view == "Compare":
         compare_view(opened, args, threshold, round_to)
     else:
-        report_view(opened, threshold)
+        report_view(opened, threshold, round_to)
 
 
 main()

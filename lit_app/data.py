@@ -117,6 +117,45 @@ def report_json(label: str, reports: list[LayerReport], threshold: float) -> str
     return json.dumps(to_json(label, reports, threshold), indent=1)
 
 
+def report_html(label: str, rows: list[dict], threshold: float, pictures: dict[str, bytes],
+                preview: "PrunePreview | None") -> str:
+    """The report as one self-contained HTML page (pictures inlined): totals, the per-layer table,
+    and, where the model can be pruned, the prune figures and the kept-because list."""
+    import base64
+    import html
+
+    def picture(key: str, caption: str) -> str:
+        if key not in pictures:
+            return ""
+        data_uri = base64.b64encode(pictures[key]).decode()
+        return f'<figure><img src="data:image/png;base64,{data_uri}" alt="{caption}"><figcaption>{caption}</figcaption></figure>'
+
+    total_c = sum(r["channels"] for r in rows)
+    unused_c = sum(r["channels"] - r["used channels"] for r in rows)
+    parts = [f"<h1>LIT report: {html.escape(label)}</h1>",
+             f"<p>{len(rows)} layers, {sum(r['params'] for r in rows):,} parameters in them; {unused_c} of {total_c} "
+             f"input channels unused at threshold {threshold:.3g} (appendix A.4 significance).</p>"]
+    if preview is not None:
+        (p0, p1), (m0, m1) = preview.params, preview.macs
+        parts.append(f"<h2>Prune at threshold {preview.threshold:.3g}</h2><p>parameters {p0:,} &rarr; {p1:,}, "
+                     f"MACs {m0:,} &rarr; {m1:,}; output change {preview.output_change:.1e}; self-check "
+                     f"{preview.self_check_error:.0e} (the pruned model computes the masked original)</p>")
+        parts += [picture("curve", "pruning curve"), picture("profile", "width profile")]
+        kept = [g for g in preview.groups if g["kept because"]]
+        if kept:
+            parts.append("<h3>Kept because</h3><ul>" + "".join(
+                f"<li><b>{html.escape(g['members'])}</b> ({g['before']} channels): {html.escape(g['kept because'])}</li>"
+                for g in kept) + "</ul>")
+    parts.append(picture("unused", "unused fraction per layer"))
+    keys = list(rows[0]) if rows else []
+    table = "".join("<tr>" + "".join(f"<td>{html.escape(str(r[k]))}</td>" for k in keys) + "</tr>" for r in rows)
+    parts.append("<h2>Layers</h2><table><tr>" + "".join(f"<th>{html.escape(k)}</th>" for k in keys) + f"</tr>{table}</table>")
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse;"
+             "font-size:12px}td,th{border:1px solid #ccc;padding:2px 6px}img{max-width:100%}")
+    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>LIT report: {html.escape(label)}</title>"
+            f"<style>{style}</style></head><body>{''.join(parts)}</body></html>")
+
+
 @dataclass
 class PrunePreview:
     groups: list[dict]

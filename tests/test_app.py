@@ -160,14 +160,30 @@ def test_onnx_model_and_compare_view(monkeypatch, graded_ckpt, tmp_path):
     assert (graded["A channels"], graded["B channels"]) == (16, 13)
 
 
-def test_report_view_shows_the_inspect_json_at_the_chosen_threshold(monkeypatch, graded_ckpt):
+def test_report_view_is_a_document_with_html_and_json_downloads(monkeypatch, graded_ckpt):
     app = start(monkeypatch, graded_ckpt)
     app.slider(key="threshold").set_value(0.3).run()
     app.session_state["view"] = "Report"
     app.run()
-    assert not app.exception
-    text = app.code[0].value
-    assert '"threshold": 0.3' in text and '"name": "stem_conv.conv"' in text
+    assert not app.exception and not app.error
+    assert [b.label for b in app.get("download_button")] == ["report (.html)", "report (.json)"]
+    page = app.get("html")[0].proto.body
+    assert "LIT report" in page and "threshold 0.3" in page and "stem_conv.conv" in page
+    assert page.count("data:image/png;base64,") == 3  # pruning curve, width profile, unused fraction
+    assert "Kept because" in page and "model output" in page
+    assert not any(c for c in app.code)  # no raw JSON on the page any more
+
+
+def test_report_json_keeps_the_inspect_schema(graded_ckpt):
+    import json
+
+    from lit.load import load
+    from lit.report import analyze
+    from lit_app import data
+
+    loaded = load(graded_ckpt)
+    doc = json.loads(data.report_json("graded", analyze(loaded.layers(), 0.3), 0.3))
+    assert doc["threshold"] == 0.3 and any(layer["name"] == "stem_conv.conv" for layer in doc["layers"])
 
 
 def test_state_dict_with_arch_gets_a_prune_preview(monkeypatch, tmp_path):

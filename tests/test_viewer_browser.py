@@ -158,7 +158,7 @@ def view_tab(page, name: str):
 
 
 def test_each_view_in_the_browser(browser, graded_ckpt):
-    """Overview chart, prune preview's pruning curve and width profile, compare with the preview."""
+    """Overview chart, prune preview's pruning curve and width profile, compare with the preview, report."""
     viewer = Viewer(graded_ckpt)
     try:
         page = browser.new_page(viewport={"width": 1400, "height": 1400})
@@ -174,5 +174,9 @@ def test_each_view_in_the_browser(browser, graded_ckpt):
         view_tab(page, "Compare").click()
         page.get_by_role("button", name="Compare with the pruned preview").click()
         expect(page.get_by_text("pruned preview of")).to_be_visible(timeout=90_000)
+        view_tab(page, "Report").click()
+        expect(page.get_by_role("heading", name="Kept because")).to_be_visible(timeout=90_000)
+        settle(page)
+        assert page.locator("figure img").count() == 3  # the report's own pictures, inlined
     finally:
         viewer.close()
