@@ -1,6 +1,7 @@
-"""Make docs/viewer.png: serve `lit view` on the bundled model and photograph it in headless Chromium.
+"""Make docs/viewer.png (and, with --views, docs/viewer_prune.png and docs/viewer_report.png): serve
+`lit view` on the bundled model and photograph it in headless Chromium.
 
-    python examples/screenshot.py [--layer NAME] [--out docs/viewer.png]
+    python examples/screenshot.py [--layer NAME] [--out docs/viewer.png] [--views]
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ def main() -> None:
     parser.add_argument("--layer", default="hourglasses.0.low2.up1.0.conv2")
     parser.add_argument("--threshold-steps", type=int, default=0, help="arrow presses on the threshold slider")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "viewer.png")
+    parser.add_argument("--views", action="store_true", help="also the prune preview and the report")
     args = parser.parse_args()
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -53,6 +55,15 @@ def main() -> None:
             page.wait_for_function("() => document.querySelectorAll('[data-stale=\"true\"]').length === 0")
             args.out.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(args.out))
+            if args.views:
+                for view, out in (("Prune preview", "viewer_prune.png"), ("Report", "viewer_report.png")):
+                    page.locator("[data-testid='stButtonGroup']").get_by_text(view, exact=True).click()
+                    page.get_by_text("width profile" if view == "Prune preview" else "Kept because").first.wait_for(
+                        timeout=120_000)
+                    time.sleep(1.0)
+                    page.wait_for_function("() => document.querySelectorAll('[data-stale=\"true\"]').length === 0")
+                    page.screenshot(path=str(args.out.parent / out), full_page=view == "Prune preview")
+                    print(f"wrote {args.out.parent / out}")
             browser.close()
     finally:
         server.terminate()
