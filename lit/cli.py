@@ -329,8 +329,6 @@ def _check(args) -> int:
 
 
 def _view(args) -> int:
-    import os
-
     from lit.load import load
 
     if args.host not in ("127.0.0.1", "localhost", "::1"):
@@ -353,7 +351,6 @@ def _view(args) -> int:
     for path in (args.model, args.compare):
         if path is not None:
             load(path, args.trust_pickle)  # fail here, with exit 2, before any server starts
-    app = Path(__file__).resolve().parent.parent / "lit_app" / "app.py"
     app_args = [str(args.model)] if args.model else []
     if args.trust_pickle:
         app_args.append("--trust-pickle")
@@ -362,33 +359,10 @@ def _view(args) -> int:
     if arch:
         app_args += ["--arch", json.dumps(arch)]
     app_args += ["--max-upload-mb", str(args.max_upload_mb)]
-    _prepare_viewer_imports()  # before the URL is printed: the first page no longer pays for them
-    from streamlit import config as streamlit_config
-    from streamlit.web import bootstrap
+    from lit_app.serve import serve  # the viewer package, not the library, knows Streamlit
 
-    flags = {"server_port": args.port, "server_address": args.host, "server_headless": True,
-             "browser_gatherUsageStats": False, "server_maxUploadSize": args.max_upload_mb,
-             "global_developmentMode": False, "client_toolbarMode": "minimal"}
-    os.environ["STREAMLIT_BROWSER_GATHER_USAGE_STATS"] = "false"
-    streamlit_config._main_script_path = str(app)
-    bootstrap.load_config_options(flag_options=flags)
-    host = f"[{args.host}]" if ":" in args.host else args.host
-    print(f"LIT viewer: http://{host}:{args.port}  (Ctrl-C to stop)", flush=True)
-    # the server runs in this process (signals stop it; no child to orphan), with the imports done
-    bootstrap.run(str(app), False, app_args, flags)
+    serve(app_args, args.host, args.port, args.max_upload_mb)
     return 0
-
-
-def _prepare_viewer_imports() -> None:
-    """What the viewer's first script run would otherwise import (torch, matplotlib, the page's modules)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot  # noqa: F401
-
-    import lit_app.data  # noqa: F401
-    import lit_app.figures  # noqa: F401
-    import lit.prune  # noqa: F401
 
 
 def _read_inputs(path: Path):
