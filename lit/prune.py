@@ -436,15 +436,20 @@ class SelfCheck:
 
 
 def zero_input_columns(module: nn.Module, positions: list[int]) -> None:
+    """Zero the weights reading input channels ``positions`` (conv, grouped conv, transposed conv, linear)."""
     groups = getattr(module, "groups", 1)
     with torch.no_grad():
         if module_layout(module) == "transposed":  # (C, F/g, *k)
             module.weight.index_fill_(0, torch.tensor(positions, dtype=torch.long), 0.0)
             return
-        per_in, per_out = module.weight.shape[1], module.weight.shape[0] // groups  # conv (F, C/g, *k), linear
-        for c in positions:
-            g = c // per_in
-            module.weight[g * per_out:(g + 1) * per_out, c - g * per_in] = 0.0
+        if groups == 1:  # conv (F, C, *k), linear (F, C)
+            module.weight.index_fill_(1, torch.tensor(positions, dtype=torch.long), 0.0)
+            return
+        per_in = module.weight.shape[1]  # grouped (F, C/g, *k): channel c is column c % per_in of group c // per_in
+        by_group = module.weight.view(groups, module.weight.shape[0] // groups, *module.weight.shape[1:])
+        for g in sorted({c // per_in for c in positions}):
+            local = torch.tensor([c - g * per_in for c in positions if c // per_in == g], dtype=torch.long)
+            by_group[g].index_fill_(1, local, 0.0)
 
 
 def masked_original(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
@@ -560,7 +565,7 @@ def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_TH
         raise LitBug(f"self-check failed: the pruned model differs from the masked original by "
                      f"{proof.max_error:.2e} of its largest output{where}; nothing written")
     return PruneResult(pruned, the_plan, count_params(model), count_params(pruned), count_macs(gm),
-                       count_macs(trace(pruned, example)), max_relative_change(reference, got), proof.max_error)
+                       plan_macs(gm, the_plan), max_relative_change(reference, got), proof.max_error)
 
 
 def members_text(members: list[str], limit: int = 3) -> str:
