@@ -36,13 +36,17 @@ def _common(parser: argparse.ArgumentParser, shape: bool = False) -> None:
     if shape:
         parser.add_argument("--input-shape", type=parse_shape, default=None,
                             help="example input shape, e.g. 1,2,256,256 (default: the shape the checkpoint records)")
-        parser.add_argument("--arch", metavar="MODULE:CALLABLE", default=None,
-                            help="build the model with your own code (e.g. torchvision.models:resnet18) and fill it "
-                                 "with MODEL's state_dict; nothing from the file runs")
-        parser.add_argument("--arch-kwargs", metavar="JSON", type=_json_object, default=None,
-                            help='keyword arguments for --arch, e.g. \'{"num_classes": 10}\'')
-        parser.add_argument("--arch-plan", metavar="PLAN.json", type=Path, default=None,
-                            help="reshape the --arch model to this prune plan first (for pruned state_dicts)")
+        _arch_flags(parser)
+
+
+def _arch_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--arch", metavar="MODULE:CALLABLE", default=None,
+                        help="build the model with your own code (e.g. torchvision.models:resnet18) and fill it "
+                             "with MODEL's state_dict; nothing from the file runs")
+    parser.add_argument("--arch-kwargs", metavar="JSON", type=_json_object, default=None,
+                        help='keyword arguments for --arch, e.g. \'{"num_classes": 10}\'')
+    parser.add_argument("--arch-plan", metavar="PLAN.json", type=Path, default=None,
+                        help="reshape the --arch model to this prune plan first (for pruned state_dicts)")
 
 
 def _json_object(text: str) -> dict:
@@ -127,10 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8501, help="port (default 8501)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--max-upload-mb", type=int, default=200, help="largest upload accepted (default 200 MB)")
-    p.add_argument("--arch", metavar="MODULE:CALLABLE", default=None,
-                   help="for a state_dict MODEL: build it with your code (as for prune), so previews work")
-    p.add_argument("--arch-kwargs", metavar="JSON", type=_json_object, default=None)
-    p.add_argument("--arch-plan", metavar="PLAN.json", type=Path, default=None)
+    _arch_flags(p)
     p.add_argument("--input-shape", type=parse_shape, default=None, help="example input shape for the preview")
     p.set_defaults(run=_view)
 
@@ -161,10 +162,9 @@ def _open_module(args, command: str, need_example: bool = True):
 
     loaded = load(args.model, args.trust_pickle)
     if getattr(args, "arch", None):
-        from lit.load import build_architecture, with_architecture
+        from lit.load import attach_architecture
 
-        plan = json.loads(_read_text(args.arch_plan)) if args.arch_plan else None
-        loaded = with_architecture(loaded, build_architecture(args.arch, args.arch_kwargs), plan)
+        loaded = attach_architecture(loaded, args.arch, args.arch_kwargs, args.arch_plan)
     elif getattr(args, "arch_plan", None) or getattr(args, "arch_kwargs", None):
         raise LitError("--arch-plan and --arch-kwargs go with --arch MODULE:CALLABLE")
     module = require_module(loaded, command)
@@ -172,13 +172,6 @@ def _open_module(args, command: str, need_example: bool = True):
         refuse_nonfinite(module, args.model)
     shape = args.input_shape or loaded.input_shape
     return loaded, module, example_input(shape, str(args.model)) if need_example else None, shape
-
-
-def _read_text(path: Path) -> str:
-    try:
-        return path.read_text()
-    except OSError as exc:
-        raise LitError(f"{path}: cannot read ({exc.strerror or exc})") from exc
 
 
 def _reporter(args):

@@ -116,6 +116,20 @@ def build_architecture(spec: str, kwargs: dict | None = None) -> nn.Module:
     return model
 
 
+def attach_architecture(loaded: LoadedModel, spec: str, kwargs: dict | None = None,
+                        plan_path: str | Path | None = None) -> LoadedModel:
+    """``--arch`` for any command: build ``spec(**kwargs)``, reshape it to the plan file if given, fill it."""
+    import json
+
+    plan = None
+    if plan_path is not None:
+        try:
+            plan = json.loads(Path(plan_path).read_text())
+        except (OSError, ValueError) as exc:
+            raise LitError(f"{plan_path}: not a readable prune plan ({first_line(exc)})") from exc
+    return with_architecture(loaded, build_architecture(spec, kwargs), plan)
+
+
 def with_architecture(loaded: LoadedModel, model: nn.Module, plan: dict | None = None) -> LoadedModel:
     """Fill ``model`` (built by the user's code, reshaped to a prune ``plan`` if given) with the file's
     state_dict, strictly: every key must match. Nothing from the file runs."""

@@ -20,7 +20,7 @@ from torch import fx, nn
 from lit.errors import LitBug
 from lit.layers import module_layout
 from lit.outputs import max_relative_change
-from lit.trace import batch_norm_owner, compute_nodes, layer_owner, output_shape, trace
+from lit.trace import batch_norm_owner, compute_nodes, layer_owner, output_shape, source_module, trace
 
 MERGE_TOLERANCE = 1e-4  # of the largest output; folding in float64 stays orders of magnitude below
 
@@ -92,8 +92,6 @@ def _reads_only_metadata(node: fx.Node) -> bool:
 
 
 def _why_not_foldable(gm: fx.GraphModule, bn_node: fx.Node, bn_name: str, uses: dict[str, int]) -> str | None:
-    from lit.trace import source_module
-
     bn = source_module(gm, bn_name)
     if bn.running_mean is None or bn.running_var is None:
         return "no running statistics (track_running_stats=False)"

@@ -38,11 +38,10 @@ def leaves(output) -> list[torch.Tensor]:
 
 def max_relative_change(reference, candidate) -> float:
     """max |a - b| / max |a| over every leaf (inf when the structures or shapes differ)."""
-    ref, got = leaves(reference), leaves(candidate)
-    if len(ref) != len(got) or any(a.shape != b.shape for a, b in zip(ref, got)):
+    if not same_structure(reference, candidate):
         return float("inf")
     worst = 0.0
-    for a, b in zip(ref, got):
+    for a, b in zip(leaves(reference), leaves(candidate)):
         if a.numel() == 0:
             continue
         a64, b64 = a.detach().double(), b.detach().double()

@@ -34,10 +34,9 @@ def open_path(path: str | Path, trust_pickle: bool = False, arch: dict | None = 
     state_dicts (lit view --arch): the user's code builds the model, the file fills it."""
     loaded = load(path, trust_pickle)
     if arch:
-        from lit.load import build_architecture, with_architecture
+        from lit.load import attach_architecture
 
-        plan = json.loads(Path(arch["plan"]).read_text()) if arch.get("plan") else None
-        loaded = with_architecture(loaded, build_architecture(arch["spec"], arch.get("kwargs")), plan)
+        loaded = attach_architecture(loaded, arch["spec"], arch.get("kwargs"), arch.get("plan"))
         if arch.get("input_shape"):
             loaded.input_shape = tuple(arch["input_shape"])
     return OpenedModel(loaded, str(path), open_path_key(path, trust_pickle) + (json.dumps(arch) if arch else ""))
