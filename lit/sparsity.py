@@ -6,15 +6,22 @@ One group per prunable channel class: every weight that reads it (each reader's 
 column, depthwise filters) and, with ``include_producers``, what makes it (filter rows,
 biases, BatchNorm scale and shift). After each optimizer step::
 
-    sparsity = lit.sparsity.ChannelSparsity(model, example, strength=1e-3)
+    sparsity = lit.sparsity.ChannelSparsity(model, example, strength=20)
     ...
     optimizer.step()
-    sparsity.step(lr)             # group soft-thresholding: w_g *= max(0, 1 - strength*lr*sqrt(|g|) / ||w_g||)
+    sparsity.step(lr)             # group soft-thresholding: w_g *= max(0, 1 - strength*lr*sqrt(k_g) / r_g)
     print(sparsity.summary())     # share of classes at zero, MACs a prune would leave
+
+r_g is the class's norm measured piece by piece against each layer's own scale (the RMS
+class norm of that weight; ``relative_norms``) and k_g the number of pieces, so a typical
+class shrinks by strength*lr of its layer's scale per step, and the weakest reach zero
+first. A class at zero stays at zero. ``settle(threshold)`` zeroes what ``lit prune
+--thresh threshold`` would still remove, for the last stretch of training and after it.
 
 Frozen classes (model inputs and outputs, unknown ops) are never penalized. The step is
 deterministic arithmetic on the parameters, so DistributedDataParallel ranks, whose
-parameters are identical after every optimizer step, stay bit-identical.
+parameters are identical after every optimizer step, stay bit-identical. ``target_macs``
+(a share of the original's) may be changed between steps, e.g. lowered on a schedule.
 """
 from __future__ import annotations
 
@@ -25,6 +32,7 @@ from torch import nn
 
 from lit.graph import ChannelGraph, LayerUse, build_channel_graph
 from lit.layers import module_layout
+from lit.significance import DEFAULT_THRESHOLD
 from lit.trace import source_module, trace
 
 
@@ -63,45 +71,57 @@ class _Slices:
     def squares(self) -> torch.Tensor:
         return self._view(self.param.detach()).double().pow(2).sum(1)
 
-    def sizes(self) -> torch.Tensor:
-        return torch.full((len(self.classes),), self._view(self.param.detach()).shape[1], dtype=torch.float64)
-
     def scale(self, factors: torch.Tensor) -> None:
         with torch.no_grad():
-            shape = [1] * self.param.dim()
             if self.groups > 1:
                 f, per = self.param.shape[:2]
                 factor = factors.reshape(self.groups, 1, per, *[1] * (self.param.dim() - 2))
                 view = self.param.view(self.groups, f // self.groups, per, *self.param.shape[2:])
                 view.mul_(factor.to(self.param.dtype))
-                return
-            shape[self.axis] = -1
-            self.param.mul_(factors.reshape(shape).to(self.param.dtype))
+            else:
+                shape = [1] * self.param.dim()
+                shape[self.axis] = -1
+                self.param.mul_(factors.reshape(shape).to(self.param.dtype))
+        self._flush_tiny()
+
+    def _flush_tiny(self) -> None:
+        """Zero entries 2^80 below the tensor's largest: the shrink keeps scaling entries no gradient restores
+        (rows of filters nothing reads any more) until they are subnormal, and subnormal weights make a CPU
+        run the unpruned model ~2.4x slower (measured, ONNX Runtime). They cannot move any float32 sum
+        their tensor's largest entry takes part in."""
+        with torch.no_grad():
+            magnitude = self.param.abs()
+            self.param.masked_fill_(magnitude < float(magnitude.max()) * 2.0**-80, 0.0)
 
 
 class ChannelSparsity:
     """Proximal group lasso over channel classes; see the module docstring."""
 
-    def __init__(self, model: nn.Module, example: torch.Tensor, strength: float = 1e-3,
+    def __init__(self, model: nn.Module, example: torch.Tensor, strength: float = 1.0,
                  include_producers: bool = False, target_macs: float | None = None, steer_every: int = 50):
         self.model = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
         self.example = example
         self.strength = float(strength)
         self.target_macs, self.steer_every, self.steps = target_macs, steer_every, 0
         was_training = self.model.training
-        gm = trace(self.model.eval(), example)
+        self.gm = trace(self.model.eval(), example)  # shares the model's modules: it sees every update
         self.model.train(was_training)
-        graph = build_channel_graph(gm)
-        self.classes = self._prunable_classes(graph)
+        self.graph = build_channel_graph(self.gm)
+        self.classes = self._prunable_classes(self.graph)
         self.readers: list[_Slices] = []
         self.producers: list[_Slices] = []
-        for use in graph.layers.values():
-            self._collect(gm, graph, use, include_producers)
-        sizes = torch.zeros(len(self.classes), dtype=torch.float64)
-        for part in self.readers + self.producers:
-            mask = part.classes >= 0
-            sizes.index_add_(0, part.classes[mask], part.sizes()[mask])
-        self.sqrt_sizes = sizes.sqrt()
+        for use in self.graph.layers.values():
+            self._collect(self.gm, self.graph, use, include_producers)
+        pieces = torch.zeros(len(self.classes), dtype=torch.float64)
+        for part in self.parts:
+            pieces.index_add_(0, part.classes[part.classes >= 0], torch.ones(int((part.classes >= 0).sum()),
+                                                                              dtype=torch.float64))
+        self.sqrt_pieces = pieces.sqrt()
+        self.dead = torch.zeros(len(self.classes), dtype=torch.bool)  # at zero, and kept there
+
+    @property
+    def parts(self) -> list[_Slices]:
+        return self.readers + self.producers
 
     @staticmethod
     def _prunable_classes(graph: ChannelGraph) -> dict[int, int]:
@@ -134,44 +154,75 @@ class ChannelSparsity:
                     self.producers.append(_Slices(param, 0, self._index(graph, use.inputs)))
 
     def group_norms(self) -> torch.Tensor:
+        """Per class, the L2 norm of all its weights (0 exactly when the class is at zero)."""
         squares = torch.zeros(len(self.classes), dtype=torch.float64)
-        for part in self.readers + self.producers:
+        for part in self.parts:
             mask = part.classes >= 0
             squares.index_add_(0, part.classes[mask], part.squares()[mask])
         return squares.sqrt()
+
+    def relative_norms(self) -> torch.Tensor:
+        """Per class, sqrt(sum over its pieces of (its norm in the piece / the piece's RMS class norm)^2).
+
+        Measured against each layer's own scale, because a layer followed by BatchNorm computes the same
+        function at any scale: an absolute penalty only shrinks whole layers (and, under Adam, whose step
+        does not shrink with them, ends in noise) instead of choosing channels within them."""
+        relative = torch.zeros(len(self.classes), dtype=torch.float64)
+        for part in self.parts:
+            mask = part.classes >= 0
+            squares = part.squares()[mask]
+            alive = squares[squares > 0]
+            if len(alive):
+                relative.index_add_(0, part.classes[mask], squares / alive.mean())
+        return relative.sqrt()
 
     def step(self, lr: float) -> None:
         """The proximal step of group lasso; call it right after ``optimizer.step()``."""
         if not self.classes:
             return
-        norms = self.group_norms()
-        threshold = self.strength * float(lr) * self.sqrt_sizes
+        norms = self.relative_norms()
+        threshold = self.strength * float(lr) * self.sqrt_pieces
         factors = torch.where(norms > threshold, 1.0 - threshold / norms.clamp_min(1e-300), torch.zeros_like(norms))
-        for part in self.readers + self.producers:
-            column = torch.ones(len(part.classes), dtype=torch.float64)
-            mask = part.classes >= 0
-            column[mask] = factors[part.classes[mask]]
-            part.scale(column)
+        self.dead |= factors == 0
+        self._scale(factors.masked_fill(self.dead, 0.0))
         self.steps += 1
         if self.target_macs is not None and self.steps % self.steer_every == 0:
             self._steer()
 
+    def _scale(self, factors: torch.Tensor) -> None:
+        for part in self.parts:
+            column = torch.ones(len(part.classes), dtype=torch.float64)
+            mask = part.classes >= 0
+            column[mask] = factors[part.classes[mask]]
+            part.scale(column)
+
+    def settle(self, threshold: float = DEFAULT_THRESHOLD) -> int:
+        """Set to zero (and keep there) every class that ``lit prune --thresh threshold`` would remove, so
+        that prune changes nothing. Call it for the last stretch of training (the network adapts to the
+        removal while it trains on) and once after the last step. Returns how many classes it zeroed."""
+        from lit.prune import Usage, backtrace
+
+        removed, _ = backtrace(Usage(self.gm, self.graph), self.graph, threshold)
+        newly = [self.classes[root] for root in removed if root in self.classes and not self.dead[self.classes[root]]]
+        if newly:
+            self.dead[torch.tensor(newly, dtype=torch.long)] = True
+            self._scale((~self.dead).double())
+        return len(newly)
+
     def _steer(self) -> None:
-        """Multiplicative steering of the strength towards the requested share of MACs left."""
+        """Multiplicative steering of the strength towards the requested share of MACs left: up by a quarter
+        while above it; halved once there, so that training then recovers under a near-zero penalty
+        (classes at zero stay at zero)."""
         now = self.summary()
-        self.strength *= 1.25 if now.macs_if_pruned > self.target_macs * now.macs_before else 0.8
+        self.strength *= 1.25 if now.macs_if_pruned > self.target_macs * now.macs_before else 0.5
 
     def summary(self) -> SparsitySummary:
         from lit.prune import count_macs, plan_macs, plan as make_plan
 
-        was_training = self.model.training
-        try:
-            gm = trace(self.model.eval(), self.example)
-            the_plan = make_plan(gm, threshold=1e-12, round_to=1)
-            zero = int((self.group_norms() == 0).sum())
-            return SparsitySummary(len(self.classes), zero, count_macs(gm), plan_macs(gm, the_plan), self.strength)
-        finally:
-            self.model.train(was_training)
+        the_plan = make_plan(self.gm, threshold=1e-12, round_to=1)  # the traced copy shares the model's weights
+        zero = int((self.group_norms() == 0).sum())
+        return SparsitySummary(len(self.classes), zero, count_macs(self.gm), plan_macs(self.gm, the_plan),
+                               self.strength)
 
 
 def zero_share(model: nn.Module, example: torch.Tensor) -> float:

@@ -18,7 +18,7 @@ def main(out: str) -> None:
     torch.manual_seed(0)  # the same init on every rank, as DDP expects
     model = ResNetLike()
     ddp = nn.parallel.DistributedDataParallel(model)
-    sparsity = ChannelSparsity(ddp, torch.randn(1, 3, 8, 8), strength=0.3)
+    sparsity = ChannelSparsity(ddp, torch.randn(1, 3, 8, 8), strength=50)
     generator = torch.Generator().manual_seed(rank)  # each rank its own data
     x = torch.randn(8, 3, 8, 8, generator=generator)
     optimizer = torch.optim.Adam(ddp.parameters(), lr=1e-2)

@@ -1,4 +1,5 @@
 """Issue 11: channel-class sparsity training (lit.sparsity) and the budget mode."""
+import copy
 import json
 import os
 import subprocess
@@ -44,7 +45,7 @@ def test_classes_reach_exact_zeros_and_prune_removes_them_exactly():
     torch.manual_seed(0)
     model = ResNetLike()
     example = torch.randn(1, 3, 8, 8)
-    sparsity = ChannelSparsity(model, example, strength=0.3)
+    sparsity = ChannelSparsity(model, example, strength=50)
     before = sparsity.summary()
     assert before.zero_classes == 0 and before.classes == 16 + 32  # the stream class (16) and a's hidden 32
     train(model, sparsity)
@@ -53,6 +54,50 @@ def test_classes_reach_exact_zeros_and_prune_removes_them_exactly():
     x = torch.randn(4, 3, 8, 8)
     result = lit.prune(model, x[:1], threshold=1e-9, round_to=1)  # only exact zeros go
     assert result.macs_after == after.macs_if_pruned
+    with torch.no_grad():
+        assert float((result.model(x) - model(x)).abs().max() / model(x).abs().max()) < 1e-5
+
+
+def test_the_penalty_chooses_channels_within_a_layer_whatever_its_scale():
+    """A conv followed by BatchNorm computes the same function at any scale; so must the proximal step."""
+    torch.manual_seed(0)
+    model = ResNetLike()
+    scaled = copy.deepcopy(model)
+    with torch.no_grad():
+        scaled.a[0].weight.mul_(100.0)  # BN after it: the same function
+    example = torch.randn(1, 3, 8, 8)
+    one, other = ChannelSparsity(model, example, strength=50), ChannelSparsity(scaled, example, strength=50)
+    assert torch.allclose(one.relative_norms(), other.relative_norms())
+    one.step(0.02)
+    other.step(0.02)
+    assert one.dead.any() and torch.equal(one.dead, other.dead)
+
+
+def test_classes_at_zero_stay_at_zero():
+    """Adam moves zero weights by about lr whatever their gradient: a class once at zero is kept there."""
+    torch.manual_seed(0)
+    model = ResNetLike()
+    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), strength=50)
+    train(model, sparsity, steps=40)
+    dead = sparsity.summary().zero_classes
+    assert dead > 0
+    sparsity.strength = 0.0  # no more shrinking: only the lock acts
+    train(model.train(), sparsity, steps=20, seed=1)
+    assert sparsity.summary().zero_classes == dead
+
+
+def test_settle_makes_prune_at_the_threshold_exact():
+    torch.manual_seed(0)
+    model = ResNetLike()
+    example = torch.randn(1, 3, 8, 8)
+    sparsity = ChannelSparsity(model, example, strength=20)
+    train(model, sparsity, steps=30)
+    x = torch.randn(4, 3, 8, 8)
+    assert lit.prune(model, example, threshold=0.3, round_to=1).max_output_change > 1e-3  # small, not zero
+    settled = sparsity.settle(0.3)
+    assert settled > 0 and sparsity.settle(0.3) == 0  # a fixed point: a second call finds nothing new
+    result = lit.prune(model.eval(), example, threshold=0.3, round_to=1)
+    assert result.macs_after < result.macs_before
     with torch.no_grad():
         assert float((result.model(x) - model(x)).abs().max() / model(x).abs().max()) < 1e-5
 
@@ -90,9 +135,16 @@ def test_ddp_ranks_stay_bit_identical(tmp_path):
 
 
 def test_budget_mode_hits_the_target_within_one_round_to_step():
+    """The bundled model was trained with lit.sparsity: its zero classes alone leave ~15% of the MACs, so a
+    looser budget is met by them, exactly; a tighter one is bisected to within one round-to step."""
     loaded = lit.load(lit.EXAMPLE_MODEL)
     example = torch.randn(loaded.input_shape)
-    for target in (0.5, 0.3):
+    zeros_only = lit.prune(loaded.module, example, threshold=1e-9, round_to=8)
+    floor = zeros_only.macs_after / zeros_only.macs_before
+    loose = lit.prune(loaded.module, example, round_to=8, target_macs=0.5)
+    assert loose.macs_after == zeros_only.macs_after and loose.max_output_change < 1e-5
+    for target in (0.12, 0.1):
+        assert target < floor
         result = lit.prune(loaded.module, example, round_to=8, target_macs=target)
         ratio = result.macs_after / result.macs_before
         assert ratio <= target and ratio > target - 0.08, (target, ratio)
@@ -109,3 +161,15 @@ def test_budget_mode_cli_on_a_full_pickle(tmp_path):
     assert "budget 60% of the parameters: threshold" in result.stdout
     doc = json.loads((tmp_path / "plan.json").read_text())
     assert doc["params_after"] <= 0.6 * doc["params_before"]
+
+
+def test_steering_raises_the_strength_above_the_target_and_halves_it_once_there():
+    torch.manual_seed(0)
+    model = ResNetLike()
+    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), strength=2.0, target_macs=0.5, steer_every=1)
+    sparsity.step(0.0)  # lr 0: nothing shrinks, all MACs left
+    assert sparsity.strength == 2.5
+    sparsity.strength = 1e9
+    sparsity.step(1.0)  # everything prunable collapses: far below the target
+    assert sparsity.summary().macs_if_pruned < 0.5 * sparsity.summary().macs_before
+    assert sparsity.strength == 0.5e9
