@@ -12,6 +12,7 @@ from pathlib import Path
 
 from lit import __version__
 from lit.errors import CheckFailed, LitBug, LitError, first_line
+from lit.criteria import CRITERIA
 from lit.prune import DEFAULT_ROUND_TO
 from lit.significance import DEFAULT_THRESHOLD
 
@@ -108,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="find the lowest threshold that leaves at most this share of the MACs (e.g. 0.5)")
     budget.add_argument("--target-params", type=float, default=None, metavar="FRACTION",
                         help="the same for the parameter count")
+    p.add_argument("--criterion", choices=CRITERIA, default="a4",
+                   help="channel importance: a4 (the reader's weights, default) or bn-scale (times the BatchNorm "
+                        "scale of what flows in, network slimming); see lit/criteria.py")
     _json_flag(p)
     p.set_defaults(run=_prune)
 
@@ -207,7 +211,7 @@ def _prune(args) -> int:
     if plan_path:
         check_output(plan_path, [args.model, out], args.force)
     loaded, module, example, shape = _open_module(args, "prune")
-    result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params)
+    result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params, args.criterion)
     if args.target_macs is not None or args.target_params is not None:
         which = "MACs" if args.target_macs is not None else "parameters"
         say(f"budget {args.target_macs or args.target_params:.0%} of the {which}: threshold {result.plan.threshold:.4g}")

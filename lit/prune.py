@@ -16,12 +16,13 @@ import torch
 import torch.nn.functional as F
 from torch import fx, nn
 
+from lit.criteria import batchnorm_scales, check_criterion, reader_patches
 from lit.errors import LitBug, LitError, first_line
 from lit.graph import ChannelGraph, LayerUse, UnionFind, build_channel_graph
 from lit.layers import module_layout
 from lit.outputs import max_relative_change, same_structure
 from lit.report import check_threshold
-from lit.significance import DEFAULT_THRESHOLD, patch_activation, significance_from_patches
+from lit.significance import DEFAULT_THRESHOLD, significance_from_patches
 from lit.trace import layer_owner, output_shape, source_module, trace
 
 READERS = ("dense", "grouped")  # roles whose weight has a column per input channel
@@ -47,6 +48,7 @@ class PrunePlan:
     layers: dict[str, LayerUse] = field(repr=False, default_factory=dict)  # the modules to slice
     keep: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept input positions
     keep_out: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept output positions
+    criterion: str = "a4"  # what the threshold was compared with (lit.criteria)
 
     @property
     def removes_anything(self) -> bool:
@@ -60,7 +62,7 @@ class PrunePlan:
 
     def to_json(self) -> dict:
         """threshold, round_to, groups and layers: what `lit prune --plan` writes (with the totals)."""
-        return {"threshold": self.threshold, "round_to": self.round_to,
+        return {"threshold": self.threshold, "round_to": self.round_to, "criterion": self.criterion,
                 "groups": [{"members": g.members, "width_before": g.width_before, "width_after": g.width_after,
                             "kept": g.kept, "frozen": g.frozen} for g in self.groups],
                 "layers": self.layers_json()}
@@ -76,7 +78,8 @@ class PrunePlan:
                 keep[name], keep_out[name] = [int(i) for i in entry["keep_in"]], [int(i) for i in entry["keep_out"]]
             groups = [Group(g["members"], g["width_before"], g["width_after"], g["kept"], g.get("frozen"))
                       for g in doc.get("groups", [])]
-            return cls(float(doc.get("threshold", 0.0)), int(doc.get("round_to", 1)), groups, layers, keep, keep_out)
+            return cls(float(doc.get("threshold", 0.0)), int(doc.get("round_to", 1)), groups, layers, keep, keep_out,
+                       str(doc.get("criterion", "a4")))
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise LitError(f"not a LIT prune plan (missing or bad {exc}); write one with `lit prune --plan`") from exc
 
@@ -134,19 +137,19 @@ def _layer_weight(gm: fx.GraphModule, node: fx.Node):
     return None, None
 
 
-class _Usage:
+class Usage:
     """Per dense layer: its patch-activation matrix (F, C), computed once."""
 
-    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph):
+    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, criterion: str = "a4"):
         self.graph = graph
+        scales = batchnorm_scales(gm, graph) if check_criterion(criterion) == "bn-scale" else None
         self.dense = []  # (use, patches (F, C/groups), groups): every layer that reads channels with a weight
         for use in graph.layers.values():
             if use.role not in READERS:
                 continue
             module = source_module(gm, use.name)
             groups = getattr(module, "groups", 1) if use.role == "grouped" else 1
-            patches, _ = patch_activation(module.weight, module_layout(module), groups)
-            self.dense.append((use, patches, groups))
+            self.dense.append((use, reader_patches(gm, graph, use, groups, criterion, scales), groups))
 
     def scores(self, removed: set[int]) -> dict[int, float]:
         """Class -> highest channel significance any consumer gives it, over the filters it keeps."""
@@ -171,7 +174,7 @@ def _all_classes(graph: ChannelGraph) -> set[int]:
     return {graph.find(i) for use in graph.layers.values() for i in (*use.inputs, *use.outputs)}
 
 
-def backtrace(usage: _Usage, graph: ChannelGraph, threshold: float, max_rounds: int = 50) -> tuple[set[int], dict[int, float]]:
+def backtrace(usage: Usage, graph: ChannelGraph, threshold: float, max_rounds: int = 50) -> tuple[set[int], dict[int, float]]:
     """Iterate to a fixed point: a class is removed when no consumer gives it significance >= threshold
     over the filters that consumer keeps in the previous round.
 
@@ -252,10 +255,11 @@ class Planner:
     """The channel graph and every reader's patch activations of one traced model, computed once; plans
     for any threshold come from them (the budget search asks for many)."""
 
-    def __init__(self, gm: fx.GraphModule):
+    def __init__(self, gm: fx.GraphModule, criterion: str = "a4"):
         self.gm = gm
         self.graph = build_channel_graph(gm)
-        self.usage = _Usage(gm, self.graph)
+        self.criterion = criterion
+        self.usage = Usage(gm, self.graph, criterion)
         self.member_sets = _groups(self.graph)
 
     def plan(self, threshold: float, round_to: int = 1) -> PrunePlan:
@@ -276,7 +280,7 @@ class Planner:
             groups.append(Group(members, len(space), len(kept[members[0]]), kept, "; ".join(reasons[:3]) or None))
         keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
         keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
-        return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out)
+        return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion)
 
     def for_budget(self, target: float, measure: str = "macs", round_to: int = 1) -> PrunePlan:
         """The plan with the lowest threshold whose MACs (or parameters) are at most ``target`` of the
@@ -300,8 +304,8 @@ class Planner:
         return best
 
 
-def plan(gm: fx.GraphModule, threshold: float, round_to: int = 1) -> PrunePlan:
-    return Planner(gm).plan(threshold, round_to)
+def plan(gm: fx.GraphModule, threshold: float, round_to: int = 1, criterion: str = "a4") -> PrunePlan:
+    return Planner(gm, criterion).plan(threshold, round_to)
 
 
 def _planned_fraction(the_plan: PrunePlan, name: str | None) -> float:
@@ -532,16 +536,17 @@ def second_input(example: torch.Tensor, seed: int = 1) -> torch.Tensor:
 
 
 def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
-          target_macs: float | None = None, target_params: float | None = None) -> PruneResult:
+          target_macs: float | None = None, target_params: float | None = None, criterion: str = "a4") -> PruneResult:
     """Plan, apply and prove: the pruned model must compute what the masked original computes, on
     ``example`` and on a second seeded input (``SelfCheck``); otherwise LitBug is raised and nothing
     is returned. ``max_output_change`` is what the threshold cost (pruned vs the original).
+    ``criterion`` picks the importance (lit.criteria: "a4", the default, or "bn-scale").
 
     With ``target_macs`` (or ``target_params``), a fraction of the original's, the threshold is the
     lowest that meets the budget (``result.plan.threshold``) and ``threshold`` is ignored."""
     model = model.eval()
     gm = trace(model, example)
-    planner = Planner(gm)
+    planner = Planner(gm, criterion)
     if target_macs is not None and target_params is not None:
         raise LitError("give one budget: --target-macs or --target-params")
     if target_macs is not None or target_params is not None:
