@@ -4,7 +4,8 @@
 
 Prints a table (parameters, MACs, PCKh@0.5, median error, ONNX Runtime latency per stage) and
 writes, with --json, exactly {"original"|"pruned"|"finetuned"|"merged": {"params", "macs",
-"pckh@0.5", "median_error", "ort_ms"}, "check": {"max_rel_err"}}. --quick runs the same
+"pckh@0.5", "median_error", "ort_ms", "ort_ms_1thread"}, "check": {"max_rel_err"}} (ONNX
+Runtime with 2 threads, this machine's cores, and with 1). --quick runs the same
 mechanics small (for CI) and asserts them, not the accuracy.
 """
 from __future__ import annotations
@@ -82,8 +83,9 @@ def main() -> int:
     print(f"merge: folded {len(merge.folded)} BatchNorm, graph ops {merge.layers_before} -> {merge.layers_after}")
     rows["merged"], errors["merged"] = measure(merge.model, example, samples)
     models = {"original": model, "pruned": pruned.model, "finetuned": finetuned, "merged": merge.model}
-    for stage, seconds in ort_latencies(models, example, repeats).items():
-        rows[stage]["ort_ms"] = round(seconds * 1e3, 3)
+    for threads, key in ((2, "ort_ms"), (1, "ort_ms_1thread")):
+        for stage, seconds in ort_latencies(models, example, repeats, threads=threads).items():
+            rows[stage][key] = round(seconds * 1e3, 3)
 
     with tempfile.TemporaryDirectory() as tmp:
         onnx_path = Path(tmp) / "final.onnx"
@@ -92,15 +94,16 @@ def main() -> int:
         comparison = parity_check(finetuned, onnx_path, inputs, rtol=1e-4, atol_scale=1e-4)
     check = {"max_rel_err": max(c.max_rel_error for c in comparison)}
 
-    print(f"\n{'stage':10} {'params':>10} {'MMAC':>8} {'PCKh@0.5':>9} {'median err':>11} {'ORT ms':>8}")
+    print(f"\n{'stage':10} {'params':>10} {'MMAC':>8} {'PCKh@0.5':>9} {'median err':>11} {'ORT ms':>8} {'1 thread':>9}")
     for stage, r in rows.items():
         print(f"{stage:10} {r['params']:10,} {r['macs'] / 1e6:8.1f} {r['pckh@0.5']:9.2f} {r['median_error']:11.4f} "
-              f"{r['ort_ms']:8.2f}")
+              f"{r['ort_ms']:8.2f} {r['ort_ms_1thread']:9.2f}")
     print(f"check (merged ONNX vs fine-tuned PyTorch): max rel err {check['max_rel_err']:.2e}, "
           f"{'match' if all(c.passed for c in comparison) else 'MISMATCH'}")
     o, m = rows["original"], rows["merged"]
     print(f"original -> final: {100 * (1 - m['params'] / o['params']):.1f}% fewer parameters, "
-          f"{o['ort_ms'] / m['ort_ms']:.2f}x faster in ONNX Runtime, PCKh@0.5 {o['pckh@0.5']:.2f} -> {m['pckh@0.5']:.2f}")
+          f"{o['ort_ms'] / m['ort_ms']:.2f}x faster in ONNX Runtime ({o['ort_ms_1thread'] / m['ort_ms_1thread']:.2f}x on "
+          f"1 thread), PCKh@0.5 {o['pckh@0.5']:.2f} -> {m['pckh@0.5']:.2f}")
 
     document = {**rows, "check": check}
     if args.json:

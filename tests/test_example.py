@@ -58,6 +58,6 @@ def test_pipeline_quick(tmp_path):
     doc = json.loads(out.read_text())
     assert set(doc) == {"original", "pruned", "finetuned", "merged", "check"}
     for stage in ("original", "pruned", "finetuned", "merged"):
-        assert set(doc[stage]) == {"params", "macs", "pckh@0.5", "median_error", "ort_ms"}
+        assert set(doc[stage]) == {"params", "macs", "pckh@0.5", "median_error", "ort_ms", "ort_ms_1thread"}
     assert set(doc["check"]) == {"max_rel_err"} and doc["check"]["max_rel_err"] < 1e-4
     assert doc["pruned"]["params"] < doc["original"]["params"]

@@ -1,0 +1,80 @@
+"""Where ONNX Runtime's time goes, before and after pruning: per-operator kernel time from ORT's
+profiler, and what is left outside the kernels, with 2 threads (this machine's cores) and 1.
+
+    python bench/ort_time_bench.py [MODEL] [--thresh 0.05] [--round-to 8] [--runs 200]
+
+Both models are BatchNorm-merged and exported the same way, run on one real 2x128x128 frame.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import onnxruntime as ort
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+from examples.evaluate import VALIDATION_SEED  # noqa: E402
+from examples.synthetic_pose import batch  # noqa: E402
+from lit import EXAMPLE_MODEL, load, merge, prune  # noqa: E402
+from lit.onnx_io import export  # noqa: E402
+
+
+def profile(path: Path, feed: dict, threads: int, runs: int, prefix: str) -> tuple[float, float, collections.Counter, int]:
+    """(wall ms per run, kernel ms per run, kernel ms by operator type, nodes)."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.enable_profiling = True
+    options.profile_file_prefix = prefix
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    for _ in range(20):
+        session.run(None, feed)
+    start = time.perf_counter()
+    for _ in range(runs):
+        session.run(None, feed)
+    wall = (time.perf_counter() - start) / runs * 1e3
+    events = json.loads(Path(session.end_profiling()).read_text())
+    by_op, nodes = collections.Counter(), set()
+    for event in events:
+        if event.get("cat") == "Node" and event["name"].endswith("_kernel_time"):
+            by_op[event["args"]["op_name"]] += event["dur"] / 1e3 / (runs + 20)
+            nodes.add(event["name"])
+    return wall, sum(by_op.values()), by_op, len(nodes)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("model", nargs="?", type=Path, default=Path(EXAMPLE_MODEL))
+    parser.add_argument("--thresh", type=float, default=0.05)
+    parser.add_argument("--round-to", type=int, default=8)
+    parser.add_argument("--runs", type=int, default=200)
+    args = parser.parse_args()
+    loaded = load(args.model)
+    example = batch(1, VALIDATION_SEED, size=loaded.input_shape[-1])[0]
+    pruned = prune(loaded.module, example, args.thresh, args.round_to)
+    models = {"original": merge(loaded.module, example).model, "pruned": merge(pruned.model, example).model}
+    print(f"MACs {pruned.macs_before / 1e6:.1f} M -> {pruned.macs_after / 1e6:.1f} M "
+          f"({pruned.macs_before / pruned.macs_after:.2f}x fewer)")
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = {}
+        for name, model in models.items():
+            paths[name] = Path(tmp) / f"{name}.onnx"
+            export(model, example, paths[name])
+        feed = {"input": example.numpy()}
+        for threads in (2, 1):
+            rows = {name: profile(path, feed, threads, args.runs, f"{tmp}/{name}{threads}") for name, path in paths.items()}
+            (w0, k0, ops0, n0), (w1, k1, ops1, n1) = rows["original"], rows["pruned"]
+            print(f"\n{threads} thread(s): wall {w0:.2f} -> {w1:.2f} ms ({w0 / w1:.2f}x), kernels {k0:.2f} -> {k1:.2f} ms "
+                  f"({k0 / k1:.2f}x), outside kernels {w0 - k0:.2f} -> {w1 - k1:.2f} ms, nodes {n0} -> {n1}")
+            for op in sorted(ops0, key=lambda o: -ops0[o])[:6]:
+                print(f"  {op:16} {ops0[op]:6.2f} -> {ops1.get(op, 0.0):6.2f} ms")
+
+
+if __name__ == "__main__":
+    main()
