@@ -4,9 +4,11 @@
 
 For the default SHG and for two 2048x2048x3x3 layers. "first visit" is from the moment
 `lit view` prints its URL to a settled page (model load, analysis, figures; `lit view` has
-done the heavy imports before printing), median of 5 fresh servers (goals: 2.5 s and 3 s);
-"warm" a new browser context afterwards (Streamlit's caches hold the results); "next
-layer" is pressing next on a settled page, to a layer never drawn before (goal 1 s).
+done the heavy imports before printing, and draws the first page while the browser loads),
+median of 5 fresh servers (goals: 2.5 s and 3 s); "from command" is the same visit timed
+from starting `lit view`, what a user who opens the URL at once waits in all; "warm" a new
+browser context afterwards (Streamlit's caches hold the results); "next layer" is pressing
+next at once on a settled page (the page prefetches the next layer meanwhile; goal 1 s).
 """
 from __future__ import annotations
 
@@ -34,14 +36,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def serve(model: Path) -> tuple[subprocess.Popen, str, float]:
-    """Start `lit view`; returns when it has printed its URL (and that moment)."""
+def serve(model: Path) -> tuple[subprocess.Popen, str, float, float]:
+    """Start `lit view`; returns when it has printed its URL (and the moments it started and printed)."""
     port = free_port()
+    started = time.perf_counter()
     process = subprocess.Popen([sys.executable, "-m", "lit", "view", str(model), "--port", str(port)],
                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     for line in process.stdout:
         if line.startswith("LIT viewer:"):
-            return process, f"http://127.0.0.1:{port}/", time.perf_counter()
+            return process, f"http://127.0.0.1:{port}/", started, time.perf_counter()
     raise RuntimeError("viewer did not start")
 
 
@@ -55,8 +58,8 @@ def wait_until_up(url: str) -> None:
     raise RuntimeError("viewer did not come up")
 
 
-def first_visit(browser, model: Path) -> float:
-    process, url, printed = serve(model)
+def first_visit(browser, model: Path) -> tuple[float, float]:
+    process, url, started, printed = serve(model)
     try:
         wait_until_up(url)
         context = browser.new_context(viewport={"width": 1400, "height": 1400})
@@ -64,9 +67,9 @@ def first_visit(browser, model: Path) -> float:
         page.goto(url)
         page.get_by_text("used channels → used filters").wait_for(timeout=120_000)
         page.wait_for_function(SETTLED, timeout=120_000)
-        seconds = time.perf_counter() - printed
+        now = time.perf_counter()
         context.close()
-        return seconds
+        return now - printed, now - started
     finally:
         process.terminate()
         process.wait(30)
@@ -105,19 +108,22 @@ def main() -> None:
             browser = p.chromium.launch(executable_path="/usr/bin/chromium",
                                         args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"])
             for name, model in [("default SHG", shg), ("2048x2048x3x3 layers", big)]:
-                firsts = sorted(first_visit(browser, model) for _ in range(5))
-                process, url, _ = serve(model)
+                visits = [first_visit(browser, model) for _ in range(5)]
+                firsts = sorted(v[0] for v in visits)
+                from_command = sorted(v[1] for v in visits)[2]
+                process, url, _, _ = serve(model)
                 try:
                     wait_until_up(url)
                     visit(browser, url, step=False)
                     warm, next_layer = visit(browser, url, step=True)
                 finally:
                     process.terminate()
-                rows.append((name, firsts[2], firsts[0], firsts[-1], warm, next_layer))
+                rows.append((name, firsts[2], firsts[0], firsts[-1], from_command, warm, next_layer))
             browser.close()
-    print(f"{'model':24} {'first visit s (median of 5, range)':>36} {'warm open s':>12} {'next layer s':>13}")
-    for name, median, low, high, warm, next_layer in rows:
-        print(f"{name:24} {median:18.2f} ({low:.2f}-{high:.2f}) {warm:17.2f} {next_layer:13.2f}")
+    print(f"{'model':24} {'first visit s (median of 5, range)':>36} {'from command s':>15} {'warm open s':>12} "
+          f"{'next layer s':>13}")
+    for name, median, low, high, from_command, warm, next_layer in rows:
+        print(f"{name:24} {median:18.2f} ({low:.2f}-{high:.2f}) {from_command:15.2f} {warm:12.2f} {next_layer:13.2f}")
 
 
 if __name__ == "__main__":

@@ -1,104 +1,17 @@
 """LIT viewer: `lit view [MODEL]` serves this page (streamlit run lit_app/app.py -- MODEL ...)."""
 from __future__ import annotations
 
-import argparse
 import hashlib
-import json
 import sys
 
 import streamlit as st
 
 from lit.errors import LitBug, LitError
 from lit.prune import DEFAULT_ROUND_TO
-from lit.report import LayerReport, check_threshold
-from lit.significance import DEFAULT_THRESHOLD, Significance, significance
-from lit_app import data, figures
+from lit.significance import DEFAULT_THRESHOLD
+from lit_app import cache, data, figures
 
-DEFAULT_UPLOAD_MB = 200
 VIEWS = ["Layer", "Overview", "Prune preview", "Compare", "Report"]
-
-
-def app_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="lit-viewer")
-    parser.add_argument("model", nargs="?")
-    parser.add_argument("--trust-pickle", action="store_true")
-    parser.add_argument("--compare", default=None)
-    parser.add_argument("--max-upload-mb", type=int, default=DEFAULT_UPLOAD_MB)
-    parser.add_argument("--arch", default=None, help="JSON: spec, kwargs, plan, input_shape (from lit view --arch)")
-    return parser.parse_known_args(argv)[0]
-
-
-@st.cache_resource(max_entries=6, show_spinner="Loading model…")
-def cached_path_model(path: str, key: str, trust_pickle: bool, arch: str | None = None) -> data.OpenedModel:
-    return data.open_path(path, trust_pickle, json.loads(arch) if arch else None)
-
-
-@st.cache_resource(max_entries=1)
-def cached_default_model() -> data.OpenedModel:
-    return data.open_default()
-
-
-@st.cache_resource(max_entries=6, show_spinner="Reading upload…")
-def cached_upload(name: str, digest: str, _payload: bytes) -> data.OpenedModel:
-    return data.open_upload(name, _payload)
-
-
-def layer_named(opened: data.OpenedModel, name: str):
-    return next(layer for layer in opened.loaded.layers() if layer.name == name)
-
-
-@st.cache_resource(max_entries=4096, show_spinner=False)
-def cached_significance(model_key: str, name: str, _opened: data.OpenedModel) -> Significance:
-    """A.4 does not depend on the threshold: computed once per layer, shared read-only (no copy per hit)."""
-    layer = layer_named(_opened, name)
-    return significance(layer.weight, layer.layout, layer.groups)
-
-
-@st.cache_data(max_entries=256, show_spinner=False)
-def layer_pngs(model_key: str, name: str, threshold: float, _opened: data.OpenedModel) -> dict:
-    layer = layer_named(_opened, name)
-    sig = cached_significance(model_key, name, _opened)
-    image = cached_image(model_key, name, _opened)
-    return {
-        "matrix": figures.to_png(figures.layer_figure(layer, sig, threshold, image)),
-        "channels": figures.to_png(figures.usage_histogram(sig.channel_significance, threshold, "channels", "F")),
-        "filters": figures.to_png(figures.usage_histogram(sig.filter_significance, threshold, "filters", "H")),
-        "weights": cached_distribution(model_key, name, _opened),
-        "unused_channels": len(sig.unused_channels(threshold)),
-        "unused_filters": len(sig.unused_filters(threshold)),
-        "nonfinite": sig.nonfinite_weights,
-        "block": image.block,
-        "pixels": image.pixels.shape,
-    }
-
-
-@st.cache_data(max_entries=32, show_spinner=False)
-def cached_image(model_key: str, name: str, _opened: data.OpenedModel) -> figures.MatrixImage:
-    layer = layer_named(_opened, name)
-    return figures.weight_image(layer)
-
-
-@st.cache_data(max_entries=64, show_spinner=False)
-def cached_distribution(model_key: str, name: str, _opened: data.OpenedModel) -> bytes:
-    layer = layer_named(_opened, name)
-    return figures.to_png(figures.weight_distribution(layer.weight))
-
-
-def layer_reports(model_key: str, threshold: float, _opened: data.OpenedModel) -> list[LayerReport]:
-    check_threshold(threshold)
-    return [LayerReport(layer, cached_significance(model_key, layer.name, _opened), threshold)
-            for layer in _opened.loaded.layers()]
-
-
-@st.cache_data(max_entries=16, show_spinner="Planning the pruned model…")
-def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.OpenedModel,
-                 target_macs: float | None = None) -> data.PrunePreview:
-    return data.prune_preview(_opened.loaded, threshold, round_to, target_macs)
-
-
-@st.cache_resource(max_entries=6, show_spinner="Tracing the channel graph…")
-def cached_channel_groups(model_key: str, _opened: data.OpenedModel) -> dict:
-    return data.channel_groups(_opened.loaded)
 
 
 def go_to_layer(name: str) -> None:
@@ -110,7 +23,7 @@ def channel_group_panel(opened: data.OpenedModel, name: str) -> None:
     if not opened.loaded.prunable:
         return
     try:
-        group = cached_channel_groups(opened.key, opened).get(name)
+        group = cache.cached_channel_groups(opened.key, opened).get(name)
     except LitError as exc:
         st.caption(f"channel group: {exc}")
         return
@@ -133,20 +46,12 @@ def channel_group_panel(opened: data.OpenedModel, name: str) -> None:
                     st.caption(f"… and {len(names) - 16} more")
 
 
-@st.cache_data(max_entries=8, show_spinner="Computing the pruning curve…")
-def cached_curve(model_key: str, round_to: int, _opened: data.OpenedModel) -> list[dict]:
-    return data.pruning_curve(_opened.loaded, round_to)
-
-
 def open_main(args) -> data.OpenedModel:
     upload = st.session_state.get("upload")
     if upload is not None:
         payload = upload.getvalue()
-        return cached_upload(upload.name, hashlib.sha256(payload).hexdigest(), payload)
-    if args.model:
-        return cached_path_model(args.model, data.open_path_key(args.model, args.trust_pickle), args.trust_pickle,
-                                 args.arch)
-    return cached_default_model()
+        return cache.cached_upload(upload.name, hashlib.sha256(payload).hexdigest(), payload)
+    return cache.open_named(args)
 
 
 def fail(message: str) -> None:
@@ -184,7 +89,7 @@ def layer_view(opened: data.OpenedModel, threshold: float) -> None:
     nxt.button("next ▶", on_click=step_layer, args=(names, 1), use_container_width=True)
     name = st.session_state["layer"]
     layer = layers[names.index(name)]
-    shown = layer_pngs(opened.key, name, threshold, opened)
+    shown = cache.layer_pngs(opened.key, name, threshold, opened)
     kh_kw = "x".join(map(str, layer.kernel))
     used_c, used_f = layer.channels - shown["unused_channels"], layer.filters - shown["unused_filters"]
     st.subheader(f"(A) {name}")
@@ -205,6 +110,8 @@ def layer_view(opened: data.OpenedModel, threshold: float) -> None:
                                  ["(F) channel usage", "(G) weight distribution", "(H) filter usage"]):
         col.image(shown[key], caption=caption)
         col.download_button(f"{caption} PNG", shown[key], f"{name}_{key}.png", "image/png", on_click="ignore")
+    index = names.index(name)
+    cache.prefetch(opened, [names[(index + 1) % len(names)], names[index - 1]], threshold)
 
 
 def open_selected_row() -> None:
@@ -216,7 +123,7 @@ def open_selected_row() -> None:
 
 
 def overview_view(opened: data.OpenedModel, threshold: float) -> None:
-    reports = layer_reports(opened.key, threshold, opened)
+    reports = cache.layer_reports(opened.key, threshold, opened)
     rows = data.overview_rows(reports)
     st.session_state["overview_names"] = [r["layer"] for r in rows]
     total_c = sum(r["channels"] for r in rows)
@@ -240,7 +147,7 @@ def prune_view(opened: data.OpenedModel, threshold: float, round_to: int) -> Non
     if st.toggle("prune to a MACs budget instead of the threshold", key="use_budget"):
         target = st.slider("MACs left (share of the original)", 0.05, 1.0, 0.5, 0.05, key="budget")
     try:
-        preview = cached_prune(opened.key, threshold, round_to, opened, target)
+        preview = cache.cached_prune(opened.key, threshold, round_to, opened, target)
     except (LitError, LitBug) as exc:
         st.error(str(exc))
         return
@@ -256,7 +163,7 @@ def prune_view(opened: data.OpenedModel, threshold: float, round_to: int) -> Non
         st.caption(f"threshold {preview.threshold:.4g} is the lowest that leaves at most {target:.0%} of the MACs")
     if not preview.removes_anything:
         st.success(f"Nothing unused at threshold {threshold:.2f}.")
-    curve = cached_curve(opened.key, round_to, opened)
+    curve = cache.cached_curve(opened.key, round_to, opened)
     curve_png = figures.to_png(figures.pruning_curve(curve, preview.threshold))
     st.image(curve_png, caption="pruning curve: what each threshold leaves, and what it costs")
     st.download_button("curve PNG", curve_png, "pruning_curve.png", "image/png", on_click="ignore")
@@ -277,16 +184,16 @@ def compare_view(opened: data.OpenedModel, args, threshold: float, round_to: int
     try:
         if upload is not None:
             payload = upload.getvalue()
-            other = cached_upload(upload.name, hashlib.sha256(payload).hexdigest(), payload)
+            other = cache.cached_upload(upload.name, hashlib.sha256(payload).hexdigest(), payload)
         elif args.compare:
-            other = cached_path_model(args.compare, data.open_path_key(args.compare, args.trust_pickle),
+            other = cache.cached_path_model(args.compare, data.open_path_key(args.compare, args.trust_pickle),
                                       args.trust_pickle)
     except LitError as exc:
         st.error(str(exc))
         return
     if other is None and st.button("Compare with the pruned preview", key="compare_preview"):
         try:
-            preview = cached_prune(opened.key, threshold, round_to, opened)
+            preview = cache.cached_prune(opened.key, threshold, round_to, opened)
         except (LitError, LitBug) as exc:
             st.error(str(exc))
             return
@@ -296,7 +203,7 @@ def compare_view(opened: data.OpenedModel, args, threshold: float, round_to: int
                 "`lit view A --compare B`.")
         return
     st.markdown(f"A: **{opened.label}** · B: **{other.label}**")
-    rows = data.compare_rows(layer_reports(opened.key, threshold, opened), layer_reports(other.key, threshold, other))
+    rows = data.compare_rows(cache.layer_reports(opened.key, threshold, opened), cache.layer_reports(other.key, threshold, other))
     st.dataframe(rows, hide_index=True)
 
 
@@ -308,13 +215,13 @@ def unused_chart(rows: list[dict]) -> bytes:
 
 def report_view(opened: data.OpenedModel, threshold: float, round_to: int) -> None:
     """The report as a document on the page, and the same as one self-contained HTML file."""
-    reports = layer_reports(opened.key, threshold, opened)
+    reports = cache.layer_reports(opened.key, threshold, opened)
     rows = data.overview_rows(reports)
     pictures, preview = {"unused": unused_chart(rows)}, None
     if opened.loaded.prunable:
         try:
-            preview = cached_prune(opened.key, threshold, round_to, opened)
-            pictures["curve"] = figures.to_png(figures.pruning_curve(cached_curve(opened.key, round_to, opened),
+            preview = cache.cached_prune(opened.key, threshold, round_to, opened)
+            pictures["curve"] = figures.to_png(figures.pruning_curve(cache.cached_curve(opened.key, round_to, opened),
                                                                      preview.threshold))
             pictures["profile"] = figures.to_png(figures.width_profile(preview.groups))
         except (LitError, LitBug) as exc:
@@ -330,7 +237,7 @@ def report_view(opened: data.OpenedModel, threshold: float, round_to: int) -> No
 
 def main() -> None:
     st.set_page_config(page_title="LIT — Layer Inspection Tool", layout="wide")
-    args = app_args(sys.argv[1:])
+    args = cache.viewer_args(sys.argv[1:])
     threshold, round_to = sidebar(args)
     try:
         opened = open_main(args)

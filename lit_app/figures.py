@@ -2,32 +2,32 @@
 
 Letters as in the thesis: (B) weight matrix, (C) colour key, (D) channel significance,
 (E) filter significance, (F) channel usage histogram, (G) |w| distribution with a fitted
-normal, (H) filter usage histogram. One figure per plot, Agg backend; `to_png` closes it.
+normal, (H) filter usage histogram. One Figure per plot, drawn by Agg; pyplot is never used
+(no global figure registry: figures can be drawn from the viewer's prefetch thread).
 """
 from __future__ import annotations
 
 import io
 import math
+import threading
 from dataclasses import dataclass
 
-import matplotlib
+import numpy as np
+import torch
+import torch.nn.functional as F
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import LinearSegmentedColormap
+from matplotlib.figure import Figure
+from matplotlib.patches import StepPatch
+from matplotlib.ticker import MaxNLocator
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
-from matplotlib.colors import LinearSegmentedColormap  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.patches import StepPatch  # noqa: E402
-from matplotlib.ticker import MaxNLocator  # noqa: E402
-
-from lit.layers import Layer  # noqa: E402
-from lit.significance import Significance, all_finite, filter_major  # noqa: E402
+from lit.layers import Layer
+from lit.significance import Significance, all_finite, filter_major
 
 # odd N: the middle entry, where 0 lands with symmetric limits, is exactly white
 WEIGHT_CMAP = LinearSegmentedColormap.from_list("lit_weights", [(0.13, 0.35, 0.80), (1, 1, 1), (0.80, 0.10, 0.10)], N=255)
 USED, UNUSED = "#4c72b0", "#dd8452"
+_DRAWING = threading.Lock()  # Agg's text rendering shares font objects between threads (the viewer's prefetch)
 MAX_PIXELS = 768  # per axis: about what the matrix axes show on screen; beyond it, max-|w| pooling
 
 
@@ -85,10 +85,17 @@ def weight_image(layer: Layer, max_pixels: int = MAX_PIXELS) -> MatrixImage:
     return MatrixImage(pixels.contiguous().numpy(), channels, filters, (kh, kw), block, limit)
 
 
+def _figure(**kwargs) -> Figure:
+    """A Figure on its own Agg canvas: no pyplot, no global registry."""
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
 def layer_figure(layer: Layer, sig: Significance, threshold: float, image: MatrixImage | None = None) -> Figure:
     """(B) weight matrix with (C) colour key, (D) channel bars beside its rows, (E) filter bars below its columns."""
     image = image or weight_image(layer)
-    fig = plt.figure(figsize=(10, 8))  # fixed margins: constrained layout costs more than the drawing
+    fig = _figure(figsize=(10, 8))  # fixed margins: constrained layout costs more than the drawing
     grid = fig.add_gridspec(2, 3, width_ratios=[5, 1.2, 0.25], height_ratios=[5, 1.2], left=0.08, right=0.92,
                             bottom=0.07, top=0.94, wspace=0.08, hspace=0.1)
     ax_b = fig.add_subplot(grid[0, 0])
@@ -138,7 +145,8 @@ def _only(values: np.ndarray, indices: np.ndarray, fill: float) -> np.ndarray:
 
 
 def _small_figure():
-    fig, ax = plt.subplots(figsize=(4.5, 3))
+    fig = _figure(figsize=(4.5, 3))
+    ax = fig.subplots()
     fig.subplots_adjust(left=0.16, right=0.97, bottom=0.17, top=0.88)
     return fig, ax
 
@@ -206,7 +214,8 @@ def _abs_histogram(flat: torch.Tensor, bins: int, chunk: int = 1 << 21):
 
 def unused_fraction_chart(names: list[str], channel_fraction: list[float], filter_fraction: list[float]) -> Figure:
     """Overview: share of unused channels and filters per layer, in network order."""
-    fig, ax = plt.subplots(figsize=(10, 3.2), layout="constrained")
+    fig = _figure(figsize=(10, 3.2), layout="constrained")
+    ax = fig.subplots()
     x = np.arange(len(names))
     ax.bar(x - 0.2, channel_fraction, 0.4, label="channels", color=USED)
     ax.bar(x + 0.2, filter_fraction, 0.4, label="filters", color=UNUSED)
@@ -221,7 +230,8 @@ def unused_fraction_chart(names: list[str], channel_fraction: list[float], filte
 
 def pruning_curve(rows: list[dict], threshold: float) -> Figure:
     """Parameters and MACs left, and the output change, against the threshold; the current one marked."""
-    fig, ax = plt.subplots(figsize=(7, 3.2), layout="constrained")
+    fig = _figure(figsize=(7, 3.2), layout="constrained")
+    ax = fig.subplots()
     x = [r["threshold"] for r in rows]
     ax.plot(x, [r["params_left"] for r in rows], color=USED, label="parameters left")
     ax.plot(x, [r["macs_left"] for r in rows], color=UNUSED, label="MACs left")
@@ -240,7 +250,8 @@ def pruning_curve(rows: list[dict], threshold: float) -> Figure:
 
 def width_profile(groups: list[dict]) -> Figure:
     """Per channel group in network order: width before (outline) and after (filled); kept groups hatched."""
-    fig, ax = plt.subplots(figsize=(10, 3.2), layout="constrained")
+    fig = _figure(figsize=(10, 3.2), layout="constrained")
+    ax = fig.subplots()
     x = np.arange(len(groups))
     ax.bar(x, [g["before"] for g in groups], 0.8, facecolor="none", edgecolor="grey", label="before")
     kept = [bool(g["kept because"]) for g in groups]
@@ -258,6 +269,6 @@ def width_profile(groups: list[dict]) -> Figure:
 
 def to_png(fig: Figure, dpi: int = 100) -> bytes:
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=dpi)
-    plt.close(fig)
+    with _DRAWING:
+        fig.savefig(buffer, format="png", dpi=dpi)
     return buffer.getvalue()

@@ -10,21 +10,23 @@ APP = Path(__file__).resolve().parent / "app.py"
 
 def prepare_imports() -> None:
     """What the viewer's first script run would otherwise import (torch, matplotlib, the page's modules)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot  # noqa: F401
+    import matplotlib.backends.backend_agg  # noqa: F401
 
     import lit.prune  # noqa: F401
-    import lit_app.data  # noqa: F401
-    import lit_app.figures  # noqa: F401
+    import lit_app.cache  # noqa: F401
 
 
 def serve(app_args: list[str], host: str, port: int, max_upload_mb: int) -> None:
-    """Print the URL once everything is imported, then run Streamlit's server until stopped."""
+    """Print the URL once everything is imported, then run Streamlit's server until stopped; meanwhile
+    a thread draws the first page into the caches the page script reads (``warm_start``)."""
     prepare_imports()
+    import threading
+
     from streamlit import config
     from streamlit.web import bootstrap
+
+    from lit.significance import DEFAULT_THRESHOLD
+    from lit_app.cache import warm_start
 
     flags = {"server_port": port, "server_address": host, "server_headless": True,
              "browser_gatherUsageStats": False, "server_maxUploadSize": max_upload_mb,
@@ -34,4 +36,5 @@ def serve(app_args: list[str], host: str, port: int, max_upload_mb: int) -> None
     bootstrap.load_config_options(flag_options=flags)
     shown = f"[{host}]" if ":" in host else host
     print(f"LIT viewer: http://{shown}:{port}  (Ctrl-C to stop)", flush=True)
+    threading.Thread(target=warm_start, args=(app_args, DEFAULT_THRESHOLD), daemon=True, name="lit-warm").start()
     bootstrap.run(str(APP), False, app_args, flags)

@@ -225,3 +225,30 @@ def test_channel_group_of_a_residual_stream_and_navigation(monkeypatch, small_ck
     target = group.readers[0]
     app.button(key=f"goto:Also read by:{target}").click().run()
     assert app.session_state["layer"] == target and app.subheader[0].value == f"(A) {target}"
+
+
+def _join_prefetch() -> None:
+    import threading
+
+    for thread in threading.enumerate():
+        if thread.name == "lit-prefetch":
+            thread.join(60)
+
+
+def test_the_layer_page_prefetches_its_neighbours(monkeypatch, small_ckpt):
+    """While one layer is shown, the next and previous are drawn in the background into the same cache:
+    pressing next then draws nothing new for the page itself."""
+    from lit_app import figures
+
+    _join_prefetch()  # earlier tests' prefetches draw their own models
+    drawn = []
+    real = figures.layer_figure
+    monkeypatch.setattr(figures, "layer_figure", lambda layer, *a, **k: drawn.append(layer.name) or real(layer, *a, **k))
+    app = start(monkeypatch, small_ckpt)
+    names = app.selectbox(key="layer").options
+    _join_prefetch()
+    assert sorted(drawn) == sorted([names[0], names[1], names[-1]])
+    next(b for b in app.button if "next" in b.label).click().run()
+    assert app.selectbox(key="layer").value == names[1] and not app.exception
+    _join_prefetch()
+    assert sorted(drawn) == sorted([names[0], names[1], names[-1], names[2]])  # only the new neighbour

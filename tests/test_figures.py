@@ -57,7 +57,6 @@ def test_white_exactly_at_zero_in_the_rendered_matrix():
     assert tuple(colour_at(2, 1)) == (255, 255, 255)  # W[f=2, c=1] == 0
     assert colour_at(2, 0)[0] > 200 and colour_at(2, 0)[2] < 100  # W = +1: red
     assert colour_at(0, 2)[2] > 200 and colour_at(0, 2)[0] < 100  # W = -1: blue
-    matplotlib.pyplot.close(fig)
 
 
 def test_bars_align_with_matrix_rows_and_columns():
@@ -78,7 +77,6 @@ def test_bars_align_with_matrix_rows_and_columns():
     marked = [p for p in ax_d.patches if isinstance(p, StepPatch)][1].get_data().values
     assert marked.tolist() == [0, 0, 0, 1, 0, 0, 0]  # the unused channel is marked on its own row
     assert "1 unused" in ax_d.get_title()
-    matplotlib.pyplot.close(fig)
 
 
 @pytest.mark.parametrize("threshold", [0.05, 0.3, 0.0])
@@ -91,7 +89,6 @@ def test_usage_histogram_counts(threshold):
     if threshold > 0:
         assert heights[0] == expected_unused
     assert f"{expected_unused} of {len(values)} unused" in fig.axes[0].get_title()
-    matplotlib.pyplot.close(fig)
 
 
 def test_weight_distribution_histogram_and_fit():
@@ -103,7 +100,6 @@ def test_weight_distribution_histogram_and_fit():
     assert sum(p.get_height() for p in ax.patches) == w.numel() - 1  # the NaN is left out
     (line,) = ax.get_lines()
     assert line.get_linestyle() == ":" and line.get_color() == "r"
-    matplotlib.pyplot.close(fig)
 
 
 def test_large_layer_pooled_keeps_strongest_weight_with_sign():

@@ -1,0 +1,165 @@
+"""The viewer's computations behind Streamlit's caches, in one module: the page script (app.py)
+and the server's prefetch (serve.py) call the same functions, so they fill the same caches."""
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+
+import streamlit as st
+
+from lit.report import LayerReport, check_threshold
+from lit.significance import Significance, significance
+from lit_app import data, figures
+
+DEFAULT_UPLOAD_MB = 200
+
+
+def viewer_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="lit-viewer")
+    parser.add_argument("model", nargs="?")
+    parser.add_argument("--trust-pickle", action="store_true")
+    parser.add_argument("--compare", default=None)
+    parser.add_argument("--max-upload-mb", type=int, default=DEFAULT_UPLOAD_MB)
+    parser.add_argument("--arch", default=None, help="JSON: spec, kwargs, plan, input_shape (from lit view --arch)")
+    return parser.parse_known_args(argv)[0]
+
+
+@st.cache_resource(max_entries=6, show_spinner="Loading model…")
+def cached_path_model(path: str, key: str, trust_pickle: bool, arch: str | None = None) -> data.OpenedModel:
+    return data.open_path(path, trust_pickle, json.loads(arch) if arch else None)
+
+
+@st.cache_resource(max_entries=1)
+def cached_default_model() -> data.OpenedModel:
+    return data.open_default()
+
+
+@st.cache_resource(max_entries=6, show_spinner="Reading upload…")
+def cached_upload(name: str, digest: str, _payload: bytes) -> data.OpenedModel:
+    return data.open_upload(name, _payload)
+
+
+def open_named(args: argparse.Namespace) -> data.OpenedModel:
+    """The model named on the command line, or the bundled example."""
+    if args.model:
+        return cached_path_model(args.model, data.open_path_key(args.model, args.trust_pickle), args.trust_pickle,
+                                 args.arch)
+    return cached_default_model()
+
+
+def layer_named(opened: data.OpenedModel, name: str):
+    return next(layer for layer in opened.loaded.layers() if layer.name == name)
+
+
+@st.cache_resource(max_entries=4096, show_spinner=False)
+def cached_significance(model_key: str, name: str, _opened: data.OpenedModel) -> Significance:
+    """A.4 does not depend on the threshold: computed once per layer, shared read-only (no copy per hit)."""
+    layer = layer_named(_opened, name)
+    return significance(layer.weight, layer.layout, layer.groups)
+
+
+@st.cache_data(max_entries=256, show_spinner=False)
+def layer_pngs(model_key: str, name: str, threshold: float, _opened: data.OpenedModel) -> dict:
+    layer = layer_named(_opened, name)
+    sig = cached_significance(model_key, name, _opened)
+    image = cached_image(model_key, name, _opened)
+    return {
+        "matrix": figures.to_png(figures.layer_figure(layer, sig, threshold, image)),
+        "channels": figures.to_png(figures.usage_histogram(sig.channel_significance, threshold, "channels", "F")),
+        "filters": figures.to_png(figures.usage_histogram(sig.filter_significance, threshold, "filters", "H")),
+        "weights": cached_distribution(model_key, name, _opened),
+        "unused_channels": len(sig.unused_channels(threshold)),
+        "unused_filters": len(sig.unused_filters(threshold)),
+        "nonfinite": sig.nonfinite_weights,
+        "block": image.block,
+        "pixels": image.pixels.shape,
+    }
+
+
+@st.cache_data(max_entries=32, show_spinner=False)
+def cached_image(model_key: str, name: str, _opened: data.OpenedModel) -> figures.MatrixImage:
+    layer = layer_named(_opened, name)
+    return figures.weight_image(layer)
+
+
+@st.cache_data(max_entries=64, show_spinner=False)
+def cached_distribution(model_key: str, name: str, _opened: data.OpenedModel) -> bytes:
+    layer = layer_named(_opened, name)
+    return figures.to_png(figures.weight_distribution(layer.weight))
+
+
+def layer_reports(model_key: str, threshold: float, _opened: data.OpenedModel) -> list[LayerReport]:
+    check_threshold(threshold)
+    return [LayerReport(layer, cached_significance(model_key, layer.name, _opened), threshold)
+            for layer in _opened.loaded.layers()]
+
+
+@st.cache_data(max_entries=16, show_spinner="Planning the pruned model…")
+def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.OpenedModel,
+                 target_macs: float | None = None) -> data.PrunePreview:
+    return data.prune_preview(_opened.loaded, threshold, round_to, target_macs)
+
+
+@st.cache_resource(max_entries=6, show_spinner="Tracing the channel graph…")
+def cached_channel_groups(model_key: str, _opened: data.OpenedModel) -> dict:
+    return data.channel_groups(_opened.loaded)
+
+
+@st.cache_data(max_entries=8, show_spinner="Computing the pruning curve…")
+def cached_curve(model_key: str, round_to: int, _opened: data.OpenedModel) -> list[dict]:
+    return data.pruning_curve(_opened.loaded, round_to)
+
+
+
+
+_in_flight: set[tuple] = set()
+_in_flight_lock = threading.Lock()
+
+
+def _draw_quietly(opened: data.OpenedModel, names: list[str], threshold: float) -> None:
+    for name in names:
+        key = (opened.key, name, threshold)
+        with _in_flight_lock:
+            if key in _in_flight:
+                continue
+            _in_flight.add(key)
+        try:
+            layer_pngs(opened.key, name, threshold, opened)
+        except Exception:  # noqa: BLE001 - a prefetch never fails the page; the page computes it again
+            pass
+        finally:
+            with _in_flight_lock:
+                _in_flight.discard(key)
+
+
+def prefetch(opened: data.OpenedModel, names: list[str], threshold: float) -> None:
+    """Draw these layers' pages in a background thread while the user looks at this one (the cache's
+    per-key lock makes a page asked for meanwhile wait for this drawing instead of repeating it)."""
+    from streamlit.runtime.scriptrunner import add_script_run_ctx, get_script_run_ctx
+
+    thread = threading.Thread(target=_draw_quietly, args=(opened, names, threshold), daemon=True,
+                              name="lit-prefetch")
+    add_script_run_ctx(thread, get_script_run_ctx(suppress_warning=True))
+    thread.start()
+
+
+def warm_start(argv: list[str], threshold: float) -> None:
+    """What the first visit shows — the model, its first layer's page, its channel groups — computed
+    as soon as the server runs, while the browser is still loading the page."""
+    import logging
+
+    from streamlit import runtime
+
+    logging.getLogger("streamlit.runtime.scriptrunner_utils.script_run_context").setLevel(logging.ERROR)
+    while not runtime.exists():
+        threading.Event().wait(0.01)
+    try:
+        opened = open_named(viewer_args(argv))
+        layers = opened.loaded.layers()
+        if layers:
+            _draw_quietly(opened, [layers[0].name], threshold)
+            if opened.loaded.prunable:
+                cached_channel_groups(opened.key, opened)
+    except Exception:  # noqa: BLE001 - the page opens the model itself and shows what went wrong
+        pass
