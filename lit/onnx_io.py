@@ -20,14 +20,24 @@ from lit.outputs import leaves, named_leaves
 _LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
 
 
+def _array(tensor) -> np.ndarray:
+    """An ONNX tensor's values; a damaged one (data that does not fill its shape...) is bad input."""
+    try:
+        return numpy_helper.to_array(tensor)
+    except Exception as exc:  # noqa: BLE001 - onnx raises ValueError, TypeError... for damaged tensors
+        from lit.errors import LitError, first_line
+
+        raise LitError(f"tensor {tensor.name or '(unnamed)'} is damaged ({first_line(exc)})") from exc
+
+
 def _constants(model) -> dict[str, tuple[str, np.ndarray]]:
     """Tensor name -> (layer name, array) for initializers and Constant nodes."""
-    found = {init.name: (init.name, numpy_helper.to_array(init)) for init in model.graph.initializer}
+    found = {init.name: (init.name, _array(init)) for init in model.graph.initializer}
     for node in model.graph.node:
         if node.op_type == "Constant" and node.output:
             for attr in node.attribute:
                 if attr.name == "value":
-                    found[node.output[0]] = (node.name or node.output[0], numpy_helper.to_array(attr.t))
+                    found[node.output[0]] = (node.name or node.output[0], _array(attr.t))
     return found
 
 
