@@ -8,7 +8,9 @@ done the heavy imports before printing, and draws the first page while the brows
 median of 5 fresh servers (goals: 2.5 s and 3 s); "from command" is the same visit timed
 from starting `lit view`, what a user who opens the URL at once waits in all; "warm" a new
 browser context afterwards (Streamlit's caches hold the results); "next layer" is pressing
-next at once on a settled page (the page prefetches the next layer meanwhile; goal 1 s).
+next on that warm page, whose neighbours the page has prefetched (it starts drawing them a
+second after a layer is shown; goal 1 s); "on demand" is pressing next at once on the first
+visit's settled page, before any prefetch: the layer is drawn while you wait (median of 5).
 """
 from __future__ import annotations
 
@@ -58,7 +60,19 @@ def wait_until_up(url: str) -> None:
     raise RuntimeError("viewer did not come up")
 
 
-def first_visit(browser, model: Path) -> tuple[float, float]:
+def press_next(page) -> float:
+    first = page.locator("h3").first.inner_text()
+    t0 = time.perf_counter()
+    page.get_by_role("button", name="next ▶").click()
+    page.wait_for_function(f"() => document.querySelector('h3') && document.querySelector('h3').innerText !== {first!r}",
+                           timeout=120_000)
+    page.wait_for_function(SETTLED, timeout=120_000)
+    return time.perf_counter() - t0
+
+
+def first_visit(browser, model: Path) -> tuple[float, float, float]:
+    """(URL printed -> settled, command -> settled, next pressed at once -> settled: drawn on demand, before
+    the page's prefetch has started)."""
     process, url, started, printed = serve(model)
     try:
         wait_until_up(url)
@@ -68,8 +82,9 @@ def first_visit(browser, model: Path) -> tuple[float, float]:
         page.get_by_text("used channels → used filters").wait_for(timeout=120_000)
         page.wait_for_function(SETTLED, timeout=120_000)
         now = time.perf_counter()
+        on_demand = press_next(page)
         context.close()
-        return now - printed, now - started
+        return now - printed, now - started, on_demand
     finally:
         process.terminate()
         process.wait(30)
@@ -83,15 +98,7 @@ def visit(browser, url: str, step: bool) -> tuple[float, float | None]:
     page.get_by_text("used channels → used filters").wait_for(timeout=120_000)
     page.wait_for_function(SETTLED, timeout=120_000)
     opened = time.perf_counter() - t0
-    stepped = None
-    if step:
-        first = page.locator("h3").first.inner_text()
-        t0 = time.perf_counter()
-        page.get_by_role("button", name="next ▶").click()
-        page.wait_for_function(f"() => document.querySelector('h3') && document.querySelector('h3').innerText !== {first!r}",
-                               timeout=120_000)
-        page.wait_for_function(SETTLED, timeout=120_000)
-        stepped = time.perf_counter() - t0
+    stepped = press_next(page) if step else None
     context.close()
     return opened, stepped
 
@@ -111,6 +118,7 @@ def main() -> None:
                 visits = [first_visit(browser, model) for _ in range(5)]
                 firsts = sorted(v[0] for v in visits)
                 from_command = sorted(v[1] for v in visits)[2]
+                on_demand = sorted(v[2] for v in visits)[2]
                 process, url, _, _ = serve(model)
                 try:
                     wait_until_up(url)
@@ -118,12 +126,13 @@ def main() -> None:
                     warm, next_layer = visit(browser, url, step=True)
                 finally:
                     process.terminate()
-                rows.append((name, firsts[2], firsts[0], firsts[-1], from_command, warm, next_layer))
+                rows.append((name, firsts[2], firsts[0], firsts[-1], from_command, warm, next_layer, on_demand))
             browser.close()
     print(f"{'model':24} {'first visit s (median of 5, range)':>36} {'from command s':>15} {'warm open s':>12} "
-          f"{'next layer s':>13}")
-    for name, median, low, high, from_command, warm, next_layer in rows:
-        print(f"{name:24} {median:18.2f} ({low:.2f}-{high:.2f}) {from_command:15.2f} {warm:12.2f} {next_layer:13.2f}")
+          f"{'next layer s':>13} {'on demand s':>12}")
+    for name, median, low, high, from_command, warm, next_layer, on_demand in rows:
+        print(f"{name:24} {median:18.2f} ({low:.2f}-{high:.2f}) {from_command:15.2f} {warm:12.2f} {next_layer:13.2f} "
+              f"{on_demand:12.2f}")
 
 
 if __name__ == "__main__":

@@ -96,7 +96,7 @@ def layer_view(opened: data.OpenedModel, threshold: float) -> None:
     st.markdown(f"**{layer.type}** ({layer.channels}, {layer.filters}, {kh_kw}) — "
                 f"used channels → used filters: **{used_c}/{layer.channels} → {used_f}/{layer.filters}**"
                 f" · groups {layer.groups} · {layer.params:,} parameters")
-    channel_group_panel(opened, name)
+    group_slot = st.container()  # filled last: the pictures below go to the browser first
     if shown["nonfinite"]:
         st.warning(f"{shown['nonfinite']} NaN/Inf weights in this layer (left out of the sums; never marked unused)")
     if shown["block"] != (1, 1):
@@ -110,6 +110,8 @@ def layer_view(opened: data.OpenedModel, threshold: float) -> None:
                                  ["(F) channel usage", "(G) weight distribution", "(H) filter usage"]):
         col.image(shown[key], caption=caption)
         col.download_button(f"{caption} PNG", shown[key], f"{name}_{key}.png", "image/png", on_click="ignore")
+    with group_slot:
+        channel_group_panel(opened, name)
     index = names.index(name)
     cache.prefetch(opened, [names[(index + 1) % len(names)], names[index - 1]], threshold)
 

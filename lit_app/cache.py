@@ -1,5 +1,5 @@
-"""The viewer's computations behind Streamlit's caches, in one module: the page script (app.py)
-and the server's prefetch (serve.py) call the same functions, so they fill the same caches."""
+"""The viewer's computations behind Streamlit's caches, in one module: the page script (app.py) and
+its prefetch thread call the same functions, so they fill the same caches."""
 from __future__ import annotations
 
 import argparse
@@ -117,7 +117,11 @@ _in_flight: set[tuple] = set()
 _in_flight_lock = threading.Lock()
 
 
-def _draw_quietly(opened: data.OpenedModel, names: list[str], threshold: float) -> None:
+PREFETCH_DELAY_S = 1.0  # let the page load its own pictures first: on 2 cores, drawing meanwhile slows it
+
+
+def _draw_quietly(opened: data.OpenedModel, names: list[str], threshold: float, delay: float = 0.0) -> None:
+    threading.Event().wait(delay)
     for name in names:
         key = (opened.key, name, threshold)
         with _in_flight_lock:
@@ -138,28 +142,7 @@ def prefetch(opened: data.OpenedModel, names: list[str], threshold: float) -> No
     per-key lock makes a page asked for meanwhile wait for this drawing instead of repeating it)."""
     from streamlit.runtime.scriptrunner import add_script_run_ctx, get_script_run_ctx
 
-    thread = threading.Thread(target=_draw_quietly, args=(opened, names, threshold), daemon=True,
-                              name="lit-prefetch")
+    thread = threading.Thread(target=_draw_quietly, args=(opened, names, threshold, PREFETCH_DELAY_S),
+                              daemon=True, name="lit-prefetch")
     add_script_run_ctx(thread, get_script_run_ctx(suppress_warning=True))
     thread.start()
-
-
-def warm_start(argv: list[str], threshold: float) -> None:
-    """What the first visit shows — the model, its first layer's page, its channel groups — computed
-    as soon as the server runs, while the browser is still loading the page."""
-    import logging
-
-    from streamlit import runtime
-
-    logging.getLogger("streamlit.runtime.scriptrunner_utils.script_run_context").setLevel(logging.ERROR)
-    while not runtime.exists():
-        threading.Event().wait(0.01)
-    try:
-        opened = open_named(viewer_args(argv))
-        layers = opened.loaded.layers()
-        if layers:
-            _draw_quietly(opened, [layers[0].name], threshold)
-            if opened.loaded.prunable:
-                cached_channel_groups(opened.key, opened)
-    except Exception:  # noqa: BLE001 - the page opens the model itself and shows what went wrong
-        pass

@@ -9,24 +9,26 @@ APP = Path(__file__).resolve().parent / "app.py"
 
 
 def prepare_imports() -> None:
-    """What the viewer's first script run would otherwise import (torch, matplotlib, the page's modules)."""
-    import matplotlib.backends.backend_agg  # noqa: F401
+    """What the viewer's first script run would otherwise pay for: importing torch, matplotlib and the
+    page's modules, and the first-call costs behind them (torch.fx tracing and the first convolution,
+    the font cache of the first figure): a tiny model is traced and a tiny figure drawn."""
+    import torch
 
     import lit.prune  # noqa: F401
-    import lit_app.cache  # noqa: F401
+    from lit.graph import build_channel_graph
+    from lit.trace import trace
+    from lit_app import data, figures  # noqa: F401
+
+    tiny = torch.nn.Sequential(torch.nn.Conv2d(2, 4, 3), torch.nn.BatchNorm2d(4), torch.nn.ReLU(), torch.nn.Conv2d(4, 2, 1))
+    build_channel_graph(trace(tiny.eval(), torch.zeros(1, 2, 8, 8)))
+    figures.to_png(figures.usage_histogram(torch.rand(8).numpy(), 0.05, "channels", "F"))
 
 
 def serve(app_args: list[str], host: str, port: int, max_upload_mb: int) -> None:
-    """Print the URL once everything is imported, then run Streamlit's server until stopped; meanwhile
-    a thread draws the first page into the caches the page script reads (``warm_start``)."""
+    """Print the URL once everything is imported, then run Streamlit's server until stopped."""
     prepare_imports()
-    import threading
-
     from streamlit import config
     from streamlit.web import bootstrap
-
-    from lit.significance import DEFAULT_THRESHOLD
-    from lit_app.cache import warm_start
 
     flags = {"server_port": port, "server_address": host, "server_headless": True,
              "browser_gatherUsageStats": False, "server_maxUploadSize": max_upload_mb,
@@ -36,5 +38,4 @@ def serve(app_args: list[str], host: str, port: int, max_upload_mb: int) -> None
     bootstrap.load_config_options(flag_options=flags)
     shown = f"[{host}]" if ":" in host else host
     print(f"LIT viewer: http://{shown}:{port}  (Ctrl-C to stop)", flush=True)
-    threading.Thread(target=warm_start, args=(app_args, DEFAULT_THRESHOLD), daemon=True, name="lit-warm").start()
     bootstrap.run(str(APP), False, app_args, flags)
