@@ -1,6 +1,6 @@
 """Train LIT's Stacked Hourglass on the synthetic depth + IR pose data; save a LIT checkpoint.
 
-    python examples/train_shg.py --minutes 13 --sparsity 4 --target-macs 0.2 -o lit/data/example_shg.pt
+    python examples/train_shg.py --minutes 13 --sparsity 6 --target-macs 0.15 -o lit/data/example_shg.pt
     python examples/train_shg.py --config thesis --size 256 ...   # the thesis-size network (slow on CPU)
 
 --sparsity trains with lit.sparsity (its strength): channel classes the task does not need
