@@ -97,10 +97,9 @@ class _Slices:
 class ChannelSparsity:
     """Proximal group lasso over channel classes; see the module docstring."""
 
-    def __init__(self, model: nn.Module, example: torch.Tensor, strength: float = 1.0,
+    def __init__(self, model: nn.Module, example: torch.Tensor, strength: float = 20.0,
                  include_producers: bool = False, target_macs: float | None = None, steer_every: int = 50):
         self.model = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
-        self.example = example
         self.strength = float(strength)
         self.target_macs, self.steer_every, self.steps = target_macs, steer_every, 0
         was_training = self.model.training
@@ -112,10 +111,10 @@ class ChannelSparsity:
         self.producers: list[_Slices] = []
         for use in self.graph.layers.values():
             self._collect(self.gm, self.graph, use, include_producers)
-        pieces = torch.zeros(len(self.classes), dtype=torch.float64)
+        pieces = torch.zeros(len(self.classes), dtype=torch.float64)  # per class: how many weights hold it
         for part in self.parts:
-            pieces.index_add_(0, part.classes[part.classes >= 0], torch.ones(int((part.classes >= 0).sum()),
-                                                                              dtype=torch.float64))
+            held = part.classes[part.classes >= 0]
+            pieces.index_add_(0, held, torch.ones(len(held), dtype=torch.float64))
         self.sqrt_pieces = pieces.sqrt()
         self.dead = torch.zeros(len(self.classes), dtype=torch.bool)  # at zero, and kept there
 

@@ -27,13 +27,15 @@ def main(out: str) -> None:
         F.mse_loss(ddp(x), x[:, :2] * 0.5).backward()
         optimizer.step()
         sparsity.step(1e-2)
+    zero_classes = sparsity.summary().zero_classes  # on every rank: none may leave while another still works
     flat = torch.cat([p.detach().flatten() for p in model.parameters()])
     gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]
     dist.all_gather(gathered, flat)
     if rank == 0:
         with open(out, "w") as f:
             json.dump({"identical": all(torch.equal(gathered[0], g) for g in gathered),
-                       "zeros": int((flat == 0).sum()), "zero_classes": sparsity.summary().zero_classes}, f)
+                       "zeros": int((flat == 0).sum()), "zero_classes": zero_classes}, f)
+    dist.barrier()  # a rank tearing gloo down while its peer still writes was seen to abort (SIGABRT) in CI
     dist.destroy_process_group()
 
 
