@@ -72,12 +72,17 @@ def header(page):
     return page.get_by_text("used channels → used filters")
 
 
+def opened(page, viewer):
+    """``page`` on the viewer, once the layer page's header shows."""
+    page.goto(viewer.url)
+    expect(header(page)).to_be_visible(timeout=90_000)
+    return page
+
+
 def test_pick_layer_and_move_threshold(browser, graded_ckpt):
     viewer = Viewer(graded_ckpt)
     try:
-        page = browser.new_page(viewport={"width": 1400, "height": 1400})
-        page.goto(viewer.url)
-        expect(header(page)).to_be_visible(timeout=90_000)
+        page = opened(browser.new_page(viewport={"width": 1400, "height": 1400}), viewer)
         page.get_by_role("combobox").first.click()
         page.keyboard.type(GRADED_LAYER)
         page.keyboard.press("Enter")
@@ -118,11 +123,8 @@ def test_two_sessions_do_not_share_state_and_uploads_are_limited(browser, graded
     too_big.write_bytes(b"\0" * (2 * 1024 * 1024 + 10))
     viewer = Viewer(graded_ckpt, "--max-upload-mb", "1")
     try:
-        a = browser.new_context().new_page()
-        b = browser.new_context().new_page()
-        for page in (a, b):
-            page.goto(viewer.url)
-            expect(header(page)).to_be_visible(timeout=90_000)
+        a = opened(browser.new_context().new_page(), viewer)
+        b = opened(browser.new_context().new_page(), viewer)
         a.locator("input[type=file]").first.set_input_files(str(other))
         expect(a.get_by_text("upload: unet.pt")).to_be_visible(timeout=60_000)
         expect(a.get_by_role("heading", name="(A) enc1.0")).to_be_visible(timeout=60_000)
@@ -161,9 +163,7 @@ def test_each_view_in_the_browser(browser, graded_ckpt):
     """Overview chart, prune preview's pruning curve and width profile, compare with the preview, report."""
     viewer = Viewer(graded_ckpt)
     try:
-        page = browser.new_page(viewport={"width": 1400, "height": 1400})
-        page.goto(viewer.url)
-        expect(header(page)).to_be_visible(timeout=90_000)
+        page = opened(browser.new_page(viewport={"width": 1400, "height": 1400}), viewer)
         view_tab(page, "Overview").click()
         expect(page.get_by_text("unused fraction per layer")).to_be_visible(timeout=60_000)
         view_tab(page, "Prune preview").click()
