@@ -48,10 +48,9 @@ def batchnorm_scales(gm: fx.GraphModule, graph: ChannelGraph) -> dict[int, float
     return scales
 
 
-def reader_patches(gm: fx.GraphModule, graph: ChannelGraph, use: LayerUse, groups: int, criterion: str = "a4",
+def reader_patches(module: nn.Module, graph: ChannelGraph, use: LayerUse, groups: int, criterion: str = "a4",
                    scales: dict[int, float] | None = None) -> np.ndarray:
-    """The (F, C/groups) importance matrix of one reader under ``criterion``."""
-    module = source_module(gm, use.name)
+    """The (F, C/groups) importance matrix of one reader (``module``, recorded in the graph as ``use``)."""
     patches, _ = patch_activation(module.weight, module_layout(module), groups)
     if criterion == "a4" or scales is None:
         return patches

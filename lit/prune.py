@@ -149,7 +149,7 @@ class Usage:
                 continue
             module = source_module(gm, use.name)
             groups = getattr(module, "groups", 1) if use.role == "grouped" else 1
-            self.dense.append((use, reader_patches(gm, graph, use, groups, criterion, scales), groups))
+            self.dense.append((use, reader_patches(module, graph, use, groups, criterion, scales), groups))
 
     def scores(self, removed: set[int]) -> dict[int, float]:
         """Class -> highest channel significance any consumer gives it, over the filters it keeps."""
@@ -255,9 +255,9 @@ class Planner:
     """The channel graph and every reader's patch activations of one traced model, computed once; plans
     for any threshold come from them (the budget search asks for many)."""
 
-    def __init__(self, gm: fx.GraphModule, criterion: str = "a4"):
+    def __init__(self, gm: fx.GraphModule, criterion: str = "a4", graph: ChannelGraph | None = None):
         self.gm = gm
-        self.graph = build_channel_graph(gm)
+        self.graph = graph or build_channel_graph(gm)  # a graph of the same gm may be passed in: it is reused
         self.criterion = criterion
         self.usage = Usage(gm, self.graph, criterion)
         self.member_sets = _groups(self.graph)

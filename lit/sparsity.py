@@ -82,16 +82,16 @@ class _Slices:
                 shape = [1] * self.param.dim()
                 shape[self.axis] = -1
                 self.param.mul_(factors.reshape(shape).to(self.param.dtype))
-        self._flush_tiny()
 
-    def _flush_tiny(self) -> None:
-        """Zero entries 2^80 below the tensor's largest: the shrink keeps scaling entries no gradient restores
-        (rows of filters nothing reads any more) until they are subnormal, and subnormal weights make a CPU
-        run the unpruned model ~2.4x slower (measured, ONNX Runtime). They cannot move any float32 sum
-        their tensor's largest entry takes part in."""
-        with torch.no_grad():
-            magnitude = self.param.abs()
-            self.param.masked_fill_(magnitude < float(magnitude.max()) * 2.0**-80, 0.0)
+
+def _flush_tiny(param: nn.Parameter) -> None:
+    """Zero entries 2^80 below the tensor's largest: the shrink keeps scaling entries no gradient restores
+    (rows of filters nothing reads any more) until they are subnormal, and subnormal weights make a CPU
+    run the unpruned model ~2.4x slower (measured, ONNX Runtime). They cannot move any float32 sum
+    their tensor's largest entry takes part in."""
+    with torch.no_grad():
+        magnitude = param.abs()
+        param.masked_fill_(magnitude < float(magnitude.max()) * 2.0**-80, 0.0)
 
 
 class ChannelSparsity:
@@ -194,6 +194,8 @@ class ChannelSparsity:
             mask = part.classes >= 0
             column[mask] = factors[part.classes[mask]]
             part.scale(column)
+        for param in {id(part.param): part.param for part in self.parts}.values():  # once each, shared or not
+            _flush_tiny(param)
 
     def settle(self, threshold: float = DEFAULT_THRESHOLD) -> int:
         """Set to zero (and keep there) every class that ``lit prune --thresh threshold`` would remove, so
@@ -201,7 +203,7 @@ class ChannelSparsity:
         removal while it trains on) and once after the last step. Returns how many classes it zeroed."""
         from lit.prune import Usage, backtrace
 
-        removed, _ = backtrace(Usage(self.gm, self.graph), self.graph, threshold)
+        removed, _ = backtrace(Usage(self.gm, self.graph), self.graph, threshold)  # today's weights
         newly = [self.classes[root] for root in removed if root in self.classes and not self.dead[self.classes[root]]]
         if newly:
             self.dead[torch.tensor(newly, dtype=torch.long)] = True
@@ -216,15 +218,11 @@ class ChannelSparsity:
         self.strength *= 1.25 if now.macs_if_pruned > self.target_macs * now.macs_before else 0.5
 
     def summary(self) -> SparsitySummary:
-        from lit.prune import count_macs, plan_macs, plan as make_plan
+        from lit.prune import Planner, count_macs, plan_macs
 
-        the_plan = make_plan(self.gm, threshold=1e-12, round_to=1)  # the traced copy shares the model's weights
+        # the traced copy shares the model's weights; the channel graph depends on the structure only
+        the_plan = Planner(self.gm, graph=self.graph).plan(threshold=1e-12, round_to=1)
         zero = int((self.group_norms() == 0).sum())
         return SparsitySummary(len(self.classes), zero, count_macs(self.gm), plan_macs(self.gm, the_plan),
                                self.strength)
-
-
-def zero_share(model: nn.Module, example: torch.Tensor) -> float:
-    """Convenience: the share of prunable channel classes of ``model`` that are exactly zero."""
-    return ChannelSparsity(model, example).summary().zero_share
 
