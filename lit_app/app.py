@@ -1,6 +1,7 @@
 """LIT viewer: `lit view [MODEL]` serves this page (streamlit run lit_app/app.py -- MODEL ...)."""
 from __future__ import annotations
 
+import argparse
 import hashlib
 import sys
 
@@ -12,6 +13,17 @@ from lit.significance import DEFAULT_THRESHOLD
 from lit_app import cache, data, figures
 
 VIEWS = ["Layer", "Overview", "Prune preview", "Compare", "Report"]
+DEFAULT_UPLOAD_MB = 200
+
+
+def app_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="lit-viewer")
+    parser.add_argument("model", nargs="?")
+    parser.add_argument("--trust-pickle", action="store_true")
+    parser.add_argument("--compare", default=None)
+    parser.add_argument("--max-upload-mb", type=int, default=DEFAULT_UPLOAD_MB)
+    parser.add_argument("--arch", default=None, help="JSON: spec, kwargs, plan, input_shape (from lit view --arch)")
+    return parser.parse_known_args(argv)[0]
 
 
 def go_to_layer(name: str) -> None:
@@ -51,7 +63,10 @@ def open_main(args) -> data.OpenedModel:
     if upload is not None:
         payload = upload.getvalue()
         return cache.cached_upload(upload.name, hashlib.sha256(payload).hexdigest(), payload)
-    return cache.open_named(args)
+    if args.model:
+        return cache.cached_path_model(args.model, data.open_path_key(args.model, args.trust_pickle),
+                                       args.trust_pickle, args.arch)
+    return cache.cached_default_model()
 
 
 def fail(message: str) -> None:
@@ -239,7 +254,7 @@ def report_view(opened: data.OpenedModel, threshold: float, round_to: int) -> No
 
 def main() -> None:
     st.set_page_config(page_title="LIT — Layer Inspection Tool", layout="wide")
-    args = cache.viewer_args(sys.argv[1:])
+    args = app_args(sys.argv[1:])
     threshold, round_to = sidebar(args)
     try:
         opened = open_main(args)

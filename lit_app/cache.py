@@ -2,7 +2,6 @@
 its prefetch thread call the same functions, so they fill the same caches."""
 from __future__ import annotations
 
-import argparse
 import json
 import threading
 
@@ -11,18 +10,6 @@ import streamlit as st
 from lit.report import LayerReport, check_threshold
 from lit.significance import Significance, significance
 from lit_app import data, figures
-
-DEFAULT_UPLOAD_MB = 200
-
-
-def viewer_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="lit-viewer")
-    parser.add_argument("model", nargs="?")
-    parser.add_argument("--trust-pickle", action="store_true")
-    parser.add_argument("--compare", default=None)
-    parser.add_argument("--max-upload-mb", type=int, default=DEFAULT_UPLOAD_MB)
-    parser.add_argument("--arch", default=None, help="JSON: spec, kwargs, plan, input_shape (from lit view --arch)")
-    return parser.parse_known_args(argv)[0]
 
 
 @st.cache_resource(max_entries=6, show_spinner="Loading model…")
@@ -38,14 +25,6 @@ def cached_default_model() -> data.OpenedModel:
 @st.cache_resource(max_entries=6, show_spinner="Reading upload…")
 def cached_upload(name: str, digest: str, _payload: bytes) -> data.OpenedModel:
     return data.open_upload(name, _payload)
-
-
-def open_named(args: argparse.Namespace) -> data.OpenedModel:
-    """The model named on the command line, or the bundled example."""
-    if args.model:
-        return cached_path_model(args.model, data.open_path_key(args.model, args.trust_pickle), args.trust_pickle,
-                                 args.arch)
-    return cached_default_model()
 
 
 def layer_named(opened: data.OpenedModel, name: str):
