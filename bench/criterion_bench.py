@@ -17,10 +17,11 @@ import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from examples.evaluate import VALIDATION_SEED, evaluate  # noqa: E402
-from examples.synthetic_pose import batch  # noqa: E402
 from lit import EXAMPLE_MODEL, load, prune  # noqa: E402
 from lit.criteria import CRITERIA  # noqa: E402
+
+from examples.evaluate import VALIDATION_SEED, evaluate  # noqa: E402
+from examples.synthetic_pose import batch  # noqa: E402
 
 
 def main() -> None:

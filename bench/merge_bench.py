@@ -15,11 +15,12 @@ from pathlib import Path
 
 import torch
 
-from common import randomized_shg
 from lit.merge import merge_batchnorm
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE
 from lit.onnx_io import export, ort_session, parity_check
 from lit.timing import paired
+
+from common import randomized_shg
 
 
 def error_vs_depth() -> None:

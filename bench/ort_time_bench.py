@@ -16,14 +16,14 @@ import time
 from pathlib import Path
 
 import onnxruntime as ort
-import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from examples.evaluate import VALIDATION_SEED  # noqa: E402
-from examples.synthetic_pose import batch  # noqa: E402
 from lit import EXAMPLE_MODEL, load, merge, prune  # noqa: E402
 from lit.onnx_io import export  # noqa: E402
+
+from examples.evaluate import VALIDATION_SEED  # noqa: E402
+from examples.synthetic_pose import batch  # noqa: E402
 
 
 def profile(path: Path, feed: dict, threads: int, runs: int, prefix: str) -> tuple[float, float, collections.Counter, int]:

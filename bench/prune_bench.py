@@ -14,11 +14,13 @@ import time
 
 import torch
 
-from common import plant_dead_channels, randomized_shg
+from lit.macs import count_macs, count_params
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE
+from lit.prune import prune
 from lit.timing import ort_latencies
-from lit.prune import count_macs, count_params, prune
 from lit.trace import trace
+
+from common import plant_dead_channels, randomized_shg
 
 
 def output_error(reference: torch.nn.Module, candidate: torch.nn.Module, x: torch.Tensor) -> float:

@@ -18,8 +18,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
-import model_zoo  # noqa: E402
 from lit.errors import LitError  # noqa: E402
+
+import model_zoo  # noqa: E402
 
 
 def main() -> None:
@@ -30,7 +31,7 @@ def main() -> None:
     if not model_zoo.available():
         sys.exit("zoo_bench needs torchvision and timm installed")
     names = args.only or list(model_zoo.ZOO)
-    print(f"| model | params | removed | error | prune s | merge folded/kept | check | kept because |")
+    print("| model | params | removed | error | prune s | merge folded/kept | check | kept because |")
     print("|---|---|---|---|---|---|---|---|")
     rows, wrong, refused = [], [], []
     for name in names:

@@ -22,16 +22,18 @@ import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from examples.evaluate import VALIDATION_SEED, evaluate, plot_curves  # noqa: E402
-from examples.synthetic_pose import batch  # noqa: E402
-from examples.train_shg import train  # noqa: E402
 from lit.load import load  # noqa: E402
+from lit.macs import count_macs, count_params  # noqa: E402
 from lit.merge import merge_batchnorm  # noqa: E402
 from lit.onnx_io import export, parity_check  # noqa: E402
-from lit.prune import count_macs, count_params, prune, summary_lines  # noqa: E402
+from lit.prune import prune, summary_lines  # noqa: E402
 from lit.report import analyze  # noqa: E402
 from lit.timing import ort_latencies  # noqa: E402
 from lit.trace import trace  # noqa: E402
+
+from examples.evaluate import VALIDATION_SEED, evaluate, plot_curves  # noqa: E402
+from examples.synthetic_pose import batch  # noqa: E402
+from examples.train_shg import train  # noqa: E402
 
 BUNDLED = ROOT / "lit" / "data" / "example_shg.pt"
 

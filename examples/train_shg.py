@@ -22,10 +22,11 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from examples.synthetic_pose import PoseDataset  # noqa: E402
 from lit.checkpoint import save_model_checkpoint  # noqa: E402
 from lit.models.hourglass import StackedHourglass  # noqa: E402
 from lit.sparsity import ChannelSparsity  # noqa: E402
+
+from examples.synthetic_pose import PoseDataset  # noqa: E402
 
 CONFIGS = {
     "small": dict(in_channels=2, joints=8, stacks=1, depth=4, features=128, blocks=1, stem=32),

@@ -10,13 +10,14 @@ from torch import nn
 from lit.layers import layers_of_module
 from lit.load import LoadedModel, load
 from lit.onnx_io import OutputComparison, parity_check
-from lit.report import LayerReport, analyze as analyze_layers, require_layers
+from lit.report import LayerReport, require_layers
+from lit.report import analyze as analyze_layers
 from lit.significance import DEFAULT_THRESHOLD
 
 EXAMPLE_MODEL = Path(__file__).resolve().parent / "data" / "example_shg.pt"  # the bundled trained SHG
 
 
-def analyze(model: "nn.Module | LoadedModel | str | Path", threshold: float = DEFAULT_THRESHOLD,
+def analyze(model: nn.Module | LoadedModel | str | Path, threshold: float = DEFAULT_THRESHOLD,
             trust_pickle: bool = False) -> list[LayerReport]:
     """A.4 channel and filter significance of every conv/linear layer of a module or a model file."""
     if isinstance(model, (str, Path)):
@@ -25,14 +26,15 @@ def analyze(model: "nn.Module | LoadedModel | str | Path", threshold: float = DE
     return analyze_layers(require_layers(layers, type(model).__name__), threshold)
 
 
-def check_onnx(model: nn.Module, onnx_path: "str | Path", inputs: "np.ndarray | torch.Tensor | None" = None,
-               input_shape: "tuple[int, ...] | None" = None, samples: int = 8, seed: int = 0,
+def check_onnx(model: nn.Module, onnx_path: str | Path, inputs: np.ndarray | torch.Tensor | None = None,
+               input_shape: tuple[int, ...] | None = None, samples: int = 8, seed: int = 0,
                rtol: float = 1e-4, atol_scale: float = 1e-4) -> list[OutputComparison]:
     """``lit check``: run ``model`` and the ONNX file (ONNX Runtime, optimizations off) on ``inputs`` (or
     ``samples`` seeded random inputs of ``input_shape``) and compare every output."""
     if inputs is None:
         if input_shape is None:
             import onnxruntime  # noqa: F401  (the file's declared input shape)
+
             from lit.onnx_io import ort_session
 
             declared = ort_session(onnx_path).get_inputs()[0].shape

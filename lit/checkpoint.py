@@ -69,4 +69,5 @@ def model_checkpoint(model: nn.Module, input_shape, meta: dict | None = None) ->
 
 
 def save_model_checkpoint(model: nn.Module, path: Path, input_shape, meta: dict | None = None) -> None:
+    """Write ``model`` (LIT's own architecture) as a LIT checkpoint that loads without unpickling code."""
     save(model_checkpoint(model, input_shape, meta), path)

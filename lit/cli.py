@@ -11,9 +11,9 @@ import traceback
 from pathlib import Path
 
 from lit import __version__
-from lit.errors import CheckFailed, LitBug, LitError, first_line
 from lit.criteria import CRITERIA
-from lit.prune import DEFAULT_ROUND_TO
+from lit.errors import CheckFailed, LitBug, LitError, first_line
+from lit.planner import DEFAULT_ROUND_TO
 from lit.significance import DEFAULT_THRESHOLD
 
 VERSION_LINE = f"lit {__version__} (layer-inspection-tool: the Layer Inspection Tool for CNNs, not LLVM's lit)"
@@ -54,7 +54,7 @@ def _json_object(text: str) -> dict:
     try:
         value = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise argparse.ArgumentTypeError(f"not valid JSON ({exc.msg}): {text!r}")
+        raise argparse.ArgumentTypeError(f"not valid JSON ({exc.msg}): {text!r}") from None
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError(f"must be a JSON object like {{\"num_classes\": 10}}, got {text!r}")
     return value
@@ -74,7 +74,7 @@ def parse_shape(text: str) -> tuple[int, ...]:
     try:
         shape = tuple(int(d) for d in text.replace("x", ",").split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"input shape must be comma-separated integers like 1,2,256,256, got {text!r}")
+        raise argparse.ArgumentTypeError(f"input shape must be comma-separated integers like 1,2,256,256, got {text!r}") from None
     if len(shape) < 2 or min(shape) < 1:
         raise argparse.ArgumentTypeError(f"input shape needs at least 2 positive sizes (N,C,...), got {text!r}")
     return shape
@@ -166,7 +166,7 @@ def _open_module(args, command: str, need_example: bool = True):
 
     loaded = load(args.model, args.trust_pickle)
     if getattr(args, "arch", None):
-        from lit.load import attach_architecture
+        from lit.architecture import attach_architecture
 
         loaded = attach_architecture(loaded, args.arch, args.arch_kwargs, args.arch_plan)
     elif getattr(args, "arch_plan", None) or getattr(args, "arch_kwargs", None):
@@ -198,7 +198,8 @@ def _write_json(args, document: dict) -> None:
 def _prune(args) -> int:
     from lit.checkpoint import save_like
     from lit.fileio import atomic_write_text, check_output, derived_path
-    from lit.prune import check_round_to, prune, summary_lines, to_json
+    from lit.planner import check_round_to
+    from lit.prune import prune, summary_lines, to_json
     from lit.report import check_threshold
 
     say = _reporter(args)
@@ -255,7 +256,7 @@ def _merge(args) -> int:
     save_like(loaded.kind, result.model, out, shape, {**loaded.meta, "merged_from": str(args.model)})
     say(f"wrote {out}")
     _write_json(args, {"model": str(args.model), "output": str(out),
-                       "folded": [{"layer": l, "batchnorm": b} for l, b in result.folded],
+                       "folded": [{"layer": layer, "batchnorm": b} for layer, b in result.folded],
                        "kept": [{"batchnorm": b, "why": w} for b, w in result.kept],
                        "layers_before": result.layers_before, "layers_after": result.layers_after,
                        "max_output_change": result.max_output_change})

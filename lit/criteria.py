@@ -15,17 +15,15 @@ from __future__ import annotations
 import numpy as np
 from torch import fx, nn
 
-from lit.graph import ChannelGraph, LayerUse
-from lit.layers import module_layout
-from lit.significance import patch_activation
+from lit.channels import ChannelGraph, LayerUse
+from lit.errors import LitError
+from lit.kinds import PER_CHANNEL
 from lit.trace import source_module
 
 CRITERIA = ("a4", "bn-scale")
 
 
 def check_criterion(criterion: str) -> str:
-    from lit.errors import LitError
-
     if criterion not in CRITERIA:
         raise LitError(f"unknown criterion {criterion!r}; choose one of {', '.join(CRITERIA)}")
     return criterion
@@ -36,7 +34,7 @@ def batchnorm_scales(gm: fx.GraphModule, graph: ChannelGraph) -> dict[int, float
     scales: dict[int, float] = {}
     for use in graph.layers.values():
         module = source_module(gm, use.name)
-        if use.role != "per_channel" or not isinstance(module, nn.modules.batchnorm._BatchNorm):
+        if use.kind is not PER_CHANNEL or not isinstance(module, nn.modules.batchnorm._BatchNorm):
             continue
         if module.running_var is None:
             continue
@@ -48,10 +46,11 @@ def batchnorm_scales(gm: fx.GraphModule, graph: ChannelGraph) -> dict[int, float
     return scales
 
 
-def reader_patches(module: nn.Module, graph: ChannelGraph, use: LayerUse, groups: int, criterion: str = "a4",
+def reader_patches(module: nn.Module, graph: ChannelGraph, use: LayerUse, criterion: str = "a4",
                    scales: dict[int, float] | None = None) -> np.ndarray:
     """The (F, C/groups) importance matrix of one reader (``module``, recorded in the graph as ``use``)."""
-    patches, _ = patch_activation(module.weight, module_layout(module), groups)
+    patches = use.kind.patches(module)
+    groups = len(use.inputs) // patches.shape[1]  # the matrix has a column per channel of one group
     if criterion == "a4" or scales is None:
         return patches
     weights = [scales.get(graph.find(i)) for i in use.inputs]

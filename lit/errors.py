@@ -1,4 +1,4 @@
-"""The kinds of failure every command distinguishes (see DESIGN.md, exit codes)."""
+"""The kinds of failure every command distinguishes (docs/design.md, "Exit codes")."""
 
 
 class LitError(Exception):

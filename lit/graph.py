@@ -1,110 +1,55 @@
-"""Traced graph -> channel spaces and the ties between them (DESIGN.md, pruning semantics).
+"""The walk: a traced model -> its channel graph (docs/design.md, "The channel graph").
 
-Every channel of every tensor gets an id; a tensor's ids sit on one of its dimensions
-(``Channels.dim``: 1 for NCHW, moved by permute/transpose/reshape). A convolution or linear
-layer creates fresh ids for its filters (a *space*); per-channel ops pass ids through;
-elementwise ops between tensors *tie* ids position by position (union-find), so a residual
-add makes one class of every channel it joins; concat along channels concatenates id
-lists, split/chunk/slicing is its inverse; a depthwise conv passes its ids through. Any op
-not understood *keeps* (freezes) the ids it touches, and so do the model's inputs and
-outputs: unknown means keep, never a guess.
+Every channel of every tensor gets an id (``lit.channels``); a tensor's ids sit on one of its
+dimensions (1 for NCHW, moved by permute/transpose/reshape). A convolution or linear layer
+creates fresh ids for its filters (a *space*); per-channel ops pass ids through; elementwise
+ops between tensors *tie* ids position by position, so a residual add makes one class of every
+channel it joins; concat concatenates id lists, split/slicing is its inverse. Any op not
+understood *keeps* (freezes) the ids it touches, and so do the model's inputs and outputs and
+every submodule torch.fx could not trace: unknown means keep, never a guess.
 
-What each op does is one entry in the tables of ``lit.rules``. The pruner's self-check
-(``lit.prune.self_check``) proves on every prune that the rules held.
+What each op does is a rule in a ``lit.rules.RuleTable``, handed to the walk (the default
+table, ``lit.rules.RULES``, holds the built-in rules and whatever ``lit.register_rule`` added).
+The pruner's self-check (``lit.self_check``) proves on every prune that the rules held.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from torch import fx
+import torch
+from torch import fx, nn
 
-from lit.trace import output_shape, source_module
-
-
-@dataclass
-class LayerUse:
-    """A module the pruner may slice, with the channel ids at each position of its input and output."""
-
-    name: str
-    role: str  # "dense" (conv/linear, groups=1) | "grouped" (conv, 1 < groups) | "depthwise" | "per_channel"
-    inputs: list[int]
-    outputs: list[int]
-    dim: int = 1  # the dimension of its input/output that holds the channels (Linear on (N, L, C): 2)
+from lit.channels import ChannelGraph, Channels, LayerUse
+from lit.kinds import LayerKind
+from lit.rules import RULES, RuleTable
+from lit.trace import output_shape, source_module, trace
 
 
 @dataclass
-class Channels:
-    """The channel ids of one tensor, and the dimension they sit on."""
+class NodeRecord:
+    """What the walk did at one node (``lit.explain`` shows these)."""
 
-    ids: list[int]
-    dim: int = 1
-
-
-class UnionFind:
-    """Disjoint sets over 0..n-1; the smallest member is each set's root."""
-
-    def __init__(self, size: int = 0):
-        self.parent = list(range(size))
-
-    def add(self, count: int) -> list[int]:
-        start = len(self.parent)
-        self.parent.extend(range(start, start + count))
-        return list(range(start, start + count))
-
-    def find(self, i: int) -> int:
-        while self.parent[i] != i:
-            self.parent[i] = self.parent[self.parent[i]]
-            i = self.parent[i]
-        return i
-
-    def union(self, a: int, b: int) -> None:
-        ra, rb = self.find(a), self.find(b)
-        if ra != rb:
-            self.parent[max(ra, rb)] = min(ra, rb)
-
-
-@dataclass
-class ChannelGraph:
-    ids: UnionFind = field(default_factory=UnionFind)  # every channel id; tied ids share a class
-    frozen: dict[int, str] = field(default_factory=dict)  # id -> why it must be kept
-    layers: dict[str, LayerUse] = field(default_factory=dict)
-    spaces: dict[str, list[int]] = field(default_factory=dict)  # producer module -> its filters' ids
-    equal: list[list[list[int]]] = field(default_factory=list)  # segments that must keep equal widths (groups)
-
-    def fresh(self, count: int) -> list[int]:
-        return self.ids.add(count)
-
-    def find(self, i: int) -> int:
-        return self.ids.find(i)
-
-    def tie(self, a: list[int], b: list[int]) -> None:
-        for x, y in zip(a, b):
-            self.ids.union(x, y)
-
-    def freeze(self, ids: list[int], why: str) -> None:
-        for i in ids:
-            self.frozen.setdefault(i, why)
-
-    def frozen_classes(self) -> dict[int, str]:
-        """Root -> reason, after all ties are made."""
-        found: dict[int, str] = {}
-        for i, why in self.frozen.items():
-            found.setdefault(self.find(i), why)
-        return found
+    node: str
+    op: str  # what the node calls: a module class, a function, a method
+    rule: str  # the rule that handled it ("keep" for anything not understood)
+    channels: Channels | None  # the channel ids of its output (None: no channels)
 
 
 class Builder:
-    """Walks the graph once, asking the rule tables what each node does to channel ids."""
+    """Walks the graph once, asking the rule table what each node does to channel ids. Rules call the
+    methods below (``keep``, ``new``, ``record``, ``shape``, ``module``) and read ``chans``."""
 
-    def __init__(self, gm: fx.GraphModule):
+    def __init__(self, gm: fx.GraphModule, rules: RuleTable):
         self.gm = gm
+        self.rules = rules
         self.graph = ChannelGraph()
         self.chans: dict[fx.Node, Channels] = {}
         self.parts: dict[fx.Node, list[Channels | None]] = {}  # tuple-valued nodes (split, chunk)
         self.param_readers: set[fx.Node] = set()  # nodes whose rule accounted for the parameters they read
+        self.records: list[NodeRecord] = []
 
     # -- what rules use ------------------------------------------------------------------
-    def module(self, name: str):
+    def module(self, name: str) -> nn.Module:
         return source_module(self.gm, name)
 
     def shape(self, node) -> tuple[int, ...] | None:
@@ -118,6 +63,7 @@ class Builder:
         return found
 
     def new(self, node: fx.Node, frozen_why: str | None = None) -> Channels | None:
+        """Fresh ids for the node's output channels (dim 1), frozen when ``frozen_why`` is given."""
         shape = self.shape(node)
         if shape is None or len(shape) < 2:
             return None
@@ -139,12 +85,13 @@ class Builder:
             if part is not None:
                 self.graph.freeze(part.ids, why)
 
-    def record(self, name: str, role: str, inputs: list[int], outputs: list[int], dim: int = 1) -> None:
-        """Note a sliceable module; a module called again must see the same channels."""
+    def record(self, name: str, kind: LayerKind, inputs: list[int], outputs: list[int], dim: int = 1) -> None:
+        """Note a sliceable module of ``kind``; a module called again must see the same channels."""
         seen = self.graph.layers.get(name)
         if seen is None:
-            self.graph.layers[name] = LayerUse(name, role, inputs, outputs, dim)
-        elif seen.dim != dim or len(seen.inputs) != len(inputs) or len(seen.outputs) != len(outputs):
+            self.graph.layers[name] = LayerUse(name, kind, inputs, outputs, dim)
+        elif seen.kind is not kind or seen.dim != dim or len(seen.inputs) != len(inputs) \
+                or len(seen.outputs) != len(outputs):
             self.graph.freeze([*seen.inputs, *seen.outputs, *inputs, *outputs], f"{name}: called in two layouts")
         else:
             self.graph.tie(seen.inputs, inputs)
@@ -152,23 +99,28 @@ class Builder:
 
     # -- the walk --------------------------------------------------------------------------
     def run(self) -> ChannelGraph:
-        from lit.rules import rule_for
-
+        untraced = self.gm.meta.get("untraced", {})
         for node in self.gm.graph.nodes:
             if node.op == "placeholder":
-                chans = self.new(node, "model input")
+                chans, rule, what = self.new(node, "model input"), "model input", "input"
             elif node.op == "get_attr":
-                chans = self.new(node, f"constant tensor {node.target}")
+                chans, rule, what = self.new(node, f"constant tensor {node.target}"), "constant", str(node.target)
             elif node.op == "output":
                 self.keep(node, "model output")
                 continue
+            elif node.op == "call_module" and node.target in untraced:
+                module = type(self.module(node.target)).__name__
+                why = f"{node.target}: {module} could not be traced ({untraced[node.target]})"
+                chans, rule, what = self.keep(node, why), "keep", module
             else:
                 if self.shape(node) is None and not self.tensor_operands(node) and not self._reads_parts(node):
                     continue  # shape arithmetic and the like
-                rule, what = rule_for(self, node)
-                chans = rule(self, node) if rule is not None else self.keep(node, f"{what} is not understood")
+                found, what = self.rules.lookup(self, node)
+                rule = getattr(found, "__name__", "rule") if found is not None else "keep"
+                chans = found(self, node) if found is not None else self.keep(node, f"{what} is not understood")
             if chans is not None:
                 self.chans[node] = chans
+            self.records.append(NodeRecord(node.name, what, rule, chans))
         self._keep_parameters_read_elsewhere()
         return self.graph
 
@@ -191,6 +143,12 @@ class Builder:
                 self.graph.freeze(use.outputs, why)
 
 
-def build_channel_graph(gm: fx.GraphModule) -> ChannelGraph:
+def build_channel_graph(gm: fx.GraphModule, rules: RuleTable | None = None) -> ChannelGraph:
     """Channel spaces, ties and frozen channels of a traced (shape-propagated) model."""
-    return Builder(gm).run()
+    return Builder(gm, rules or RULES).run()
+
+
+def trace_for_channels(model: nn.Module, example: torch.Tensor, rules: RuleTable | None = None) -> fx.GraphModule:
+    """``lit.trace.trace`` with every module class the rule table has a rule for kept whole (its rule
+    says what it does), as the channel graph needs it."""
+    return trace(model, example, leaf_types=(rules or RULES).module_types())

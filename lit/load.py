@@ -1,4 +1,4 @@
-"""Files -> models and weights, and the trust policy for pickles (DESIGN.md, model files).
+"""Files -> models and weights, and the trust policy for pickles (docs/design.md, "Model files and trust").
 
 Nothing from a file runs unless the user passed ``--trust-pickle``: every torch file is
 first opened with ``weights_only=True``, whose unpickler refuses any class or function.
@@ -91,86 +91,6 @@ def require_module(model: LoadedModel, command: str) -> nn.Module:
                        "--arch MODULE:CALLABLE (your code builds the model, the file fills it), or use a LIT "
                        "checkpoint or a full pickled nn.Module (with --trust-pickle)")
     return model.module
-
-
-def build_architecture(spec: str, kwargs: dict | None = None) -> nn.Module:
-    """``package.module:callable`` (e.g. ``torchvision.models:resnet18``, ``timm:create_model`` with
-    ``{"model_name": ...}``, ``mypkg.nets:MyNet``), imported and called with ``kwargs``."""
-    import importlib
-
-    module_name, _, attribute = spec.partition(":")
-    if not module_name or not attribute:
-        raise LitError(f"--arch must be MODULE:CALLABLE, e.g. torchvision.models:resnet18, got {spec!r}")
-    try:
-        target = importlib.import_module(module_name)
-    except Exception as exc:
-        raise LitError(f"--arch: cannot import {module_name} ({first_line(exc)})") from exc
-    try:
-        for part in attribute.split("."):
-            target = getattr(target, part)
-        model = target(**(kwargs or {}))
-    except Exception as exc:
-        raise LitError(f"--arch: {spec}({', '.join(kwargs or {})}) failed ({first_line(exc)})") from exc
-    if not isinstance(model, nn.Module):
-        raise LitError(f"--arch: {spec} returned a {type(model).__name__}, not an nn.Module")
-    return model
-
-
-def attach_architecture(loaded: LoadedModel, spec: str, kwargs: dict | None = None,
-                        plan_path: str | Path | None = None) -> LoadedModel:
-    """``--arch`` for any command: build ``spec(**kwargs)``, reshape it to the plan file if given, fill it."""
-    import json
-
-    plan = None
-    if plan_path is not None:
-        try:
-            plan = json.loads(Path(plan_path).read_text())
-        except (OSError, ValueError) as exc:
-            raise LitError(f"{plan_path}: not a readable prune plan ({first_line(exc)})") from exc
-    return with_architecture(loaded, build_architecture(spec, kwargs), plan)
-
-
-def with_architecture(loaded: LoadedModel, model: nn.Module, plan: dict | None = None) -> LoadedModel:
-    """Fill ``model`` (built by the user's code, reshaped to a prune ``plan`` if given) with the file's
-    state_dict, strictly: every key must match. Nothing from the file runs."""
-    from lit.prune import apply_plan
-
-    if loaded.state is None:
-        raise LitError(f"{loaded.path}: --arch needs a state_dict or .safetensors file, this is a {loaded.kind} file")
-    if plan is not None:
-        model = apply_plan(model, plan)
-    state = _matching_keys(loaded.state, model.state_dict())
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as exc:
-        raise LitError(f"{loaded.path}: {_key_mismatch(state, model)}; "
-                       f"is --arch the model these weights came from{' (and --arch-plan its plan)' if plan is None else ''}?") from exc
-    loaded.module = model.eval()
-    return loaded
-
-
-def _matching_keys(state: dict, expected: dict) -> dict:
-    """Lightning and wrappers prefix every key ('model.', 'module.'): drop a shared prefix if that fits."""
-    if set(state) == set(expected) or not state:
-        return state
-    first = next(iter(state)).split(".")[0] + "."
-    if all(k.startswith(first) for k in state):
-        stripped = {k[len(first):]: v for k, v in state.items()}
-        if set(stripped) == set(expected):
-            return stripped
-    return state
-
-
-def _key_mismatch(state: dict, model: nn.Module) -> str:
-    expected = model.state_dict()
-    missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
-    shapes = [k for k in set(state) & set(expected) if tuple(state[k].shape) != tuple(expected[k].shape)]
-    parts = []
-    for label, keys in (("missing", missing), ("unexpected", unexpected), ("wrong shape", sorted(shapes))):
-        if keys:
-            more = f" +{len(keys) - 3} more" if len(keys) > 3 else ""
-            parts.append(f"{label} keys: {', '.join(keys[:3])}{more}")
-    return "; ".join(parts) or "the state_dict does not fit"
 
 
 def refuse_nonfinite(module: nn.Module, source: Path) -> None:

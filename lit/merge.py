@@ -1,4 +1,4 @@
-"""BatchNorm folding (DESIGN.md, merge semantics; thesis §6.2.3 with its formulas corrected).
+"""BatchNorm folding (docs/design.md, "Merge"; thesis §6.2.3 with its formulas corrected).
 
 In eval mode BN computes ``y = gamma * (x - mean) / sqrt(var + eps) + beta``. Folded into
 the layer before it: ``s = gamma / sqrt(var + eps)``, ``W' = W * s[f]``,
@@ -19,6 +19,7 @@ from torch import fx, nn
 
 from lit.errors import LitBug
 from lit.layers import module_layout
+from lit.modes import evaluating
 from lit.outputs import max_relative_change
 from lit.trace import batch_norm_owner, compute_nodes, layer_owner, output_shape, source_module, trace
 
@@ -114,7 +115,7 @@ def _why_not_foldable(gm: fx.GraphModule, bn_node: fx.Node, bn_name: str, uses: 
 
 
 def merge_batchnorm(model: nn.Module, example: torch.Tensor) -> MergeResult:
-    """Return a folded deep copy of ``model`` (in eval mode); ``model`` itself is untouched. Every
+    """Return a folded deep copy of ``model`` (in eval mode); ``model`` itself is untouched (its mode too). Every
     BatchNorm the graph shows is folded or listed with the reason; the merged model is checked
     against the original on ``example``."""
     merged = copy.deepcopy(model).eval()
@@ -137,15 +138,15 @@ def merge_batchnorm(model: nn.Module, example: torch.Tensor) -> MergeResult:
         else:
             make_identity(bn)
         result.folded.append((layer_name, bn_name))
-    for leaf, why in gm.meta.get("untraced", {}).items():
+    for leaf in gm.meta.get("untraced", {}):
         for name, module in merged.get_submodule(leaf).named_modules():
             if isinstance(module, nn.modules.batchnorm._BatchNorm):
                 result.kept.append((f"{leaf}.{name}" if name else leaf, f"inside {leaf}, which could not be traced"))
     after, folded_bns = trace(merged, example), {bn for _, bn in result.folded}
     identities = sum(n.op == "call_function" and batch_norm_owner(after, n) in folded_bns for n in after.graph.nodes)
     result.layers_after = len(compute_nodes(after)) - identities  # identity BNs: the export drops them
-    with torch.no_grad():
-        result.max_output_change = max_relative_change(model.eval()(example), merged(example))
+    with torch.no_grad(), evaluating(model):
+        result.max_output_change = max_relative_change(model(example), merged(example))
     if result.max_output_change > MERGE_TOLERANCE:
         raise LitBug(f"merging changed the output by {result.max_output_change:.2e} of its largest value")
     return result

@@ -15,6 +15,7 @@ from onnx import helper, numpy_helper
 from lit.errors import CheckFailed, LitError, first_line
 from lit.fileio import atomic_write
 from lit.layers import Layer
+from lit.modes import evaluating
 from lit.outputs import leaves, named_leaves
 
 _LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
@@ -24,9 +25,7 @@ def _array(tensor) -> np.ndarray:
     """An ONNX tensor's values; a damaged one (data that does not fill its shape...) is bad input."""
     try:
         return numpy_helper.to_array(tensor)
-    except Exception as exc:  # noqa: BLE001 - onnx raises ValueError, TypeError... for damaged tensors
-        from lit.errors import LitError, first_line
-
+    except Exception as exc:  # onnx raises ValueError, TypeError... for damaged tensors
         raise LitError(f"tensor {tensor.name or '(unnamed)'} is damaged ({first_line(exc)})") from exc
 
 
@@ -117,8 +116,13 @@ def drop_identity_batchnorms(proto) -> int:
 
 def export(model, example: torch.Tensor, path, opset: int | None = None) -> list[str]:
     """Export with the TorchScript-based exporter and its constant folding off, so no BatchNorm is
-    folded behind our back: the file holds exactly the model it was given. Dynamic batch dimension."""
-    model = model.eval()
+    folded behind our back: the file holds exactly the model it was given, exported in eval mode (the
+    model's own mode is restored afterwards). Dynamic batch dimension."""
+    with evaluating(model):
+        return _export(model, example, Path(path), opset)
+
+
+def _export(model, example: torch.Tensor, path: Path, opset: int | None) -> list[str]:
     outputs = output_names(model, example)
     axes = {name: {0: "batch"} for name in ["input", *outputs]}
 
@@ -134,7 +138,7 @@ def export(model, example: torch.Tensor, path, opset: int | None = None) -> list
         onnx.checker.check_model(str(tmp))
 
     try:
-        atomic_write(Path(path), write)
+        atomic_write(path, write)
     except LitError:
         raise
     except Exception as exc:
@@ -213,8 +217,8 @@ def parity_check(model, onnx_path, inputs: np.ndarray, rtol: float, atol_scale: 
         raise LitError(f"ONNX Runtime failed on inputs of shape {list(inputs.shape)} "
                        f"({first_line(exc)})") from exc
     try:
-        with torch.no_grad():
-            out = model.eval()(torch.from_numpy(inputs))
+        with torch.no_grad(), evaluating(model):
+            out = model(torch.from_numpy(inputs))
     except Exception as exc:
         raise LitError(f"the PyTorch model failed on inputs of shape {list(inputs.shape)} "
                        f"({first_line(exc)})") from exc

@@ -1,4 +1,4 @@
-"""Channel-class sparsity training (DESIGN.md, sparsity): proximal group lasso over the channel
+"""Channel-class sparsity training (docs/design.md, "Sparsity training"): proximal group lasso over the channel
 classes of LIT's channel graph, so that whole classes reach exact zeros that ``lit prune``
 then removes without changing the output.
 
@@ -30,10 +30,14 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from lit.graph import ChannelGraph, LayerUse, build_channel_graph
-from lit.layers import module_layout
+from lit.backtrace import Usage, backtrace
+from lit.channels import ChannelGraph, LayerUse
+from lit.graph import build_channel_graph, trace_for_channels
+from lit.macs import count_macs, plan_macs
+from lit.modes import evaluating
+from lit.planner import Planner
 from lit.significance import DEFAULT_THRESHOLD
-from lit.trace import source_module, trace
+from lit.trace import source_module
 
 
 @dataclass
@@ -102,13 +106,11 @@ class ChannelSparsity:
         self.model = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
         self.strength = float(strength)
         self.target_macs, self.steer_every, self.steps = target_macs, steer_every, 0
-        was_training = self.model.training
-        self.gm = trace(self.model.eval(), example)  # shares the model's modules: it sees every update
-        self.model.train(was_training)
+        with evaluating(self.model):
+            self.gm = trace_for_channels(self.model, example)  # shares the model's modules: sees every update
         self.graph = build_channel_graph(self.gm)
-        self.classes = self._prunable_classes(self.graph)
-        self.readers: list[_Slices] = []
-        self.producers: list[_Slices] = []
+        self.classes = {root: index for index, root in enumerate(self.graph.prunable_classes())}
+        self.parts: list[_Slices] = []  # every tensor entry that holds a class
         for use in self.graph.layers.values():
             self._collect(self.gm, self.graph, use, include_producers)
         pieces = torch.zeros(len(self.classes), dtype=torch.float64)  # per class: how many weights hold it
@@ -118,39 +120,14 @@ class ChannelSparsity:
         self.sqrt_pieces = pieces.sqrt()
         self.dead = torch.zeros(len(self.classes), dtype=torch.bool)  # at zero, and kept there
 
-    @property
-    def parts(self) -> list[_Slices]:
-        return self.readers + self.producers
-
-    @staticmethod
-    def _prunable_classes(graph: ChannelGraph) -> dict[int, int]:
-        frozen = graph.frozen_classes()
-        roots = sorted({graph.find(i) for use in graph.layers.values() for i in use.inputs} - set(frozen))
-        return {root: index for index, root in enumerate(roots)}
-
     def _index(self, graph: ChannelGraph, ids: list[int]) -> torch.Tensor:
         return torch.tensor([self.classes.get(graph.find(i), -1) for i in ids], dtype=torch.long)
 
     def _collect(self, gm, graph: ChannelGraph, use: LayerUse, include_producers: bool) -> None:
         module = source_module(gm, use.name)
-        layout = module_layout(module)
-        if use.role in ("dense", "grouped"):
-            groups = module.groups if use.role == "grouped" else 1
-            axis = 0 if layout == "transposed" else 1
-            self.readers.append(_Slices(module.weight, axis, self._index(graph, use.inputs), groups))
-            if include_producers:
-                rows = self._index(graph, use.outputs)
-                self.producers.append(_Slices(module.weight, 1 if layout == "transposed" else 0, rows))
-                if module.bias is not None:
-                    self.producers.append(_Slices(module.bias, 0, rows))
-        elif use.role == "depthwise":
-            self.readers.append(_Slices(module.weight, 0, self._index(graph, use.inputs)))
-            if include_producers and module.bias is not None:
-                self.producers.append(_Slices(module.bias, 0, self._index(graph, use.inputs)))
-        elif use.role == "per_channel" and include_producers:
-            for param in (getattr(module, "weight", None), getattr(module, "bias", None)):
-                if isinstance(param, nn.Parameter):
-                    self.producers.append(_Slices(param, 0, self._index(graph, use.inputs)))
+        for entry in use.kind.entries(module, include_producers):
+            classes = self._index(graph, use.inputs if entry.side == "in" else use.outputs)
+            self.parts.append(_Slices(entry.tensor, entry.axis, classes, entry.groups))
 
     def group_norms(self) -> torch.Tensor:
         """Per class, the L2 norm of all its weights (0 exactly when the class is at zero)."""
@@ -201,8 +178,6 @@ class ChannelSparsity:
         """Set to zero (and keep there) every class that ``lit prune --thresh threshold`` would remove, so
         that prune changes nothing. Call it for the last stretch of training (the network adapts to the
         removal while it trains on) and once after the last step. Returns how many classes it zeroed."""
-        from lit.prune import Usage, backtrace
-
         removed, _ = backtrace(Usage(self.gm, self.graph), self.graph, threshold)  # today's weights
         newly = [self.classes[root] for root in removed if root in self.classes and not self.dead[self.classes[root]]]
         if newly:
@@ -218,8 +193,6 @@ class ChannelSparsity:
         self.strength *= 1.25 if now.macs_if_pruned > self.target_macs * now.macs_before else 0.5
 
     def summary(self) -> SparsitySummary:
-        from lit.prune import Planner, count_macs, plan_macs
-
         # the traced copy shares the model's weights; the channel graph depends on the structure only
         the_plan = Planner(self.gm, graph=self.graph).plan(threshold=1e-12, round_to=1)
         zero = int((self.group_norms() == 0).sum())

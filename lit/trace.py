@@ -24,13 +24,13 @@ class _PartialTracer(fx.Tracer):
     """torch.fx's tracer, with some submodules kept whole (leaves), and a note of the innermost module
     whose forward() failed to trace."""
 
-    def __init__(self, leaves: set[str]):
+    def __init__(self, leaves: set[str], leaf_types: tuple[type, ...] = ()):
         super().__init__()
-        self.leaves = leaves
+        self.leaves, self.leaf_types = leaves, leaf_types
         self.culprit: str | None = None
 
     def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
-        return qualname in self.leaves or super().is_leaf_module(m, qualname)
+        return qualname in self.leaves or type(m) in self.leaf_types or super().is_leaf_module(m, qualname)
 
     def call_module(self, m, forward, args, kwargs):
         qualname = self.path_of_module(m)
@@ -42,12 +42,13 @@ class _PartialTracer(fx.Tracer):
             raise
 
 
-def _trace_graph(model: nn.Module, max_leaves: int = 200) -> tuple[fx.Graph, dict[str, str]]:
+def _trace_graph(model: nn.Module, leaf_types: tuple[type, ...],
+                 max_leaves: int = 200) -> tuple[fx.Graph, dict[str, str]]:
     """Trace; a submodule that cannot be traced becomes a leaf (kept whole), and tracing starts over.
     Only a model whose own forward() cannot be traced is refused."""
     untraced: dict[str, str] = {}
     for _ in range(max_leaves):
-        tracer = _PartialTracer(set(untraced))
+        tracer = _PartialTracer(set(untraced), leaf_types)
         try:
             return tracer.trace(model), untraced
         except Exception as exc:
@@ -58,10 +59,11 @@ def _trace_graph(model: nn.Module, max_leaves: int = 200) -> tuple[fx.Graph, dic
     raise LitError(f"cannot trace {type(model).__name__} with torch.fx: more than {max_leaves} untraceable submodules")
 
 
-def trace(model: nn.Module, example: torch.Tensor) -> fx.GraphModule:
-    """Symbolically trace ``model`` (torch.nn layers stay leaves, and so do submodules that cannot be
-    traced: ``gm.meta["untraced"]`` names them) and record every node's output shape."""
-    graph, untraced = _trace_graph(model)
+def trace(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...] = ()) -> fx.GraphModule:
+    """Symbolically trace ``model`` (torch.nn layers stay leaves, and so do the classes in ``leaf_types``
+    and submodules that cannot be traced: ``gm.meta["untraced"]`` names them) and record every node's
+    output shape. ``model`` is run once on ``example`` (in its own mode: call it in eval mode)."""
+    graph, untraced = _trace_graph(model, tuple(leaf_types))
     module = fx.GraphModule(model, graph)
     module.meta["source"] = model  # get_attr-only owners (a BN read through F.batch_norm) are plain Modules in gm
     module.meta["untraced"] = untraced

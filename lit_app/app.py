@@ -8,7 +8,7 @@ import sys
 import streamlit as st
 
 from lit.errors import LitBug, LitError
-from lit.prune import DEFAULT_ROUND_TO
+from lit.planner import DEFAULT_ROUND_TO
 from lit.significance import DEFAULT_THRESHOLD
 from lit_app import cache, data, figures
 
@@ -95,7 +95,7 @@ def step_layer(names: list[str], delta: int) -> None:
 
 def layer_view(opened: data.OpenedModel, threshold: float) -> None:
     layers = opened.loaded.layers()
-    names = [l.name for l in layers]
+    names = [layer.name for layer in layers]
     if st.session_state.get("layer") not in names:
         st.session_state["layer"] = names[0]
     left, prev, nxt = st.columns([6, 1, 1], vertical_alignment="bottom")

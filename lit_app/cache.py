@@ -74,21 +74,26 @@ def layer_reports(model_key: str, threshold: float, _opened: data.OpenedModel) -
             for layer in _opened.loaded.layers()]
 
 
+@st.cache_resource(max_entries=6, show_spinner="Tracing the channel graph…")
+def cached_model_graph(model_key: str, _opened: data.OpenedModel) -> data.ModelGraph:
+    """One trace and channel graph per model, for the three computations below."""
+    return data.model_graph(_opened.loaded)
+
+
 @st.cache_data(max_entries=16, show_spinner="Planning the pruned model…")
 def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.OpenedModel,
                  target_macs: float | None = None) -> data.PrunePreview:
-    return data.prune_preview(_opened.loaded, threshold, round_to, target_macs)
+    return data.prune_preview(_opened.loaded, cached_model_graph(model_key, _opened), threshold, round_to, target_macs)
 
 
 @st.cache_resource(max_entries=6, show_spinner="Tracing the channel graph…")
 def cached_channel_groups(model_key: str, _opened: data.OpenedModel) -> dict:
-    return data.channel_groups(_opened.loaded)
+    return data.channel_groups(cached_model_graph(model_key, _opened))
 
 
 @st.cache_data(max_entries=8, show_spinner="Computing the pruning curve…")
 def cached_curve(model_key: str, round_to: int, _opened: data.OpenedModel) -> list[dict]:
-    return data.pruning_curve(_opened.loaded, round_to)
-
+    return data.pruning_curve(_opened.loaded, cached_model_graph(model_key, _opened), round_to)
 
 
 

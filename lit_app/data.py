@@ -13,9 +13,18 @@ import torch
 
 from lit.checkpoint import like_source
 from lit.errors import LitError
+from lit.graph import trace_for_channels
 from lit.load import LoadedModel, is_torchscript, load
+from lit.macs import count_params, plan_macs, plan_params
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
+from lit.modes import evaluating
+from lit.outputs import max_relative_change
+from lit.planner import Planner
+from lit.prune import members_text, prune_planned
+from lit.prune import to_json as plan_json
 from lit.report import LayerReport, to_json
+from lit.surgery import apply
+from lit.trace import example_input
 
 SAFE_UPLOAD_SUFFIXES = (".pt", ".pth", ".ckpt", ".safetensors", ".onnx")
 BUNDLED_EXAMPLE = Path(__file__).resolve().parent.parent / "lit" / "data" / "example_shg.pt"
@@ -34,7 +43,7 @@ def open_path(path: str | Path, trust_pickle: bool = False, arch: dict | None = 
     state_dicts (lit view --arch): the user's code builds the model, the file fills it."""
     loaded = load(path, trust_pickle)
     if arch:
-        from lit.load import attach_architecture
+        from lit.architecture import attach_architecture
 
         loaded = attach_architecture(loaded, arch["spec"], arch.get("kwargs"), arch.get("plan"))
         if arch.get("input_shape"):
@@ -117,7 +126,7 @@ def report_json(label: str, reports: list[LayerReport], threshold: float) -> str
 
 
 def report_html(label: str, rows: list[dict], threshold: float, pictures: dict[str, bytes],
-                preview: "PrunePreview | None") -> str:
+                preview: PrunePreview | None) -> str:
     """The report as one self-contained HTML page (pictures inlined): totals, the per-layer table,
     and, where the model can be pruned, the prune figures and the kept-because list."""
     import base64
@@ -165,27 +174,39 @@ class PrunePreview:
     plan_json: str
     removes_anything: bool
     threshold: float = 0.0  # the threshold used (found by the budget search when a budget was given)
+    round_to: int = 1
     self_check_error: float = 0.0
     pruned: object = None  # the pruned nn.Module, for comparing with the original in one click
 
 
-def prune_preview(loaded: LoadedModel, threshold: float, round_to: int,
-                  target_macs: float | None = None) -> PrunePreview:
-    from lit.prune import members_text, prune, to_json as plan_json
-    from lit.trace import example_input
+@dataclass
+class ModelGraph:
+    """One model's trace, channel graph and planner, made once and shared by the prune preview, the
+    pruning curve and the channel-group panel."""
 
+    example: torch.Tensor
+    planner: Planner
+
+
+def model_graph(loaded: LoadedModel) -> ModelGraph:
     if not loaded.prunable:
         raise LitError(f"a {loaded.kind} file has no architecture to prune")
-    result = prune(loaded.module, example_input(loaded.input_shape, loaded.path.name), threshold, round_to,
-                   target_macs=target_macs)
+    example = example_input(loaded.input_shape, loaded.path.name)
+    with evaluating(loaded.module):
+        return ModelGraph(example, Planner(trace_for_channels(loaded.module, example)))
+
+
+def prune_preview(loaded: LoadedModel, graph: ModelGraph, threshold: float, round_to: int,
+                  target_macs: float | None = None) -> PrunePreview:
+    result = prune_planned(graph.planner, loaded.module, graph.example, threshold, round_to, target_macs=target_macs)
     buffer = io.BytesIO()
     torch.save(like_source(loaded.kind, result.model, loaded.input_shape, {"pruned_from": loaded.path.name}), buffer)
-    groups = [{"members": members_text(g.members), "before": g.width_before, "after": g.width_after, "kept because": g.frozen or ""}
-              for g in result.plan.groups]
+    groups = [{"members": members_text(g.members), "before": g.width_before, "after": g.width_after,
+               "kept because": g.frozen or ""} for g in result.plan.groups]
     return PrunePreview(groups, (result.params_before, result.params_after), (result.macs_before, result.macs_after),
                         result.max_output_change, buffer.getvalue() if result.plan.removes_anything else None,
                         json.dumps(plan_json(result, loaded.path.name), indent=1), result.plan.removes_anything,
-                        result.plan.threshold, result.self_check_error, result.model)
+                        result.plan.threshold, round_to, result.self_check_error, result.model)
 
 
 @dataclass
@@ -197,12 +218,9 @@ class ChannelGroup:
     kept: str | None  # why these channels are never removed, if they are not
 
 
-def channel_groups(loaded: LoadedModel) -> dict[str, ChannelGroup]:
+def channel_groups(model: ModelGraph) -> dict[str, ChannelGroup]:
     """Per layer that reads channels (conv, linear): its input's channel group, from the channel graph."""
-    from lit.graph import build_channel_graph
-    from lit.trace import example_input, trace
-
-    graph = build_channel_graph(trace(loaded.module.eval(), example_input(loaded.input_shape, loaded.path.name)))
+    graph = model.planner.graph
     find, frozen = graph.find, graph.frozen_classes()
     producers_of: dict[int, list[str]] = {}
     for name, ids in graph.spaces.items():
@@ -210,12 +228,12 @@ def channel_groups(loaded: LoadedModel) -> dict[str, ChannelGroup]:
             producers_of.setdefault(cls, []).append(name)
     readers_of: dict[int, list[str]] = {}
     for name, use in graph.layers.items():
-        if use.role != "per_channel":
+        if use.kind.conv_or_linear:
             for cls in {find(i) for i in use.inputs}:
                 readers_of.setdefault(cls, []).append(name)
     groups = {}
     for name, use in graph.layers.items():
-        if use.role == "per_channel":
+        if not use.kind.conv_or_linear:
             continue
         classes = {find(i) for i in use.inputs}
         producers = sorted({p for c in classes for p in producers_of.get(c, [])})
@@ -228,26 +246,19 @@ def channel_groups(loaded: LoadedModel) -> dict[str, ChannelGroup]:
 CURVE_THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
 
 
-def pruning_curve(loaded: LoadedModel, round_to: int, thresholds=CURVE_THRESHOLDS) -> list[dict]:
+def pruning_curve(loaded: LoadedModel, model: ModelGraph, round_to: int, thresholds=CURVE_THRESHOLDS) -> list[dict]:
     """Per threshold: share of parameters and MACs left (exact, from the plan) and the output change on
-    the example input (the plan applied and run). One trace and one channel graph for all of them."""
-    from lit.outputs import max_relative_change
-    from lit.prune import Planner, apply, plan_macs, plan_params
-    from lit.trace import example_input, trace
-
-    model = loaded.module.eval()
-    example = example_input(loaded.input_shape, loaded.path.name)
-    gm = trace(model, example)
-    planner = Planner(gm)
+    the example input (the plan applied and run)."""
+    planner, gm, example = model.planner, model.planner.gm, model.example
     full = planner.plan(0.0, 1)
-    macs0, params0 = plan_macs(gm, full), sum(p.numel() for p in model.parameters())
-    with torch.no_grad():
-        reference = model(example)
+    macs0, params0 = plan_macs(gm, full), count_params(loaded.module)
+    with torch.no_grad(), evaluating(loaded.module):
+        reference = loaded.module(example)
     rows = []
     for threshold in thresholds:
         the_plan = planner.plan(threshold, round_to)
         with torch.no_grad():
-            change = max_relative_change(reference, apply(model, the_plan).eval()(example))
+            change = max_relative_change(reference, apply(loaded.module, the_plan).eval()(example))
         rows.append({"threshold": threshold, "params_left": plan_params(gm, the_plan) / params0,
                      "macs_left": plan_macs(gm, the_plan) / macs0, "output_change": change})
     return rows
@@ -263,7 +274,7 @@ def preview_as_model(opened: OpenedModel, preview: PrunePreview) -> OpenedModel:
     loaded = LoadedModel(Path(f"{opened.loaded.path.stem}.pruned"), opened.loaded.kind, module=preview.pruned,
                          input_shape=opened.loaded.input_shape)
     return OpenedModel(loaded, f"pruned preview of {opened.label} (threshold {preview.threshold:.3g})",
-                       f"{opened.key}:preview:{preview.threshold}")
+                       f"{opened.key}:preview:{preview.threshold}:{preview.round_to}")
 
 
 def open_path_key(path: str | Path, trust_pickle: bool) -> str:

@@ -14,13 +14,11 @@ def prepare_imports() -> None:
     the font cache of the first figure): a tiny model is traced and a tiny figure drawn."""
     import torch
 
-    import lit.prune  # noqa: F401
-    from lit.graph import build_channel_graph
-    from lit.trace import trace
+    from lit.graph import build_channel_graph, trace_for_channels
     from lit_app import data, figures  # noqa: F401
 
     tiny = torch.nn.Sequential(torch.nn.Conv2d(2, 4, 3), torch.nn.BatchNorm2d(4), torch.nn.ReLU(), torch.nn.Conv2d(4, 2, 1))
-    build_channel_graph(trace(tiny.eval(), torch.zeros(1, 2, 8, 8)))
+    build_channel_graph(trace_for_channels(tiny.eval(), torch.zeros(1, 2, 8, 8)))
     figures.to_png(figures.usage_histogram(torch.rand(8).numpy(), 0.05, "channels", "F"))
 
 

@@ -6,10 +6,10 @@ import sys
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
+from test_sparsity import ResNetLike
 from torch import nn
 
 from lit.sparsity import ChannelSparsity
-from test_sparsity import ResNetLike
 
 
 def main(out: str) -> None:

@@ -114,19 +114,16 @@ def plant_dead_channels(model: nn.Module, example: torch.Tensor, fraction: float
     """Zero, in every dense reader, the input columns of a random ``fraction`` of each prunable channel
     class of LIT's channel graph: those channels become exactly unused. Returns how many classes died.
     (The graph only chooses *what* to plant; the zoo asserts exactness on the outputs.)"""
-    from lit.graph import build_channel_graph
-    from lit.prune import READERS, zero_input_columns
-    from lit.trace import trace
+    from lit.graph import build_channel_graph, trace_for_channels
 
-    graph = build_channel_graph(trace(model, example))
-    frozen = graph.frozen_classes()
-    classes = sorted({graph.find(i) for use in graph.layers.values() for i in use.inputs} - set(frozen))
+    graph = build_channel_graph(trace_for_channels(model, example))
+    classes = graph.prunable_classes()
     generator = torch.Generator().manual_seed(seed)
     dead = {c for c, roll in zip(classes, torch.rand(len(classes), generator=generator).tolist()) if roll < fraction}
     for use in graph.layers.values():
         columns = [p for p, i in enumerate(use.inputs) if graph.find(i) in dead]
-        if use.role in READERS and columns:
-            zero_input_columns(model.get_submodule(use.name), columns)
+        if use.kind.reads_channels and columns:
+            use.kind.zero_inputs(model.get_submodule(use.name), columns)
     return len(dead)
 
 
@@ -152,11 +149,10 @@ def evaluate(name: str, with_export: bool = False, seed: int = 0) -> ZooRow:
     merge, export and `lit check` the ONNX file."""
     from collections import Counter
 
-    from lit.graph import build_channel_graph
-    from lit.merge import merge_batchnorm
+    from lit.graph import build_channel_graph, trace_for_channels
+    from lit.macs import count_params
     from lit.outputs import max_relative_change
-    from lit.prune import count_params, prune
-    from lit.trace import trace
+    from lit.prune import prune
 
     builder, shape = ZOO[name]
     torch.manual_seed(seed)
@@ -169,7 +165,7 @@ def evaluate(name: str, with_export: bool = False, seed: int = 0) -> ZooRow:
     other = torch.randn(2, *shape[1:], generator=torch.Generator().manual_seed(seed + 1))
     with torch.no_grad():
         error = max_relative_change(model(other), result.model(other))
-    graph = build_channel_graph(trace(model, example))
+    graph = build_channel_graph(trace_for_channels(model, example))
     reasons = Counter(why.split(": ", 1)[-1] for why in graph.frozen_classes().values())
     row = ZooRow(name, count_params(model), count_params(result.model), error,
                  [f"{why} ({n})" for why, n in reasons.most_common(3)], seconds)

@@ -11,8 +11,9 @@ import pytest
 import torch
 
 import lit
+
 import zoo
-from conftest import TESTS, run_lit
+from helpers import TESTS, run_lit
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -33,8 +34,11 @@ def test_readme_python_blocks_run(tmp_path, monkeypatch):
 def test_public_api_is_one_import_away():
     assert set(lit.__all__) <= set(dir(lit))
     for name in lit.__all__:
-        assert getattr(lit, name) is not None
-    assert callable(lit.prune) and callable(lit.merge) and callable(lit.load)
+        value = getattr(lit, name)
+        if callable(value):  # every function and class of the public API says what it does
+            assert (value.__doc__ or "").strip(), f"lit.{name} has no docstring"
+    assert callable(lit.prune) and callable(lit.merge) and callable(lit.load) and callable(lit.explain)
+    assert lit.EXAMPLE_MODEL.is_file() and lit.__version__.count(".") == 2
 
 
 def planted_unet(seed: int = 0):
@@ -62,6 +66,7 @@ def test_pruned_state_dict_reloads_into_a_fresh_model_with_apply_plan(tmp_path):
         lit.apply_plan(zoo.TinyMobileNetV2(), plan)
 
 
+@pytest.mark.slow
 def test_arch_state_dict_through_prune_merge_export_check(tmp_path):
     model = planted_unet()
     torch.save({"state_dict": {f"model.{k}": v for k, v in model.state_dict().items()}}, tmp_path / "unet.ckpt")
@@ -83,6 +88,7 @@ def test_arch_state_dict_through_prune_merge_export_check(tmp_path):
     assert isinstance(state, dict) and all(isinstance(v, torch.Tensor) for v in state.values())
 
 
+@pytest.mark.slow
 def test_arch_errors_are_one_line(tmp_path):
     torch.save(zoo.TinyUNet().state_dict(), tmp_path / "unet.pt")
     for arch, message in (("zoo:TinyMobileNetV2", "missing keys"), ("nosuchmodule:Net", "cannot import"),
@@ -92,6 +98,7 @@ def test_arch_errors_are_one_line(tmp_path):
         assert len(result.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_torchvision_state_dict_with_arch(tmp_path):
     """`lit prune resnet.pth --arch torchvision.models:resnet18`: no --trust-pickle, nothing unpickled."""
     import model_zoo

@@ -6,10 +6,13 @@ import pytest
 import torch
 from streamlit.testing.v1 import AppTest
 
+import lit
 from lit.errors import LitError
+from lit.load import load
+from lit.trace import example_input
 from lit_app import data
 
-from conftest import GRADED_LAYER, Marker
+from helpers import GRADED_LAYER, Marker
 
 APP = str(Path(__file__).resolve().parent.parent / "lit_app" / "app.py")
 
@@ -26,6 +29,7 @@ def header(app) -> str:
     return next(m.value for m in app.markdown if "used channels → used filters" in m.value)
 
 
+@pytest.mark.slow
 def test_threshold_slider_changes_unused_counts(monkeypatch, graded_ckpt):
     app = start(monkeypatch, graded_ckpt)
     app.selectbox(key="layer").set_value(GRADED_LAYER).run()
@@ -37,6 +41,7 @@ def test_threshold_slider_changes_unused_counts(monkeypatch, graded_ckpt):
     assert "16/16 →" in header(app)
 
 
+@pytest.mark.slow
 def test_previous_next_navigation(monkeypatch, graded_ckpt):
     app = start(monkeypatch, graded_ckpt)
     names = app.selectbox(key="layer").options
@@ -51,18 +56,23 @@ def test_previous_next_navigation(monkeypatch, graded_ckpt):
     assert app.selectbox(key="layer").value == names[-1]  # wraps around
 
 
+@pytest.mark.slow
 def test_overview_and_prune_preview(monkeypatch, graded_ckpt):
     app = start(monkeypatch, graded_ckpt)
     app.session_state["view"] = "Overview"
     app.run()
     assert any("layers" in m.value and "input channels unused" in m.value for m in app.markdown)
-    app.slider(key="threshold").set_value(0.3).run()
+    app.slider(key="threshold").set_value(0.7).run()  # the random-init SHG is dense: little goes below 0.5
+    app.number_input(key="round_to").set_value(1).run()
     app.session_state["view"] = "Prune preview"
     app.run()
     assert not app.exception
     labels = [m.label for m in app.metric]
     assert labels == ["parameters", "MACs / sample", "output change", "self-check"]
-    assert app.metric[0].value != f"{0:,}"
+    loaded = load(graded_ckpt)
+    expected = lit.prune(loaded.module, example_input(loaded.input_shape, "x"), 0.7, round_to=1)
+    assert expected.params_after < expected.params_before
+    assert app.metric[0].value == f"{expected.params_after:,}"
     assert len(app.get("image")) == 2  # the pruning curve and the width profile
     assert [b.label for b in app.get("download_button")][:2] == ["curve PNG", "curve CSV"]
 
@@ -71,24 +81,34 @@ def test_pruning_curve_is_monotone_and_exact_where_nothing_goes(small_ckpt):
     from lit.load import load
     from lit_app import data
 
-    rows = data.pruning_curve(load(small_ckpt), round_to=1)
+    loaded = load(small_ckpt)
+    rows = data.pruning_curve(loaded, data.model_graph(loaded), round_to=1)
     assert rows[0]["threshold"] == 0.0 and rows[0]["params_left"] == 1.0 and rows[0]["output_change"] == 0.0
     assert all(a["macs_left"] >= b["macs_left"] for a, b in zip(rows, rows[1:]))
     assert rows[-1]["macs_left"] < 1.0 and rows[-1]["output_change"] > 0
     assert data.curve_csv(rows).splitlines()[0] == "threshold,params_left,macs_left,output_change"
 
 
+@pytest.mark.slow
 def test_compare_with_the_pruned_preview_in_one_click(monkeypatch, graded_ckpt):
     app = start(monkeypatch, graded_ckpt)
-    app.slider(key="threshold").set_value(0.3).run()
+    app.slider(key="threshold").set_value(0.7).run()
+    app.number_input(key="round_to").set_value(1).run()
     app.session_state["view"] = "Compare"
     app.run()
     app.button(key="compare_preview").click().run()
     assert not app.exception and not app.error
     assert any("pruned preview of" in m.value for m in app.markdown)
-    assert app.dataframe and len(app.dataframe[0].value) > 0
+    table = app.dataframe[0].value
+    loaded = load(graded_ckpt)
+    assert list(table["layer"]) == [layer.name for layer in loaded.layers()]
+    pruned = lit.prune(loaded.module, example_input(loaded.input_shape, "x"), 0.7, round_to=1).model
+    expected = {layer.name for layer in lit.load(graded_ckpt).layers()
+                if pruned.get_submodule(layer.name).weight.shape[1] < layer.weight.shape[1]}
+    assert expected and set(table[table["B channels"] < table["A channels"]]["layer"]) == expected
 
 
+@pytest.mark.slow
 def test_prune_preview_to_a_macs_budget(monkeypatch, small_ckpt):
     app = start(monkeypatch, small_ckpt)
     app.session_state["view"] = "Prune preview"
@@ -128,15 +148,16 @@ def test_upload_never_unpickles(tmp_path):
 
 def test_upload_of_a_checkpoint_opens(graded_ckpt):
     opened = data.open_upload("graded.pt", graded_ckpt.read_bytes())
-    assert opened.loaded.kind == "checkpoint" and GRADED_LAYER in [l.name for l in opened.loaded.layers()]
+    assert opened.loaded.kind == "checkpoint" and GRADED_LAYER in [layer.name for layer in opened.loaded.layers()]
 
 
+@pytest.mark.slow
 def test_onnx_model_and_compare_view(monkeypatch, graded_ckpt, tmp_path):
     from lit.checkpoint import save_model_checkpoint
     from lit.cli import main
     from lit.prune import prune
 
-    from conftest import SMALL_SHAPE
+    from helpers import SMALL_SHAPE
 
     onnx_path, pruned_path = tmp_path / "graded.onnx", tmp_path / "pruned.pt"
     assert main(["export", str(graded_ckpt), "-o", str(onnx_path), "--no-merge"]) == 0
@@ -160,6 +181,7 @@ def test_onnx_model_and_compare_view(monkeypatch, graded_ckpt, tmp_path):
     assert (graded["A channels"], graded["B channels"]) == (16, 13)
 
 
+@pytest.mark.slow
 def test_report_view_is_a_document_with_html_and_json_downloads(monkeypatch, graded_ckpt):
     app = start(monkeypatch, graded_ckpt)
     app.slider(key="threshold").set_value(0.3).run()
@@ -186,6 +208,7 @@ def test_report_json_keeps_the_inspect_schema(graded_ckpt):
     assert doc["threshold"] == 0.3 and any(layer["name"] == "stem_conv.conv" for layer in doc["layers"])
 
 
+@pytest.mark.slow
 def test_state_dict_with_arch_gets_a_prune_preview(monkeypatch, tmp_path):
     """lit view unet.pt --arch zoo:TinyUNet --input-shape ...: the viewer prunes a state_dict."""
     import json
@@ -208,12 +231,13 @@ def test_state_dict_with_arch_gets_a_prune_preview(monkeypatch, tmp_path):
     assert app.metric[0].label == "parameters" and "-" in app.metric[0].delta
 
 
+@pytest.mark.slow
 def test_channel_group_of_a_residual_stream_and_navigation(monkeypatch, small_ckpt):
     """A layer reading the SHG's residual stream: its producers and other readers, clickable."""
     from lit.load import load
     from lit_app import data
 
-    groups = data.channel_groups(load(small_ckpt))
+    groups = data.channel_groups(data.model_graph(load(small_ckpt)))
     stream_reader = next(n for n, g in groups.items() if len(g.producers) > 1 and len(g.readers) > 1)
     group = groups[stream_reader]
     assert all(p in groups or p.endswith("conv") or "." in p for p in group.producers)
@@ -235,6 +259,7 @@ def _join_prefetch() -> None:
             thread.join(60)
 
 
+@pytest.mark.slow
 def test_the_layer_page_prefetches_its_neighbours(monkeypatch, small_ckpt):
     """While one layer is shown, the next and previous are drawn in the background into the same cache:
     pressing next then draws nothing new for the page itself."""

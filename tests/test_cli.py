@@ -1,8 +1,9 @@
 """Exit codes and one-line errors of the real `lit` command (subprocess)."""
+import pytest
 import torch
 from torch import nn
 
-from conftest import run_lit
+from helpers import run_lit
 
 
 def assert_one_line_error(result, *words):
@@ -13,11 +14,13 @@ def assert_one_line_error(result, *words):
         assert word in lines[0], lines[0]
 
 
+@pytest.mark.slow
 def test_version_names_this_tool():
     result = run_lit("--version")
     assert result.returncode == 0 and "layer-inspection-tool" in result.stdout and "LLVM" in result.stdout
 
 
+@pytest.mark.slow
 def test_bad_inputs_exit_2_with_one_line(tmp_path, small_ckpt):
     assert_one_line_error(run_lit("inspect", tmp_path / "missing.pt"), "no such file")
     (tmp_path / "model.h5").write_bytes(b"\x89HDF")
@@ -32,6 +35,7 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, small_ckpt):
     assert_one_line_error(run_lit("inspect", small_ckpt, "--thresh", "abc"), "thresh")
 
 
+@pytest.mark.slow
 def test_model_without_layers_and_debug_traceback(tmp_path):
     path = tmp_path / "norm.pt"
     torch.save(nn.BatchNorm2d(4).state_dict(), path)
@@ -40,6 +44,7 @@ def test_model_without_layers_and_debug_traceback(tmp_path):
     assert result.returncode == 2 and "Traceback" in result.stderr
 
 
+@pytest.mark.slow
 def test_inspect_table(small_ckpt):
     result = run_lit("inspect", small_ckpt)
     assert result.returncode == 0

@@ -6,9 +6,10 @@ import torch
 from torch import nn
 
 import lit
-from conftest import run_lit
-from lit.prune import plan
-from lit.trace import trace
+from lit.graph import trace_for_channels
+from lit.planner import Planner
+
+from helpers import run_lit
 
 
 class ConvBN(nn.Module):
@@ -35,9 +36,9 @@ def test_bn_scale_removes_what_the_batchnorm_silences_and_a4_keeps_it():
     torch.manual_seed(0)
     model = silenced(ConvBN(), [1, 5, 9])
     example = torch.randn(1, 3, 8, 8)
-    gm = trace(model, example)
-    assert plan(gm, 0.05).groups[0].width_after == 16  # the reader's weights alone: all used
-    slim = plan(gm, 0.05, criterion="bn-scale")
+    gm = trace_for_channels(model, example)
+    assert Planner(gm).plan(0.05).groups[0].width_after == 16  # the reader's weights alone: all used
+    slim = Planner(gm, "bn-scale").plan(0.05)
     kept = next(g for g in slim.groups if "a" in g.members).kept["a"]
     assert sorted(set(range(16)) - set(kept)) == [1, 5, 9]
     assert slim.criterion == "bn-scale" and slim.to_json()["criterion"] == "bn-scale"
@@ -50,12 +51,13 @@ def test_readers_of_channels_no_batchnorm_makes_fall_back_to_a4():
     model = nn.Sequential(nn.Conv2d(3, 16, 3), nn.ReLU(), nn.Conv2d(16, 8, 3), nn.ReLU(), nn.Conv2d(8, 2, 1)).eval()
     with torch.no_grad():
         model[2].weight[:, [2, 3]] = 0.0
-    gm = trace(model, torch.randn(1, 3, 12, 12))
-    a4, scaled = plan(gm, 0.05), plan(gm, 0.05, criterion="bn-scale")
+    gm = trace_for_channels(model, torch.randn(1, 3, 12, 12))
+    a4, scaled = Planner(gm).plan(0.05), Planner(gm, "bn-scale").plan(0.05)
     assert [g.kept for g in a4.groups] == [g.kept for g in scaled.groups]
     assert a4.groups[0].width_after == 14
 
 
+@pytest.mark.slow
 def test_cli_criterion_flag(tmp_path):
     torch.manual_seed(0)
     src = tmp_path / "net.pt"

@@ -49,6 +49,7 @@ def test_joint_extraction_and_pckh():
 
 
 @pytest.mark.skipif(not BUNDLED.exists(), reason="the bundled example model is built by examples/train_shg.py")
+@pytest.mark.slow
 def test_pipeline_quick(tmp_path):
     out = tmp_path / "results.json"
     result = subprocess.run([sys.executable, str(ROOT / "examples" / "pipeline.py"), "--quick", "--json", str(out)],

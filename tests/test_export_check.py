@@ -4,6 +4,7 @@ import onnx
 import pytest
 import torch
 from onnx import numpy_helper
+from test_merge import randomize_bn
 from torch import nn
 
 from lit.checkpoint import save_model_checkpoint
@@ -12,8 +13,7 @@ from lit.load import load
 from lit.models.hourglass import StackedHourglass
 from lit.onnx_io import ort_session
 
-from conftest import SMALL_SHAPE, SMALL_SHG, run_lit
-from test_merge import randomize_bn
+from helpers import SMALL_SHAPE, SMALL_SHG, run_lit
 
 
 @pytest.fixture()
@@ -64,6 +64,7 @@ def test_export_merged_and_unmerged(trained_like_ckpt, tmp_path):
     np.testing.assert_allclose(y, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
 
 
+@pytest.mark.slow
 def test_check_passes_then_fails_on_one_changed_weight(trained_like_ckpt, tmp_path):
     onnx_path = tmp_path / "m.onnx"
     assert main(["export", str(trained_like_ckpt), "-o", str(onnx_path)]) == 0
@@ -110,6 +111,7 @@ def test_full_pickle_merge_keeps_user_classes(tmp_path):
         torch.testing.assert_close(merged(x), model.eval()(x), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_pickle_without_input_shape_is_exit_2(tmp_path):
     src = tmp_path / "seq.pt"
     torch.save(nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4)), src)
@@ -134,6 +136,7 @@ def test_export_opset_and_output_suffix(trained_like_ckpt, tmp_path):
     assert main(["export", str(trained_like_ckpt), "-o", str(tmp_path / "m.pt")]) == 2  # not .onnx
 
 
+@pytest.mark.slow
 def test_dict_output_model_through_prune_merge_export_check(tmp_path):
     import zoo
 

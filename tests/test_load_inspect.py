@@ -12,7 +12,7 @@ from torch import nn
 from lit.cli import main
 from lit.load import load
 
-from conftest import Marker, run_lit
+from helpers import Marker, run_lit
 
 LAYER_KEYS = {"name", "type", "channels", "filters", "kernel", "groups", "params", "channel_significance",
               "filter_significance", "unused_channels", "unused_filters"}
@@ -68,7 +68,7 @@ def test_state_dict_and_safetensors_agree(tmp_path, capsys):
     a = inspect_json(tmp_path / "sd.pt", capsys=capsys)
     b = inspect_json(tmp_path / "sd.safetensors", capsys=capsys)
     assert_schema(a)
-    by_name = lambda doc: {l["name"]: l["channel_significance"] for l in doc["layers"]}
+    by_name = lambda doc: {layer["name"]: layer["channel_significance"] for layer in doc["layers"]}
     assert by_name(a) == by_name(b) and len(by_name(a)) == 4
     assert a["layers"][0]["unused_channels"] == [1]
 
@@ -90,7 +90,7 @@ def test_torchscript(tmp_path, how, capsys):
     path = tmp_path / "net.pt"
     scripted.save(str(path))
     doc = inspect_json(path, capsys=capsys)
-    assert [l["name"] for l in doc["layers"]] == ["conv", "dw", "up", "fc"]
+    assert [layer["name"] for layer in doc["layers"]] == ["conv", "dw", "up", "fc"]
     assert doc["layers"][0]["unused_channels"] == [1]
 
 
@@ -99,11 +99,11 @@ def test_onnx_initializers(tmp_path, capsys):
     torch.onnx.export(Net().eval(), (torch.randn(1, 3, 8, 8),), str(path), dynamo=False, do_constant_folding=False)
     doc = inspect_json(path, capsys=capsys)
     assert_schema(doc)
-    conv = next(l for l in doc["layers"] if l["name"] == "conv.weight")
+    conv = next(layer for layer in doc["layers"] if layer["name"] == "conv.weight")
     assert conv["type"] == "Conv" and conv["unused_channels"] == [1] and conv["unused_filters"] == [6]
-    dw = next(l for l in doc["layers"] if l["name"] == "dw.weight")
+    dw = next(layer for layer in doc["layers"] if layer["name"] == "dw.weight")
     assert dw["groups"] == 8
-    assert any(l["type"] == "ConvTranspose" and l["filters"] == 4 for l in doc["layers"])
+    assert any(layer["type"] == "ConvTranspose" and layer["filters"] == 4 for layer in doc["layers"])
 
 
 def test_onnx_constant_node_weights(tmp_path, capsys):
@@ -116,7 +116,7 @@ def test_onnx_constant_node_weights(tmp_path, capsys):
     path = tmp_path / "const.onnx"
     onnx.save(helper.make_model(graph), str(path))
     doc = inspect_json(path, capsys=capsys)
-    assert [(l["name"], l["unused_channels"]) for l in doc["layers"]] == [("conv_w", [1])]
+    assert [(layer["name"], layer["unused_channels"]) for layer in doc["layers"]] == [("conv_w", [1])]
 
 
 def test_layer_filter_and_json_file(tmp_path, capsys):
@@ -125,12 +125,13 @@ def test_layer_filter_and_json_file(tmp_path, capsys):
     out = tmp_path / "report.json"
     assert main(["inspect", str(path), "--layer", "up", "--json", str(out), "--thresh", "0.5"]) == 0
     doc = json.loads(out.read_text())
-    assert doc["threshold"] == 0.5 and [l["name"] for l in doc["layers"]] == ["up"]
+    assert doc["threshold"] == 0.5 and [layer["name"] for layer in doc["layers"]] == ["up"]
     assert "up" in capsys.readouterr().out
     assert main(["inspect", str(path), "--json", str(out)]) == 2  # exists: needs --force
     assert main(["inspect", str(path), "--layer", "nope"]) == 2
 
 
+@pytest.mark.slow
 def test_pickle_refused_without_trust_and_nothing_runs(tmp_path):
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.pt"
@@ -149,7 +150,7 @@ def test_training_script_layouts(tmp_path, capsys):
     nested = tmp_path / "nested.pt"
     torch.save({"epoch": 3, "model_state_dict": net.state_dict(), "optimizer": {"lr": 0.1}}, nested)
     doc = inspect_json(nested, capsys=capsys)
-    assert [l["name"] for l in doc["layers"]] == ["conv", "dw", "up", "fc"]
+    assert [layer["name"] for layer in doc["layers"]] == ["conv", "dw", "up", "fc"]
     wrapped = tmp_path / "wrapped.pt"
     torch.save({"model": net, "epoch": 3}, wrapped)
     assert load(wrapped, trust_pickle=True).kind == "pickle"

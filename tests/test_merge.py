@@ -108,8 +108,9 @@ def test_original_model_is_untouched(small_shg):
 def test_batchnorm_subclass_with_activation_folds_and_keeps_its_activation(tmp_path):
     import onnx
 
-    import zoo
     from lit.onnx_io import export
+
+    import zoo
 
     model = randomize_bn(zoo.PartlyTraceable())
     x = torch.randn(2, 3, 8, 8)

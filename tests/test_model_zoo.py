@@ -19,6 +19,7 @@ FAST = ["tv/resnet18", "tv/efficientnet_b0", "tv/lraspp_mobilenet_v3_large", "tv
         "timm/efficientnet_b0", "timm/res2net50_14w_8s", "timm/mobilevit_xxs", "timm/tf_efficientnet_lite0"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", FAST)
 def test_zoo_prunes_exactly_and_exports(name):
     row = model_zoo.evaluate(name, with_export=True)

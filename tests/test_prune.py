@@ -13,7 +13,7 @@ from lit.models.hourglass import Residual, StackedHourglass
 from lit.prune import prune
 
 import zoo
-from conftest import SMALL_SHAPE, SMALL_SHG, run_lit
+from helpers import SMALL_SHAPE, SMALL_SHG, run_lit
 
 
 def zero_columns(conv: nn.Module, channels) -> None:
@@ -99,6 +99,7 @@ def test_round_to_keeps_multiples_and_stays_exact(planted_shg):
     assert stream.width_after == 32  # 27 used, rounded up to 32 = all
 
 
+@pytest.mark.slow
 def test_independent_shg_full_pickle_through_cli(tmp_path):
     torch.manual_seed(0)
     model = randomize_bn(zoo.IndependentSHG())
@@ -229,6 +230,7 @@ def test_lit_checkpoint_prune_records_slim_architecture(planted_shg, tmp_path):
     assert_same_output(planted_shg, pruned.module, torch.randn(2, *SMALL_SHAPE[1:]))
 
 
+@pytest.mark.slow
 def test_cli_dry_run_nothing_unused_and_bad_arguments(tmp_path, small_ckpt):
     assert main(["prune", str(small_ckpt), "--dry-run"]) == 0
     assert not (tmp_path / "shg.pruned.pt").exists()
@@ -243,6 +245,7 @@ def test_cli_dry_run_nothing_unused_and_bad_arguments(tmp_path, small_ckpt):
     assert result.returncode == 2 and "--input-shape" in result.stderr
 
 
+@pytest.mark.slow
 def test_untraceable_model_is_exit_2(tmp_path):
     src = tmp_path / "dd.pt"
     torch.save(zoo.DataDependent(), src)

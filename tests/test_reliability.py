@@ -16,7 +16,7 @@ from lit.checkpoint import save_model_checkpoint
 from lit.cli import main
 from lit.models.hourglass import StackedHourglass
 
-from conftest import SMALL_SHAPE, SMALL_SHG, Marker, run_lit
+from helpers import SMALL_SHAPE, SMALL_SHG, Marker, run_lit
 
 
 def tiny_net():
@@ -68,7 +68,8 @@ def _hung(signum, frame):
     raise Hung("loading a damaged file hung for 30 s")
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=120, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(case=damaged())
 def test_damaged_files_end_in_exit_2_with_one_line(case, tmp_path_factory, capsys):
     suffix, data = case
@@ -89,6 +90,7 @@ def test_damaged_files_end_in_exit_2_with_one_line(case, tmp_path_factory, capsy
     assert elapsed < 20
 
 
+@pytest.mark.slow
 def test_damaged_file_through_the_real_command(tmp_path):
     path = tmp_path / "cut.onnx"
     path.write_bytes(VALID[".onnx"][: len(VALID[".onnx"]) // 3])
@@ -170,6 +172,7 @@ def test_nonfinite_weights_refused_unless_allowed(tmp_path, capsys):
     assert "(1 non-finite)" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_view_warns_when_bound_beyond_this_machine(tmp_path):
     missing = tmp_path / "missing.pt"
     result = run_lit("view", missing, "--host", "0.0.0.0")

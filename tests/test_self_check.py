@@ -3,15 +3,17 @@ computes. Tensor operands of channel-wise ops (clamp bounds) are tied or kept, n
 deliberately broken rule is caught; hundreds of random architectures prune with the proof passing."""
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings, strategies as st
-from torch import nn
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-import random_nets
-from zoo import ClampNet
-from conftest import TESTS, run_lit
 from lit import rules
 from lit.errors import LitBug
-from lit.prune import masked_original, prune, self_check
+from lit.prune import prune
+from lit.self_check import masked_original, self_check
+
+import random_nets
+from helpers import TESTS, run_lit
+from zoo import ClampNet
 
 
 @pytest.mark.parametrize("form", ["kwarg", "positional", "method", "clip"])
@@ -27,6 +29,7 @@ def test_clamp_bounds_are_tied_not_ignored(form):
         torch.testing.assert_close(result.model(x), model(x), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_clamp_through_the_cli_is_exact(tmp_path):
     torch.manual_seed(0)
     src = tmp_path / "clamp.pt"
@@ -51,20 +54,21 @@ def _old_pass_through(b, node):
 
 
 def test_positive_control_broken_rule_is_caught(monkeypatch, tmp_path):
-    monkeypatch.setitem(rules.FUNCTION_RULES, torch.clamp, _old_pass_through)
+    monkeypatch.setitem(rules.RULES.functions, torch.clamp, _old_pass_through)
     torch.manual_seed(0)
     model = ClampNet().eval()
     with pytest.raises(LitBug, match="self-check failed.*first at layer"):
         prune(model, torch.randn(1, 3, 16, 16), 0.05, round_to=1)
 
 
+@pytest.mark.slow
 def test_positive_control_broken_tie_is_caught_on_random_nets(monkeypatch):
     """Break the residual tie (an add passes its first operand only) and the proof must fail somewhere."""
     def untied_add(b, node):
         return _old_pass_through(b, node)
 
     import operator
-    monkeypatch.setitem(rules.FUNCTION_RULES, operator.add, untied_add)
+    monkeypatch.setitem(rules.RULES.functions, operator.add, untied_add)
     caught = 0
     for seed in range(200):
         model = random_nets.build(seed, 8)
@@ -75,15 +79,16 @@ def test_positive_control_broken_tie_is_caught_on_random_nets(monkeypatch):
     assert caught > 0
 
 
+@pytest.mark.slow
 def test_cli_exit_3_when_the_self_check_fails(tmp_path):
     """A real `lit` process with a broken rule (installed through a sitecustomize) exits 3, writes nothing."""
     torch.manual_seed(0)
     src = tmp_path / "clamp.pt"
     torch.save(ClampNet().eval(), src)
     (tmp_path / "sitecustomize.py").write_text(
-        "import torch\nfrom lit import rules\n"
+        "import torch\nimport lit\n"
         "def broken(b, node):\n    x = node.args[0]\n    return b.chans[x]\n"
-        "rules.FUNCTION_RULES[torch.clamp] = broken\n")
+        "lit.register_rule(torch.clamp, broken)\n")
     import os
     import subprocess
     import sys
@@ -114,6 +119,7 @@ def test_masked_original_only_zeroes_removed_columns():
 @settings(max_examples=220, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 @given(seed=st.integers(0, 10**6), length=st.integers(3, 12), threshold=st.sampled_from([0.05, 0.1, 0.3]),
        round_to=st.sampled_from([1, 2, 4]))
+@pytest.mark.slow
 def test_random_architectures_prune_with_the_proof_passing(seed, length, threshold, round_to):
     model = random_nets.build(seed, length)
     x = random_nets.example(seed)
@@ -133,6 +139,7 @@ def test_random_architectures_do_prune():
     assert pruned >= 20, pruned
 
 
+@pytest.mark.slow
 def test_supported_ops_doc_is_generated_from_the_rule_tables():
     import subprocess
     import sys

@@ -5,14 +5,16 @@ import os
 import subprocess
 import sys
 
+import pytest
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 import lit
-import zoo
-from conftest import TESTS, run_lit
 from lit.sparsity import ChannelSparsity
+
+import zoo
+from helpers import TESTS, run_lit
 
 
 class ResNetLike(nn.Module):
@@ -121,6 +123,7 @@ def test_producers_option_zeroes_filters_and_bn_too():
     assert not model.a[0].weight.any() and not model.a[1].weight.any() and not model.a[1].bias.any()
 
 
+@pytest.mark.slow
 def test_ddp_ranks_stay_bit_identical(tmp_path):
     """Two CPU processes under torchrun (gloo), each on its own data: the parameters stay bit-identical."""
     out = tmp_path / "ddp.json"
@@ -136,6 +139,7 @@ def test_ddp_ranks_stay_bit_identical(tmp_path):
     assert report["zero_classes"] > 0, report  # and the proximal step did zero whole classes
 
 
+@pytest.mark.slow
 def test_budget_mode_hits_the_target_within_one_round_to_step():
     """The bundled model was trained with lit.sparsity: its zero classes alone leave ~15% of the MACs, so a
     looser budget is met by them, exactly; a tighter one is bisected to within one round-to step."""
@@ -153,6 +157,7 @@ def test_budget_mode_hits_the_target_within_one_round_to_step():
         assert 0 < result.plan.threshold < 1
 
 
+@pytest.mark.slow
 def test_budget_mode_cli_on_a_full_pickle(tmp_path):
     torch.manual_seed(0)
     src = tmp_path / "mbv2.pt"

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from conftest import GRADED_LAYER, TESTS
+from helpers import GRADED_LAYER, TESTS
 
+pytestmark = pytest.mark.slow
 CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 if not Path(CHROMIUM).exists():
@@ -97,9 +98,10 @@ def test_pick_layer_and_move_threshold(browser, graded_ckpt):
         settle(page)
         images = page.locator("img")
         expect(images.first).to_be_visible(timeout=30_000)
+        widths = page.eval_on_selector_all("img", "images => images.map(i => i.complete ? i.naturalWidth : 0)")
+        assert len(widths) >= 4 and min(widths) > 0, widths  # matrix, two histograms, weights: all decoded
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "viewer.png"))
-        assert (ARTIFACTS / "viewer.png").stat().st_size > 10_000
     finally:
         viewer.close()
 

@@ -1,0 +1,74 @@
+"""The usage backtrace (thesis §7.3.3): which channel classes no reader finds significant.
+
+Importance is seen from the readers: a class is used when any layer reading it through a weight
+column gives it significance >= threshold (A.4, or another criterion of ``lit.criteria``),
+computed over the filters that layer still keeps. Removing filters lowers what the layers before
+see, so the removal is iterated to a fixed point: from the output back to the input.
+"""
+from __future__ import annotations
+
+import numpy as np
+from torch import fx
+
+from lit.channels import ChannelGraph
+from lit.criteria import batchnorm_scales, check_criterion, reader_patches
+from lit.significance import significance_from_patches
+from lit.trace import source_module
+
+
+class Usage:
+    """Per reader: its importance matrix (F, C/groups), computed once."""
+
+    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, criterion: str = "a4"):
+        self.graph = graph
+        scales = batchnorm_scales(gm, graph) if check_criterion(criterion) == "bn-scale" else None
+        self.readers = []  # (use, patches (F, C/groups), groups)
+        for use in graph.layers.values():
+            if use.kind.reads_channels:
+                module = source_module(gm, use.name)
+                patches = reader_patches(module, graph, use, criterion, scales)
+                self.readers.append((use, patches, getattr(module, "groups", 1)))
+
+    def scores(self, removed: set[int]) -> dict[int, float]:
+        """Class -> highest channel significance any reader gives it, over the filters it keeps."""
+        find = self.graph.find
+        best: dict[int, float] = {}
+        for use, patches, groups in self.readers:
+            kept = np.array([find(i) not in removed for i in use.outputs])
+            if not kept.any():
+                sig = np.zeros(len(use.inputs))
+            elif groups == 1:
+                sig = significance_from_patches(patches[kept]).channel_significance
+            else:  # a filter reads only its group's channels: zero the removed filters' patches instead
+                sig = significance_from_patches(patches * kept[:, None], groups).channel_significance
+            for pos, i in enumerate(use.inputs):
+                root = find(i)
+                if sig[pos] > best.get(root, -1.0):
+                    best[root] = float(sig[pos])
+        return best
+
+
+def backtrace(usage: Usage, graph: ChannelGraph, threshold: float,
+              max_rounds: int = 50) -> tuple[set[int], dict[int, float]]:
+    """Iterate to a fixed point: a class is removed when no reader gives it significance >= threshold
+    over the filters that reader keeps in the previous round. Returns (removed classes, scores).
+
+    Each round starts from scratch, because the max-normalization of A.4 lets a channel look unused
+    only while a stronger one (read by filters that later go) is present. Should rounds ever cycle,
+    the classes removed in every round of the cycle are removed: keeping more is always exact."""
+    candidates = {graph.find(i) for use in graph.layers.values() for i in (*use.inputs, *use.outputs)}
+    candidates -= set(graph.frozen_classes())
+    removed: set[int] = set()
+    history: list[frozenset[int]] = [frozenset()]
+    for _ in range(max_rounds):
+        scores = usage.scores(removed)
+        nxt = frozenset(c for c in candidates if scores.get(c, 0.0) < threshold)
+        if nxt == removed:
+            return set(removed), scores
+        if nxt in history:
+            cycle = history[history.index(nxt):]
+            removed = set(frozenset.intersection(*cycle))
+            return removed, usage.scores(removed)
+        history.append(nxt)
+        removed = set(nxt)
+    return removed, usage.scores(removed)

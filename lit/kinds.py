@@ -1,0 +1,244 @@
+"""Layer kinds: how a sliceable module's tensors hold its channels (docs/design.md, "Layer kinds").
+
+The channel graph records every module the pruner may slice with one of these kinds. A kind
+owns everything that depends on how the module's tensors are laid out: its widths, slicing it
+(the prune), zeroing its input columns (the self-check's masked original), the share of its
+MACs and parameters a plan keeps, its A.4 patch activations, and which entries of which
+tensors hold each channel (sparsity training). Adding a kind is one class in this file and
+one line in ``KINDS``; a rule (``lit.rules``) decides which modules are of which kind.
+
+- ``dense``: conv, transposed conv or linear with groups=1: a column per input channel, a row
+  per filter (a reader: its columns decide what the backtrace keeps).
+- ``grouped``: a conv with 1 < groups < channels: the same, block-diagonal, per group.
+- ``depthwise``: groups == in == out channels: channel c in, channel c out.
+- ``per_channel``: one entry per channel on dim 0 of each own tensor (BatchNorm, InstanceNorm,
+  PReLU, a learned per-channel scale).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from lit.layers import module_layout
+from lit.significance import patch_activation
+
+Side = Literal["in", "out"]
+
+
+@dataclass(frozen=True)
+class ChannelEntries:
+    """The entries of one tensor that hold channels: position p of ``side``'s channels is index p of
+    ``axis`` (for a grouped conv's columns: input channel c is column c % (C/g) of group c // (C/g))."""
+
+    tensor: torch.Tensor
+    axis: int
+    side: Side
+    groups: int = 1
+
+
+def _parameter(t: torch.Tensor | None, *index: tuple[int, list[int]]) -> nn.Parameter | None:
+    if t is None:
+        return None
+    for axis, positions in index:
+        t = t.index_select(axis, torch.tensor(positions, dtype=torch.long))
+    return nn.Parameter(t.detach().clone(), requires_grad=True)
+
+
+def _long(positions: list[int]) -> torch.Tensor:
+    return torch.tensor(positions, dtype=torch.long)
+
+
+class LayerKind:
+    """The base: a kind's name (what plans record), whether it reads channels through a weight column
+    (the backtrace's readers), and the operations every kind provides."""
+
+    name: ClassVar[str]
+    reads_channels: ClassVar[bool] = False  # a column per input channel, compared by the criterion
+    conv_or_linear: ClassVar[bool] = True  # one of the layers the analyzer reports (not a per-channel op)
+
+    def widths(self, module: nn.Module) -> tuple[int, int]:
+        """(input channels, output channels) of ``module`` as it is now."""
+        if module_layout(module) == "linear":
+            return module.in_features, module.out_features
+        return module.in_channels, module.out_channels
+
+    def _set_widths(self, module: nn.Module, inputs: int, outputs: int) -> None:
+        if module_layout(module) == "linear":
+            module.in_features, module.out_features = inputs, outputs
+        else:
+            module.in_channels, module.out_channels = inputs, outputs
+
+    def slice(self, module: nn.Module, rows: list[int], cols: list[int]) -> None:
+        """Cut ``module`` down, in place, to the kept output positions (rows) and input positions (cols)."""
+        raise NotImplementedError
+
+    def zero_inputs(self, module: nn.Module, positions: list[int]) -> None:
+        """Zero, in place, every weight that reads input channels ``positions`` (readers only)."""
+        raise NotImplementedError(f"a {self.name} layer has no input columns")
+
+    def kept_share(self, kept_in: float, kept_out: float) -> float:
+        """The share of the layer's MACs and parameters left when it keeps these shares of its channels."""
+        return kept_in * kept_out
+
+    def patches(self, module: nn.Module) -> np.ndarray:
+        """A.4 patch activation (F, C/groups) of a reader's weight."""
+        raise NotImplementedError(f"a {self.name} layer has no input columns")
+
+    def entries(self, module: nn.Module, producers: bool) -> list[ChannelEntries]:
+        """Where the module's tensors hold channels: what reads a channel, and with ``producers`` also
+        what makes one (filter rows, biases, per-channel scales) — the groups of sparsity training."""
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"<layer kind {self.name}>"
+
+
+def _weight_axes(module: nn.Module) -> tuple[int, int]:
+    """(output axis, input axis) of a conv/linear weight: ConvTranspose stores (C, F/g, *k)."""
+    return (1, 0) if module_layout(module) == "transposed" else (0, 1)
+
+
+class Dense(LayerKind):
+    name = "dense"
+    reads_channels = True
+
+    def slice(self, module, rows, cols):
+        out_axis, in_axis = _weight_axes(module)
+        module.weight = _parameter(module.weight, (out_axis, rows), (in_axis, cols))
+        module.bias = _parameter(module.bias, (0, rows))
+        self._set_widths(module, len(cols), len(rows))
+
+    def zero_inputs(self, module, positions):
+        with torch.no_grad():
+            module.weight.index_fill_(_weight_axes(module)[1], _long(positions), 0.0)
+
+    def patches(self, module):
+        return patch_activation(module.weight, module_layout(module), 1)[0]
+
+    def entries(self, module, producers):
+        out_axis, in_axis = _weight_axes(module)
+        found = [ChannelEntries(module.weight, in_axis, "in")]
+        if producers:
+            found.append(ChannelEntries(module.weight, out_axis, "out"))
+            if module.bias is not None:
+                found.append(ChannelEntries(module.bias, 0, "out"))
+        return found
+
+
+class Grouped(LayerKind):
+    """A conv with groups: pruned within each group, every group keeping the same width (the channel
+    graph adds that constraint), so the sliced weight stays block-diagonal."""
+
+    name = "grouped"
+    reads_channels = True
+
+    def slice(self, module, rows, cols):
+        groups, weight = module.groups, module.weight.detach()
+        per_in, per_out = module.in_channels // groups, module.out_channels // groups
+        blocks = []
+        for g in range(groups):
+            filters = [f for f in rows if f // per_out == g]
+            local = [c - g * per_in for c in cols if c // per_in == g]
+            blocks.append(weight[filters][:, local])
+        module.weight = nn.Parameter(torch.cat(blocks).clone(), requires_grad=True)
+        module.bias = _parameter(module.bias, (0, rows))
+        self._set_widths(module, len(cols), len(rows))
+
+    def zero_inputs(self, module, positions):
+        groups, weight = module.groups, module.weight
+        per_in = weight.shape[1]  # (F, C/g, *k): channel c is column c % per_in of group c // per_in
+        with torch.no_grad():
+            by_group = weight.view(groups, weight.shape[0] // groups, *weight.shape[1:])
+            for g in sorted({c // per_in for c in positions}):
+                by_group[g].index_fill_(1, _long([c - g * per_in for c in positions if c // per_in == g]), 0.0)
+
+    def patches(self, module):
+        return patch_activation(module.weight, module_layout(module), module.groups)[0]
+
+    def entries(self, module, producers):
+        found = [ChannelEntries(module.weight, 1, "in", module.groups)]
+        if producers:
+            found.append(ChannelEntries(module.weight, 0, "out"))
+            if module.bias is not None:
+                found.append(ChannelEntries(module.bias, 0, "out"))
+        return found
+
+
+class Depthwise(LayerKind):
+    """groups == in == out: filter c reads channel c alone, so input and output are one class."""
+
+    name = "depthwise"
+
+    def slice(self, module, rows, cols):
+        module.weight, module.bias = _parameter(module.weight, (0, rows)), _parameter(module.bias, (0, rows))
+        module.in_channels = module.out_channels = module.groups = len(rows)
+
+    def kept_share(self, kept_in, kept_out):
+        return kept_out
+
+    def entries(self, module, producers):
+        found = [ChannelEntries(module.weight, 0, "in")]
+        if producers and module.bias is not None:
+            found.append(ChannelEntries(module.bias, 0, "in"))
+        return found
+
+
+_WIDTH_ATTRIBUTES = ("num_features", "num_parameters", "num_channels")  # torch.nn's names for a channel count
+
+
+class PerChannel(LayerKind):
+    """One entry per channel on dim 0 of each of the module's own tensors of that length (BatchNorm's
+    weight, bias and running statistics; PReLU's weight; a learned per-channel scale of shape (C, 1, 1))."""
+
+    name = "per_channel"
+    conv_or_linear = False
+
+    def widths(self, module):
+        for attribute in _WIDTH_ATTRIBUTES:
+            if isinstance(getattr(module, attribute, None), int):
+                return getattr(module, attribute), getattr(module, attribute)
+        own = self._own_tensors(module, None)
+        width = own[0][1].shape[0] if own else 0
+        return width, width
+
+    @staticmethod
+    def _own_tensors(module: nn.Module, width: int | None) -> list[tuple[str, torch.Tensor]]:
+        found = [*module.named_parameters(recurse=False), *module.named_buffers(recurse=False)]
+        return [(n, t) for n, t in found if t is not None and t.dim() >= 1 and (width is None or t.shape[0] == width)]
+
+    def slice(self, module, rows, cols):
+        width = self.widths(module)[0]
+        index = _long(rows)
+        for name, tensor in self._own_tensors(module, width):
+            kept = tensor.detach().index_select(0, index).clone()
+            if isinstance(tensor, nn.Parameter):
+                setattr(module, name, nn.Parameter(kept, requires_grad=tensor.requires_grad))
+            else:
+                setattr(module, name, kept)
+        for attribute in _WIDTH_ATTRIBUTES:
+            if getattr(module, attribute, None) == width:
+                setattr(module, attribute, len(rows))
+
+    def kept_share(self, kept_in, kept_out):
+        return kept_out
+
+    def entries(self, module, producers):
+        if not producers:
+            return []
+        width = self.widths(module)[0]
+        return [ChannelEntries(p, 0, "in") for _, p in self._own_tensors(module, width) if isinstance(p, nn.Parameter)]
+
+
+DENSE, GROUPED, DEPTHWISE, PER_CHANNEL = Dense(), Grouped(), Depthwise(), PerChannel()
+KINDS: dict[str, LayerKind] = {kind.name: kind for kind in (DENSE, GROUPED, DEPTHWISE, PER_CHANNEL)}
+
+
+def kind_named(name: str) -> LayerKind:
+    """The kind a saved plan names."""
+    if name not in KINDS:
+        raise KeyError(f"layer kind {name!r} (known: {', '.join(KINDS)})")
+    return KINDS[name]

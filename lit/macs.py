@@ -1,0 +1,82 @@
+"""Counting: parameters, and multiply-accumulates per sample from the traced shapes, before a prune and
+(exactly, without building it) after one."""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import fx, nn
+
+from lit.layers import module_layout
+from lit.plan import PrunePlan
+from lit.trace import layer_owner, output_shape
+
+_FUNCTIONAL_LAYOUTS = {F.linear: "linear", F.conv1d: "conv", F.conv2d: "conv", F.conv3d: "conv",
+                       F.conv_transpose1d: "transposed", F.conv_transpose2d: "transposed",
+                       F.conv_transpose3d: "transposed"}
+
+
+def count_params(model: nn.Module) -> int:
+    """Every parameter entry of ``model``."""
+    return sum(p.numel() for p in model.parameters())
+
+
+def count_macs(gm: fx.GraphModule) -> int:
+    """Multiply-accumulates of every conv/linear call for one sample, from the traced shapes (module calls
+    and functional calls on a module's own weight alike)."""
+    return int(sum(node_macs(gm, node) for node in gm.graph.nodes))
+
+
+def node_macs(gm: fx.GraphModule, node: fx.Node) -> int:
+    """The MACs of one conv/linear call for one sample (0 for every other node)."""
+    weight, layout = _layer_weight(gm, node)
+    if weight is None:
+        return 0
+    out, inp = output_shape(node), output_shape(node.args[0]) if isinstance(node.args[0], fx.Node) else None
+    if out is None or inp is None:
+        return 0
+    if layout == "transposed":  # every input position scatters into F/g * k outputs
+        return math.prod(inp[1:]) * weight.shape[1] * math.prod(weight.shape[2:])
+    if layout == "linear":
+        return math.prod(out[1:]) * weight.shape[1]
+    return math.prod(out[1:]) * weight.shape[1] * math.prod(weight.shape[2:])
+
+
+def _layer_weight(gm: fx.GraphModule, node: fx.Node):
+    if node.op == "call_module":
+        module = gm.get_submodule(node.target)
+        layout = module_layout(module)
+        return (module.weight, layout) if layout is not None and node.args else (None, None)
+    if node.op == "call_function" and node.target in _FUNCTIONAL_LAYOUTS and len(node.args) > 1:
+        weight = node.args[1]
+        if isinstance(weight, fx.Node) and isinstance(output_shape(weight), tuple):
+            return torch.empty(output_shape(weight), device="meta"), _FUNCTIONAL_LAYOUTS[node.target]
+    return None, None
+
+
+def _planned_share(the_plan: PrunePlan, name: str | None) -> float:
+    if name is None or name not in the_plan.layers:
+        return 1.0
+    return the_plan.layers[name].kind.kept_share(*the_plan.kept_shares(name))
+
+
+def plan_macs(gm: fx.GraphModule, the_plan: PrunePlan) -> int:
+    """The MACs a model pruned by ``the_plan`` would have, without building it (exact: each layer's
+    MACs scale with its kept inputs and outputs)."""
+    total = 0.0
+    for node in gm.graph.nodes:
+        macs = node_macs(gm, node)
+        if macs:
+            total += macs * _planned_share(the_plan, layer_owner(gm, node))
+    return int(round(total))
+
+
+def plan_params(gm: fx.GraphModule, the_plan: PrunePlan) -> int:
+    """The parameter count a model pruned by ``the_plan`` would have, without building it."""
+    model = gm.meta.get("source", gm)
+    total = 0.0
+    for name, module in model.named_modules():
+        own = sum(p.numel() for p in module.parameters(recurse=False))
+        total += own * _planned_share(the_plan, name) if own else 0
+    return int(round(total))

@@ -1,0 +1,73 @@
+"""The prune plan: which channels every sliced module keeps (docs/design.md, "The plan").
+
+A plan is data: per group of tied producers its widths, per sliceable layer its kind and kept
+input and output positions. ``lit prune --plan`` writes it as JSON; ``lit.apply_plan`` reshapes a
+freshly built model with it so that a pruned state_dict loads.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lit.channels import LayerUse
+from lit.errors import LitError
+from lit.kinds import kind_named
+
+
+@dataclass
+class Group:
+    """Channel spaces tied together (a residual stream, one conv's filters...), pruned as one."""
+
+    members: list[str]  # producer modules whose filters live in this group
+    width_before: int
+    width_after: int
+    kept: dict[str, list[int]]  # member -> kept filter indices
+    frozen: str | None = None  # why it could not be pruned
+
+
+@dataclass
+class PrunePlan:
+    threshold: float
+    round_to: int
+    groups: list[Group]
+    layers: dict[str, LayerUse] = field(repr=False, default_factory=dict)  # the modules to slice
+    keep: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept input positions
+    keep_out: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept output positions
+    criterion: str = "a4"  # what the threshold was compared with (lit.criteria)
+
+    @property
+    def removes_anything(self) -> bool:
+        return any(g.width_after < g.width_before for g in self.groups)
+
+    def kept_shares(self, name: str) -> tuple[float, float]:
+        """(kept input share, kept output share) of layer ``name``."""
+        use = self.layers[name]
+        return len(self.keep[name]) / max(1, len(use.inputs)), len(self.keep_out[name]) / max(1, len(use.outputs))
+
+    def layers_json(self) -> dict:
+        """Per sliced module: its kind ("role"), channel dim, full widths and kept positions (what apply_plan needs)."""
+        return {name: {"role": use.kind.name, "dim": use.dim, "inputs": len(use.inputs), "outputs": len(use.outputs),
+                       "keep_in": self.keep[name], "keep_out": self.keep_out[name]}
+                for name, use in self.layers.items()}
+
+    def to_json(self) -> dict:
+        """threshold, round_to, groups and layers: what `lit prune --plan` writes (with the totals)."""
+        return {"threshold": self.threshold, "round_to": self.round_to, "criterion": self.criterion,
+                "groups": [{"members": g.members, "width_before": g.width_before, "width_after": g.width_after,
+                            "kept": g.kept, "frozen": g.frozen} for g in self.groups],
+                "layers": self.layers_json()}
+
+    @classmethod
+    def from_json(cls, doc: dict) -> PrunePlan:
+        """The plan as `lit prune --plan` writes it (or ``to_json``): enough to reshape a fresh model."""
+        try:
+            layers, keep, keep_out = {}, {}, {}
+            for name, entry in doc["layers"].items():
+                layers[name] = LayerUse(name, kind_named(entry["role"]), list(range(int(entry["inputs"]))),
+                                        list(range(int(entry["outputs"]))), int(entry.get("dim", 1)))
+                keep[name], keep_out[name] = [int(i) for i in entry["keep_in"]], [int(i) for i in entry["keep_out"]]
+            groups = [Group(g["members"], g["width_before"], g["width_after"], g["kept"], g.get("frozen"))
+                      for g in doc.get("groups", [])]
+            return cls(float(doc.get("threshold", 0.0)), int(doc.get("round_to", 1)), groups, layers, keep, keep_out,
+                       str(doc.get("criterion", "a4")))
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise LitError(f"not a LIT prune plan (missing or bad {exc}); write one with `lit prune --plan`") from exc

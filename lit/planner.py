@@ -1,0 +1,134 @@
+"""Plans from the backtrace: rounding widths, equal group widths, and the budget search.
+
+``Planner`` holds what every plan of one traced model needs (the channel graph and each reader's
+importance matrix), so plans for many thresholds are cheap: the budget search and the viewer's
+pruning curve ask for dozens.
+"""
+from __future__ import annotations
+
+import math
+from functools import cached_property
+
+from torch import fx
+
+from lit.backtrace import Usage, backtrace
+from lit.channels import ChannelGraph, UnionFind
+from lit.criteria import check_criterion
+from lit.errors import LitError
+from lit.graph import build_channel_graph
+from lit.macs import plan_macs, plan_params
+from lit.plan import Group, PrunePlan
+from lit.report import check_threshold
+
+DEFAULT_ROUND_TO = 8  # measured, bench/prune_bench.py: multiples of 8 turn 87% of the MAC saving into speed
+
+
+def _groups(graph: ChannelGraph) -> list[list[str]]:
+    """Producer spaces joined when they share a class: the rows of the report."""
+    names = list(graph.spaces)
+    spaces, owner = UnionFind(len(names)), {}
+    for index, name in enumerate(names):
+        for i in graph.spaces[name]:
+            spaces.union(index, owner.setdefault(graph.find(i), index))
+    grouped: dict[int, list[str]] = {}
+    for index, name in enumerate(names):
+        grouped.setdefault(spaces.find(index), []).append(name)
+    return list(grouped.values())
+
+
+def _round_up(graph: ChannelGraph, members: list[str], removed: set[int], scores: dict[int, float],
+              round_to: int) -> None:
+    """Give back the most significant removed classes until the group width is a multiple of round_to
+    (and at least 1): keeping more is always exact."""
+    classes = sorted({graph.find(i) for m in members for i in graph.spaces[m]})
+    kept = [c for c in classes if c not in removed]
+    target = max(1, math.ceil(len(kept) / round_to) * round_to) if kept else max(1, round_to)
+    target = min(target, len(classes))
+    spare = sorted((c for c in classes if c in removed), key=lambda c: -scores.get(c, 0.0))
+    for c in spare[: max(0, target - len(kept))]:
+        removed.discard(c)
+
+
+def _equalize(graph: ChannelGraph, removed: set[int], scores: dict[int, float]) -> None:
+    """Grouped convolutions keep the same width in every group: give back the most significant removed
+    classes of the narrower groups until every constraint holds (keeping more is always exact; it ends,
+    at the latest, with everything kept)."""
+    find = graph.find
+    changed = True
+    while changed:
+        changed = False
+        for segments in graph.equal:
+            counts = [sum(find(i) not in removed for i in seg) for seg in segments]
+            target = max(counts)
+            for seg, count in zip(segments, counts):
+                spare = sorted({find(i) for i in seg if find(i) in removed}, key=lambda c: -scores.get(c, 0.0))
+                for cls in spare:
+                    if count >= target:
+                        break
+                    removed.discard(cls)
+                    count += sum(find(i) == cls for i in seg)
+                    changed = True
+
+
+def check_round_to(round_to: int) -> int:
+    if round_to < 1:
+        raise LitError(f"--round-to must be at least 1, got {round_to}")
+    return round_to
+
+
+class Planner:
+    """The channel graph and every reader's patch activations of one traced model, computed once; plans
+    for any threshold come from them (the budget search asks for many)."""
+
+    def __init__(self, gm: fx.GraphModule, criterion: str = "a4", graph: ChannelGraph | None = None):
+        self.gm = gm
+        self.graph = graph or build_channel_graph(gm)  # a graph of the same gm may be passed in: it is reused
+        self.criterion = check_criterion(criterion)
+        self.member_sets = _groups(self.graph)
+
+    @cached_property
+    def usage(self) -> Usage:
+        """Every reader's importance matrix: computed at the first plan (the channel graph alone is cheaper)."""
+        return Usage(self.gm, self.graph, self.criterion)
+
+    def plan(self, threshold: float, round_to: int = 1) -> PrunePlan:
+        check_threshold(threshold)
+        check_round_to(round_to)
+        graph = self.graph
+        removed, scores = backtrace(self.usage, graph, threshold)
+        for members in self.member_sets:
+            _round_up(graph, members, removed, scores, round_to)
+        _equalize(graph, removed, scores)
+        frozen = graph.frozen_classes()
+        find = graph.find
+        groups = []
+        for members in self.member_sets:
+            space = graph.spaces[members[0]]
+            reasons = sorted({frozen[find(i)] for m in members for i in graph.spaces[m] if find(i) in frozen})
+            kept = {m: [p for p, i in enumerate(graph.spaces[m]) if find(i) not in removed] for m in members}
+            groups.append(Group(members, len(space), len(kept[members[0]]), kept, "; ".join(reasons[:3]) or None))
+        keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
+        keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
+        return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion)
+
+    def for_budget(self, target: float, measure: str = "macs", round_to: int = 1) -> PrunePlan:
+        """The plan with the lowest threshold whose MACs (or parameters) are at most ``target`` of the
+        original's: bisection over the threshold (plans are cheap), to the resolution one channel makes."""
+        if not 0 < target <= 1:
+            raise LitError(f"the budget must be a fraction in (0, 1], got {target}")
+        size = (lambda p: plan_macs(self.gm, p)) if measure == "macs" else (lambda p: plan_params(self.gm, p))
+        full = size(self.plan(0.0, round_to))
+        low, high = 0.0, 1.0
+        best = self.plan(high, round_to)
+        if size(best) > target * full:
+            raise LitError(f"no threshold reaches {target:.0%} of the {measure}: even threshold 1 leaves "
+                           f"{size(best) / full:.0%} (the rest is kept: frozen channels, see the plan)")
+        for _ in range(30):
+            middle = (low + high) / 2
+            candidate = self.plan(middle, round_to)
+            if size(candidate) <= target * full:
+                high, best = middle, candidate
+            else:
+                low = middle
+        return best
+

@@ -1,0 +1,142 @@
+"""The op rules of the channel graph: what each op does to channel ids (docs/design.md, "Rules").
+
+``RULES`` is the default table: every built-in rule, and whatever ``register_rule`` adds. The
+walk (``lit.graph``) asks it about each node; anything it has no rule for keeps its channels.
+``python -m lit.rules`` prints the table (docs/supported_ops.md is that output).
+
+Teaching LIT an op of your own is one call, before you prune::
+
+    lit.register_rule(MyLayerScale, lit.rules.per_channel_module)   # one entry per channel, sliced
+    lit.register_rule(MyActivation, lit.rules.pointwise_module)     # each channel stays where it is
+    lit.register_rule(my_fused_op, my_rule)                         # a rule function of your own
+
+Every prune is still proved by its self-check, so a wrong rule ends in an error, never in a
+wrong model; ``lit.explain`` shows what the rules made of a model.
+"""
+from __future__ import annotations
+
+import operator
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from lit.rules.base import Rule
+from lit.rules.pointwise import (
+    elementwise,
+    eval_identity,
+    first_operand,
+    keep_norm,
+    metadata,
+    pad,
+    pointwise_module,
+    softmax_function,
+    softmax_module,
+    spatial,
+    spatial_module,
+)
+from lit.rules.shapes import concat, flatten_module, getitem, movedim, permute, reduction, reshape, split, transpose
+from lit.rules.table import RuleTable
+from lit.rules.weighted import batch_norm_function, dense_module, layer_function, per_channel_module
+
+__all__ = [
+    "RULES", "Rule", "RuleTable", "register_rule",
+    "pointwise_module", "spatial_module", "per_channel_module", "dense_module", "keep_norm",
+    "elementwise", "spatial", "first_operand", "metadata", "reshape", "keep",
+]
+
+_POINTWISE_MODULES = (
+    nn.ReLU, nn.ReLU6, nn.LeakyReLU, nn.ELU, nn.SELU, nn.CELU, nn.GELU, nn.SiLU, nn.Mish, nn.Sigmoid, nn.Tanh,
+    nn.Hardswish, nn.Hardsigmoid, nn.Hardtanh, nn.Softplus, nn.Identity, nn.Dropout, nn.Dropout1d, nn.Dropout2d,
+    nn.Dropout3d, nn.AlphaDropout,
+)
+_SPATIAL_MODULES = (
+    nn.MaxPool1d, nn.MaxPool2d, nn.MaxPool3d, nn.AvgPool1d, nn.AvgPool2d,
+    nn.AvgPool3d, nn.AdaptiveAvgPool1d, nn.AdaptiveAvgPool2d, nn.AdaptiveAvgPool3d, nn.AdaptiveMaxPool1d,
+    nn.AdaptiveMaxPool2d, nn.AdaptiveMaxPool3d, nn.Upsample, nn.UpsamplingNearest2d, nn.UpsamplingBilinear2d,
+    nn.ZeroPad1d, nn.ZeroPad2d, nn.ZeroPad3d, nn.ConstantPad1d, nn.ConstantPad2d, nn.ConstantPad3d,
+    nn.ReflectionPad1d, nn.ReflectionPad2d, nn.ReplicationPad1d, nn.ReplicationPad2d, nn.ReplicationPad3d,
+)
+_PER_CHANNEL_MODULES = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm, nn.InstanceNorm1d,
+                        nn.InstanceNorm2d, nn.InstanceNorm3d, nn.PReLU)
+_DENSE_MODULES = (nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d,
+                  nn.Linear)
+_POINTWISE_FUNCTIONS = (
+    F.relu, F.relu_, F.relu6, F.leaky_relu, F.elu, F.selu, F.celu, F.gelu, F.silu, F.mish, F.hardswish,
+    F.hardsigmoid, F.hardtanh, F.softplus, F.sigmoid, F.tanh, torch.relu, torch.relu_, torch.sigmoid, torch.tanh,
+    torch.abs, torch.neg, torch.exp, torch.clamp, torch.clip, F.dropout, F.dropout1d, F.dropout2d, F.dropout3d,
+    operator.neg, operator.add, operator.sub, operator.mul, operator.truediv, operator.iadd, operator.isub,
+    operator.imul, torch.add, torch.sub, torch.mul, torch.div, torch.maximum, torch.minimum,
+)
+_SPATIAL_FUNCTIONS = (
+    F.max_pool1d, F.max_pool2d, F.max_pool3d, F.avg_pool1d, F.avg_pool2d, F.avg_pool3d,
+    F.adaptive_avg_pool1d, F.adaptive_avg_pool2d, F.adaptive_avg_pool3d, F.adaptive_max_pool1d,
+    F.adaptive_max_pool2d, F.adaptive_max_pool3d, F.interpolate, F.upsample,
+)
+
+
+def _builtin_table() -> RuleTable:
+    table = RuleTable()
+    entries: list[tuple[object, Rule]] = [
+        *[(cls, pointwise_module) for cls in _POINTWISE_MODULES],
+        *[(cls, spatial_module) for cls in _SPATIAL_MODULES],
+        *[(cls, per_channel_module) for cls in _PER_CHANNEL_MODULES],
+        *[(cls, dense_module) for cls in _DENSE_MODULES],
+        (nn.Softmax, softmax_module), (nn.LogSoftmax, softmax_module), (nn.Flatten, flatten_module),
+        (nn.LayerNorm, keep_norm), (nn.GroupNorm, keep_norm),
+        *[(fn, elementwise) for fn in _POINTWISE_FUNCTIONS],
+        *[(fn, spatial) for fn in _SPATIAL_FUNCTIONS],
+        (getattr, metadata), (operator.getitem, getitem), (F.pad, pad),
+        (F.softmax, softmax_function), (F.log_softmax, softmax_function), (torch.softmax, softmax_function),
+        (torch.cat, concat), (torch.concat, concat), (torch.concatenate, concat),
+        *[(fn, split) for fn in (torch.split, torch.chunk, torch.unbind, torch.tensor_split)],
+        *[(fn, reshape) for fn in (torch.flatten, torch.reshape, torch.squeeze, torch.unsqueeze)],
+        (torch.permute, permute), (torch.transpose, transpose), (torch.swapaxes, transpose), (torch.movedim, movedim),
+        (torch.mean, reduction), (torch.sum, reduction), (torch.amax, reduction),
+        (F.batch_norm, batch_norm_function),
+        *[(fn, layer_function) for fn in (F.linear, F.conv1d, F.conv2d, F.conv3d)],
+        (F.layer_norm, keep_norm), (F.group_norm, keep_norm), (F.normalize, keep_norm),
+        # library functions torch.fx keeps as calls (torch.fx.wrap), by qualified name: LIT does not import them
+        ("torchvision.ops.stochastic_depth.stochastic_depth", eval_identity),
+    ]
+    methods: list[tuple[tuple[str, ...], Rule]] = [
+        (("relu", "relu_", "sigmoid", "sigmoid_", "tanh", "tanh_", "abs", "neg", "exp", "clamp", "clamp_", "clip",
+          "add", "sub", "mul", "div", "add_", "sub_", "mul_", "div_", "maximum", "minimum"), elementwise),
+        (("contiguous", "clone", "detach", "float", "to", "type_as"), first_operand),
+        (("size", "dim", "numel", "type", "get_device"), metadata),
+        (("flatten", "view", "reshape", "squeeze", "unsqueeze"), reshape),
+        (("mean", "sum", "amax"), reduction),
+        (("split", "chunk", "unbind", "tensor_split"), split),
+        (("permute",), permute), (("transpose", "swapaxes"), transpose), (("movedim",), movedim),
+        (("softmax", "log_softmax"), softmax_function),
+    ]
+    for op, rule in entries:
+        table.register(op, rule)
+    for names, rule in methods:
+        for name in names:
+            table.register(f".{name}", rule)
+    return table
+
+
+RULES = _builtin_table()
+REGISTERED: list[str] = []  # the ops register_rule added, named in a failed self-check's message
+
+
+def register_rule(op, rule: Rule) -> None:
+    """Teach LIT an op, in the default table every command uses: ``op`` is an ``nn.Module`` subclass
+    (kept whole by the tracer), a function, a qualified function name, or ``".method"``; ``rule`` is one
+    of ``lit.rules``' rules or a function ``(builder, node) -> Channels | None`` (see docs/design.md)."""
+    RULES.register(op, rule)
+    REGISTERED.append(getattr(op, "__qualname__", str(op)))
+
+
+def registered_rules_hint() -> str:
+    """What a failed proof should say when user rules took part."""
+    if not REGISTERED:
+        return ""
+    return f" (rules added with lit.register_rule may be wrong: {', '.join(REGISTERED[:3])})"
+
+
+def keep(b, node):
+    """Keep every channel in and out: what LIT does with an op it has no rule for, stated explicitly."""
+    return b.keep(node, f"{node.name}: kept by its registered rule")

@@ -1,0 +1,220 @@
+"""Rules for ops that move or cut the channel dimension: permute/transpose/movedim, reshape and flatten,
+reductions, concatenation, split/chunk and indexing."""
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+from torch import fx
+
+from lit.channels import Channels
+from lit.rules.base import norm_dim, one_tensor_call
+from lit.trace import node_arg
+
+if TYPE_CHECKING:
+    from lit.graph import Builder
+
+
+def _moved(b: Builder, node: fx.Node, what: str, make_order) -> Channels | None:
+    """The channels of a dim permutation: ``make_order(rank)`` gives the new order of the input dims
+    (None when the arguments are not plain ints)."""
+    x = node.args[0] if node.args else None
+    chans, shape = b.chans.get(x), b.shape(x)
+    order = make_order(len(shape)) if chans is not None and shape is not None else None
+    if order is None:
+        return b.keep(node, f"{node.name}: {what} not understood")
+    return Channels(chans.ids, order.index(chans.dim))
+
+
+def permute(b: Builder, node: fx.Node) -> Channels | None:
+    """permute: the channels move to their new dimension."""
+    dims = node.args[1:] if node.op == "call_method" else node_arg(node, 1, "dims")
+    if dims and len(dims) == 1 and isinstance(dims[0], (list, tuple)):
+        dims = dims[0]
+    ints = bool(dims) and all(isinstance(d, int) for d in dims)
+    return _moved(b, node, "permute", lambda rank: [norm_dim(d, rank) for d in dims] if ints else None)
+
+
+def transpose(b: Builder, node: fx.Node) -> Channels | None:
+    """transpose/swapaxes: the channels move with their dimension."""
+    d0, d1 = node_arg(node, 1, "dim0"), node_arg(node, 2, "dim1")
+
+    def order(rank):
+        if not isinstance(d0, int) or not isinstance(d1, int):
+            return None
+        swapped = list(range(rank))
+        swapped[norm_dim(d0, rank)], swapped[norm_dim(d1, rank)] = norm_dim(d1, rank), norm_dim(d0, rank)
+        return swapped
+    return _moved(b, node, "transpose", order)
+
+
+def movedim(b: Builder, node: fx.Node) -> Channels | None:
+    """movedim: the channels move with their dimension."""
+    source, dest = node_arg(node, 1, "source"), node_arg(node, 2, "destination")
+
+    def order(rank):
+        if not isinstance(source, int) or not isinstance(dest, int):
+            return None
+        moved = list(range(rank))
+        moved.insert(norm_dim(dest, rank), moved.pop(norm_dim(source, rank)))
+        return moved
+    return _moved(b, node, "movedim", order)
+
+
+def _reshaped_ids(before: tuple, after: tuple, chans: Channels) -> tuple[list[int], int] | None:
+    """Where a row-major reshape puts the channels: the output dim that holds a contiguous block of
+    input dims containing the channel dim (same outer size before it), and each of its positions' id.
+    The batch dim is never part of the block, so the answer holds for every batch size."""
+    d = chans.dim
+    for out_dim in range(1, len(after)):
+        outer = math.prod(after[:out_dim])
+        for start in range(1, d + 1):
+            if math.prod(before[:start]) != outer:
+                continue
+            for end in range(d + 1, len(before) + 1):
+                if math.prod(before[start:end]) == after[out_dim]:
+                    inner = math.prod(before[d + 1:end])
+                    ids = [chans.ids[(i // inner) % before[d]] for i in range(after[out_dim])]
+                    return ids, out_dim
+    return None
+
+
+def reshape(b: Builder, node: fx.Node) -> Channels | None:
+    """view/reshape/flatten/(un)squeeze: channels land where row-major order puts them; a literal channel count: keep.
+
+    A flatten of (N, C, H, W) into (N, C*H*W) maps channel c to its H*W positions (a Linear after it
+    prunes whole channels). A literal size for that dimension would stop fitting once channels go."""
+    x = node.args[0] if node.args else None
+    chans, before, after = b.chans.get(x), b.shape(x), b.shape(node)
+    if chans is None or before is None or after is None or len(after) < 1:
+        return b.keep(node, f"{node.name}: reshape not understood")
+    mapped = _reshaped_ids(before, after, chans)
+    if mapped is None:
+        return b.keep(node, f"{node.name}: reshape over channels")
+    ids, out_dim = mapped
+    sizes = _literal_sizes(node)
+    if sizes is not None and out_dim < len(sizes) and isinstance(sizes[out_dim], int) and sizes[out_dim] != -1 \
+            and len(chans.ids) > 1:
+        return b.keep(node, f"{node.name}: reshape to a literal channel count")
+    return Channels(ids, out_dim)
+
+
+def _literal_sizes(node: fx.Node):
+    """The target sizes of view/reshape as written (ints are literals, nodes computed), else None."""
+    name = node.target if node.op == "call_method" else getattr(node.target, "__name__", "")
+    if name not in ("view", "reshape"):
+        return None
+    sizes = node.args[1:] if node.op == "call_method" else node.args[1:2]
+    if len(sizes) == 1 and isinstance(sizes[0], (list, tuple)):
+        sizes = sizes[0]
+    return list(sizes) if not isinstance(sizes, fx.Node) else None
+
+
+def reduction(b: Builder, node: fx.Node) -> Channels | None:
+    """mean/sum/amax over other dims: channels stay apart; over the channels or the batch: keep."""
+    x = node.args[0] if node.args else None
+    dims = node_arg(node, 1, "dim")
+    chans, shape_in, shape_out = b.chans.get(x), b.shape(x), b.shape(node)
+    if chans is None or dims is None or shape_in is None or shape_out is None or len(b.tensor_operands(node)) != 1:
+        return b.keep(node, f"{node.name}: reduction over channels")
+    dims = [dims] if isinstance(dims, int) else list(dims)
+    if not all(isinstance(d, int) for d in dims):
+        return b.keep(node, f"{node.name}: reduction over channels")
+    dims = [norm_dim(d, len(shape_in)) for d in dims]
+    if chans.dim in dims or 0 in dims:
+        return b.keep(node, f"{node.name}: reduction over channels")
+    keepdim = len(shape_out) == len(shape_in)
+    return Channels(chans.ids, chans.dim if keepdim else chans.dim - sum(d < chans.dim for d in dims))
+
+
+def concat(b: Builder, node: fx.Node) -> Channels | None:
+    """cat along the channels concatenates the id lists (U-Net skips); along another dim it ties the parts."""
+    tensors = node_arg(node, 0, "tensors")
+    dim = node_arg(node, 1, "dim", 0)
+    out = b.shape(node)
+    if (not isinstance(tensors, (list, tuple)) or not isinstance(dim, int) or out is None or len(out) < 2
+            or any(t not in b.chans or len(b.shape(t) or ()) != len(out) for t in tensors)):
+        return b.keep(node, f"{node.name}: concatenation not understood")
+    parts = [b.chans[t] for t in tensors]
+    channel_dim = parts[0].dim
+    if any(p.dim != channel_dim for p in parts):
+        return b.keep(node, f"{node.name}: concatenation of tensors with channels on different dims")
+    if norm_dim(dim, len(out)) == channel_dim:
+        return Channels([i for part in parts for i in part.ids], channel_dim)
+    for part in parts[1:]:  # along another dim, channel c of every part lands in channel c
+        if len(part.ids) != len(parts[0].ids):
+            return b.keep(node, f"{node.name}: concatenation not understood")
+        b.graph.tie(parts[0].ids, part.ids)
+    return parts[0]
+
+
+def split(b: Builder, node: fx.Node) -> Channels | None:
+    """split/chunk/unbind/tensor_split along another dim: every part carries the channels; along them: keep.
+
+    Along the channels, the sizes are numbers in the user's forward() that must keep fitting."""
+    x = node.args[0] if node.args else None
+    chans, shape = b.chans.get(x), b.shape(x)
+    name = node.target if node.op == "call_method" else node.target.__name__
+    dim = node_arg(node, 1 if name == "unbind" else 2, "dim", 0)
+    pieces = node.meta.get("tensor_meta")
+    if chans is None or shape is None or not isinstance(dim, int) or not isinstance(pieces, (list, tuple)):
+        b.keep(node, f"{node.name}: {name} not understood")
+        return None
+    dim = norm_dim(dim, len(shape))
+    if dim == chans.dim:
+        b.graph.freeze(chans.ids, f"{node.name}: {name} along channels (its sizes are fixed in forward())")
+        b.parts[node] = [None] * len(pieces)
+        return None
+    if name == "unbind":
+        b.parts[node] = [Channels(chans.ids, chans.dim - (dim < chans.dim))] * len(pieces)
+    else:
+        b.parts[node] = [chans] * len(pieces)
+    return None
+
+
+def getitem(b: Builder, node: fx.Node) -> Channels | None:
+    """x[...]: a part of a split, or basic indexing that leaves the channel dim whole; slicing the channels: keep.
+
+    Dims that an int removes or None adds move the channels; the channel dim's own bounds are fixed
+    numbers in forward()."""
+    source, index = node.args[0], node.args[1]
+    if source in b.parts:
+        parts = b.parts[source]
+        part = parts[index] if isinstance(index, int) and -len(parts) <= index < len(parts) else None
+        return part if part is not None else b.new(node, f"{node.name}: part of a split along channels")
+    chans, shape = b.chans.get(source), b.shape(source)
+    if chans is None or shape is None:
+        return b.keep(node, f"{node.name}: indexing not understood")
+    items = list(index) if isinstance(index, tuple) else [index]
+    if any(isinstance(i, fx.Node) or not isinstance(i, (int, slice, type(None), type(Ellipsis))) for i in items) \
+            or any(isinstance(i, slice) and any(isinstance(v, fx.Node) for v in (i.start, i.stop, i.step))
+                   for i in items):
+        return b.keep(node, f"{node.name}: indexing with tensors or computed bounds")
+    if items.count(Ellipsis) > 1:
+        return b.keep(node, f"{node.name}: indexing not understood")
+    if Ellipsis in items:
+        at = items.index(Ellipsis)
+        consumed = sum(i is not None for i in items if i is not Ellipsis)
+        items[at:at + 1] = [slice(None)] * (len(shape) - consumed)
+    in_dim, out_dim = 0, 0
+    for item in items:
+        if item is None:
+            out_dim += 1
+            continue
+        if in_dim == chans.dim:
+            if isinstance(item, slice) and item == slice(None) and out_dim >= 1:
+                return Channels(chans.ids, out_dim)
+            return b.keep(node, f"{node.name}: indexing the channel dimension (fixed bounds in forward())")
+        in_dim += 1
+        out_dim += isinstance(item, slice)
+    if in_dim <= chans.dim and out_dim + (chans.dim - in_dim) >= 1:  # after every index: untouched
+        return Channels(chans.ids, out_dim + (chans.dim - in_dim))
+    return b.keep(node, f"{node.name}: indexing not understood")
+
+
+def flatten_module(b: Builder, node: fx.Node) -> Channels | None:
+    """nn.Flatten: as reshape."""
+    if not one_tensor_call(b, node):
+        return b.keep(node, f"{node.target}: called with unusual arguments")
+    return reshape(b, node)
+

@@ -1,0 +1,111 @@
+"""Rules for the modules the pruner slices: conv, transposed conv and linear layers (readers and makers
+of channels) and per-channel modules (BatchNorm, InstanceNorm, PReLU), as modules or as F.conv*/F.linear/
+F.batch_norm on a module's own tensors. Each records its module with a layer kind (``lit.kinds``)."""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch.nn.functional as F
+from torch import fx, nn
+
+from lit.channels import Channels
+from lit.kinds import DENSE, DEPTHWISE, GROUPED, PER_CHANNEL
+from lit.layers import module_layout
+from lit.rules.base import one_tensor_call
+from lit.trace import batch_norm_owner, layer_owner, node_arg
+
+if TYPE_CHECKING:
+    from lit.graph import Builder
+
+
+def _per_channel(b: Builder, node: fx.Node, owner: str, x: fx.Node) -> Channels | None:
+    """BatchNorm, InstanceNorm, PReLU: one parameter entry per channel (dim 1), sliced with the channel."""
+    module = b.module(owner)
+    chans = b.chans.get(x)
+    if isinstance(module, nn.PReLU) and module.num_parameters == 1 and chans is not None:
+        return chans
+    count = PER_CHANNEL.widths(module)[0]
+    if chans is None or chans.dim != 1 or len(chans.ids) != count or b.shape(node) != b.shape(x):
+        return b.keep(node, f"{owner}: channel count differs from its input")
+    b.record(owner, PER_CHANNEL, chans.ids, chans.ids)
+    return chans
+
+
+def per_channel_module(b: Builder, node: fx.Node) -> Channels | None:
+    """BatchNorm, InstanceNorm, PReLU: sliced with the channels they scale.
+
+    For a module of your own whose tensors hold one entry per channel on their first dim (a learned
+    scale of shape (C,) or (C, 1, 1)) and whose forward() scales or shifts each channel by its own
+    entries: ``lit.register_rule(MyScale, lit.rules.per_channel_module)``."""
+    if not one_tensor_call(b, node):
+        return b.keep(node, f"{node.target}: called with unusual arguments")
+    return _per_channel(b, node, node.target, node.args[0])
+
+
+def _dense(b: Builder, node: fx.Node, name: str, x: fx.Node) -> Channels | None:
+    """Conv/ConvTranspose/Linear ``name`` reading ``x``: a new space of filters. An input whose channel
+    ids are not on the dimension the layer reads is kept (its own ids frozen): the filters still prune."""
+    module = b.module(name)
+    chans, shape = b.chans.get(x), b.shape(x)
+    layout, groups = module_layout(module), getattr(module, "groups", 1)
+    if shape is None or len(shape) < 2:
+        return b.keep(node, f"{name}: input without channels")
+    if layout == "linear":
+        dim, width_in, width = len(shape) - 1, module.in_features, module.out_features
+    else:
+        dim, width_in, width = 1, module.in_channels, module.out_channels
+    if chans is None or chans.dim != dim or len(chans.ids) != width_in:
+        if chans is not None:
+            b.graph.freeze(chans.ids, f"{name}: reads a dimension that does not hold these channels")
+        chans = Channels(b.graph.fresh(width_in), dim)
+        b.graph.freeze(chans.ids, f"{name}: input channels of unknown origin")
+    if groups == 1:
+        out_ids = b.graph.spaces.get(name) or b.graph.fresh(width)
+        b.graph.spaces[name] = out_ids
+        b.record(name, DENSE, chans.ids, out_ids, dim)
+        return Channels(out_ids, dim)
+    if layout == "conv" and groups == module.in_channels == module.out_channels:
+        b.record(name, DEPTHWISE, chans.ids, chans.ids)
+        return chans
+    if layout != "conv":
+        return b.keep(node, f"{name}: grouped transposed convolution (groups={groups})")
+    # grouped: pruned within each group, every group keeping the same width (in and out)
+    out_ids = b.graph.spaces.get(name) or b.graph.fresh(width)
+    b.graph.spaces[name] = out_ids
+    b.record(name, GROUPED, chans.ids, out_ids)
+    for ids in (chans.ids, out_ids):
+        size = len(ids) // groups
+        b.graph.equal.append([ids[g * size:(g + 1) * size] for g in range(groups)])
+    return Channels(out_ids, 1)
+
+
+def dense_module(b: Builder, node: fx.Node) -> Channels | None:
+    """Conv, ConvTranspose, Linear: read channels (columns), make a new prunable space (filters); depthwise
+    ties in and out, grouped prunes per group with equal widths."""
+    if not one_tensor_call(b, node):
+        return b.keep(node, f"{node.target}: called with unusual arguments")
+    return _dense(b, node, node.target, node.args[0])
+
+
+def batch_norm_function(b: Builder, node: fx.Node) -> Channels | None:
+    """F.batch_norm on one BatchNorm's own tensors (timm's BatchNormAct2d): sliced like the module."""
+    owner = batch_norm_owner(b.gm, node)
+    if owner is None or not node.args:
+        return b.keep(node, f"{node.name}: batch_norm on tensors that are not one BatchNorm's own")
+    return _claimed(b, node, owner, _per_channel(b, node, owner, node.args[0]))
+
+
+def layer_function(b: Builder, node: fx.Node) -> Channels | None:
+    """F.linear / F.conv*d on one layer's own weight (timm's Linear, Conv2dSame): as the module; computed weights: keep."""
+    owner = layer_owner(b.gm, node)
+    if owner is None or (node.target is not F.linear and node_arg(node, 6, "groups", 1) != b.module(owner).groups):
+        return b.keep(node, f"{node.name}: a weight that is not one layer's own")
+    return _claimed(b, node, owner, _dense(b, node, owner, node.args[0]))
+
+
+def _claimed(b: Builder, node: fx.Node, owner: str, chans: Channels | None) -> Channels | None:
+    """The parameters ``node`` read are accounted for, where its owner became a sliceable layer."""
+    if owner in b.graph.layers:
+        b.param_readers.add(node)
+    return chans
+

@@ -1,0 +1,40 @@
+"""Applying a plan: the same module tree with every planned module sliced by its layer kind."""
+from __future__ import annotations
+
+import copy
+
+from torch import nn
+
+from lit.errors import LitError
+from lit.plan import PrunePlan
+
+
+def apply(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
+    """A deep copy of ``model`` with every planned module sliced; ``model`` is untouched."""
+    pruned = copy.deepcopy(model)
+    for name, use in the_plan.layers.items():
+        rows, cols = the_plan.keep_out[name], the_plan.keep[name]
+        if len(rows) == len(use.outputs) and len(cols) == len(use.inputs):
+            continue
+        use.kind.slice(pruned.get_submodule(name), rows, cols)
+    return pruned
+
+
+def apply_plan(model: nn.Module, the_plan: PrunePlan | dict) -> nn.Module:
+    """Reshape a freshly built ``model`` (your own ``MyNet()``) to a saved plan, so that the pruned
+    state_dict loads into it with ``strict=True``. Returns a sliced copy; ``model`` is untouched."""
+    if isinstance(the_plan, dict):
+        the_plan = PrunePlan.from_json(the_plan)
+    for name, use in the_plan.layers.items():
+        try:
+            module = model.get_submodule(name)
+        except AttributeError as exc:
+            raise LitError(f"the plan names {name!r}, which this model does not have") from exc
+        try:
+            widths = use.kind.widths(module)
+        except AttributeError:
+            widths = None
+        if widths != (len(use.inputs), len(use.outputs)):
+            raise LitError(f"the plan's {name} ({len(use.inputs)} -> {len(use.outputs)} channels) does not fit "
+                           f"this model's {type(module).__name__}; build the model the plan was made from")
+    return apply(model, the_plan)

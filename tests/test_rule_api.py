@@ -1,0 +1,186 @@
+"""Issue 20: the public rule API (lit.register_rule, lit.explain), rules tested in isolation, layer kinds."""
+import operator
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+import lit
+from lit import rules
+from lit.kinds import KINDS, PER_CHANNEL
+from lit.rules import RULES
+
+
+class SameConv(nn.Conv2d):
+    """A "same padding" conv as users write it: an nn.Conv2d subclass whose forward is functional."""
+
+    def forward(self, x):
+        pad = [(k - 1) // 2 for k in self.kernel_size for _ in (0, 1)]
+        return F.conv2d(F.pad(x, pad), self.weight, self.bias, self.stride, 0, self.dilation, self.groups)
+
+
+class SameConvNet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.a = SameConv(3, 16, 3)
+        self.bn = nn.BatchNorm2d(16)
+        self.b = SameConv(16, 8, 3)
+        self.head = nn.Conv2d(8, 2, 1)
+
+    def forward(self, x):
+        return self.head(torch.relu(self.b(torch.relu(self.bn(self.a(x))))))
+
+
+def _zero_columns(conv: nn.Conv2d, channels: list[int]) -> None:
+    with torch.no_grad():
+        conv.weight[:, channels] = 0.0
+
+
+def test_conv_subclass_with_functional_forward_prunes_exactly():
+    torch.manual_seed(0)
+    model = SameConvNet().eval()
+    _zero_columns(model.b, [1, 4, 9, 15])
+    _zero_columns(model.head, [0, 5])
+    x = torch.randn(2, 3, 16, 16)
+    result = lit.prune(model, x[:1], threshold=1e-6, round_to=1)
+    assert result.model.a.out_channels == 12 and result.model.b.in_channels == 12
+    assert result.model.b.out_channels == 6 and result.model.head.in_channels == 6
+    with torch.no_grad():
+        assert float((result.model(x) - model(x)).abs().max() / model(x).abs().max()) < 1e-5
+
+
+class LayerScale(nn.Module):
+    """A learned per-channel scale, as ConvNeXt-style blocks hold it: one entry per channel."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.gamma = nn.Parameter(torch.rand(channels, 1, 1) + 0.5)
+
+    def forward(self, x):
+        return x * self.gamma
+
+
+class Swish2(nn.Module):
+    def forward(self, x):
+        return x * torch.sigmoid(2 * x)
+
+
+class ScaledNet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.a = nn.Conv2d(3, 12, 3, padding=1)
+        self.scale = LayerScale(12)
+        self.act = Swish2()
+        self.b = nn.Conv2d(12, 4, 1)
+
+    def forward(self, x):
+        return self.b(self.act(self.scale(self.a(x))))
+
+
+@pytest.fixture()
+def isolated_rules(monkeypatch):
+    """register_rule writes the default table: each test gets it back as it was."""
+    monkeypatch.setattr(RULES, "modules", dict(RULES.modules))
+    monkeypatch.setattr(RULES, "functions", dict(RULES.functions))
+    monkeypatch.setattr(rules, "REGISTERED", [])
+
+
+def test_a_registered_per_channel_module_is_sliced_and_the_prune_is_exact(isolated_rules):
+    torch.manual_seed(0)
+    model = ScaledNet().eval()
+    _zero_columns(model.b, [2, 3, 7])
+    x = torch.randn(2, 3, 8, 8)
+    before = lit.explain(model, x[:1])  # traced through: gamma is a constant tensor, the channels are kept
+    assert before.kept("scale_gamma") and lit.prune(model, x[:1], 1e-6, 1).model.a.out_channels == 12
+
+    lit.register_rule(LayerScale, lit.rules.per_channel_module)
+    lit.register_rule(Swish2, lit.rules.pointwise_module)
+    after = lit.explain(model, x[:1])
+    assert after.rule("scale") == "per_channel_module" and after.rule("act") == "pointwise_module"
+    assert after.classes("scale") == after.classes("a") == after.classes("act") and not after.kept("scale")
+    result = lit.prune(model, x[:1], 1e-6, 1)
+    assert result.model.a.out_channels == 9 and tuple(result.model.scale.gamma.shape) == (9, 1, 1)
+    with torch.no_grad():
+        assert float((result.model(x) - model(x)).abs().max() / model(x).abs().max()) < 1e-5
+
+
+def test_a_wrong_registered_rule_is_caught_by_the_self_check_and_named(isolated_rules):
+    def forgets_the_scale(b, node):  # claims the module passes channels but never slices gamma
+        return b.chans[node.args[0]]
+
+    torch.manual_seed(0)
+    model = ScaledNet().eval()
+    _zero_columns(model.b, [2, 3, 7])
+    lit.register_rule(LayerScale, forgets_the_scale)
+    with pytest.raises(lit.LitBug, match="lit.register_rule may be wrong: LayerScale"):
+        lit.prune(model, torch.randn(1, 3, 8, 8), 1e-6, 1)
+
+
+def test_register_rule_refuses_what_is_not_an_op():
+    with pytest.raises(TypeError, match="not an nn.Module subclass"):
+        RULES.copy().register(int, rules.keep)
+    with pytest.raises(TypeError, match="a rule is a function"):
+        RULES.copy().register(torch.relu, "elementwise")
+
+
+def test_a_table_of_your_own_leaves_the_default_alone():
+    table = RULES.copy()
+    table.register(operator.add, rules.keep)
+    model = ResidualNet().eval()
+    x = torch.randn(1, 4, 8, 8)
+    assert lit.explain(model, x, table).rule("add") == "keep" and lit.explain(model, x).rule("add") == "elementwise"
+
+
+class ResidualNet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.a, self.b, self.c = nn.Conv2d(4, 6, 1), nn.Conv2d(4, 6, 3, padding=1), nn.Conv2d(6, 2, 1)
+
+    def forward(self, x):
+        return self.c(self.a(x) + self.b(x))
+
+
+class CatNet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.a, self.b, self.c = nn.Conv2d(3, 4, 1), nn.Conv2d(3, 5, 1), nn.Conv2d(9, 2, 1)
+
+    def forward(self, x):
+        y = torch.cat([self.a(x), self.b(x)], dim=1)
+        return self.c(y), y.mean(dim=(2, 3))
+
+
+def test_rules_in_isolation_add_ties_cat_concatenates_mean_keeps_channels_apart():
+    x = torch.randn(1, 4, 8, 8)
+    residual = lit.explain(ResidualNet().eval(), x)
+    assert residual.classes("add") == residual.classes("a") == residual.classes("b")
+    assert len(set(residual.classes("add"))) == 6 and not residual.kept("add")
+
+    cat = lit.explain(CatNet().eval(), torch.randn(1, 3, 8, 8))
+    assert cat.classes("cat") == cat.classes("a") + cat.classes("b")
+    assert cat.classes("mean") == cat.classes("cat")
+    assert set(cat.kept("mean").values()) == {"model output"}  # y is an output: every class of it is kept
+    assert "model output" in str(cat) and "concat" in str(cat)
+
+
+def test_an_unknown_op_keeps_every_channel_it_touches():
+    class Odd(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.a, self.b = nn.Conv2d(3, 6, 1), nn.Conv2d(6, 2, 1)
+
+        def forward(self, x):
+            return self.b(torch.cumsum(self.a(x), dim=1))
+
+    explained = lit.explain(Odd().eval(), torch.randn(1, 3, 4, 4))
+    assert explained.rule("cumsum") == "keep"
+    assert len(explained.kept("a")) == 6 and "cumsum is not understood" in next(iter(explained.kept("a").values()))
+
+
+def test_every_kind_is_named_in_plans_and_found_again():
+    assert set(KINDS) == {"dense", "grouped", "depthwise", "per_channel"}
+    bn = nn.BatchNorm2d(8)
+    PER_CHANNEL.slice(bn, [0, 3, 5], [0, 3, 5])
+    assert bn.num_features == 3 and tuple(bn.running_var.shape) == (3,) and tuple(bn.weight.shape) == (3,)
+    assert PER_CHANNEL.widths(LayerScale(7)) == (7, 7)

@@ -1,0 +1,71 @@
+"""Issue 20: the structure rules of docs/design.md hold — imports go one way, modules stay short."""
+import ast
+from pathlib import Path
+
+import pytest
+
+LIT = Path(__file__).resolve().parent.parent / "lit"
+MAX_LINES = 450
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(LIT.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imports(path: Path, modules: set[str]) -> set[str]:
+    """The lit modules ``path`` imports anywhere in it (function-level imports count: they are cycles too)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
+        found |= {name for name in names if name in modules}
+    return found - {"lit"}  # the package itself is the public facade over everything
+
+
+def _graph() -> dict[str, set[str]]:
+    paths = {_module_name(p): p for p in LIT.rglob("*.py")}
+    return {name: _imports(path, set(paths)) - {name} for name, path in paths.items() if name != "lit"}
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(name: str) -> list[str] | None:
+        state[name] = 1
+        stack.append(name)
+        for other in sorted(graph.get(name, ())):
+            if other.startswith(name + "."):
+                continue  # a package importing its own submodules
+            if state.get(other) == 1:
+                return stack[stack.index(other):] + [other]
+            if other not in state and (found := visit(other)):
+                return found
+        stack.pop()
+        state[name] = 2
+        return None
+
+    for name in sorted(graph):
+        if name not in state and (found := visit(name)):
+            return found
+    return None
+
+
+def test_no_import_cycle_between_lit_modules():
+    graph = _graph()
+    assert "lit.graph" in graph["lit.explain"] and "lit.rules" in graph["lit.graph"]  # the scan sees imports
+    assert _cycle(graph) is None, " -> ".join(_cycle(graph))
+
+
+def test_loading_does_not_depend_on_pruning():
+    graph = _graph()
+    assert not graph["lit.load"] & {"lit.prune", "lit.planner", "lit.surgery", "lit.plan"}
+
+
+@pytest.mark.parametrize("path", sorted(LIT.rglob("*.py")), ids=lambda p: str(p.relative_to(LIT)))
+def test_no_module_over_450_lines(path):
+    assert len(path.read_text().splitlines()) <= MAX_LINES
