@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 from playwright.sync_api import sync_playwright
 
+from lit import EXAMPLE_MODEL
 from lit.checkpoint import save_model_checkpoint
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
 
@@ -114,7 +115,8 @@ def main() -> None:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path="/usr/bin/chromium",
                                         args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"])
-            for name, model in [("default SHG", shg), ("2048x2048x3x3 layers", big)]:
+            for name, model in [("bundled example", EXAMPLE_MODEL), ("default SHG", shg),
+                                ("2048x2048x3x3 layers", big)]:
                 visits = [first_visit(browser, model) for _ in range(5)]
                 firsts = sorted(v[0] for v in visits)
                 from_command = sorted(v[1] for v in visits)[2]

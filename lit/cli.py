@@ -10,7 +10,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from lit import __version__
+from lit import __version__, commands
 from lit.criteria import CRITERIA
 from lit.errors import CheckFailed, LitBug, LitError, first_line
 from lit.planner import DEFAULT_ROUND_TO
@@ -86,13 +86,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("inspect", help="channel and filter significance of every conv/linear layer")
-    _common(p)
+    p = sub.add_parser("inspect", help="channel and filter significance of every conv/linear layer, and its cost")
+    _common(p, shape=True)
     _threshold(p)
     p.add_argument("--json", metavar="PATH", help="write the report as JSON (- for stdout)")
     p.add_argument("--layer", metavar="NAME", help="only this layer")
+    p.add_argument("--time", action="store_true",
+                   help="also measure each layer's ONNX Runtime time (exports the model; takes seconds)")
     p.add_argument("--force", action="store_true", help="replace an existing --json file")
-    p.set_defaults(run=_inspect)
+    p.set_defaults(run=commands.run_inspect)
 
     p = sub.add_parser("prune", help="remove unused channels (usage backtrace) and write a slimmer model")
     _common(p, shape=True)
@@ -113,20 +115,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="channel importance: a4 (the reader's weights, default) or bn-scale (times the BatchNorm "
                         "scale of what flows in, network slimming); see lit/criteria.py")
     _json_flag(p)
-    p.set_defaults(run=_prune)
+    p.set_defaults(run=commands.run_prune)
 
     p = sub.add_parser("merge", help="fold BatchNorm into the preceding conv/linear layers")
     _common(p, shape=True)
     _output(p, "default: MODEL.merged.pt beside the input")
     _json_flag(p)
-    p.set_defaults(run=_merge)
+    p.set_defaults(run=commands.run_merge)
 
     p = sub.add_parser("export", help="merge BatchNorm (unless --no-merge) and export to ONNX")
     _common(p, shape=True)
     _output(p, "default: MODEL.onnx beside the input")
     p.add_argument("--no-merge", action="store_true", help="export unmerged, every BatchNormalization kept")
     p.add_argument("--opset", type=int, default=None, help="ONNX opset (default: the exporter's)")
-    p.set_defaults(run=_export)
+    p.set_defaults(run=commands.run_export)
 
     p = sub.add_parser("view", help="open the viewer in the browser (Streamlit)")
     p.add_argument("model", type=Path, nargs="?", default=None, help="model file (default: the bundled example)")
@@ -136,8 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     p.add_argument("--max-upload-mb", type=int, default=200, help="largest upload accepted (default 200 MB)")
     _arch_flags(p)
-    p.add_argument("--input-shape", type=parse_shape, default=None, help="example input shape for the preview")
-    p.set_defaults(run=_view)
+    p.add_argument("--input-shape", type=parse_shape, default=None, help="example input shape (prune preview, costs), for a model that records none")
+    p.set_defaults(run=commands.run_view)
 
     p = sub.add_parser("check", help="compare a PyTorch model with an ONNX file in ONNX Runtime (CI gate)")
     _common(p, shape=True)
@@ -149,7 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="absolute tolerance as a fraction of the largest reference value (default 1e-4)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random inputs")
     _json_flag(p)
-    p.set_defaults(run=_check)
+    p.set_defaults(run=commands.run_check)
     return parser
 
 
@@ -157,253 +159,6 @@ def _output(parser: argparse.ArgumentParser, default_help: str) -> None:
     parser.add_argument("-o", "--output", type=Path, default=None, help=default_help)
     parser.add_argument("--force", action="store_true", help="replace an existing output file")
     parser.add_argument("--allow-nonfinite", action="store_true", help="process a model with NaN/Inf weights")
-
-
-def _open_module(args, command: str, need_example: bool = True):
-    """Load MODEL, insist on an architecture, refuse NaN/Inf weights, and make the example input."""
-    from lit.load import load, refuse_nonfinite, require_module
-    from lit.trace import example_input
-
-    loaded = load(args.model, args.trust_pickle)
-    if getattr(args, "arch", None):
-        from lit.architecture import attach_architecture
-
-        loaded = attach_architecture(loaded, args.arch, args.arch_kwargs, args.arch_plan)
-    elif getattr(args, "arch_plan", None) or getattr(args, "arch_kwargs", None):
-        raise LitError("--arch-plan and --arch-kwargs go with --arch MODULE:CALLABLE")
-    module = require_module(loaded, command)
-    if not getattr(args, "allow_nonfinite", False):
-        refuse_nonfinite(module, args.model)
-    shape = args.input_shape or loaded.input_shape
-    return loaded, module, example_input(shape, str(args.model)) if need_example else None, shape
-
-
-def _reporter(args):
-    """print, or with --json - (JSON on stdout) print to stderr."""
-    if getattr(args, "json", None) == "-":
-        return lambda *parts: print(*parts, file=sys.stderr)
-    return print
-
-
-def _write_json(args, document: dict) -> None:
-    from lit.fileio import atomic_write_text, check_output
-
-    if args.json == "-":
-        print(json.dumps(document))
-    elif args.json:
-        check_output(Path(args.json), [args.model], getattr(args, "force", False))
-        atomic_write_text(Path(args.json), json.dumps(document, indent=1))
-
-
-def _prune(args) -> int:
-    from lit.checkpoint import save_like
-    from lit.fileio import atomic_write_text, check_output, derived_path
-    from lit.planner import check_round_to
-    from lit.prune import prune, summary_lines, to_json
-    from lit.report import check_threshold
-
-    say = _reporter(args)
-    check_threshold(args.thresh)  # before loading anything: bad arguments fail fast
-    check_round_to(args.round_to)
-    out = args.output or derived_path(args.model, "pruned")
-    plan_path = args.plan or (out.with_name(out.name + ".plan.json") if args.arch and not args.dry_run else None)
-    if not args.dry_run:
-        check_output(out, [args.model], args.force)
-    if plan_path:
-        check_output(plan_path, [args.model, out], args.force)
-    loaded, module, example, shape = _open_module(args, "prune")
-    result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params, args.criterion)
-    if args.target_macs is not None or args.target_params is not None:
-        which = "MACs" if args.target_macs is not None else "parameters"
-        say(f"budget {args.target_macs or args.target_params:.0%} of the {which}: threshold {result.plan.threshold:.4g}")
-    say("\n".join(summary_lines(result)))
-    document = to_json(result, str(args.model))
-    if plan_path:
-        atomic_write_text(plan_path, json.dumps(document, indent=1))
-        say(f"wrote {plan_path}")
-    if hasattr(result.model, "current_config") and loaded.kind == "checkpoint" and result.plan.removes_anything:
-        say("slim architecture (module: out, bottleneck widths), stored in the checkpoint config:")
-        for name, widths in result.model.current_config()["widths"].items():
-            say(f"  {name}: {'/'.join(map(str, widths))}")
-    if args.dry_run:
-        say("dry run: nothing written")
-    else:
-        meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": result.plan.threshold,
-                "round_to": args.round_to}
-        save_like(loaded.kind, result.model, out, shape, meta)
-        if result.plan.removes_anything:
-            say(f"wrote {out}")
-        else:
-            say(f"nothing unused at threshold {args.thresh}: wrote {out} unchanged")
-    document["output"] = None if args.dry_run else str(out)
-    _write_json(args, document)
-    return 0
-
-
-def _merge(args) -> int:
-    from lit.checkpoint import save_like
-    from lit.fileio import check_output, derived_path
-    from lit.merge import merge_batchnorm
-
-    say = _reporter(args)
-    out = args.output or derived_path(args.model, "merged")
-    check_output(out, [args.model], args.force)
-    loaded, module, example, shape = _open_module(args, "merge")
-    if loaded.was_training:
-        say("note: the model was saved in train mode; merged from its running statistics (eval mode)")
-    result = merge_batchnorm(module, example)
-    _print_merge(result, say)
-    save_like(loaded.kind, result.model, out, shape, {**loaded.meta, "merged_from": str(args.model)})
-    say(f"wrote {out}")
-    _write_json(args, {"model": str(args.model), "output": str(out),
-                       "folded": [{"layer": layer, "batchnorm": b} for layer, b in result.folded],
-                       "kept": [{"batchnorm": b, "why": w} for b, w in result.kept],
-                       "layers_before": result.layers_before, "layers_after": result.layers_after,
-                       "max_output_change": result.max_output_change})
-    return 0
-
-
-def _print_merge(result, say=print) -> None:
-    say(f"folded {len(result.folded)} BatchNorm layers; layers {result.layers_before} -> {result.layers_after}")
-    for bn, why in result.kept:
-        say(f"  kept {bn}: {why}")
-
-
-def _export(args) -> int:
-    from lit.fileio import check_output, derived_path
-    from lit.merge import merge_batchnorm
-    from lit.onnx_io import export
-
-    out = args.output or derived_path(args.model, "merged" if not args.no_merge else "unmerged", ".onnx")
-    if out.suffix.lower() != ".onnx":
-        raise LitError(f"output {out} must end in .onnx")
-    check_output(out, [args.model], args.force)
-    loaded, module, example, _ = _open_module(args, "export")
-    if not args.no_merge:
-        result = merge_batchnorm(module, example)
-        _print_merge(result)
-        module = result.model
-    names = export(module, example, out, args.opset)
-    print(f"wrote {out} (input 'input', outputs {', '.join(names)}, dynamic batch)")
-    return 0
-
-
-def _check(args) -> int:
-    import numpy as np
-
-    from lit.onnx_io import parity_check
-    from lit.trace import require_shape
-
-    if args.samples < 1:
-        raise LitError("--samples must be at least 1")
-    if args.rtol < 0 or args.atol_scale < 0:
-        raise LitError("--rtol and --atol-scale must not be negative")
-    if not args.onnx.exists():
-        raise LitError(f"{args.onnx}: no such file")
-    _, module, _, shape = _open_module(args, "check", need_example=False)
-    if args.inputs is not None:
-        inputs = _read_inputs(args.inputs)
-    else:
-        shape = require_shape(shape, str(args.model))
-        generator = np.random.default_rng(args.seed)
-        inputs = generator.standard_normal((args.samples, *shape[1:])).astype(np.float32)
-    say = _reporter(args)
-    rows = parity_check(module, args.onnx, inputs, args.rtol, args.atol_scale)
-    say(f"{'output':16} {'shape':22} {'max abs err':>12} {'max rel err':>12} {'allowed abs':>12}  result")
-    for r in rows:
-        say(f"{r.name:16} {str(list(r.shape)):22} {r.max_abs_error:12.3e} {r.max_rel_error:12.3e} "
-            f"{r.tolerance:12.3e}  {'match' if r.passed else 'MISMATCH'}")
-    failed = [r.name for r in rows if not r.passed]
-    _write_json(args, {"model": str(args.model), "onnx": str(args.onnx), "inputs_shape": list(inputs.shape),
-                       "passed": not failed, "outputs": [{"name": r.name, "shape": list(r.shape),
-                                                          "max_abs_error": r.max_abs_error,
-                                                          "max_rel_error": r.max_rel_error,
-                                                          "allowed_abs": r.tolerance, "passed": r.passed}
-                                                         for r in rows]})
-    if failed:
-        raise CheckFailed(f"{args.onnx} does not match {args.model} on {', '.join(failed)}")
-    say(f"match: {args.onnx} reproduces {args.model} on inputs of shape {list(inputs.shape)}")
-    return 0
-
-
-def _view(args) -> int:
-    from lit.load import load
-
-    if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"warning: binding {args.host}: anyone who can reach this address can open the viewer "
-              "and upload files to it", file=sys.stderr)
-    if not 0 < args.port < 65536:
-        raise LitError(f"--port must be 1-65535, got {args.port}")
-    if args.max_upload_mb < 1:
-        raise LitError("--max-upload-mb must be at least 1")
-    arch = None
-    if args.arch:
-        if args.model is None:
-            raise LitError("--arch needs a MODEL (the state_dict to fill)")
-        arch = {"spec": args.arch, "kwargs": args.arch_kwargs,
-                "plan": str(args.arch_plan.resolve()) if args.arch_plan else None,
-                "input_shape": list(args.input_shape) if args.input_shape else None}
-        from lit_app.data import open_path
-
-        open_path(args.model, args.trust_pickle, arch)  # fail here, with exit 2, before any server starts
-    for path in (args.model, args.compare):
-        if path is not None:
-            load(path, args.trust_pickle)  # fail here, with exit 2, before any server starts
-    app_args = [str(args.model)] if args.model else []
-    if args.trust_pickle:
-        app_args.append("--trust-pickle")
-    if args.compare:
-        app_args += ["--compare", str(args.compare)]
-    if arch:
-        app_args += ["--arch", json.dumps(arch)]
-    app_args += ["--max-upload-mb", str(args.max_upload_mb)]
-    from lit_app.serve import serve  # the viewer package, not the library, knows Streamlit
-
-    serve(app_args, args.host, args.port, args.max_upload_mb)
-    return 0
-
-
-def _read_inputs(path: Path):
-    import numpy as np
-
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            arrays = [archive[k] for k in archive.files]
-    except Exception as exc:
-        raise LitError(f"{path}: not a readable .npz file ({first_line(exc)})") from exc
-    if len(arrays) != 1:
-        raise LitError(f"{path} holds {len(arrays)} arrays; lit check needs exactly one (the model input)")
-    return np.ascontiguousarray(arrays[0], dtype=np.float32)
-
-
-def _inspect(args) -> int:
-    from lit.fileio import atomic_write_text, check_output
-    from lit.load import load
-    from lit.report import analyze, check_threshold, format_table, require_layers, to_json
-
-    check_threshold(args.thresh)
-    json_path = Path(args.json) if args.json and args.json != "-" else None
-    if json_path:
-        check_output(json_path, [args.model], args.force)
-    model = load(args.model, args.trust_pickle)
-    layers = require_layers(model.layers(), str(args.model))
-    if args.layer is not None:
-        chosen = [layer for layer in layers if layer.name == args.layer]
-        if not chosen:
-            near = [layer.name for layer in layers if args.layer.lower() in layer.name.lower()][:5]
-            hint = f"; similar: {', '.join(near)}" if near else ""
-            raise LitError(f"no layer named {args.layer!r} in {args.model}{hint}")
-        layers = chosen
-    reports = analyze(layers, args.thresh)
-    document = to_json(str(args.model), reports, args.thresh)
-    if args.json == "-":
-        print(json.dumps(document))
-        return 0
-    print(format_table(reports))
-    if json_path:
-        atomic_write_text(json_path, json.dumps(document, indent=1))
-        print(f"wrote {json_path}")
-    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -96,6 +96,9 @@ class LayerKind:
     def __repr__(self) -> str:
         return f"<layer kind {self.name}>"
 
+    def __reduce__(self):  # a kind pickles as its name, so a copied plan still holds the one instance
+        return kind_named, (self.name,)
+
 
 def _weight_axes(module: nn.Module) -> tuple[int, int]:
     """(output axis, input axis) of a conv/linear weight: ConvTranspose stores (C, F/g, *k)."""

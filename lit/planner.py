@@ -18,7 +18,7 @@ from lit.errors import LitError
 from lit.graph import build_channel_graph
 from lit.macs import plan_macs, plan_params
 from lit.plan import Group, PrunePlan
-from lit.report import check_threshold
+from lit.significance import check_threshold
 
 DEFAULT_ROUND_TO = 8  # measured, bench/prune_bench.py: multiples of 8 turn 87% of the MAC saving into speed
 

@@ -3,9 +3,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from lit.cost import LayerCost, TimeProfile, cost_rows, with_times
 from lit.errors import LitError
 from lit.layers import Layer
-from lit.significance import DEFAULT_THRESHOLD, Significance, significance
+from lit.significance import DEFAULT_THRESHOLD, Significance, check_threshold, significance
 
 
 @dataclass
@@ -39,43 +40,88 @@ class LayerReport:
         }  # exactly the schema of issue 2; NaN/Inf counts are in the table and the viewer
 
 
-def check_threshold(threshold: float) -> float:
-    if not 0.0 <= threshold <= 1.0:
-        raise LitError(f"--thresh must lie in [0, 1], got {threshold}")
-    return threshold
-
-
 def analyze(layers: list[Layer], threshold: float = DEFAULT_THRESHOLD) -> list[LayerReport]:
     check_threshold(threshold)
     return [LayerReport(layer, significance(layer.weight, layer.layout, layer.groups), threshold) for layer in layers]
 
 
-def to_json(model_name: str, reports: list[LayerReport], threshold: float) -> dict:
-    return {"model": model_name, "threshold": threshold, "layers": [r.to_json() for r in reports]}
+COST_KEYS = {"macs": "MACs", "macs_share": "MACs %", "params_share": "params %",
+             "activation_kb": "activation KB", "activation_share": "activation %", "ort_ms": "ORT ms",
+             "ort_share": "ORT %"}  # JSON key -> cost_rows column; shares in percent
 
 
-def format_table(reports: list[LayerReport]) -> str:
+@dataclass
+class ModelCost:
+    """The per-layer cost of a model (lit.cost), for the report: None entries where a figure is unknown."""
+
+    layers: list[LayerCost]
+    params: int  # the whole model's
+    input_shape: tuple[int, ...]
+    time: TimeProfile | None = None
+
+    def rows(self) -> dict[str, dict]:
+        layers = with_times(self.layers, self.time) if self.time else self.layers
+        return {row["layer"]: row for row in cost_rows(layers, self.params, self.time.total_ms if self.time else None)}
+
+    def summary(self) -> dict:
+        time = None if self.time is None else {"run_ms": round(self.time.total_ms, 4), "threads": self.time.threads,
+                                               "runs": self.time.runs, "machine": self.time.machine}
+        return {"input_shape": list(self.input_shape), "macs": sum(c.macs for c in self.layers),
+                "params": self.params, "ort": time}
+
+
+def to_json(model_name: str, reports: list[LayerReport], threshold: float, cost: ModelCost | None = None) -> dict:
+    """The report document; every layer carries the cost fields, null where the model has no architecture
+    and input shape to count them from (and ``ort_*`` null unless time was measured)."""
+    rows = cost.rows() if cost else {}
+    layers = []
+    for r in reports:
+        row = rows.get(r.layer.name, {})
+        layers.append({**r.to_json(), **{key: row.get(column) for key, column in COST_KEYS.items()}})
+    return {"model": model_name, "threshold": threshold, "cost": cost.summary() if cost else None, "layers": layers}
+
+
+def format_table(reports: list[LayerReport], cost: ModelCost | None = None) -> str:
     header = ("layer", "type", "channels", "filters", "kernel", "groups", "used ch", "used flt", "params")
+    costs = cost.rows() if cost else {}
+    timed = cost is not None and cost.time is not None
+    if cost:
+        header += ("MACs", "MACs %", "act KB") + (("ORT ms", "ORT %") if timed else ())
     rows = []
     for r in reports:
         layer = r.layer
         used_c = layer.channels - len(r.unused_channels)
         used_f = layer.filters - len(r.unused_filters)
         note = f"  ({r.significance.nonfinite_weights} non-finite)" if r.significance.nonfinite_weights else ""
-        rows.append((layer.name + note, layer.type, str(layer.channels), str(layer.filters),
-                     "x".join(map(str, layer.kernel)), str(layer.groups),
-                     f"{used_c}/{layer.channels}", f"{used_f}/{layer.filters}", f"{layer.params:,}"))
+        row = (layer.name + note, layer.type, str(layer.channels), str(layer.filters),
+               "x".join(map(str, layer.kernel)), str(layer.groups),
+               f"{used_c}/{layer.channels}", f"{used_f}/{layer.filters}", f"{layer.params:,}")
+        if cost:
+            c = costs.get(layer.name, {})
+            row += tuple(_cell(c.get(k)) for k in ("MACs", "MACs %", "activation KB")) + \
+                (tuple(_cell(c.get(k)) for k in ("ORT ms", "ORT %")) if timed else ())
+        rows.append(row)
     total_c = sum(r.layer.channels for r in reports)
     total_f = sum(r.layer.filters for r in reports)
     used_c = total_c - sum(len(r.unused_channels) for r in reports)
     used_f = total_f - sum(len(r.unused_filters) for r in reports)
-    rows.append((f"total ({len(reports)} layers)", "", str(total_c), str(total_f), "", "",
-                 f"{used_c}/{total_c}", f"{used_f}/{total_f}", f"{sum(r.layer.params for r in reports):,}"))
+    total = (f"total ({len(reports)} layers)", "", str(total_c), str(total_f), "", "",
+             f"{used_c}/{total_c}", f"{used_f}/{total_f}", f"{sum(r.layer.params for r in reports):,}")
+    if cost:
+        total += (f"{sum(c.get('MACs') or 0 for c in costs.values()):,}", "", "") + \
+            ((f"{cost.time.total_ms:.2f}/run", "") if timed else ())
+    rows.append(total)
     widths = [max(len(row[i]) for row in [header, *rows]) for i in range(len(header))]
     align = lambda row: "  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
     lines = [align(header), "  ".join("-" * w for w in widths)]
     lines += [align(row) for row in rows[:-1]] + ["  ".join("-" * w for w in widths), align(rows[-1])]
     return "\n".join(lines)
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "-"
+    return f"{value:,}" if isinstance(value, int) else f"{value:g}"
 
 
 def require_layers(layers: list[Layer], source: str) -> list[Layer]:

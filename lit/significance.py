@@ -23,6 +23,8 @@ from typing import Literal
 import numpy as np
 import torch
 
+from lit.errors import LitError
+
 Layout = Literal["conv", "transposed", "linear"]
 DEFAULT_THRESHOLD = 0.05
 _CHUNK_ELEMENTS = 1 << 21  # bounds the temporary |W| copy to ~8 MB per step (and keeps it in cache)
@@ -47,6 +49,12 @@ class Significance:
 
     def unused_filters(self, threshold: float = DEFAULT_THRESHOLD) -> np.ndarray:
         return np.flatnonzero((self.filter_significance < threshold) & ~self.nonfinite_filters)
+
+
+def check_threshold(threshold: float) -> float:
+    if not 0.0 <= threshold <= 1.0:
+        raise LitError(f"--thresh must lie in [0, 1], got {threshold}")
+    return threshold
 
 
 def all_finite(tensor: torch.Tensor) -> bool:

@@ -10,7 +10,7 @@ import streamlit as st
 from lit.errors import LitBug, LitError
 from lit.planner import DEFAULT_ROUND_TO
 from lit.significance import DEFAULT_THRESHOLD
-from lit_app import cache, data, figures
+from lit_app import cache, costs, data, figures
 
 VIEWS = ["Layer", "Overview", "Prune preview", "Compare", "Report"]
 DEFAULT_UPLOAD_MB = 200
@@ -23,6 +23,7 @@ def app_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--compare", default=None)
     parser.add_argument("--max-upload-mb", type=int, default=DEFAULT_UPLOAD_MB)
     parser.add_argument("--arch", default=None, help="JSON: spec, kwargs, plan, input_shape (from lit view --arch)")
+    parser.add_argument("--input-shape", default=None, help="e.g. 1,3,224,224, for a model that records none")
     return parser.parse_known_args(argv)[0]
 
 
@@ -65,7 +66,7 @@ def open_main(args) -> data.OpenedModel:
         return cache.cached_upload(upload.name, hashlib.sha256(payload).hexdigest(), payload)
     if args.model:
         return cache.cached_path_model(args.model, data.open_path_key(args.model, args.trust_pickle),
-                                       args.trust_pickle, args.arch)
+                                       args.trust_pickle, args.arch, args.input_shape)
     return cache.cached_default_model()
 
 
@@ -126,6 +127,7 @@ def layer_view(opened: data.OpenedModel, threshold: float) -> None:
         col.image(shown[key], caption=caption)
         col.download_button(f"{caption} PNG", shown[key], f"{name}_{key}.png", "image/png", on_click="ignore")
     with group_slot:
+        costs.layer_line(opened, name)
         channel_group_panel(opened, name)
     index = names.index(name)
     cache.prefetch(opened, [names[(index + 1) % len(names)], names[index - 1]], threshold)
@@ -141,7 +143,7 @@ def open_selected_row() -> None:
 
 def overview_view(opened: data.OpenedModel, threshold: float) -> None:
     reports = cache.layer_reports(opened.key, threshold, opened)
-    rows = data.overview_rows(reports)
+    rows, profile = costs.overview_rows(opened, data.overview_rows(reports))
     st.session_state["overview_names"] = [r["layer"] for r in rows]
     total_c = sum(r["channels"] for r in rows)
     unused_c = total_c - sum(r["used channels"] for r in rows)
@@ -150,6 +152,7 @@ def overview_view(opened: data.OpenedModel, threshold: float) -> None:
                 "Click a column to sort, a row to open that layer.")
     st.dataframe(rows, key="overview_table", on_select=open_selected_row, selection_mode="single-row",
                  hide_index=True)
+    costs.overview_section(opened, rows, profile)
     chart = unused_chart(rows)
     st.image(chart, caption="unused fraction per layer")
     st.download_button("chart PNG", chart, "unused_fraction.png", "image/png", on_click="ignore")
@@ -188,6 +191,7 @@ def prune_view(opened: data.OpenedModel, threshold: float, round_to: int) -> Non
     profile_png = figures.to_png(figures.width_profile(preview.groups))
     st.image(profile_png, caption="width profile: each channel group before and after (the slim architecture)")
     st.dataframe(preview.groups, hide_index=True)
+    costs.prune_section(opened, preview, preview.plan)
     stem = opened.loaded.path.stem
     if preview.model_bytes:
         st.download_button("pruned model (.pt)", preview.model_bytes, f"{stem}.pruned.pt", on_click="ignore")
@@ -233,7 +237,7 @@ def unused_chart(rows: list[dict]) -> bytes:
 def report_view(opened: data.OpenedModel, threshold: float, round_to: int) -> None:
     """The report as a document on the page, and the same as one self-contained HTML file."""
     reports = cache.layer_reports(opened.key, threshold, opened)
-    rows = data.overview_rows(reports)
+    rows, _ = costs.overview_rows(opened, data.overview_rows(reports))
     pictures, preview = {"unused": unused_chart(rows)}, None
     if opened.loaded.prunable:
         try:

@@ -7,14 +7,18 @@ import threading
 
 import streamlit as st
 
-from lit.report import LayerReport, check_threshold
-from lit.significance import Significance, significance
+from lit.cost import LayerCost, TimeProfile, layer_costs, measure_time
+from lit.macs import count_params
+from lit.report import LayerReport
+from lit.significance import Significance, check_threshold, significance
 from lit_app import data, figures
 
 
 @st.cache_resource(max_entries=6, show_spinner="Loading model…")
-def cached_path_model(path: str, key: str, trust_pickle: bool, arch: str | None = None) -> data.OpenedModel:
-    return data.open_path(path, trust_pickle, json.loads(arch) if arch else None)
+def cached_path_model(path: str, key: str, trust_pickle: bool, arch: str | None = None,
+                      input_shape: str | None = None) -> data.OpenedModel:
+    shape = tuple(int(d) for d in input_shape.split(",")) if input_shape else None
+    return data.open_path(path, trust_pickle, json.loads(arch) if arch else None, shape)
 
 
 @st.cache_resource(max_entries=1)
@@ -89,6 +93,20 @@ def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.
 @st.cache_resource(max_entries=6, show_spinner="Tracing the channel graph…")
 def cached_channel_groups(model_key: str, _opened: data.OpenedModel) -> dict:
     return data.channel_groups(cached_model_graph(model_key, _opened))
+
+
+@st.cache_resource(max_entries=6, show_spinner=False)
+def cached_costs(model_key: str, _opened: data.OpenedModel) -> tuple[list[LayerCost], int]:
+    """Per-layer MACs, parameters and activation bytes from the model's one trace, and its parameter count."""
+    graph = cached_model_graph(model_key, _opened)
+    module = _opened.loaded.module
+    return layer_costs(module, graph.example, graph.planner.gm), count_params(module)
+
+
+@st.cache_resource(max_entries=12, show_spinner="Measuring in ONNX Runtime (export, then profiled runs)…")
+def cached_time(model_key: str, _module, _example) -> TimeProfile:
+    """ONNX Runtime's per-layer time of one model (the original or a pruned preview, by ``model_key``)."""
+    return measure_time(_module, _example)
 
 
 @st.cache_data(max_entries=8, show_spinner="Computing the pruning curve…")

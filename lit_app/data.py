@@ -38,17 +38,22 @@ class OpenedModel:
     note: str | None = None  # shown prominently, e.g. "untrained"
 
 
-def open_path(path: str | Path, trust_pickle: bool = False, arch: dict | None = None) -> OpenedModel:
+def open_path(path: str | Path, trust_pickle: bool = False, arch: dict | None = None,
+              input_shape: tuple[int, ...] | None = None) -> OpenedModel:
     """``arch``: {"spec": "pkg.mod:Net", "kwargs": {...}, "plan": path or None, "input_shape": [...]}, for
-    state_dicts (lit view --arch): the user's code builds the model, the file fills it."""
+    state_dicts (lit view --arch): the user's code builds the model, the file fills it. ``input_shape``:
+    the example input of a model that records none (lit view --input-shape)."""
     loaded = load(path, trust_pickle)
+    if input_shape:
+        loaded.input_shape = tuple(input_shape)
     if arch:
         from lit.architecture import attach_architecture
 
         loaded = attach_architecture(loaded, arch["spec"], arch.get("kwargs"), arch.get("plan"))
         if arch.get("input_shape"):
             loaded.input_shape = tuple(arch["input_shape"])
-    return OpenedModel(loaded, str(path), open_path_key(path, trust_pickle) + (json.dumps(arch) if arch else ""))
+    key = open_path_key(path, trust_pickle) + (json.dumps(arch) if arch else "") + str(input_shape or "")
+    return OpenedModel(loaded, str(path), key)
 
 
 def open_default() -> OpenedModel:
@@ -177,6 +182,7 @@ class PrunePreview:
     round_to: int = 1
     self_check_error: float = 0.0
     pruned: object = None  # the pruned nn.Module, for comparing with the original in one click
+    plan: object = None  # the PrunePlan, for the per-layer cost before and after
 
 
 @dataclass
@@ -206,7 +212,7 @@ def prune_preview(loaded: LoadedModel, graph: ModelGraph, threshold: float, roun
     return PrunePreview(groups, (result.params_before, result.params_after), (result.macs_before, result.macs_after),
                         result.max_output_change, buffer.getvalue() if result.plan.removes_anything else None,
                         json.dumps(plan_json(result, loaded.path.name), indent=1), result.plan.removes_anything,
-                        result.plan.threshold, round_to, result.self_check_error, result.model)
+                        result.plan.threshold, round_to, result.self_check_error, result.model, result.plan)
 
 
 @dataclass

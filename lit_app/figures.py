@@ -272,3 +272,20 @@ def to_png(fig: Figure, dpi: int = 100) -> bytes:
     with _DRAWING:
         fig.savefig(buffer, format="png", dpi=dpi, pil_kwargs={"compress_level": 1})  # a third faster than 6
     return buffer.getvalue()
+
+
+def cost_bars(names: list[str], macs_share: list[float], time_share: list[float] | None = None) -> Figure:
+    """Where the MACs (and, when measured, ONNX Runtime's time) go: one bar per layer, in network order."""
+    fig = _figure(figsize=(10, 3.2), layout="constrained")
+    ax = fig.subplots()
+    x = np.arange(len(names))
+    width = 0.4 if time_share is not None else 0.8
+    ax.bar(x - (0.2 if time_share is not None else 0.0), macs_share, width, label="MACs", color=USED)
+    if time_share is not None:
+        ax.bar(x + 0.2, [t or 0.0 for t in time_share], width, label="ONNX Runtime time", color=UNUSED)
+    ax.set_ylabel("share of the model (%)")
+    ax.set_xlabel("layer (network order)")
+    ax.legend(fontsize=8)
+    if len(names) <= 40:
+        ax.set_xticks(x, names, rotation=90, fontsize=6)
+    return fig

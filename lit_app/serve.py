@@ -3,6 +3,9 @@ is printed, and signals reach the server directly, so stopping `lit view` leaves
 from __future__ import annotations
 
 import os
+import threading
+import time
+import urllib.request
 from pathlib import Path
 
 APP = Path(__file__).resolve().parent / "app.py"
@@ -30,10 +33,34 @@ def serve(app_args: list[str], host: str, port: int, max_upload_mb: int) -> None
 
     flags = {"server_port": port, "server_address": host, "server_headless": True,
              "browser_gatherUsageStats": False, "server_maxUploadSize": max_upload_mb,
-             "global_developmentMode": False, "client_toolbarMode": "minimal"}
+             "global_developmentMode": False, "client_toolbarMode": "minimal",
+             "logger_hideWelcomeMessage": True}  # LIT prints its own URL line, once the server answers
     os.environ["STREAMLIT_BROWSER_GATHER_USAGE_STATS"] = "false"
     config._main_script_path = str(APP)
     bootstrap.load_config_options(flag_options=flags)
     shown = f"[{host}]" if ":" in host else host
-    print(f"LIT viewer: http://{shown}:{port}  (Ctrl-C to stop)", flush=True)
+    announce = threading.Thread(target=_announce_when_up, args=(f"http://{shown}:{port}", _probe_url(host, port)),
+                                daemon=True, name="lit-announce")
+    announce.start()
     bootstrap.run(str(APP), False, app_args, flags)
+
+
+def _probe_url(host: str, port: int) -> str:
+    """Where this machine reaches the server: a wildcard bind answers on loopback."""
+    local = {"0.0.0.0": "127.0.0.1", "::": "[::1]", "": "127.0.0.1"}.get(host)
+    return f"http://{local or (f'[{host}]' if ':' in host else host)}:{port}/_stcore/health"
+
+
+def _announce_when_up(url: str, health: str, timeout_s: float = 120.0) -> None:
+    """Print the URL only once the server answers its health check, so a browser opened at once gets
+    the page, not "connection refused"."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(health, timeout=1.0) as response:
+                if response.status == 200:
+                    break
+        except OSError:
+            pass
+        time.sleep(0.02)
+    print(f"LIT viewer: {url}  (Ctrl-C to stop)", flush=True)

@@ -15,7 +15,8 @@ from lit.load import load
 from helpers import Marker, run_lit
 
 LAYER_KEYS = {"name", "type", "channels", "filters", "kernel", "groups", "params", "channel_significance",
-              "filter_significance", "unused_channels", "unused_filters"}
+              "filter_significance", "unused_channels", "unused_filters",
+              "macs", "macs_share", "params_share", "activation_kb", "activation_share", "ort_ms", "ort_share"}
 
 
 class Net(nn.Module):
@@ -40,7 +41,7 @@ def inspect_json(path, *extra, capsys):
 
 
 def assert_schema(doc):
-    assert set(doc) == {"model", "threshold", "layers"}
+    assert set(doc) == {"model", "threshold", "cost", "layers"}
     for layer in doc["layers"]:
         assert set(layer) == LAYER_KEYS
         assert len(layer["channel_significance"]) == layer["channels"]

@@ -106,6 +106,25 @@ def test_pick_layer_and_move_threshold(browser, graded_ckpt):
         viewer.close()
 
 
+def test_the_url_answers_the_moment_it_is_printed():
+    """A browser opened at once on the printed URL gets the page, not "connection refused"."""
+    port = free_port()
+    process = subprocess.Popen([sys.executable, "-m", "lit", "view", "--port", str(port)], stdout=subprocess.PIPE,
+                               stderr=subprocess.DEVNULL, text=True)
+    try:
+        lines = [process.stdout.readline() for _ in range(1)]
+        while not lines[-1].startswith("LIT viewer:") and lines[-1] and len(lines) < 50:
+            lines.append(process.stdout.readline())
+        assert lines[-1].startswith(f"LIT viewer: http://127.0.0.1:{port}"), lines
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/_stcore/health", timeout=5) as response:
+            assert response.status == 200  # asked once, at once: no retry
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5) as response:
+            assert response.status == 200 and b"<html" in response.read().lower()
+    finally:
+        process.terminate()
+        process.wait(10)
+
+
 def test_cli_refuses_a_broken_model_before_serving(tmp_path):
     broken = tmp_path / "broken.onnx"
     broken.write_bytes(b"garbage")
@@ -168,6 +187,13 @@ def test_each_view_in_the_browser(browser, graded_ckpt):
         page = opened(browser.new_page(viewport={"width": 1400, "height": 1400}), viewer)
         view_tab(page, "Overview").click()
         expect(page.get_by_text("unused fraction per layer")).to_be_visible(timeout=60_000)
+        expect(page.get_by_text("where the MACs go, per layer")).to_be_visible(timeout=60_000)
+        headers = lambda: page.eval_on_selector_all("[role=columnheader]", "cells => cells.map(c => c.innerText)")
+        assert {"MACs", "MACs %", "params %", "activation KB"} <= set(headers()), ", ".join(headers())
+        page.get_by_role("button", name="Measure ONNX Runtime time per layer").click()
+        expect(page.get_by_text("ONNX Runtime time of this model")).to_be_visible(timeout=90_000)
+        expect(page.get_by_text("where the MACs and the time go, per layer")).to_be_visible(timeout=60_000)
+        assert {"ORT ms", "ORT %"} <= set(headers()), headers()
         view_tab(page, "Prune preview").click()
         expect(page.get_by_text("pruning curve:")).to_be_visible(timeout=90_000)
         expect(page.get_by_text("width profile:")).to_be_visible(timeout=60_000)

@@ -1,0 +1,288 @@
+"""What each `lit` subcommand does, given its parsed arguments (the parser and the exit codes are in
+``lit.cli``). Each returns the exit code; failures are raised as LitError, CheckFailed or LitBug."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from lit.errors import CheckFailed, LitError, first_line
+
+
+def _open_module(args, command: str, need_example: bool = True):
+    """Load MODEL, insist on an architecture, refuse NaN/Inf weights, and make the example input."""
+    from lit.load import load, refuse_nonfinite, require_module
+    from lit.trace import example_input
+
+    loaded = load(args.model, args.trust_pickle)
+    if getattr(args, "arch", None):
+        from lit.architecture import attach_architecture
+
+        loaded = attach_architecture(loaded, args.arch, args.arch_kwargs, args.arch_plan)
+    elif getattr(args, "arch_plan", None) or getattr(args, "arch_kwargs", None):
+        raise LitError("--arch-plan and --arch-kwargs go with --arch MODULE:CALLABLE")
+    module = require_module(loaded, command)
+    if not getattr(args, "allow_nonfinite", False):
+        refuse_nonfinite(module, args.model)
+    shape = args.input_shape or loaded.input_shape
+    return loaded, module, example_input(shape, str(args.model)) if need_example else None, shape
+
+
+def _reporter(args):
+    """print, or with --json - (JSON on stdout) print to stderr."""
+    if getattr(args, "json", None) == "-":
+        return lambda *parts: print(*parts, file=sys.stderr)
+    return print
+
+
+def _write_json(args, document: dict) -> None:
+    from lit.fileio import atomic_write_text, check_output
+
+    if args.json == "-":
+        print(json.dumps(document))
+    elif args.json:
+        check_output(Path(args.json), [args.model], getattr(args, "force", False))
+        atomic_write_text(Path(args.json), json.dumps(document, indent=1))
+
+
+def run_prune(args) -> int:
+    from lit.checkpoint import save_like
+    from lit.fileio import atomic_write_text, check_output, derived_path
+    from lit.planner import check_round_to
+    from lit.prune import prune, summary_lines, to_json
+    from lit.significance import check_threshold
+
+    say = _reporter(args)
+    check_threshold(args.thresh)  # before loading anything: bad arguments fail fast
+    check_round_to(args.round_to)
+    out = args.output or derived_path(args.model, "pruned")
+    plan_path = args.plan or (out.with_name(out.name + ".plan.json") if args.arch and not args.dry_run else None)
+    if not args.dry_run:
+        check_output(out, [args.model], args.force)
+    if plan_path:
+        check_output(plan_path, [args.model, out], args.force)
+    loaded, module, example, shape = _open_module(args, "prune")
+    result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params, args.criterion)
+    if args.target_macs is not None or args.target_params is not None:
+        which = "MACs" if args.target_macs is not None else "parameters"
+        say(f"budget {args.target_macs or args.target_params:.0%} of the {which}: threshold {result.plan.threshold:.4g}")
+    say("\n".join(summary_lines(result)))
+    document = to_json(result, str(args.model))
+    if plan_path:
+        atomic_write_text(plan_path, json.dumps(document, indent=1))
+        say(f"wrote {plan_path}")
+    if hasattr(result.model, "current_config") and loaded.kind == "checkpoint" and result.plan.removes_anything:
+        say("slim architecture (module: out, bottleneck widths), stored in the checkpoint config:")
+        for name, widths in result.model.current_config()["widths"].items():
+            say(f"  {name}: {'/'.join(map(str, widths))}")
+    if args.dry_run:
+        say("dry run: nothing written")
+    else:
+        meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": result.plan.threshold,
+                "round_to": args.round_to}
+        save_like(loaded.kind, result.model, out, shape, meta)
+        if result.plan.removes_anything:
+            say(f"wrote {out}")
+        else:
+            say(f"nothing unused at threshold {args.thresh}: wrote {out} unchanged")
+    document["output"] = None if args.dry_run else str(out)
+    _write_json(args, document)
+    return 0
+
+
+def run_merge(args) -> int:
+    from lit.checkpoint import save_like
+    from lit.fileio import check_output, derived_path
+    from lit.merge import merge_batchnorm
+
+    say = _reporter(args)
+    out = args.output or derived_path(args.model, "merged")
+    check_output(out, [args.model], args.force)
+    loaded, module, example, shape = _open_module(args, "merge")
+    if loaded.was_training:
+        say("note: the model was saved in train mode; merged from its running statistics (eval mode)")
+    result = merge_batchnorm(module, example)
+    _print_merge(result, say)
+    save_like(loaded.kind, result.model, out, shape, {**loaded.meta, "merged_from": str(args.model)})
+    say(f"wrote {out}")
+    _write_json(args, {"model": str(args.model), "output": str(out),
+                       "folded": [{"layer": layer, "batchnorm": b} for layer, b in result.folded],
+                       "kept": [{"batchnorm": b, "why": w} for b, w in result.kept],
+                       "layers_before": result.layers_before, "layers_after": result.layers_after,
+                       "max_output_change": result.max_output_change})
+    return 0
+
+
+def _print_merge(result, say=print) -> None:
+    say(f"folded {len(result.folded)} BatchNorm layers; layers {result.layers_before} -> {result.layers_after}")
+    for bn, why in result.kept:
+        say(f"  kept {bn}: {why}")
+
+
+def run_export(args) -> int:
+    from lit.fileio import check_output, derived_path
+    from lit.merge import merge_batchnorm
+    from lit.onnx_io import export
+
+    out = args.output or derived_path(args.model, "merged" if not args.no_merge else "unmerged", ".onnx")
+    if out.suffix.lower() != ".onnx":
+        raise LitError(f"output {out} must end in .onnx")
+    check_output(out, [args.model], args.force)
+    loaded, module, example, _ = _open_module(args, "export")
+    if not args.no_merge:
+        result = merge_batchnorm(module, example)
+        _print_merge(result)
+        module = result.model
+    names = export(module, example, out, args.opset)
+    print(f"wrote {out} (input 'input', outputs {', '.join(names)}, dynamic batch)")
+    return 0
+
+
+def run_check(args) -> int:
+    from lit.onnx_io import parity_check
+    from lit.trace import require_shape
+
+    if args.samples < 1:
+        raise LitError("--samples must be at least 1")
+    if args.rtol < 0 or args.atol_scale < 0:
+        raise LitError("--rtol and --atol-scale must not be negative")
+    if not args.onnx.exists():
+        raise LitError(f"{args.onnx}: no such file")
+    _, module, _, shape = _open_module(args, "check", need_example=False)
+    if args.inputs is not None:
+        inputs = _read_inputs(args.inputs)
+    else:
+        shape = require_shape(shape, str(args.model))
+        generator = np.random.default_rng(args.seed)
+        inputs = generator.standard_normal((args.samples, *shape[1:])).astype(np.float32)
+    say = _reporter(args)
+    rows = parity_check(module, args.onnx, inputs, args.rtol, args.atol_scale)
+    say(f"{'output':16} {'shape':22} {'max abs err':>12} {'max rel err':>12} {'allowed abs':>12}  result")
+    for r in rows:
+        say(f"{r.name:16} {str(list(r.shape)):22} {r.max_abs_error:12.3e} {r.max_rel_error:12.3e} "
+            f"{r.tolerance:12.3e}  {'match' if r.passed else 'MISMATCH'}")
+    failed = [r.name for r in rows if not r.passed]
+    _write_json(args, {"model": str(args.model), "onnx": str(args.onnx), "inputs_shape": list(inputs.shape),
+                       "passed": not failed, "outputs": [{"name": r.name, "shape": list(r.shape),
+                                                          "max_abs_error": r.max_abs_error,
+                                                          "max_rel_error": r.max_rel_error,
+                                                          "allowed_abs": r.tolerance, "passed": r.passed}
+                                                         for r in rows]})
+    if failed:
+        raise CheckFailed(f"{args.onnx} does not match {args.model} on {', '.join(failed)}")
+    say(f"match: {args.onnx} reproduces {args.model} on inputs of shape {list(inputs.shape)}")
+    return 0
+
+
+def run_view(args) -> int:
+    from lit.load import load
+
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"warning: binding {args.host}: anyone who can reach this address can open the viewer "
+              "and upload files to it", file=sys.stderr)
+    if not 0 < args.port < 65536:
+        raise LitError(f"--port must be 1-65535, got {args.port}")
+    if args.max_upload_mb < 1:
+        raise LitError("--max-upload-mb must be at least 1")
+    arch = None
+    if args.arch:
+        if args.model is None:
+            raise LitError("--arch needs a MODEL (the state_dict to fill)")
+        arch = {"spec": args.arch, "kwargs": args.arch_kwargs,
+                "plan": str(args.arch_plan.resolve()) if args.arch_plan else None,
+                "input_shape": list(args.input_shape) if args.input_shape else None}
+        from lit_app.data import open_path
+
+        open_path(args.model, args.trust_pickle, arch)  # fail here, with exit 2, before any server starts
+    for path in (args.model, args.compare):
+        if path is not None:
+            load(path, args.trust_pickle)  # fail here, with exit 2, before any server starts
+    app_args = [str(args.model)] if args.model else []
+    if args.trust_pickle:
+        app_args.append("--trust-pickle")
+    if args.compare:
+        app_args += ["--compare", str(args.compare)]
+    if arch:
+        app_args += ["--arch", json.dumps(arch)]
+    elif args.input_shape:
+        app_args += ["--input-shape", ",".join(map(str, args.input_shape))]
+    app_args += ["--max-upload-mb", str(args.max_upload_mb)]
+    from lit_app.serve import serve  # the viewer package, not the library, knows Streamlit
+
+    serve(app_args, args.host, args.port, args.max_upload_mb)
+    return 0
+
+
+def _read_inputs(path: Path):
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = [archive[k] for k in archive.files]
+    except Exception as exc:
+        raise LitError(f"{path}: not a readable .npz file ({first_line(exc)})") from exc
+    if len(arrays) != 1:
+        raise LitError(f"{path} holds {len(arrays)} arrays; lit check needs exactly one (the model input)")
+    return np.ascontiguousarray(arrays[0], dtype=np.float32)
+
+
+def run_inspect(args) -> int:
+    from lit.fileio import atomic_write_text, check_output
+    from lit.load import load
+    from lit.report import analyze, format_table, require_layers, to_json
+    from lit.significance import check_threshold
+
+    check_threshold(args.thresh)
+    json_path = Path(args.json) if args.json and args.json != "-" else None
+    if json_path:
+        check_output(json_path, [args.model], args.force)
+    model = load(args.model, args.trust_pickle)
+    if args.arch:
+        from lit.architecture import attach_architecture
+
+        model = attach_architecture(model, args.arch, args.arch_kwargs, args.arch_plan)
+    layers = require_layers(model.layers(), str(args.model))
+    if args.layer is not None:
+        chosen = [layer for layer in layers if layer.name == args.layer]
+        if not chosen:
+            near = [layer.name for layer in layers if args.layer.lower() in layer.name.lower()][:5]
+            hint = f"; similar: {', '.join(near)}" if near else ""
+            raise LitError(f"no layer named {args.layer!r} in {args.model}{hint}")
+        layers = chosen
+    cost = _model_cost(args, model)
+    reports = analyze(layers, args.thresh)
+    document = to_json(str(args.model), reports, args.thresh, cost)
+    if args.json == "-":
+        print(json.dumps(document))
+        return 0
+    print(format_table(reports, cost))
+    if cost is not None and cost.time is not None:
+        print(f"ONNX Runtime: {cost.time.total_ms:.2f} ms per run at input {list(cost.input_shape)}, "
+              f"{cost.time.threads} thread(s), {cost.time.machine}")
+    if json_path:
+        atomic_write_text(json_path, json.dumps(document, indent=1))
+        print(f"wrote {json_path}")
+    return 0
+
+
+def _model_cost(args, model):
+    """Per-layer MACs, activations (and with --time ONNX Runtime time) where the model has an architecture
+    and an input shape; None otherwise (weights-only files), or with a note when it cannot be traced."""
+    from lit.cost import measure_time, model_costs
+    from lit.report import ModelCost
+    from lit.trace import example_input
+
+    shape = args.input_shape or model.input_shape
+    if not model.prunable or shape is None:
+        if args.time:
+            raise LitError("--time needs the architecture and an input shape (--input-shape, or --arch for a "
+                           "state_dict)")
+        return None
+    example = example_input(shape, str(args.model))
+    try:
+        costs, params = model_costs(model.module, example)
+    except LitError as exc:
+        print(f"(no per-layer cost: {exc})", file=sys.stderr)
+        return None
+    time = measure_time(model.module, example) if args.time else None
+    return ModelCost(costs, params, tuple(shape), time)

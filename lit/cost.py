@@ -1,0 +1,173 @@
+"""What each layer costs: MACs and activation memory per sample (from the traced shapes), parameters,
+and measured ONNX Runtime time (from ORT's profiler), each also as a share of the whole model.
+
+Time is measured on the model exported as ``lit export`` writes it, in ONNX Runtime on the CPU with
+graph optimizations up to "extended": BatchNorm and activations are fused into the convolutions
+as in deployment, but the NCHWc layout pass, which renames the nodes it rewrites, is off so that
+every convolution's time can be traced back to its module (through its weight's name).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import onnx
+import torch
+from torch import fx, nn
+
+from lit.macs import count_params, node_macs
+from lit.modes import evaluating
+from lit.onnx_io import export
+from lit.plan import PrunePlan
+from lit.trace import layer_owner, trace
+
+_LAYER_OPS = {"Conv", "ConvTranspose", "Gemm", "MatMul"}
+
+
+@dataclass
+class LayerCost:
+    name: str
+    macs: int  # multiply-accumulates per sample, over every call of the layer
+    params: int  # weight + bias
+    activation_bytes: int  # the layer's output at the example input (every call)
+    time_ms: float | None = None  # ONNX Runtime, per run at the example input; None: not measured or no node
+
+
+@dataclass
+class TimeProfile:
+    """ONNX Runtime's profile of one model: per layer, and where the rest of the time goes."""
+
+    per_layer: dict[str, float]  # module name -> ms per run (its convolution or matmul node)
+    total_ms: float  # wall time per run, measured around session.run
+    kernels_ms: float  # every node's kernel time per run
+    threads: int
+    runs: int
+    machine: str  # what it was measured on, for the page to say
+    unmapped: list[str] = field(default_factory=list)  # layer nodes whose module could not be named
+
+
+def layer_costs(model: nn.Module, example: torch.Tensor, gm: fx.GraphModule | None = None) -> list[LayerCost]:
+    """Per conv/linear module of ``model``, in the order the network runs them (``gm``: a trace of
+    ``model`` on ``example`` already at hand)."""
+    if gm is None:
+        with evaluating(model):
+            gm = trace(model, example)
+    costs: dict[str, LayerCost] = {}
+    for node in gm.graph.nodes:
+        owner = layer_owner(gm, node)
+        if owner is None:
+            continue
+        if owner not in costs:
+            module = gm.meta.get("source", gm).get_submodule(owner)
+            costs[owner] = LayerCost(owner, 0, sum(p.numel() for p in module.parameters(recurse=False)), 0)
+        costs[owner].macs += node_macs(gm, node)
+        costs[owner].activation_bytes += _output_bytes(node)
+    return list(costs.values())
+
+
+def _output_bytes(node: fx.Node) -> int:
+    meta = node.meta.get("tensor_meta")
+    if meta is None or not hasattr(meta, "shape"):
+        return 0
+    return math.prod(meta.shape) * torch.empty((), dtype=meta.dtype).element_size()
+
+
+def planned_costs(costs: list[LayerCost], the_plan: PrunePlan) -> list[LayerCost]:
+    """What each layer would cost after ``the_plan`` (exact for MACs and parameters; activations scale
+    with the kept output channels), without building the pruned model."""
+    after = []
+    for cost in costs:
+        if cost.name not in the_plan.layers:
+            after.append(LayerCost(cost.name, cost.macs, cost.params, cost.activation_bytes))
+            continue
+        kept_in, kept_out = the_plan.kept_shares(cost.name)
+        share = the_plan.layers[cost.name].kind.kept_share(kept_in, kept_out)
+        after.append(LayerCost(cost.name, round(cost.macs * share), round(cost.params * share),
+                               round(cost.activation_bytes * kept_out)))
+    return after
+
+
+def cost_rows(costs: list[LayerCost], model_params: int, run_ms: float | None = None) -> list[dict]:
+    """Table rows with each figure's share of the model (MACs and activations: of the layers listed, which
+    hold every conv/linear MAC; parameters: of the whole model; time: of a whole run, ``run_ms``)."""
+    macs = sum(c.macs for c in costs) or 1
+    activations = sum(c.activation_bytes for c in costs) or 1
+    timed = [c.time_ms for c in costs if c.time_ms is not None]
+    total_time = run_ms or sum(timed) or 1.0
+    rows = []
+    for c in costs:
+        row = {"layer": c.name, "MACs": c.macs, "MACs %": round(100 * c.macs / macs, 2),
+               "params": c.params, "params %": round(100 * c.params / max(1, model_params), 2),
+               "activation KB": round(c.activation_bytes / 1024, 1),
+               "activation %": round(100 * c.activation_bytes / activations, 2)}
+        if timed:
+            row["ORT ms"] = None if c.time_ms is None else round(c.time_ms, 4)
+            row["ORT %"] = None if c.time_ms is None else round(100 * c.time_ms / total_time, 2)
+        rows.append(row)
+    return rows
+
+
+def with_times(costs: list[LayerCost], profile: TimeProfile) -> list[LayerCost]:
+    return [LayerCost(c.name, c.macs, c.params, c.activation_bytes, profile.per_layer.get(c.name)) for c in costs]
+
+
+def _weight_owners(proto) -> dict[str, str]:
+    """ONNX layer node name -> the module whose weight it reads ("a.b.weight" -> "a.b")."""
+    owners = {}
+    for node in proto.graph.node:
+        if node.op_type in _LAYER_OPS and len(node.input) > 1 and node.input[1].endswith(".weight"):
+            owners[node.name] = node.input[1][: -len(".weight")]
+    return owners
+
+
+def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = None, runs: int = 30,
+                 warmup: int = 5) -> TimeProfile:
+    """Export ``model`` (as ``lit export`` does), run it ``runs`` times in ONNX Runtime with its profiler
+    on, and attribute each convolution's or matmul's kernel time to its module."""
+    import onnxruntime as ort
+
+    threads = threads or min(4, os.cpu_count() or 1)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "model.onnx"
+        export(model, example, path)
+        owners = _weight_owners(onnx.load(str(path)))
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+        options.enable_profiling, options.profile_file_prefix = True, str(Path(tmp) / "profile")
+        options.log_severity_level = 3
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        feed = {session.get_inputs()[0].name: example.detach().cpu().numpy()}
+        for _ in range(warmup):
+            session.run(None, feed)
+        start = time.perf_counter()
+        for _ in range(runs):
+            session.run(None, feed)
+        wall = (time.perf_counter() - start) / runs * 1e3
+        events = json.loads(Path(session.end_profiling()).read_text())
+    per_layer: dict[str, float] = {}
+    kernels, unmapped = 0.0, set()
+    for event in events:
+        if event.get("cat") != "Node" or not event.get("name", "").endswith("_kernel_time"):
+            continue
+        ms = event["dur"] / 1e3 / (runs + warmup)  # the profile holds the warm-up runs too
+        kernels += ms
+        node = event["name"][: -len("_kernel_time")]
+        if node in owners:
+            per_layer[owners[node]] = per_layer.get(owners[node], 0.0) + ms
+        elif event.get("args", {}).get("op_name") in _LAYER_OPS | {"FusedConv", "FusedGemm", "FusedMatMul"}:
+            unmapped.add(node)
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, onnxruntime {ort.__version__}"
+    return TimeProfile(per_layer, wall, kernels, threads, runs, machine, sorted(unmapped))
+
+
+def model_costs(model: nn.Module, example: torch.Tensor) -> tuple[list[LayerCost], int]:
+    """``layer_costs`` and the model's parameter count, with the model left as it was."""
+    with evaluating(model):
+        return layer_costs(model, example), count_params(model)

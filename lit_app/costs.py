@@ -1,0 +1,121 @@
+"""The viewer's cost view: where the MACs, parameters, activation memory and time go, layer by layer,
+in the Overview, the layer header and, before and after, the prune preview."""
+from __future__ import annotations
+
+import streamlit as st
+
+from lit.cost import TimeProfile, cost_rows, planned_costs, with_times
+from lit.errors import LitError
+from lit_app import cache, data, figures
+
+TIME_KEY = "measure_time"  # session flag: the user asked for ONNX Runtime time (then it is measured once, cached)
+
+
+def _timed() -> bool:
+    return bool(st.session_state.get(TIME_KEY))
+
+
+def _ask_for_time(label: str) -> None:
+    if not _timed() and st.button(label, key=f"{TIME_KEY}_button_{label}"):
+        st.session_state[TIME_KEY] = True
+        st.rerun()
+
+
+def _time_caption(profile: TimeProfile, what: str) -> None:
+    st.caption(f"ONNX Runtime time of {what}: {profile.total_ms:.2f} ms per run at the example input, mean of "
+               f"{profile.runs} profiled runs on {profile.machine}, {profile.threads} thread(s), graph optimizations "
+               "up to 'extended' (BatchNorm and activations fused into the convolutions). ORT % is of the whole "
+               "run; the rest is pooling, adds, resizes and time outside kernels."
+               + (f" {len(profile.unmapped)} layer nodes could not be named." if profile.unmapped else ""))
+
+
+def overview_rows(opened: data.OpenedModel, rows: list[dict]) -> tuple[list[dict], TimeProfile | None]:
+    """The Overview's rows with each layer's cost columns added (prunable models: the cost needs a trace)."""
+    if not opened.loaded.prunable:
+        return rows, None
+    try:
+        costs, params = cache.cached_costs(opened.key, opened)
+    except LitError as exc:
+        st.caption(f"per-layer cost: {exc}")
+        return rows, None
+    profile = None
+    if _timed():
+        graph = cache.cached_model_graph(opened.key, opened)
+        profile = cache.cached_time(opened.key, opened.loaded.module, graph.example)
+        costs = with_times(costs, profile)
+    by_name = {row["layer"]: row for row in cost_rows(costs, params, profile.total_ms if profile else None)}
+    merged = []
+    for row in rows:  # what and how much is unused, then what it costs, then the details
+        cost = {k: v for k, v in by_name.get(row["layer"], {}).items() if k not in row}
+        merged.append({**{k: row[k] for k in FIRST if k in row}, **cost, **row})
+    return merged, profile
+
+
+FIRST = ("layer", "type", "unused channels %", "unused filters %")
+
+
+def overview_section(opened: data.OpenedModel, rows: list[dict], profile: TimeProfile | None) -> None:
+    """Below the Overview table: the picture of where the cost goes, and the time button or its caption."""
+    if "MACs" not in (rows[0] if rows else {}):
+        if opened.loaded.prunable:
+            return  # the trace failed: overview_rows said why
+        st.info(f"Per-layer MACs, activations and time need the architecture: a {opened.loaded.kind} file has "
+                "none (open a LIT checkpoint, a full pickle with --trust-pickle, or pass --arch).")
+        return
+    chart = figures.to_png(figures.cost_bars([r["layer"] for r in rows], [r.get("MACs %", 0.0) for r in rows],
+                                             [r.get("ORT %") for r in rows] if profile else None))
+    st.image(chart, caption="where the MACs" + (" and the time" if profile else "") + " go, per layer")
+    st.download_button("cost chart PNG", chart, "cost_per_layer.png", "image/png", on_click="ignore")
+    if profile:
+        _time_caption(profile, "this model")
+    else:
+        _ask_for_time("Measure ONNX Runtime time per layer")
+
+
+def layer_line(opened: data.OpenedModel, name: str) -> None:
+    """The layer header's cost: MACs and activation memory per sample, each as a share of the model."""
+    if not opened.loaded.prunable:
+        return
+    try:
+        costs, _ = cache.cached_costs(opened.key, opened)
+    except LitError:
+        return  # the channel-group panel below says why the model cannot be traced
+    row = next((r for r in cost_rows(costs, 1) if r["layer"] == name), None)
+    if row is not None:
+        st.markdown(f"cost: **{row['MACs']:,} MACs** per sample ({row['MACs %']}% of the model) · "
+                    f"output {row['activation KB']:,} KB ({row['activation %']}% of the layers' activations)")
+
+
+def prune_section(opened: data.OpenedModel, preview: data.PrunePreview, plan) -> None:
+    """Per layer before and after the prune preview, so the user sees which layers got cheaper."""
+    costs, params = cache.cached_costs(opened.key, opened)
+    after = planned_costs(costs, plan)
+    before_time = after_time = None
+    if _timed():
+        graph = cache.cached_model_graph(opened.key, opened)
+        before_time = cache.cached_time(opened.key, opened.loaded.module, graph.example)
+        after_time = cache.cached_time(f"{opened.key}:preview:{preview.threshold}:{preview.round_to}",
+                                       preview.pruned, graph.example)
+    rows = []
+    for b, a in zip(costs, after):
+        row = {"layer": b.name, "MACs before": b.macs, "MACs after": a.macs,
+               "MACs saved %": round(100 * (1 - a.macs / b.macs), 1) if b.macs else 0.0,
+               "params before": b.params, "params after": a.params,
+               "activation KB before": round(b.activation_bytes / 1024, 1),
+               "activation KB after": round(a.activation_bytes / 1024, 1)}
+        if before_time and after_time:
+            row["ORT ms before"] = _rounded(before_time.per_layer.get(b.name))
+            row["ORT ms after"] = _rounded(after_time.per_layer.get(b.name))
+        rows.append(row)
+    st.markdown("**Cost per layer, before and after** (sort by *MACs saved %*)")
+    st.dataframe(rows, hide_index=True, key="prune_costs")
+    if before_time and after_time:
+        st.caption(f"whole run: {before_time.total_ms:.2f} ms before, {after_time.total_ms:.2f} ms after "
+                   f"({before_time.total_ms / after_time.total_ms:.2f}x), same machine and settings")
+        _time_caption(after_time, "the pruned preview")
+    else:
+        _ask_for_time("Measure ONNX Runtime time, before and after")
+
+
+def _rounded(value: float | None) -> float | None:
+    return None if value is None else round(value, 4)
