@@ -17,7 +17,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import onnx
 import torch
 from torch import fx, nn
 
@@ -130,6 +129,7 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
                  warmup: int = 5) -> TimeProfile:
     """Export ``model`` (as ``lit export`` does), run it ``runs`` times in ONNX Runtime with its profiler
     on, and attribute each convolution's or matmul's kernel time to its module."""
+    import onnx
     import onnxruntime as ort
 
     threads = threads or min(4, os.cpu_count() or 1)

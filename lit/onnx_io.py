@@ -1,4 +1,6 @@
-"""ONNX: weights for inspection, export without hidden BatchNorm folding, and the parity check."""
+"""ONNX: weights for inspection, export without hidden BatchNorm folding, and the parity check.
+
+``onnx`` is imported where it is used: it costs a second at start-up, and most commands never touch it."""
 from __future__ import annotations
 
 import contextlib
@@ -8,9 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import onnx
 import torch
-from onnx import helper, numpy_helper
 
 from lit.errors import CheckFailed, LitError, first_line
 from lit.fileio import atomic_write
@@ -23,6 +23,8 @@ _LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
 
 def _array(tensor) -> np.ndarray:
     """An ONNX tensor's values; a damaged one (data that does not fill its shape...) is bad input."""
+    from onnx import numpy_helper
+
     try:
         return numpy_helper.to_array(tensor)
     except Exception as exc:  # onnx raises ValueError, TypeError... for damaged tensors
@@ -41,6 +43,8 @@ def _constants(model) -> dict[str, tuple[str, np.ndarray]]:
 
 
 def _attribute(node, name: str, default):
+    from onnx import helper
+
     for attr in node.attribute:
         if attr.name == name:
             return helper.get_attribute_value(attr)
@@ -87,6 +91,8 @@ def output_names(model, example: torch.Tensor) -> list[str]:
 def drop_identity_batchnorms(proto) -> int:
     """Remove BatchNormalization nodes that compute their input exactly (mean 0, var 1, scale 1, bias 0,
     epsilon 0: what merging leaves of a BN applied inside its module's own forward). Returns how many."""
+    from onnx import numpy_helper
+
     constants = {init.name: numpy_helper.to_array(init) for init in proto.graph.initializer}
     for node in proto.graph.node:  # the exporter shares equal initializers through Identity nodes
         if node.op_type == "Identity" and node.input[0] in constants:
@@ -127,6 +133,8 @@ def _export(model, example: torch.Tensor, path: Path, opset: int | None) -> list
     axes = {name: {0: "batch"} for name in ["input", *outputs]}
 
     def write(tmp: Path) -> None:
+        import onnx
+
         with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
             torch.onnx.export(model, (example,), str(tmp), dynamo=False, do_constant_folding=False,

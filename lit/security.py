@@ -14,8 +14,18 @@ FLOORS: dict[str, tuple[tuple[int, int], str]] = {
 
 
 def _version_of(package: str) -> str:
-    module = __import__(package)
-    return str(getattr(module, "__version__", "0"))
+    """The version of the package as loaded, or, not loaded yet, as installed (importing onnx only to read its
+    version would cost every command a second)."""
+    import sys
+    from importlib import metadata
+
+    module = sys.modules.get(package)
+    if module is not None:
+        return str(getattr(module, "__version__", "0"))
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return str(getattr(__import__(package), "__version__", "0"))
 
 
 def parse_version(text: str) -> tuple[int, int]:

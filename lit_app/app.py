@@ -1,7 +1,6 @@
 """LIT viewer: `lit view [MODEL]` serves this page (streamlit run lit_app/app.py -- MODEL ...)."""
 from __future__ import annotations
 
-import argparse
 import hashlib
 import sys
 
@@ -11,20 +10,9 @@ from lit.errors import LitBug, LitError
 from lit.planner import DEFAULT_ROUND_TO
 from lit.significance import DEFAULT_THRESHOLD
 from lit_app import cache, costs, data, figures
+from lit_app.startup import app_args, open_from_args
 
 VIEWS = ["Layer", "Overview", "Prune preview", "Compare", "Report"]
-DEFAULT_UPLOAD_MB = 200
-
-
-def app_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="lit-viewer")
-    parser.add_argument("model", nargs="?")
-    parser.add_argument("--trust-pickle", action="store_true")
-    parser.add_argument("--compare", default=None)
-    parser.add_argument("--max-upload-mb", type=int, default=DEFAULT_UPLOAD_MB)
-    parser.add_argument("--arch", default=None, help="JSON: spec, kwargs, plan, input_shape (from lit view --arch)")
-    parser.add_argument("--input-shape", default=None, help="e.g. 1,3,224,224, for a model that records none")
-    return parser.parse_known_args(argv)[0]
 
 
 def go_to_layer(name: str) -> None:
@@ -64,10 +52,7 @@ def open_main(args) -> data.OpenedModel:
     if upload is not None:
         payload = upload.getvalue()
         return cache.cached_upload(upload.name, hashlib.sha256(payload).hexdigest(), payload)
-    if args.model:
-        return cache.cached_path_model(args.model, data.open_path_key(args.model, args.trust_pickle),
-                                       args.trust_pickle, args.arch, args.input_shape)
-    return cache.cached_default_model()
+    return open_from_args(args)
 
 
 def fail(message: str) -> None:

@@ -119,7 +119,7 @@ _in_flight: set[tuple] = set()
 _in_flight_lock = threading.Lock()
 
 
-PREFETCH_DELAY_S = 1.0  # let the page load its own pictures first: on 2 cores, drawing meanwhile slows it
+PREFETCH_DELAY_S = 3.0  # let the page load its own pictures first: on 2 cores, drawing meanwhile slows it
 
 
 def _draw_quietly(opened: data.OpenedModel, names: list[str], threshold: float, delay: float = 0.0) -> None:

@@ -26,8 +26,13 @@ def prepare_imports() -> None:
 
 
 def serve(app_args: list[str], host: str, port: int, max_upload_mb: int) -> None:
-    """Print the URL once everything is imported, then run Streamlit's server until stopped."""
+    """Import, compute the first page into the page's caches, start Streamlit's server, and print the URL
+    once it answers; then serve until stopped. (The work is done before the browser can ask: on 2 cores,
+    anything done while the browser loads the page slows that load, measured by bench/view_bench.py.)"""
     prepare_imports()
+    from lit_app.startup import warm_first_page
+
+    warm_first_page(app_args)
     from streamlit import config
     from streamlit.web import bootstrap
 
