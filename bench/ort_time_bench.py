@@ -9,42 +9,26 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import sys
 import tempfile
-import time
 from pathlib import Path
-
-import onnxruntime as ort
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from lit import EXAMPLE_MODEL, load, merge, prune  # noqa: E402
+from lit.cost import profile_onnx  # noqa: E402
 from lit.onnx_io import export  # noqa: E402
 
 from examples.evaluate import VALIDATION_SEED  # noqa: E402
 from examples.synthetic_pose import batch  # noqa: E402
 
 
-def profile(path: Path, feed: dict, threads: int, runs: int, prefix: str) -> tuple[float, float, collections.Counter, int]:
-    """(wall ms per run, kernel ms per run, kernel ms by operator type, nodes)."""
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.enable_profiling = True
-    options.profile_file_prefix = prefix
-    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    for _ in range(20):
-        session.run(None, feed)
-    start = time.perf_counter()
-    for _ in range(runs):
-        session.run(None, feed)
-    wall = (time.perf_counter() - start) / runs * 1e3
-    events = json.loads(Path(session.end_profiling()).read_text())
-    by_op, nodes = collections.Counter(), set()
-    for event in events:
-        if event.get("cat") == "Node" and event["name"].endswith("_kernel_time"):
-            by_op[event["args"]["op_name"]] += event["dur"] / 1e3 / (runs + 20)
-            nodes.add(event["name"])
+def profile(path: Path, feed: dict, threads: int, runs: int) -> tuple[float, float, collections.Counter, int]:
+    """(wall ms per run, kernel ms per run, kernel ms by operator type, nodes), at ORT's full optimization."""
+    wall, nodes = profile_onnx(path, feed, threads, runs, warmup=20, optimize="all")
+    by_op = collections.Counter()
+    for node in nodes:
+        by_op[node.op] += node.ms
     return wall, sum(by_op.values()), by_op, len(nodes)
 
 
@@ -68,7 +52,7 @@ def main() -> None:
             export(model, example, paths[name])
         feed = {"input": example.numpy()}
         for threads in (2, 1):
-            rows = {name: profile(path, feed, threads, args.runs, f"{tmp}/{name}{threads}") for name, path in paths.items()}
+            rows = {name: profile(path, feed, threads, args.runs) for name, path in paths.items()}
             (w0, k0, ops0, n0), (w1, k1, ops1, n1) = rows["original"], rows["pruned"]
             print(f"\n{threads} thread(s): wall {w0:.2f} -> {w1:.2f} ms ({w0 / w1:.2f}x), kernels {k0:.2f} -> {k1:.2f} ms "
                   f"({k0 / k1:.2f}x), outside kernels {w0 - k0:.2f} -> {w1 - k1:.2f} ms, nodes {n0} -> {n1}")

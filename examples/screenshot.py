@@ -24,7 +24,7 @@ def main() -> None:
     parser.add_argument("--layer", default="hourglasses.0.low2.up1.0.conv2")
     parser.add_argument("--threshold-steps", type=int, default=0, help="arrow presses on the threshold slider")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "viewer.png")
-    parser.add_argument("--views", action="store_true", help="also the prune preview and the report")
+    parser.add_argument("--views", action="store_true", help="also the Overview's cost, the prune preview, the report")
     args = parser.parse_args()
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -56,6 +56,13 @@ def main() -> None:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(args.out))
             if args.views:
+                page.locator("[data-testid='stButtonGroup']").get_by_text("Overview", exact=True).click()
+                page.get_by_role("button", name="Measure ONNX Runtime time per layer").click()
+                page.get_by_text("ONNX Runtime time of this model").wait_for(timeout=120_000)
+                time.sleep(1.0)
+                page.wait_for_function("() => document.querySelectorAll('[data-stale=\"true\"]').length === 0")
+                page.screenshot(path=str(args.out.parent / "viewer_cost.png"))
+                print(f"wrote {args.out.parent / 'viewer_cost.png'}")
                 for view, out in (("Prune preview", "viewer_prune.png"), ("Report", "viewer_report.png")):
                     page.locator("[data-testid='stButtonGroup']").get_by_text(view, exact=True).click()
                     page.get_by_text("width profile" if view == "Prune preview" else "Kept because").first.wait_for(

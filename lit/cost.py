@@ -125,6 +125,44 @@ def _weight_owners(proto) -> dict[str, str]:
     return owners
 
 
+@dataclass
+class NodeTime:
+    node: str  # the ONNX node's name (as ORT's profiler reports it)
+    op: str  # the kernel ORT ran (Conv, FusedConv, ...)
+    ms: float  # per run
+
+
+def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 5,
+                 optimize: str = "extended") -> tuple[float, list[NodeTime]]:
+    """ONNX Runtime with its profiler on: (wall ms per run, each node's kernel ms per run). ``optimize``:
+    "extended" (fusions, node names kept) or "all" (plus the NCHWc layout pass: deployment)."""
+    import onnxruntime as ort
+
+    levels = {"extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+              "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}
+    options = ort.SessionOptions()
+    options.graph_optimization_level = levels[optimize]
+    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    options.enable_profiling, options.profile_file_prefix = True, str(Path(path).with_suffix("")) + "_profile"
+    options.log_severity_level = 3
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    for _ in range(warmup):
+        session.run(None, feed)
+    start = time.perf_counter()
+    for _ in range(runs):
+        session.run(None, feed)
+    wall = (time.perf_counter() - start) / runs * 1e3
+    profile = Path(session.end_profiling())
+    events = json.loads(profile.read_text())
+    profile.unlink()
+    nodes: dict[tuple[str, str], float] = {}
+    for event in events:
+        if event.get("cat") == "Node" and event.get("name", "").endswith("_kernel_time"):
+            key = (event["name"][: -len("_kernel_time")], event.get("args", {}).get("op_name", ""))
+            nodes[key] = nodes.get(key, 0.0) + event["dur"] / 1e3 / (runs + warmup)  # warm-up runs are in it
+    return wall, [NodeTime(name, op, ms) for (name, op), ms in nodes.items()]
+
+
 def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = None, runs: int = 30,
                  warmup: int = 5) -> TimeProfile:
     """Export ``model`` (as ``lit export`` does), run it ``runs`` times in ONNX Runtime with its profiler
@@ -137,34 +175,17 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
         path = Path(tmp) / "model.onnx"
         export(model, example, path)
         owners = _weight_owners(onnx.load(str(path)))
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
-        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
-        options.enable_profiling, options.profile_file_prefix = True, str(Path(tmp) / "profile")
-        options.log_severity_level = 3
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        feed = {session.get_inputs()[0].name: example.detach().cpu().numpy()}
-        for _ in range(warmup):
-            session.run(None, feed)
-        start = time.perf_counter()
-        for _ in range(runs):
-            session.run(None, feed)
-        wall = (time.perf_counter() - start) / runs * 1e3
-        events = json.loads(Path(session.end_profiling()).read_text())
+        feed = {"input": example.detach().cpu().numpy()}
+        wall, nodes = profile_onnx(path, feed, threads, runs, warmup)
     per_layer: dict[str, float] = {}
-    kernels, unmapped = 0.0, set()
-    for event in events:
-        if event.get("cat") != "Node" or not event.get("name", "").endswith("_kernel_time"):
-            continue
-        ms = event["dur"] / 1e3 / (runs + warmup)  # the profile holds the warm-up runs too
-        kernels += ms
-        node = event["name"][: -len("_kernel_time")]
-        if node in owners:
-            per_layer[owners[node]] = per_layer.get(owners[node], 0.0) + ms
-        elif event.get("args", {}).get("op_name") in _LAYER_OPS | {"FusedConv", "FusedGemm", "FusedMatMul"}:
-            unmapped.add(node)
+    unmapped = set()
+    for node in nodes:
+        if node.node in owners:
+            per_layer[owners[node.node]] = per_layer.get(owners[node.node], 0.0) + node.ms
+        elif node.op in _LAYER_OPS | {"FusedConv", "FusedGemm", "FusedMatMul"}:
+            unmapped.add(node.node)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, onnxruntime {ort.__version__}"
-    return TimeProfile(per_layer, wall, kernels, threads, runs, machine, sorted(unmapped))
+    return TimeProfile(per_layer, wall, sum(n.ms for n in nodes), threads, runs, machine, sorted(unmapped))
 
 
 def model_costs(model: nn.Module, example: torch.Tensor) -> tuple[list[LayerCost], int]:
