@@ -114,6 +114,11 @@ def test_overview_shows_each_layers_cost_and_time_on_demand(monkeypatch, costnet
     table = app.dataframe[0].value
     assert (table["ORT ms"] > 0).all() and table["ORT %"].sum() < 100
     assert any("ONNX Runtime time of this model" in c.value and "thread" in c.value for c in app.caption)
+    app.session_state["view"] = "Report"
+    app.run()
+    page = app.get("html")[0].proto.body
+    assert all(f"<th>{column}</th>" in page for column in ("MACs", "MACs %", "activation KB", "ORT ms", "ORT %"))
+    assert f"<td>{HAND['a'][0]}</td>" in page  # layer a's MACs, in the self-contained report
 
 
 def test_prune_preview_shows_cost_before_and_after(monkeypatch, costnet_pickle):
