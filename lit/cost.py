@@ -43,8 +43,9 @@ class TimeProfile:
     """ONNX Runtime's profile of one model: per layer, and where the rest of the time goes."""
 
     per_layer: dict[str, float]  # module name -> ms per run (its convolution or matmul node)
-    total_ms: float  # wall time per run, measured around session.run
+    total_ms: float  # wall time per run at the "extended" level, measured around session.run
     kernels_ms: float  # every node's kernel time per run
+    deployed_ms: float  # wall time per run at ORT's full optimization, unprofiled (what deployment gets)
     threads: int
     runs: int
     machine: str  # what it was measured on, for the page to say
@@ -163,10 +164,24 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
     return wall, [NodeTime(name, op, ms) for (name, op), ms in nodes.items()]
 
 
+def wall_ms(path: Path, feed: dict, threads: int, runs: int, warmup: int = 5) -> float:
+    """Wall time per run at ORT's full optimization (the NCHWc layout pass included), profiler off."""
+    from lit.onnx_io import ort_session
+
+    session = ort_session(path, optimize=True, threads=threads)
+    for _ in range(warmup):
+        session.run(None, feed)
+    start = time.perf_counter()
+    for _ in range(runs):
+        session.run(None, feed)
+    return (time.perf_counter() - start) / runs * 1e3
+
+
 def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = None, runs: int = 30,
                  warmup: int = 5) -> TimeProfile:
     """Export ``model`` (as ``lit export`` does), run it ``runs`` times in ONNX Runtime with its profiler
-    on, and attribute each convolution's or matmul's kernel time to its module."""
+    on, and attribute each convolution's or matmul's kernel time to its module; then time the whole run
+    at ORT's full optimization too."""
     import onnx
     import onnxruntime as ort
 
@@ -177,6 +192,7 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
         owners = _weight_owners(onnx.load(str(path)))
         feed = {"input": example.detach().cpu().numpy()}
         wall, nodes = profile_onnx(path, feed, threads, runs, warmup)
+        deployed = wall_ms(path, feed, threads, runs, warmup)
     per_layer: dict[str, float] = {}
     unmapped = set()
     for node in nodes:
@@ -185,7 +201,7 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
         elif node.op in _LAYER_OPS | {"FusedConv", "FusedGemm", "FusedMatMul"}:
             unmapped.add(node.node)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, onnxruntime {ort.__version__}"
-    return TimeProfile(per_layer, wall, sum(n.ms for n in nodes), threads, runs, machine, sorted(unmapped))
+    return TimeProfile(per_layer, wall, sum(n.ms for n in nodes), deployed, threads, runs, machine, sorted(unmapped))
 
 
 def model_costs(model: nn.Module, example: torch.Tensor) -> tuple[list[LayerCost], int]:

@@ -64,8 +64,9 @@ class ModelCost:
         return {row["layer"]: row for row in cost_rows(layers, self.params, self.time.total_ms if self.time else None)}
 
     def summary(self) -> dict:
-        time = None if self.time is None else {"run_ms": round(self.time.total_ms, 4), "threads": self.time.threads,
-                                               "runs": self.time.runs, "machine": self.time.machine}
+        time = None if self.time is None else {
+            "run_ms": round(self.time.total_ms, 4), "deployed_run_ms": round(self.time.deployed_ms, 4),
+            "level": "extended", "threads": self.time.threads, "runs": self.time.runs, "machine": self.time.machine}
         return {"input_shape": list(self.input_shape), "macs": sum(c.macs for c in self.layers),
                 "params": self.params, "ort": time}
 

@@ -62,7 +62,7 @@ def test_time_is_attributed_to_every_layer():
     profile = measure_time(CostNet().eval(), torch.randn(SHAPE), threads=1, runs=5)
     assert set(profile.per_layer) == set(HAND) and not profile.unmapped
     assert all(ms > 0 for ms in profile.per_layer.values()) and profile.kernels_ms >= sum(profile.per_layer.values())
-    assert profile.threads == 1 and "onnxruntime" in profile.machine
+    assert profile.threads == 1 and "onnxruntime" in profile.machine and profile.deployed_ms > 0
 
 
 @pytest.fixture()
@@ -81,6 +81,7 @@ def test_inspect_json_carries_the_costs(costnet_pickle, capsys):
         assert by_name[name]["macs"] == macs and by_name[name]["activation_kb"] == round(size / 1024, 1)
         assert by_name[name]["ort_ms"] > 0 and 0 < by_name[name]["ort_share"] < 100
     assert doc["cost"]["macs"] == sum(v[0] for v in HAND.values()) and doc["cost"]["ort"]["threads"] >= 1
+    assert doc["cost"]["ort"]["level"] == "extended" and doc["cost"]["ort"]["deployed_run_ms"] > 0
     assert main(["inspect", str(costnet_pickle), "--trust-pickle"]) == 0  # no input shape: no cost, no error
     assert "MACs" not in capsys.readouterr().out
 

@@ -180,6 +180,13 @@ def view_tab(page, name: str):
     return page.locator("[data-testid='stButtonGroup']").get_by_text(name, exact=True)
 
 
+def has_columns(page, names: list[str]) -> None:
+    """The page's table shows these column headers (the grid renders them for assistive technology)."""
+    script = ("names => { const shown = [...document.querySelectorAll('[role=columnheader]')].map(c => c.innerText);"
+              " return names.every(n => shown.includes(n)); }")
+    page.wait_for_function(script, arg=names, timeout=60_000)
+
+
 def test_each_view_in_the_browser(browser, graded_ckpt):
     """Overview chart, prune preview's pruning curve and width profile, compare with the preview, report."""
     viewer = Viewer(graded_ckpt)
@@ -188,12 +195,11 @@ def test_each_view_in_the_browser(browser, graded_ckpt):
         view_tab(page, "Overview").click()
         expect(page.get_by_text("unused fraction per layer")).to_be_visible(timeout=60_000)
         expect(page.get_by_text("where the MACs go, per layer")).to_be_visible(timeout=60_000)
-        headers = lambda: page.eval_on_selector_all("[role=columnheader]", "cells => cells.map(c => c.innerText)")
-        assert {"MACs", "MACs %", "params %", "activation KB"} <= set(headers()), ", ".join(headers())
+        has_columns(page, ["MACs", "MACs %", "params %", "activation KB"])
         page.get_by_role("button", name="Measure ONNX Runtime time per layer").click()
         expect(page.get_by_text("ONNX Runtime time of this model")).to_be_visible(timeout=90_000)
         expect(page.get_by_text("where the MACs and the time go, per layer")).to_be_visible(timeout=60_000)
-        assert {"ORT ms", "ORT %"} <= set(headers()), headers()
+        has_columns(page, ["ORT ms", "ORT %"])
         view_tab(page, "Prune preview").click()
         expect(page.get_by_text("pruning curve:")).to_be_visible(timeout=90_000)
         expect(page.get_by_text("width profile:")).to_be_visible(timeout=60_000)
