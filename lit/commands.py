@@ -11,18 +11,26 @@ import numpy as np
 from lit.errors import CheckFailed, LitError, first_line
 
 
-def _open_module(args, command: str, need_example: bool = True):
-    """Load MODEL, insist on an architecture, refuse NaN/Inf weights, and make the example input."""
-    from lit.load import load, refuse_nonfinite, require_module
-    from lit.trace import example_input
+def _load(args):
+    """Load MODEL; with --arch, the user's code builds the model and the file fills it."""
+    from lit.load import load
 
     loaded = load(args.model, args.trust_pickle)
     if getattr(args, "arch", None):
         from lit.architecture import attach_architecture
 
-        loaded = attach_architecture(loaded, args.arch, args.arch_kwargs, args.arch_plan)
-    elif getattr(args, "arch_plan", None) or getattr(args, "arch_kwargs", None):
+        return attach_architecture(loaded, args.arch, args.arch_kwargs, args.arch_plan)
+    if getattr(args, "arch_plan", None) or getattr(args, "arch_kwargs", None):
         raise LitError("--arch-plan and --arch-kwargs go with --arch MODULE:CALLABLE")
+    return loaded
+
+
+def _open_module(args, command: str, need_example: bool = True):
+    """Load MODEL, insist on an architecture, refuse NaN/Inf weights, and make the example input."""
+    from lit.load import refuse_nonfinite, require_module
+    from lit.trace import example_input
+
+    loaded = _load(args)
     module = require_module(loaded, command)
     if not getattr(args, "allow_nonfinite", False):
         refuse_nonfinite(module, args.model)
@@ -228,7 +236,6 @@ def _read_inputs(path: Path):
 
 def run_inspect(args) -> int:
     from lit.fileio import atomic_write_text, check_output
-    from lit.load import load
     from lit.report import analyze, format_table, require_layers, to_json
     from lit.significance import check_threshold
 
@@ -236,11 +243,7 @@ def run_inspect(args) -> int:
     json_path = Path(args.json) if args.json and args.json != "-" else None
     if json_path:
         check_output(json_path, [args.model], args.force)
-    model = load(args.model, args.trust_pickle)
-    if args.arch:
-        from lit.architecture import attach_architecture
-
-        model = attach_architecture(model, args.arch, args.arch_kwargs, args.arch_plan)
+    model = _load(args)
     layers = require_layers(model.layers(), str(args.model))
     if args.layer is not None:
         chosen = [layer for layer in layers if layer.name == args.layer]

@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 from torch import fx, nn
 
-from lit.macs import count_params, node_macs
+from lit.macs import count_params, node_macs, own_params
 from lit.modes import evaluating
 from lit.onnx_io import export
 from lit.plan import PrunePlan
@@ -65,7 +65,7 @@ def layer_costs(model: nn.Module, example: torch.Tensor, gm: fx.GraphModule | No
             continue
         if owner not in costs:
             module = gm.meta.get("source", gm).get_submodule(owner)
-            costs[owner] = LayerCost(owner, 0, sum(p.numel() for p in module.parameters(recurse=False)), 0)
+            costs[owner] = LayerCost(owner, 0, own_params(module), 0)
         costs[owner].macs += node_macs(gm, node)
         costs[owner].activation_bytes += _output_bytes(node)
     return list(costs.values())
@@ -83,11 +83,8 @@ def planned_costs(costs: list[LayerCost], the_plan: PrunePlan) -> list[LayerCost
     with the kept output channels), without building the pruned model."""
     after = []
     for cost in costs:
-        if cost.name not in the_plan.layers:
-            after.append(LayerCost(cost.name, cost.macs, cost.params, cost.activation_bytes))
-            continue
-        kept_in, kept_out = the_plan.kept_shares(cost.name)
-        share = the_plan.layers[cost.name].kind.kept_share(kept_in, kept_out)
+        share = the_plan.kept_cost_share(cost.name)
+        kept_out = the_plan.kept_shares(cost.name)[1] if cost.name in the_plan.layers else 1.0
         after.append(LayerCost(cost.name, round(cost.macs * share), round(cost.params * share),
                                round(cost.activation_bytes * kept_out)))
     return after

@@ -22,6 +22,11 @@ def count_params(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
+def own_params(module: nn.Module) -> int:
+    """The parameter entries ``module`` holds itself (not its submodules')."""
+    return sum(p.numel() for p in module.parameters(recurse=False))
+
+
 def count_macs(gm: fx.GraphModule) -> int:
     """Multiply-accumulates of every conv/linear call for one sample, from the traced shapes (module calls
     and functional calls on a module's own weight alike)."""
@@ -55,12 +60,6 @@ def _layer_weight(gm: fx.GraphModule, node: fx.Node):
     return None, None
 
 
-def _planned_share(the_plan: PrunePlan, name: str | None) -> float:
-    if name is None or name not in the_plan.layers:
-        return 1.0
-    return the_plan.layers[name].kind.kept_share(*the_plan.kept_shares(name))
-
-
 def plan_macs(gm: fx.GraphModule, the_plan: PrunePlan) -> int:
     """The MACs a model pruned by ``the_plan`` would have, without building it (exact: each layer's
     MACs scale with its kept inputs and outputs)."""
@@ -68,7 +67,7 @@ def plan_macs(gm: fx.GraphModule, the_plan: PrunePlan) -> int:
     for node in gm.graph.nodes:
         macs = node_macs(gm, node)
         if macs:
-            total += macs * _planned_share(the_plan, layer_owner(gm, node))
+            total += macs * the_plan.kept_cost_share(layer_owner(gm, node))
     return int(round(total))
 
 
@@ -77,6 +76,6 @@ def plan_params(gm: fx.GraphModule, the_plan: PrunePlan) -> int:
     model = gm.meta.get("source", gm)
     total = 0.0
     for name, module in model.named_modules():
-        own = sum(p.numel() for p in module.parameters(recurse=False))
-        total += own * _planned_share(the_plan, name) if own else 0
+        own = own_params(module)
+        total += own * the_plan.kept_cost_share(name) if own else 0
     return int(round(total))

@@ -43,6 +43,12 @@ class PrunePlan:
         use = self.layers[name]
         return len(self.keep[name]) / max(1, len(use.inputs)), len(self.keep_out[name]) / max(1, len(use.outputs))
 
+    def kept_cost_share(self, name: str | None) -> float:
+        """The share of module ``name``'s MACs and parameters the plan keeps (1 for a module it does not slice)."""
+        if name is None or name not in self.layers:
+            return 1.0
+        return self.layers[name].kind.kept_share(*self.kept_shares(name))
+
     def layers_json(self) -> dict:
         """Per sliced module: its kind ("role"), channel dim, full widths and kept positions (what apply_plan needs)."""
         return {name: {"role": use.kind.name, "dim": use.dim, "inputs": len(use.inputs), "outputs": len(use.outputs),

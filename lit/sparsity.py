@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from lit.backtrace import Usage, backtrace
-from lit.channels import ChannelGraph, LayerUse
+from lit.channels import LayerUse
 from lit.graph import build_channel_graph, trace_for_channels
 from lit.macs import count_macs, plan_macs
 from lit.modes import evaluating
@@ -112,7 +112,7 @@ class ChannelSparsity:
         self.classes = {root: index for index, root in enumerate(self.graph.prunable_classes())}
         self.parts: list[_Slices] = []  # every tensor entry that holds a class
         for use in self.graph.layers.values():
-            self._collect(self.gm, self.graph, use, include_producers)
+            self._collect(use, include_producers)
         pieces = torch.zeros(len(self.classes), dtype=torch.float64)  # per class: how many weights hold it
         for part in self.parts:
             held = part.classes[part.classes >= 0]
@@ -120,13 +120,14 @@ class ChannelSparsity:
         self.sqrt_pieces = pieces.sqrt()
         self.dead = torch.zeros(len(self.classes), dtype=torch.bool)  # at zero, and kept there
 
-    def _index(self, graph: ChannelGraph, ids: list[int]) -> torch.Tensor:
-        return torch.tensor([self.classes.get(graph.find(i), -1) for i in ids], dtype=torch.long)
+    def _index(self, ids: list[int]) -> torch.Tensor:
+        return torch.tensor([self.classes.get(self.graph.find(i), -1) for i in ids], dtype=torch.long)
 
-    def _collect(self, gm, graph: ChannelGraph, use: LayerUse, include_producers: bool) -> None:
-        module = source_module(gm, use.name)
+    def _collect(self, use: LayerUse, include_producers: bool) -> None:
+        """One slice of class entries per tensor of ``use`` that holds channels (its kind says which)."""
+        module = source_module(self.gm, use.name)
         for entry in use.kind.entries(module, include_producers):
-            classes = self._index(graph, use.inputs if entry.side == "in" else use.outputs)
+            classes = self._index(use.inputs if entry.side == "in" else use.outputs)
             self.parts.append(_Slices(entry.tensor, entry.axis, classes, entry.groups))
 
     def group_norms(self) -> torch.Tensor:

@@ -157,11 +157,3 @@ def compute_nodes(module: fx.GraphModule) -> list[fx.Node]:
             continue
         found.append(node)
     return found
-
-
-def call_sites(module: fx.GraphModule) -> dict[str, list[fx.Node]]:
-    sites: dict[str, list[fx.Node]] = {}
-    for node in module.graph.nodes:
-        if node.op == "call_module":
-            sites.setdefault(node.target, []).append(node)
-    return sites

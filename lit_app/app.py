@@ -176,7 +176,7 @@ def prune_view(opened: data.OpenedModel, threshold: float, round_to: int) -> Non
     profile_png = figures.to_png(figures.width_profile(preview.groups))
     st.image(profile_png, caption="width profile: each channel group before and after (the slim architecture)")
     st.dataframe(preview.groups, hide_index=True)
-    costs.prune_section(opened, preview, preview.plan)
+    costs.prune_section(opened, preview)
     stem = opened.loaded.path.stem
     if preview.model_bytes:
         st.download_button("pruned model (.pt)", preview.model_bytes, f"{stem}.pruned.pt", on_click="ignore")

@@ -40,10 +40,8 @@ def overview_rows(opened: data.OpenedModel, rows: list[dict]) -> tuple[list[dict
     except LitError as exc:
         st.caption(f"per-layer cost: {exc}")
         return rows, None
-    profile = None
-    if _timed():
-        graph = cache.cached_model_graph(opened.key, opened)
-        profile = cache.cached_time(opened.key, opened.loaded.module, graph.example)
+    profile = _time_of(opened) if _timed() else None
+    if profile:
         costs = with_times(costs, profile)
     by_name = {row["layer"]: row for row in cost_rows(costs, params, profile.total_ms if profile else None)}
     merged = []
@@ -88,16 +86,21 @@ def layer_line(opened: data.OpenedModel, name: str) -> None:
                     f"output {row['activation KB']:,} KB ({row['activation %']}% of the layers' activations)")
 
 
-def prune_section(opened: data.OpenedModel, preview: data.PrunePreview, plan) -> None:
+def _time_of(opened: data.OpenedModel, preview: data.PrunePreview | None = None) -> TimeProfile:
+    """ONNX Runtime's profile of the model, or of its pruned preview, at the model's example input (cached)."""
+    example = cache.cached_model_graph(opened.key, opened).example
+    if preview is None:
+        return cache.cached_time(opened.key, opened.loaded.module, example)
+    return cache.cached_time(data.preview_key(opened, preview), preview.pruned, example)
+
+
+def prune_section(opened: data.OpenedModel, preview: data.PrunePreview) -> None:
     """Per layer before and after the prune preview, so the user sees which layers got cheaper."""
-    costs, params = cache.cached_costs(opened.key, opened)
-    after = planned_costs(costs, plan)
+    costs, _ = cache.cached_costs(opened.key, opened)
+    after = planned_costs(costs, preview.plan)
     before_time = after_time = None
     if _timed():
-        graph = cache.cached_model_graph(opened.key, opened)
-        before_time = cache.cached_time(opened.key, opened.loaded.module, graph.example)
-        after_time = cache.cached_time(f"{opened.key}:preview:{preview.threshold}:{preview.round_to}",
-                                       preview.pruned, graph.example)
+        before_time, after_time = _time_of(opened), _time_of(opened, preview)
     rows = []
     for b, a in zip(costs, after):
         row = {"layer": b.name, "MACs before": b.macs, "MACs after": a.macs,

@@ -280,7 +280,12 @@ def preview_as_model(opened: OpenedModel, preview: PrunePreview) -> OpenedModel:
     loaded = LoadedModel(Path(f"{opened.loaded.path.stem}.pruned"), opened.loaded.kind, module=preview.pruned,
                          input_shape=opened.loaded.input_shape)
     return OpenedModel(loaded, f"pruned preview of {opened.label} (threshold {preview.threshold:.3g})",
-                       f"{opened.key}:preview:{preview.threshold}:{preview.round_to}")
+                       preview_key(opened, preview))
+
+
+def preview_key(opened: OpenedModel, preview: PrunePreview) -> str:
+    """Cache key of a pruned preview: the model's, and the threshold and round-to that made the plan."""
+    return f"{opened.key}:preview:{preview.threshold}:{preview.round_to}"
 
 
 def open_path_key(path: str | Path, trust_pickle: bool) -> str:

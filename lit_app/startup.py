@@ -42,7 +42,7 @@ def warm_first_page(argv: list[str]) -> None:
         if opened.loaded.prunable:
             cache.cached_costs(opened.key, opened)
             cache.cached_channel_groups(opened.key, opened)
-        for layer in {layers[1 % len(layers)].name: 0, layers[-1].name: 0}:
+        for layer in dict.fromkeys([layers[1 % len(layers)].name, layers[-1].name]):  # once each, in order
             cache.layer_pngs(opened.key, layer, DEFAULT_THRESHOLD, opened)
     except Exception:  # noqa: BLE001 - the page reports what went wrong, in the page
         pass
