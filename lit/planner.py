@@ -94,8 +94,15 @@ class Planner:
     def plan(self, threshold: float, round_to: int = 1) -> PrunePlan:
         check_threshold(threshold)
         check_round_to(round_to)
+        removed, scores = backtrace(self.usage, self.graph, threshold)
+        return self.plan_removing(removed, scores, round_to, threshold)
+
+    def plan_removing(self, removed: set[int], scores: dict[int, float], round_to: int = 1,
+                      threshold: float = 0.0) -> PrunePlan:
+        """The plan that removes the classes ``removed`` (class roots), widths rounded up to ``round_to`` and
+        grouped convolutions equalized, both by giving back the removed classes with the highest ``scores``."""
         graph = self.graph
-        removed, scores = backtrace(self.usage, graph, threshold)
+        removed = set(removed)
         for members in self.member_sets:
             _round_up(graph, members, removed, scores, round_to)
         _equalize(graph, removed, scores)

@@ -18,7 +18,7 @@ def main(out: str) -> None:
     torch.manual_seed(0)  # the same init on every rank, as DDP expects
     model = ResNetLike()
     ddp = nn.parallel.DistributedDataParallel(model)
-    sparsity = ChannelSparsity(ddp, torch.randn(1, 3, 8, 8), strength=50)
+    sparsity = ChannelSparsity(ddp, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=60)
     generator = torch.Generator().manual_seed(rank)  # each rank its own data
     x = torch.randn(8, 3, 8, 8, generator=generator)
     optimizer = torch.optim.Adam(ddp.parameters(), lr=1e-2)
@@ -26,7 +26,7 @@ def main(out: str) -> None:
         optimizer.zero_grad()
         F.mse_loss(ddp(x), x[:, :2] * 0.5).backward()
         optimizer.step()
-        sparsity.step(1e-2)
+        sparsity.step()
     zero_classes = sparsity.summary().zero_classes  # on every rank: none may leave while another still works
     flat = torch.cat([p.detach().flatten() for p in model.parameters()])
     gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]

@@ -26,9 +26,8 @@ def test_readme_python_blocks_run(tmp_path, monkeypatch):
     blocks = python_blocks((ROOT / "README.md").read_text())
     assert blocks, "README has a From Python section"
     monkeypatch.chdir(tmp_path)
-    namespace: dict = {}
-    for block in blocks:
-        exec(compile(block, "README.md", "exec"), namespace)
+    for block in blocks:  # each on its own: a reader copies one block, not the page
+        exec(compile(block, "README.md", "exec"), {})
 
 
 def test_public_api_is_one_import_away():

@@ -1,4 +1,5 @@
-"""Issue 11: channel-class sparsity training (lit.sparsity) and the budget mode."""
+"""lit.sparsity: the fixed-strength expert mode (issue 11) and the budget mode; the schedule is in
+test_sparsity_schedule.py."""
 import copy
 import json
 import os
@@ -28,6 +29,15 @@ class ResNetLike(nn.Module):
     def forward(self, x):
         y = self.stem(x)
         return self.head(F.relu(y + self.a(y)))
+
+
+def nudge(*models):
+    """One real optimizer step (tiny), so that a following ``sparsity.step`` counts as a step."""
+    for model in models:
+        optimizer = torch.optim.SGD(model.parameters(), lr=1e-6)
+        model(torch.randn(2, 3, 8, 8)).square().mean().backward()
+        optimizer.step()
+        optimizer.zero_grad()
 
 
 def train(model, sparsity, steps=80, lr=1e-2, seed=0):
@@ -69,7 +79,11 @@ def test_the_penalty_chooses_channels_within_a_layer_whatever_its_scale():
         scaled.a[0].weight.mul_(100.0)  # BN after it: the same function
     example = torch.randn(1, 3, 8, 8)
     one, other = ChannelSparsity(model, example, strength=50), ChannelSparsity(scaled, example, strength=50)
-    assert torch.allclose(one.relative_norms(), other.relative_norms())
+    assert torch.allclose(one.parts.relative_norms(), other.parts.relative_norms())
+    torch.manual_seed(1)
+    nudge(model)
+    torch.manual_seed(1)
+    nudge(scaled)
     one.step(0.02)
     other.step(0.02)
     assert one.dead.any() and torch.equal(one.dead, other.dead)
@@ -108,6 +122,7 @@ def test_frozen_classes_are_never_penalized():
     torch.manual_seed(0)
     model = ResNetLike().train()
     sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), strength=1e9)
+    nudge(model)
     first, head_bias = model.stem[0].weight.clone(), model.head.bias.clone()
     sparsity.step(1.0)
     assert sparsity.summary().zero_share == 1.0  # every prunable class collapsed ...
@@ -119,6 +134,7 @@ def test_producers_option_zeroes_filters_and_bn_too():
     torch.manual_seed(0)
     model = ResNetLike()
     sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), strength=1e9, include_producers=True)
+    nudge(model)
     sparsity.step(1.0)
     assert not model.a[0].weight.any() and not model.a[1].weight.any() and not model.a[1].bias.any()
 
@@ -136,7 +152,7 @@ def test_ddp_ranks_stay_bit_identical(tmp_path):
     assert result.returncode == 0 or out.exists(), result.stderr[:2000] + "\n...\n" + result.stderr[-2000:]
     report = json.loads(out.read_text())
     assert report["identical"], report
-    assert report["zero_classes"] > 0, report  # and the proximal step did zero whole classes
+    assert report["zero_classes"] > 0, report  # and the schedule did zero whole classes
 
 
 @pytest.mark.slow
@@ -168,15 +184,3 @@ def test_budget_mode_cli_on_a_full_pickle(tmp_path):
     assert "budget 60% of the parameters: threshold" in result.stdout
     doc = json.loads((tmp_path / "plan.json").read_text())
     assert doc["params_after"] <= 0.6 * doc["params_before"]
-
-
-def test_steering_raises_the_strength_above_the_target_and_halves_it_once_there():
-    torch.manual_seed(0)
-    model = ResNetLike()
-    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), strength=2.0, target_macs=0.5, steer_every=1)
-    sparsity.step(0.0)  # lr 0: nothing shrinks, all MACs left
-    assert sparsity.strength == 2.5
-    sparsity.strength = 1e9
-    sparsity.step(1.0)  # everything prunable collapses: far below the target
-    assert sparsity.summary().macs_if_pruned < 0.5 * sparsity.summary().macs_before
-    assert sparsity.strength == 0.5e9

@@ -66,7 +66,7 @@ def test_every_api_call_leaves_the_model_as_it_was(model, tmp_path):
     assert reshaped.b.in_channels == 5
     _assert_untouched(model, state)
 
-    sparsity = lit.ChannelSparsity(model, x)
+    sparsity = lit.ChannelSparsity(model, x, target_macs=0.5, total_steps=10)
     assert sparsity.summary().classes == 8
     _assert_untouched(model, state)
     assert model.calls, "the hook is still the caller's: it ran when LIT ran the model"

@@ -1,0 +1,194 @@
+"""Sparsity training against its alternatives, in loops nobody tuned for it (issue 19).
+
+    python bench/sparsity_bench.py                       # every task, model, optimizer, budget (~1 h on 2 cores)
+    python bench/sparsity_bench.py --only digits/resnet --optimizers adam --budgets 0.3 --json out.jsonl
+
+Per task (bench/sparsity_tasks.py), model, optimizer (Adam at a constant lr; SGD with momentum,
+weight decay and a cosine schedule) and MACs budget, each trained for the task's steps from the
+same seed in the same loop:
+- no sparsity: the model as designed;
+- LIT: ``lit.ChannelSparsity(model, example, target_macs=budget, total_steps=steps)`` and
+  ``sparsity.step()`` after each optimizer step, then ``lit.prune(threshold=1e-9, round_to=1)``, no
+  fine-tune; its MACs left and its output change (of the largest output) are printed;
+- narrow: the same design with every width scaled so its MACs fit the budget, trained from scratch;
+- Torch-Pruning: its GroupNormPruner's regularization for 60% of the steps, a global prune to the
+  budget (the pruning ratio bisected on copies), then a fine-tune for the remaining 40%.
+Accuracy (digits) and PCKh@0.5 (pose) are in %. Nothing here is timed.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+from pathlib import Path
+
+import torch
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import lit  # noqa: E402
+from bench.sparsity_tasks import Task, digits_task, learning_rate, make_optimizer, pose_task, seeded  # noqa: E402
+from lit.graph import trace_for_channels  # noqa: E402
+from lit.macs import count_macs  # noqa: E402
+
+TP_SHARE = 0.6  # Torch-Pruning: the share of the steps under its regularization before the prune
+
+
+def macs_of(model: nn.Module, example: torch.Tensor) -> int:
+    return count_macs(trace_for_channels(model.eval(), example))
+
+
+def train(task: Task, model: nn.Module, optimizer: str, steps: int, seed: int, first: int = 0,
+          before_step=None, after_step=None) -> nn.Module:
+    """Steps ``first`` .. ``first + steps`` of a ``task.steps``-long run (the lr schedule knows the whole run)."""
+    opt = make_optimizer(optimizer, model, task.lr[optimizer])
+    stream = task.batches(seed + first)
+    model.train()
+    for step in range(first, first + steps):
+        for group in opt.param_groups:
+            group["lr"] = learning_rate(optimizer, task.lr[optimizer], step, task.steps)
+        inputs, targets = next(stream)
+        opt.zero_grad(set_to_none=True)
+        task.loss(model, inputs, targets).backward()
+        if before_step:
+            before_step()
+        opt.step()
+        if after_step:
+            after_step()
+    return model.eval()
+
+
+def run_base(task, build, optimizer, seed) -> dict:
+    seeded(seed)
+    model = train(task, build(1.0), optimizer, task.steps, seed)
+    return {"metric": task.metric(model), "macs": 1.0}
+
+
+def run_lit(task, build, optimizer, seed, budget) -> dict:
+    seeded(seed)
+    model = build(1.0)
+    sparsity = lit.ChannelSparsity(model, task.example, target_macs=budget, total_steps=task.steps)
+    train(task, model, optimizer, task.steps, seed, after_step=sparsity.step)
+    result = lit.prune(model, task.example, threshold=1e-9, round_to=1)
+    return {"metric": task.metric(result.model), "macs": result.macs_after / result.macs_before,
+            "change": result.max_output_change, "unpruned_metric": task.metric(model)}
+
+
+def narrow_width(build, example, budget) -> float:
+    full = macs_of(build(1.0), example)
+    low, high = 0.02, 1.0
+    for _ in range(20):
+        middle = (low + high) / 2
+        low, high = (middle, high) if macs_of(build(middle), example) <= budget * full else (low, middle)
+    return low
+
+
+def run_narrow(task, build, optimizer, seed, budget) -> dict:
+    width = narrow_width(build, task.example, budget)
+    seeded(seed)
+    model = build(width)
+    full = macs_of(build(1.0), task.example)
+    train(task, model, optimizer, task.steps, seed)
+    return {"metric": task.metric(model), "macs": macs_of(model, task.example) / full, "width": width}
+
+
+def _tp_prune(task, model, ratio):
+    import torch_pruning as tp
+
+    pruner = tp.pruner.MetaPruner(model, task.example, importance=tp.importance.GroupMagnitudeImportance(p=2),
+                                  pruning_ratio=ratio, global_pruning=True, max_pruning_ratio=0.95,
+                                  ignored_layers=task.output_layers(model))
+    pruner.step()
+    return model
+
+
+def run_torch_pruning(task, build, optimizer, seed, budget) -> dict:
+    import torch_pruning as tp
+
+    seeded(seed)
+    model = build(1.0)
+    full = macs_of(model, task.example)
+    pruner = tp.pruner.GroupNormPruner(model, task.example, importance=tp.importance.GroupMagnitudeImportance(p=2),
+                                       pruning_ratio=0.5, global_pruning=True, reg=5e-4,
+                                       ignored_layers=task.output_layers(model))
+    first = round(TP_SHARE * task.steps)
+    train(task, model, optimizer, first, seed, before_step=lambda: pruner.regularize(model))
+    low, high = 0.0, 0.95
+    for _ in range(12):  # the smallest global ratio that meets the budget
+        middle = (low + high) / 2
+        if macs_of(_tp_prune(task, copy.deepcopy(model), middle), task.example) <= budget * full:
+            high = middle
+        else:
+            low = middle
+    _tp_prune(task, model, high)
+    train(task, model, optimizer, task.steps - first, seed, first=first)
+    return {"metric": task.metric(model), "macs": macs_of(model, task.example) / full}
+
+
+RUNS = {"lit": run_lit, "narrow": run_narrow, "torch_pruning": run_torch_pruning}
+TASKS = {"digits": (digits_task, ("resnet", "mobilenet")), "pose": (pose_task, ("shg",))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", nargs="*", default=None, help="task/model pairs, e.g. digits/resnet pose/shg")
+    parser.add_argument("--optimizers", nargs="*", default=["adam", "sgd"])
+    parser.add_argument("--budgets", nargs="*", type=float, default=[0.5, 0.3])
+    parser.add_argument("--runs", nargs="*", default=list(RUNS), choices=list(RUNS))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--json", type=Path, default=None, help="append one JSON line per run here")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    rows = []
+    for task_name, (make_task, models) in TASKS.items():
+        chosen = [m for m in models if args.only is None or f"{task_name}/{m}" in args.only]
+        task = make_task() if chosen else None
+        for model_name in chosen:
+            build = task.models[model_name]
+            for optimizer in args.optimizers:
+                key = {"task": task_name, "model": model_name, "optimizer": optimizer}
+                base = run_base(task, build, optimizer, args.seed)
+                record(args.json, {**key, "run": "none", **base})
+                for budget in args.budgets:
+                    row = {**key, "budget": budget, "none": base}
+                    for run in args.runs:
+                        row[run] = RUNS[run](task, build, optimizer, args.seed, budget)
+                        record(args.json, {**key, "budget": budget, "run": run, **row[run]})
+                    rows.append(row)
+                    print(table_line(row), flush=True)
+    print_table(rows, args.runs)
+
+
+def record(path: Path | None, entry: dict) -> None:
+    if path:
+        with path.open("a") as f:
+            f.write(json.dumps(entry) + "\n")
+
+
+def _cell(result: dict | None, with_macs: bool = True) -> str:
+    if not result:
+        return "-"
+    return f"{result['metric']:.1f}" + (f" ({100 * result['macs']:.0f}%)" if with_macs else "")
+
+
+def table_line(row: dict) -> str:
+    lit_result = row.get("lit")
+    change = f"{lit_result['change']:.0e}" if lit_result else "-"
+    return (f"| {row['task']} | {row['model']} | {row['optimizer']} | {row['budget']:.0%} | "
+            f"{_cell(row['none'], False)} | {_cell(lit_result)} | {change} | {_cell(row.get('narrow'))} | "
+            f"{_cell(row.get('torch_pruning'))} |")
+
+
+def print_table(rows: list[dict], runs: list[str]) -> None:
+    print("\n| task | model | optimizer | MACs budget | no sparsity | LIT pruned (MACs left) | LIT output change "
+          "| narrow from scratch | Torch-Pruning + fine-tune |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for row in rows:
+        print(table_line(row))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,16 @@
+"""Sparsity training (docs/design.md, "Sparsity training"): make a model trained the usual way prunable.
+
+    sparsity = lit.ChannelSparsity(model, example, target_macs=0.3, total_steps=len(loader) * epochs)
+    for images, labels in loader:           # any loop, optimizer and learning-rate schedule
+        ...
+        optimizer.step()
+        sparsity.step()                     # after every optimizer step
+    slim = lit.prune(model.eval(), example, threshold=1e-9)   # exact: the removed classes are zero
+
+Modules: ``training`` (``ChannelSparsity``), ``schedule`` (when classes go), ``budget`` (what a
+prune would leave), ``classes`` (the tensor entries of each channel class), ``proximal`` (the
+fixed-strength expert mode).
+"""
+from lit.sparsity.training import ChannelSparsity, SparsitySummary
+
+__all__ = ["ChannelSparsity", "SparsitySummary"]

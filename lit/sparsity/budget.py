@@ -1,0 +1,65 @@
+"""What removing channel classes saves: the share of MACs (or parameters) a prune would leave.
+
+The share is computed from the plan that removes exactly the given classes (``Planner.plan_removing``,
+the same rounding and equal-group rules as ``lit prune``), without a backtrace: the backtrace can only
+remove more (classes nobody reads once these are gone), so this share is an upper bound of what
+``lit prune`` then leaves, and the controller that uses it never undershoots its reach.
+"""
+from __future__ import annotations
+
+from collections import Counter
+
+import torch
+from torch import fx
+
+from lit.channels import ChannelGraph
+from lit.macs import node_macs, own_params
+from lit.planner import Planner
+from lit.trace import layer_owner, source_module
+
+MEASURES = ("macs", "params")
+
+
+class ClassCosts:
+    """Per sliced layer its cost (MACs per sample, or own parameters), and per class what removing it alone
+    saves."""
+
+    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, roots: list[int], measure: str = "macs"):
+        self.planner = Planner(gm, graph=graph)
+        self.roots = roots
+        cost: Counter[str] = Counter()
+        if measure == "macs":
+            for node in gm.graph.nodes:
+                macs = node_macs(gm, node)
+                if macs:
+                    cost[layer_owner(gm, node) or ""] += macs
+            self.total = float(sum(cost.values()))
+        else:
+            model = gm.meta.get("source", gm)
+            self.total = float(sum(p.numel() for p in model.parameters()))
+            for name in graph.layers:
+                cost[name] = own_params(source_module(gm, name))
+        self.layer_cost = {name: float(cost[name]) for name in graph.layers if cost[name]}
+        self.saving = self._savings(graph)
+
+    def _savings(self, graph: ChannelGraph) -> torch.Tensor:
+        """Per class (in ``roots`` order), the cost it alone takes out of every layer that holds it."""
+        position = {root: k for k, root in enumerate(self.roots)}
+        saving = torch.zeros(len(self.roots), dtype=torch.float64)
+        for name, cost in self.layer_cost.items():
+            use = graph.layers[name]
+            ins, outs = Counter(graph.find(i) for i in use.inputs), Counter(graph.find(i) for i in use.outputs)
+            for root in set(ins) | set(outs):
+                if root in position:
+                    kept_in = 1 - ins[root] / max(1, len(use.inputs))
+                    kept_out = 1 - outs[root] / max(1, len(use.outputs))
+                    saving[position[root]] += cost * (1 - use.kind.kept_share(kept_in, kept_out))
+        return saving
+
+    def share_left(self, removed: set[int], scores: dict[int, float] | None = None) -> float:
+        """The share of the cost a prune of the classes ``removed`` (roots) would leave, at most."""
+        if not self.total:
+            return 1.0
+        plan = self.planner.plan_removing(removed, scores or {})
+        saved = sum(cost * (1 - plan.kept_cost_share(name)) for name, cost in self.layer_cost.items())
+        return (self.total - saved) / self.total

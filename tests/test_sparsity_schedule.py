@@ -1,0 +1,124 @@
+"""Issue 19: lit.sparsity owns the schedule — a budget and the step count, nothing to tune."""
+import pytest
+import torch
+import torch.nn.functional as F
+from test_sparsity import ResNetLike
+from torch import nn
+
+import lit
+from lit.errors import LitError
+from lit.sparsity.schedule import Schedule
+
+OPTIMIZERS = {
+    "adam": lambda params: torch.optim.Adam(params, lr=1e-2),
+    "adamw": lambda params: torch.optim.AdamW(params, lr=1e-2, weight_decay=0.05),
+    "sgd-cosine": lambda params: torch.optim.SGD(params, lr=0.05, momentum=0.9, weight_decay=5e-4),
+}
+
+
+def fit(model, sparsity, optimizer, steps, accumulate=1, seed=0, anneal=True):
+    """A plain loop; with ``accumulate`` > 1, ``sparsity.step()`` is called after every micro-batch (only
+    every ``accumulate``-th follows an optimizer step)."""
+    generator = torch.Generator().manual_seed(seed)
+    x = torch.randn(32, 3, 8, 8, generator=generator)
+    target = torch.tanh(x[:, :2] * 2.0)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps) if anneal else None
+    model.train()
+    for _ in range(steps):
+        for micro in range(accumulate):
+            F.mse_loss(model(x[micro::accumulate]), target[micro::accumulate]).backward()
+            if micro == accumulate - 1:
+                optimizer.step()
+                optimizer.zero_grad()
+            sparsity.step()
+        if schedule:
+            schedule.step()
+    return model.eval()
+
+
+@pytest.mark.parametrize("name", sorted(OPTIMIZERS))
+def test_the_schedule_reaches_the_target_and_the_prune_is_exact(name):
+    torch.manual_seed(0)
+    model = ResNetLike()
+    example = torch.randn(1, 3, 8, 8)
+    sparsity = lit.ChannelSparsity(model, example, target_macs=0.3, total_steps=60)
+    fit(model, sparsity, OPTIMIZERS[name](model.parameters()), 60)
+    summary = sparsity.summary()
+    assert summary.steps == 60 and summary.macs_if_pruned <= (0.3 + 0.02) * summary.macs_before, summary
+    assert summary.macs_if_pruned > 0.1 * summary.macs_before  # the budget, not a collapse
+    result = lit.prune(model, example, threshold=1e-9, round_to=1)
+    assert result.macs_after == summary.macs_if_pruned
+    x = torch.randn(8, 3, 8, 8)
+    with torch.no_grad():
+        assert float((result.model(x) - model(x)).abs().max() / model(x).abs().max()) < 1e-5
+    assert lit.prune(model, example).max_output_change < 1e-5  # the settle: the default threshold too
+
+
+def test_a_parameter_budget_is_met_the_same_way():
+    torch.manual_seed(0)
+    model = ResNetLike()
+    example = torch.randn(1, 3, 8, 8)
+    sparsity = lit.ChannelSparsity(model, example, target_params=0.4, total_steps=40)
+    fit(model, sparsity, OPTIMIZERS["adam"](model.parameters()), 40)
+    result = lit.prune(model, example, threshold=1e-9, round_to=1)
+    assert result.params_after <= 0.42 * result.params_before and result.max_output_change < 1e-5
+
+
+def test_gradient_accumulation_micro_steps_are_not_steps():
+    torch.manual_seed(0)
+    model = ResNetLike()
+    sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=30)
+    fit(model, sparsity, OPTIMIZERS["adam"](model.parameters()), 30, accumulate=4)
+    summary = sparsity.summary()
+    assert summary.steps == 30 and summary.macs_if_pruned <= 0.52 * summary.macs_before, summary
+
+
+def test_removal_follows_the_schedule_and_stops_for_the_recovery():
+    torch.manual_seed(0)
+    model = ResNetLike()
+    sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.3, total_steps=100)
+    optimizer = OPTIMIZERS["adam"](model.parameters())
+    fit(model, sparsity, optimizer, 9, anneal=False)  # before START: only learning
+    assert sparsity.summary().zero_classes == 0
+    fit(model.train(), sparsity, optimizer, 51, seed=1, anneal=False)  # to STOP: at the target
+    at_stop = sparsity.summary()
+    assert at_stop.macs_if_pruned <= 0.32 * at_stop.macs_before
+    fit(model.train(), sparsity, optimizer, 40, seed=2, anneal=False)  # the recovery keeps every zero and adds none
+    assert sparsity.summary().zero_classes == at_stop.zero_classes
+
+
+def test_the_schedule_is_shares_of_the_training():
+    schedule = Schedule(1000)
+    shares = [schedule.share_at(step, 0.3) for step in range(1, 1001)]
+    assert shares[: schedule.first - 1] == [1.0] * (schedule.first - 1)
+    assert all(a >= b for a, b in zip(shares, shares[1:]))
+    assert shares[schedule.last - 1] == pytest.approx(0.3) and shares[-1] == pytest.approx(0.3)
+    assert Schedule(3).first < Schedule(3).last <= 3  # short runs still remove
+
+
+def test_an_unreachable_target_is_reported_not_looped_on():
+    """Every class of this net is frozen (its only conv reads the input and writes the output)."""
+    with pytest.raises(LitError, match="cannot be reached"):
+        lit.ChannelSparsity(nn.Conv2d(3, 4, 3), torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=10)
+    model = ResNetLike()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=10)
+    sparsity.step()  # nothing trains: no step is counted, nothing is removed
+    assert sparsity.summary().steps == 0 and sparsity.summary().zero_classes == 0
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(target_macs=0.0, total_steps=10), r"target_macs must be a share of the original in \(0, 1\]"),
+    (dict(target_macs=1.5, total_steps=10), r"in \(0, 1\]"),
+    (dict(target_params=-1, total_steps=10), "target_params"),
+    (dict(target_macs=0.3, total_steps=0), "total_steps must be"),
+    (dict(target_macs=0.3), "total_steps must be"),
+    (dict(target_macs=0.3, total_steps=2.5), "total_steps must be"),
+    (dict(), "give one budget"),
+    (dict(target_macs=0.3, target_params=0.3, total_steps=5), "give one budget"),
+    (dict(target_macs=0.3, total_steps=5, strength=2), "not both"),
+])
+def test_bad_arguments_are_clear_errors(kwargs, message):
+    with pytest.raises(LitError, match=message):
+        lit.ChannelSparsity(ResNetLike(), torch.randn(1, 3, 8, 8), **kwargs)
