@@ -128,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     _output(p, "default: MODEL.onnx beside the input")
     p.add_argument("--no-merge", action="store_true", help="export unmerged, every BatchNormalization kept")
     p.add_argument("--opset", type=int, default=None, help="ONNX opset (default: the exporter's)")
+    p.add_argument("--exporter", choices=["dynamo", "torchscript"], default="dynamo",
+                   help="torch's torch.export-based exporter (default; the TorchScript one where it refuses a model)")
     p.set_defaults(run=commands.run_export)
 
     p = sub.add_parser("view", help="open the viewer in the browser (Streamlit)")

@@ -71,6 +71,8 @@ def run_prune(args) -> int:
         check_output(out, [args.model], args.force)
     if plan_path:
         check_output(plan_path, [args.model, out], args.force)
+    if args.model.suffix.lower() == ".onnx":
+        return _prune_onnx_file(args, out, plan_path, say)
     loaded, module, example, shape = _open_module(args, "prune")
     result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params, args.criterion)
     if args.target_macs is not None or args.target_params is not None:
@@ -100,6 +102,37 @@ def run_prune(args) -> int:
     return 0
 
 
+def _prune_onnx_file(args, out, plan_path, say) -> int:
+    """`lit prune MODEL.onnx`: the same report, a pruned ONNX file proved in ONNX Runtime."""
+    from lit.fileio import atomic_write, atomic_write_text
+    from lit.onnx_prune import prune_onnx
+    from lit.prune import summary_lines, to_json
+
+    loaded = _load(args)  # external data beside the file is read in (and checked); the output is one file
+    done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, args.target_macs,
+                      args.target_params, args.criterion)
+    result = done.result
+    if args.target_macs is not None or args.target_params is not None:
+        which = "MACs" if args.target_macs is not None else "parameters"
+        say(f"budget {args.target_macs or args.target_params:.0%} of the {which}: threshold {result.plan.threshold:.4g}")
+    lines = summary_lines(result)
+    lines[-1] = f"self-check in ONNX Runtime (pruned file vs masked original, 2 inputs): {result.self_check_error:.1e} - exact"
+    say("\n".join([*lines, f"weights in the file {done.weights_before:,} -> {done.weights_after:,}"]))
+    document = {**to_json(result, str(args.model)), "weights_before": done.weights_before,
+                "weights_after": done.weights_after}
+    if plan_path:
+        atomic_write_text(plan_path, json.dumps(document, indent=1))
+        say(f"wrote {plan_path}")
+    if args.dry_run:
+        say("dry run: nothing written")
+    else:
+        atomic_write(out, lambda tmp: tmp.write_bytes(done.proto.SerializeToString()))
+        say(f"wrote {out}" if result.plan.removes_anything else f"nothing unused at threshold {args.thresh}: wrote {out} unchanged")
+    document["output"] = None if args.dry_run else str(out)
+    _write_json(args, document)
+    return 0
+
+
 def run_merge(args) -> int:
     from lit.checkpoint import save_like
     from lit.fileio import check_output, derived_path
@@ -108,6 +141,8 @@ def run_merge(args) -> int:
     say = _reporter(args)
     out = args.output or derived_path(args.model, "merged")
     check_output(out, [args.model], args.force)
+    if args.model.suffix.lower() == ".onnx":
+        return _merge_onnx_file(args, out, say)
     loaded, module, example, shape = _open_module(args, "merge")
     if loaded.was_training:
         say("note: the model was saved in train mode; merged from its running statistics (eval mode)")
@@ -119,6 +154,25 @@ def run_merge(args) -> int:
                        "folded": [{"layer": layer, "batchnorm": b} for layer, b in result.folded],
                        "kept": [{"batchnorm": b, "why": w} for b, w in result.kept],
                        "layers_before": result.layers_before, "layers_after": result.layers_after,
+                       "max_output_change": result.max_output_change})
+    return 0
+
+
+def _merge_onnx_file(args, out, say) -> int:
+    """`lit merge MODEL.onnx`: BatchNormalization folded into the Conv before it, in the file."""
+    from lit.fileio import atomic_write
+    from lit.onnx_merge import merge_onnx
+
+    result = merge_onnx(_load(args).onnx_model, args.input_shape)
+    say(f"folded {len(result.folded)} BatchNormalization nodes into the Conv before them")
+    for bn, why in result.kept:
+        say(f"  kept {bn}: {why}")
+    say(f"output change in ONNX Runtime: {result.max_output_change:.2e} of the largest value")
+    atomic_write(out, lambda tmp: tmp.write_bytes(result.proto.SerializeToString()))
+    say(f"wrote {out}")
+    _write_json(args, {"model": str(args.model), "output": str(out),
+                       "folded": [{"layer": conv, "batchnorm": bn} for conv, bn in result.folded],
+                       "kept": [{"batchnorm": bn, "why": why} for bn, why in result.kept],
                        "max_output_change": result.max_output_change})
     return 0
 
@@ -143,8 +197,11 @@ def run_export(args) -> int:
         result = merge_batchnorm(module, example)
         _print_merge(result)
         module = result.model
-    names = export(module, example, out, args.opset)
-    print(f"wrote {out} (input 'input', outputs {', '.join(names)}, dynamic batch)")
+    names = export(module, example, out, args.opset, args.exporter, fold=not args.no_merge)
+    if names.fallback_reason:
+        print(f"note: the torch.export-based exporter refused this model ({names.fallback_reason}); "
+              "exported with the TorchScript-based one")
+    print(f"wrote {out} (exporter {names.exporter}; input 'input', outputs {', '.join(names)}, dynamic batch)")
     return 0
 
 
@@ -158,7 +215,13 @@ def run_check(args) -> int:
         raise LitError("--rtol and --atol-scale must not be negative")
     if not args.onnx.exists():
         raise LitError(f"{args.onnx}: no such file")
-    _, module, _, shape = _open_module(args, "check", need_example=False)
+    if args.model.suffix.lower() == ".onnx":  # two ONNX files: the first is the reference
+        from lit.onnx_prune import onnx_input_shape
+
+        reference = _load(args).onnx_model
+        module, shape = reference, args.input_shape or onnx_input_shape(reference, None)
+    else:
+        _, module, _, shape = _open_module(args, "check", need_example=False)
     if args.inputs is not None:
         inputs = _read_inputs(args.inputs)
     else:

@@ -108,11 +108,11 @@ def _load_onnx(path: Path, upload: bool = False) -> LoadedModel:
         proto = onnx.load(str(path), load_external_data=False)
     except Exception as exc:
         raise LitError(f"{path}: not a readable ONNX file ({first_line(exc)})") from exc
-    external = _external_locations(proto)
+    external = external_locations(proto)
     if external and upload:
         raise LitError(f"{path.name}: references external data ({external[0]}); uploads must be one self-contained file")
     if external:
-        _check_external_locations(path, external)
+        _checkexternal_locations(path, external)
         try:
             from onnx.external_data_helper import load_external_data_for_model
 
@@ -124,7 +124,7 @@ def _load_onnx(path: Path, upload: bool = False) -> LoadedModel:
     return LoadedModel(path, "onnx", onnx_model=proto)
 
 
-def _external_locations(proto) -> list[str]:
+def external_locations(proto) -> list[str]:
     import onnx
 
     tensors = list(proto.graph.initializer)
@@ -137,7 +137,7 @@ def _external_locations(proto) -> list[str]:
     return locations
 
 
-def _check_external_locations(path: Path, locations: list[str]) -> None:
+def _checkexternal_locations(path: Path, locations: list[str]) -> None:
     """External data is read only from plain files inside the model's own folder: no absolute paths,
     no '..', no symbolic links on the way."""
     folder = path.parent.resolve()

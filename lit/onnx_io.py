@@ -31,7 +31,7 @@ def _array(tensor) -> np.ndarray:
         raise LitError(f"tensor {tensor.name or '(unnamed)'} is damaged ({first_line(exc)})") from exc
 
 
-def _constants(model) -> dict[str, tuple[str, np.ndarray]]:
+def onnx_constants(model) -> dict[str, tuple[str, np.ndarray]]:
     """Tensor name -> (layer name, array) for initializers and Constant nodes."""
     found = {init.name: (init.name, _array(init)) for init in model.graph.initializer}
     for node in model.graph.node:
@@ -52,7 +52,7 @@ def _attribute(node, name: str, default):
 
 
 def layers_of_onnx(model) -> list[Layer]:
-    constants = _constants(model)
+    constants = onnx_constants(model)
     layers = []
     for node in model.graph.node:
         weight_name = node.input[1] if len(node.input) > 1 else None
@@ -120,26 +120,62 @@ def drop_identity_batchnorms(proto) -> int:
     return len(dropped)
 
 
-def export(model, example: torch.Tensor, path, opset: int | None = None) -> list[str]:
-    """Export with the TorchScript-based exporter and its constant folding off, so no BatchNorm is
-    folded behind our back: the file holds exactly the model it was given, exported in eval mode (the
-    model's own mode is restored afterwards). Dynamic batch dimension."""
+EXPORTERS = ("dynamo", "torchscript")
+
+
+class Exported(list):
+    """The output names (a list, as ``export`` always returned), which exporter wrote the file, and why
+    the torch.export-based one was not used (None when it was)."""
+
+    def __init__(self, names: list[str], exporter: str, fallback_reason: str | None = None):
+        super().__init__(names)
+        self.exporter, self.fallback_reason = exporter, fallback_reason
+
+
+def export(model, example: torch.Tensor, path, opset: int | None = None, exporter: str = "dynamo",
+           fold: bool = False) -> Exported:
+    """Export to ONNX in eval mode (the model's own mode is restored afterwards), dynamic batch dimension.
+
+    ``exporter="dynamo"``: torch's torch.export-based exporter, falling back to the TorchScript-based one
+    where it refuses the model (``result.fallback_reason`` says why). ``fold=False`` (the default) turns
+    every exporter-side folding off, so the file holds exactly the model it was given, BatchNorm
+    included: a test of LIT's merge must not pass because the exporter folded BatchNorm itself. ``lit
+    export`` folds (onnxscript's optimizer) only after LIT's own merge, for a clean deployed graph."""
+    if exporter not in EXPORTERS:
+        raise LitError(f"unknown exporter {exporter!r} (known: {', '.join(EXPORTERS)})")
     with evaluating(model):
-        return _export(model, example, Path(path), opset)
+        return _export(model, example, Path(path), opset, exporter, fold)
 
 
-def _export(model, example: torch.Tensor, path: Path, opset: int | None) -> list[str]:
+def _torch_export(model, example, tmp: Path, outputs: list[str], opset, dynamo: bool, fold: bool) -> None:
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        warnings.simplefilter("ignore")
+        if dynamo:
+            shapes = ({0: torch.export.Dim("batch")},)
+            torch.onnx.export(model, (example,), str(tmp), dynamo=True, optimize=fold, external_data=False,
+                              input_names=["input"],
+                              output_names=outputs, dynamic_shapes=shapes, opset_version=opset, verbose=False)
+        else:
+            axes = {name: {0: "batch"} for name in ["input", *outputs]}
+            torch.onnx.export(model, (example,), str(tmp), dynamo=False, do_constant_folding=fold,
+                              input_names=["input"], output_names=outputs, dynamic_axes=axes, opset_version=opset)
+
+
+def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporter: str, fold: bool) -> Exported:
     outputs = output_names(model, example)
-    axes = {name: {0: "batch"} for name in ["input", *outputs]}
+    used = {"exporter": exporter, "reason": None}
 
     def write(tmp: Path) -> None:
         import onnx
 
-        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-            warnings.simplefilter("ignore")
-            torch.onnx.export(model, (example,), str(tmp), dynamo=False, do_constant_folding=False,
-                              input_names=["input"], output_names=outputs, dynamic_axes=axes,
-                              opset_version=opset)
+        if exporter == "dynamo":
+            try:
+                _torch_export(model, example, tmp, outputs, opset, True, fold)
+                onnx.checker.check_model(str(tmp))
+            except Exception as exc:  # the torch.export-based exporter refuses some models: say so, go on
+                used.update(exporter="torchscript", reason=first_line(exc, 160))
+        if used["exporter"] == "torchscript":
+            _torch_export(model, example, tmp, outputs, opset, False, fold)
         proto = onnx.load(str(tmp))
         if drop_identity_batchnorms(proto):
             onnx.save(proto, str(tmp))
@@ -151,7 +187,7 @@ def _export(model, example: torch.Tensor, path: Path, opset: int | None) -> list
         raise
     except Exception as exc:
         raise LitError(f"ONNX export failed ({first_line(exc)})") from exc
-    return outputs
+    return Exported(outputs, used["exporter"], used["reason"])
 
 
 # --- the parity check --------------------------------------------------------------------
@@ -179,7 +215,8 @@ def ort_session(path, optimize: bool = False, threads: int | None = None):
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         # idle pool threads of one session must not spin while another session runs (paired timing)
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    source = path if isinstance(path, bytes) else str(path)  # a file, or a serialized model
+    return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 
 
 def _fits(array: np.ndarray, declared) -> bool:
@@ -208,7 +245,8 @@ def compare(reference: list[np.ndarray], candidate: list[np.ndarray], names: lis
 
 
 def parity_check(model, onnx_path, inputs: np.ndarray, rtol: float, atol_scale: float) -> list[OutputComparison]:
-    """Run the PyTorch model and the ONNX file on the same inputs and compare every output."""
+    """Run the reference (a PyTorch model, or an ``onnx.ModelProto`` in ONNX Runtime) and the ONNX file on the
+    same inputs and compare every output."""
     try:
         session = ort_session(onnx_path)
     except Exception as exc:
@@ -224,13 +262,20 @@ def parity_check(model, onnx_path, inputs: np.ndarray, rtol: float, atol_scale: 
     except Exception as exc:
         raise LitError(f"ONNX Runtime failed on inputs of shape {list(inputs.shape)} "
                        f"({first_line(exc)})") from exc
-    try:
-        with torch.no_grad(), evaluating(model):
-            out = model(torch.from_numpy(inputs))
-    except Exception as exc:
-        raise LitError(f"the PyTorch model failed on inputs of shape {list(inputs.shape)} "
-                       f"({first_line(exc)})") from exc
-    reference = [t.numpy() for t in leaves(out)]
+    if isinstance(model, torch.nn.Module):
+        try:
+            with torch.no_grad(), evaluating(model):
+                out = model(torch.from_numpy(inputs))
+        except Exception as exc:
+            raise LitError(f"the PyTorch model failed on inputs of shape {list(inputs.shape)} "
+                           f"({first_line(exc)})") from exc
+        reference = [t.numpy() for t in leaves(out)]
+    else:  # an onnx.ModelProto: the reference file, in ONNX Runtime too
+        try:
+            session = ort_session(model.SerializeToString())
+            reference = session.run(None, {session.get_inputs()[0].name: inputs})
+        except Exception as exc:
+            raise LitError(f"ONNX Runtime failed on the reference file ({first_line(exc)})") from exc
     names = [o.name for o in session.get_outputs()]
     if len(reference) != len(candidate):
         raise CheckFailed(f"the PyTorch model has {len(reference)} outputs, the ONNX file {len(candidate)}")

@@ -1,0 +1,447 @@
+"""ONNX -> torch.fx: a graph the pruner already understands (docs/design.md, "Pruning ONNX files").
+
+Each ONNX node becomes one of:
+- a torch layer holding the node's constant weights (Conv, ConvTranspose, Gemm and MatMul by a
+  constant, BatchNormalization, PRelu, Mul/Add/Sub/Div by a per-channel constant): the layers the
+  plan slices, each remembering which initializer or Constant node its tensors came from;
+- a torch op whose channel rule LIT has (Add/Sub/Mul/Div/Max/Min of two tensors, Concat, Flatten,
+  GlobalAveragePool, ReduceMean, Reshape to (N, -1));
+- ``OnnxPointwise`` / ``OnnxSpatial``: an op that treats every channel alike and on its own
+  (activations, scalar arithmetic, pools, Resize, Pad over the spatial dims), computed by ONNX Runtime
+  itself (a one-node model), so nothing about its arithmetic is reimplemented;
+- ``OnnxOp``: everything else, also computed by ONNX Runtime and kept whole (its
+  channels are never pruned): unknown means keep.
+The torch graph is only for planning; the pruned file is the original graph with smaller tensors.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import fx, nn
+
+from lit.errors import LitError
+from lit.rules import RULES, keep, per_channel_module, pointwise_module, spatial_module
+
+POINTWISE = {"Relu", "Sigmoid", "Tanh", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",
+             "Softplus", "Softsign", "Abs", "Neg", "Exp", "Log", "Sqrt", "Reciprocal", "Erf", "Floor", "Ceil",
+             "Round", "Sign", "Identity", "Dropout", "Cast", "Mish", "Gelu", "ThresholdedRelu", "Shrink",
+             "Add", "Sub", "Mul", "Div", "Pow", "Max", "Min"}  # the last ones with scalar constants only
+SPATIAL = {"MaxPool", "AveragePool", "LpPool", "Resize", "Upsample", "Pad", "GlobalMaxPool", "GlobalLpPool"}
+BINARY = {"Add": torch.add, "Sub": torch.sub, "Mul": torch.mul, "Div": torch.div, "Max": torch.maximum,
+          "Min": torch.minimum}
+CHANNEL_CONSTANT = {"Add", "Sub", "Mul", "Div"}
+
+
+def outer_scope(node) -> list[str]:
+    """Values a node's subgraphs (If, Loop, Scan) read from the graph around them: inputs of the one-node
+    model that computes it."""
+    from onnx import AttributeProto
+
+    graphs = [a.g for a in node.attribute if a.type == AttributeProto.GRAPH]
+    graphs += [g for a in node.attribute if a.type == AttributeProto.GRAPHS for g in a.graphs]
+    found: list[str] = []
+    for graph in graphs:
+        local = {i.name for i in graph.input} | {t.name for t in graph.initializer}
+        for inner in graph.node:
+            for name in [*inner.input, *outer_scope(inner)]:
+                if name and name not in local and name not in found:
+                    found.append(name)
+            local.update(inner.output)
+    return found
+
+
+_SESSIONS: dict = {}  # (node and constants digest, opset, input dtypes) -> an ONNX Runtime session
+
+
+class OnnxOp(nn.Module):
+    """One ONNX node, computed by ONNX Runtime on its own (a one-node model per input dtypes); LIT keeps
+    its channels whole."""
+
+    def __init__(self, node, constants: dict[str, np.ndarray], opset: int):
+        super().__init__()
+        from onnx import numpy_helper
+
+        self.op_type = node.op_type
+        self.variable = [name for name in [*node.input, *outer_scope(node)] if name and name not in constants]
+        self.node_bytes = node.SerializeToString()
+        self.constant_bytes = [numpy_helper.from_array(v, n).SerializeToString() for n, v in constants.items()]
+        self.opset, self.outputs = opset, sum(1 for n in node.output if n)
+        self.key = hashlib.sha1(self.node_bytes + b"".join(self.constant_bytes)).hexdigest()
+
+    def _model(self, dtypes: tuple[np.dtype, ...] | None):
+        import onnx
+        from onnx import helper
+
+        node = onnx.NodeProto.FromString(self.node_bytes)
+        inputs = [helper.make_tensor_value_info(n, helper.np_dtype_to_tensor_dtype(d) if dtypes else 0, None)
+                  for n, d in zip(self.variable, dtypes or [None] * len(self.variable))]
+        constants = [onnx.TensorProto.FromString(b) for b in self.constant_bytes]
+        if dtypes and np.dtype(np.float64) in dtypes:  # the self-check's float64 retry: constants follow
+            from onnx import numpy_helper
+
+            constants = [numpy_helper.from_array(numpy_helper.to_array(c).astype(np.float64), c.name)
+                         if c.data_type == onnx.TensorProto.FLOAT else c for c in constants]
+        graph = helper.make_graph([node], "op", inputs, [onnx.ValueInfoProto(name=n) for n in node.output if n],
+                                  constants)
+        return helper.make_model(graph, opset_imports=[helper.make_opsetid("", self.opset)])
+
+    def _session(self, dtypes: tuple[np.dtype, ...]):
+        import onnxruntime as ort
+
+        model = self._model(dtypes)
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        options.log_severity_level = 3
+        # one thread, no spinning: hundreds of these sessions run between torch's own ops
+        options.intra_op_num_threads = options.inter_op_num_threads = 1
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+    def _reference(self, dtypes: tuple[np.dtype, ...]):
+        import onnx
+        from onnx.reference import ReferenceEvaluator
+
+        return ReferenceEvaluator(onnx.ModelProto.FromString(self._model(dtypes).SerializeToString()))
+
+    def forward(self, *inputs: torch.Tensor):
+        feeds = [x.detach().cpu().numpy() for x in inputs]
+        dtypes = tuple(f.dtype for f in feeds)
+        key = (self.key, self.opset, dtypes)
+        if key not in _SESSIONS:  # shared by copies of the module: the self-check copies the model
+            try:
+                _SESSIONS[key] = self._session(dtypes)
+            except Exception:  # no ONNX Runtime kernel for these dtypes (float64, in the self-check's retry)
+                _SESSIONS[key] = self._reference(dtypes)
+        results = _SESSIONS[key].run(None, dict(zip(self.variable, feeds)))
+        results = [torch.from_numpy(np.array(r)) for r in results]
+        return results[0] if self.outputs == 1 else tuple(results)
+
+
+class OnnxPointwise(OnnxOp):
+    """An ONNX node that maps every element on its own (an activation, arithmetic with a scalar)."""
+
+
+class OnnxSpatial(OnnxOp):
+    """An ONNX node over the dims after the channels (a pool, Resize, Pad of the spatial dims)."""
+
+
+class ChannelConstant(nn.Module):
+    """x (op) c for a constant c with one value per channel (MobileOne's scale and shift, a mean): sliced
+    with the channels like a BatchNorm."""
+
+    def __init__(self, op: str, value: np.ndarray, constant_first: bool):
+        super().__init__()
+        self.op, self.constant_first = op, constant_first
+        self.num_features = value.shape[0]
+        self.register_buffer("value", torch.from_numpy(value.copy()))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a, b = (self.value, x) if self.constant_first else (x, self.value)
+        return BINARY[self.op](a, b)
+
+
+for _op_class, _rule in ((OnnxOp, keep), (OnnxPointwise, pointwise_module), (OnnxSpatial, spatial_module),
+                         (ChannelConstant, per_channel_module)):
+    RULES.register(_op_class, _rule)  # LIT's own classes: not user rules (lit.rules.REGISTERED)
+
+
+@dataclass
+class Source:
+    """Where a torch layer's tensors live in the ONNX file: tensor role -> (value name, original shape)."""
+
+    node: int  # index of the ONNX node
+    tensors: dict[str, tuple[str, tuple[int, ...]]] = field(default_factory=dict)
+
+
+@dataclass
+class ImportedOnnx:
+    module: fx.GraphModule
+    sources: dict[str, Source]  # torch layer name -> its ONNX tensors
+    input_name: str
+    values: dict[str, str] = field(default_factory=dict)  # ONNX value name -> fx node name
+    flattens: dict[str, str] = field(default_factory=dict)  # Reshape shape constant -> the value it flattens
+
+
+def _attributes(node) -> dict:
+    from onnx import helper
+    return {a.name: helper.get_attribute_value(a) for a in node.attribute}
+
+
+def constants_of(proto) -> dict[str, np.ndarray]:
+    """Every initializer and Constant node output, as arrays."""
+    from lit.onnx_io import onnx_constants
+
+    return {name: array for name, (_, array) in onnx_constants(proto).items()}
+
+
+class _Importer:
+    def __init__(self, proto, shapes: dict[str, tuple], outputs: list[str] | None):
+        self.proto, self.shapes = proto, shapes
+        self.ranks = {name: len(shape) for name, shape in shapes.items()}
+        self.flattens: dict[str, str] = {}  # Reshape-to-(N, -1) shape constant -> the value it reshapes
+        self.outputs = outputs or [o.name for o in proto.graph.output]
+        self.constants = constants_of(proto)
+        self.opset = next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), 13)
+        self.uses: dict[str, int] = {}
+        for node in proto.graph.node:
+            for name in node.input:
+                self.uses[name] = self.uses.get(name, 0) + 1
+        for out in proto.graph.output:
+            self.uses[out.name] = self.uses.get(out.name, 0) + 1
+        self.graph, self.root, self.values = fx.Graph(), nn.Module(), {}
+        self.sources: dict[str, Source] = {}
+
+    def weight(self, name: str) -> np.ndarray | None:
+        """A float32 constant only this node reads (so slicing it changes nothing else)."""
+        value = self.constants.get(name)
+        if value is None or value.dtype != np.float32 or self.uses.get(name, 0) != 1:
+            return None
+        return value
+
+    def name_for(self, index: int, node) -> str:
+        """The node's own name as a module name (``p2o.Conv.3`` -> ``p2o_Conv_3``), unique."""
+        name = re.sub(r"\W", "_", node.name).strip("_") or f"{node.op_type.lower()}_{index}"
+        if not name[0].isalpha():
+            name = f"n{name}"
+        while hasattr(self.root, name):
+            name = f"{name}_{index}"
+        return name
+
+    def add_layer(self, index: int, node, module: nn.Module, tensors: dict, inputs: list[str]):
+        name = self.name_for(index, node)
+        self.root.add_module(name, module)
+        self.sources[name] = Source(index, {role: (v, tuple(self.constants[v].shape)) for role, v in tensors.items()})
+        return self.graph.call_module(name, tuple(self.values[i] for i in inputs))
+
+    def opaque(self, index: int, node, kind: type[OnnxOp] = OnnxOp):
+        name = self.name_for(index, node)
+        needed = [*node.input, *outer_scope(node)]
+        module = kind(node, {n: self.constants[n] for n in needed if n in self.constants}, self.opset)
+        self.root.add_module(name, module)
+        return self.graph.call_module(name, tuple(self.values[n] for n in module.variable))
+
+    def run(self) -> ImportedOnnx:
+        initial = {t.name for t in self.proto.graph.initializer}
+        inputs = [i.name for i in self.proto.graph.input if i.name not in initial]
+        if len(inputs) != 1:
+            raise LitError(f"LIT prunes ONNX files with one input; this one has {len(inputs)}: {', '.join(inputs)}")
+        self.values[inputs[0]] = self.graph.placeholder(re.sub(r"\W", "_", inputs[0]) or "input")
+        for index, node in enumerate(self.proto.graph.node):
+            if node.op_type == "Constant":
+                continue
+            if node.domain not in ("", "ai.onnx"):
+                raise LitError(f"node {node.name or index} is {node.domain}.{node.op_type}, an op outside the ONNX "
+                               "standard: ONNX Runtime extensions and custom ops are not supported")
+            result = self.convert(index, node)
+            outputs = [n for n in node.output if n]
+            if len(outputs) == 1:
+                self.values[outputs[0]] = result
+            else:
+                for k, name in enumerate(outputs):
+                    self.values[name] = self.graph.call_function(_item, (result, k))
+        results = [self.values[name] for name in self.outputs]
+        self.graph.output(results[0] if len(results) == 1 else tuple(results))
+        names = {value: node.name for value, node in self.values.items()}
+        return ImportedOnnx(fx.GraphModule(self.root, self.graph), self.sources, inputs[0], names, self.flattens)
+
+    def convert(self, index: int, node):
+        op, ins = node.op_type, list(node.input)
+        variable = [n for n in ins if n and n not in self.constants]
+        layer = LAYERS.get(op)
+        made = layer(self, index, node, _attributes(node)) if layer else None
+        if made is not None:
+            return made
+        if op in BINARY and len(variable) == 2 and len(ins) == 2:
+            return self.graph.call_function(BINARY[op], (self.values[ins[0]], self.values[ins[1]]))
+        if op == "Concat" and len(variable) == len(ins):
+            axis = _attributes(node)["axis"]
+            return self.graph.call_function(torch.cat, ([self.values[n] for n in ins], axis))
+        shaped = self.shape_op(node, variable)
+        if shaped is not None:
+            return shaped
+        scalar_rest = len(variable) == 1 and all(self.constants[n].size == 1 for n in ins if n and n != variable[0])
+        if op in POINTWISE and scalar_rest and len(node.output) == 1 and ins[0] == variable[0]:
+            return self.opaque(index, node, OnnxPointwise)
+        if op in SPATIAL and ins and ins[0] == variable[0] and len(variable) == 1 and len(node.output) == 1:
+            return self.opaque(index, node, OnnxSpatial)  # its rule checks that N and C stay
+        return self.opaque(index, node)
+
+    def flattens_to_rows(self, value: str, shape_name: str, allowzero: int) -> bool:
+        """Whether Reshape(value, shape) is flatten(value, 1) at every batch size: shape (0, -1), (-1, F) or
+        (0, F) with F the size of one sample (the written file gets F anew after the prune)."""
+        target, shape = self.constants.get(shape_name), self.shapes.get(value)
+        if target is None or target.shape != (2,) or self.uses.get(shape_name) != 1 or not shape or len(shape) < 2:
+            return False
+        if any(d is None for d in shape[1:]):
+            return False
+        first, second = (int(v) for v in target)
+        per_sample = math.prod(shape[1:])
+        return (first == 0 and not allowzero and second in (-1, per_sample)) or (first == -1 and second == per_sample)
+
+    def shape_op(self, node, variable: list[str]):
+        """Flatten, Reshape to (N, -1), GlobalAveragePool, ReduceMean: torch ops with LIT rules."""
+        op, attrs = node.op_type, _attributes(node)
+        if len(variable) != 1 or node.input[0] != variable[0]:
+            return None
+        x, rank = self.values[variable[0]], self.ranks.get(variable[0])
+        if op == "Flatten" and attrs.get("axis", 1) == 1:
+            return self.graph.call_function(torch.flatten, (x, 1))
+        if op == "Reshape" and self.flattens_to_rows(variable[0], node.input[1], attrs.get("allowzero", 0)):
+            self.flattens[node.input[1]] = variable[0]
+            return self.graph.call_function(torch.flatten, (x, 1))
+        if op == "GlobalAveragePool" and rank and rank >= 3:
+            return self.graph.call_function(torch.mean, (x, tuple(range(2, rank))), {"keepdim": True})
+        if op == "ReduceMean" and rank:
+            axes = attrs.get("axes")
+            if axes is None and len(node.input) > 1:
+                axes = self.constants[node.input[1]].tolist()
+            if axes:
+                axes = tuple(sorted(a % rank for a in axes))
+                return self.graph.call_function(torch.mean, (x, axes), {"keepdim": bool(attrs.get("keepdims", 1))})
+        return None
+
+
+def _item(values, k: int):
+    return values[k]
+
+
+def _conv(imp: _Importer, index, node, attrs, transposed: bool = False):
+    weight = imp.weight(node.input[1]) if len(node.input) > 1 else None
+    bias = imp.weight(node.input[2]) if len(node.input) > 2 and node.input[2] else None
+    if weight is None or (len(node.input) > 2 and node.input[2] and bias is None) or weight.ndim not in (3, 4, 5):
+        return None
+    dims = weight.ndim - 2
+    pads = attrs.get("pads", [0] * 2 * dims)
+    if attrs.get("auto_pad", b"NOTSET") not in (b"NOTSET", b"VALID") or pads[:dims] != pads[dims:]:
+        return None
+    if transposed and (attrs.get("output_shape") or attrs.get("auto_pad", b"NOTSET") != b"NOTSET"):
+        return None
+    groups, kernel = attrs.get("group", 1), weight.shape[2:]
+    common = dict(stride=attrs.get("strides", [1] * dims), padding=pads[:dims],
+                  dilation=attrs.get("dilations", [1] * dims), groups=groups, bias=bias is not None)
+    if transposed:
+        layer = (nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)[dims - 1](
+            weight.shape[0], weight.shape[1] * groups, kernel, output_padding=attrs.get("output_padding", [0] * dims),
+            **common)
+    else:
+        layer = (nn.Conv1d, nn.Conv2d, nn.Conv3d)[dims - 1](weight.shape[1] * groups, weight.shape[0], kernel, **common)
+    with torch.no_grad():
+        layer.weight.copy_(torch.from_numpy(weight.copy()))
+        if bias is not None:
+            layer.bias.copy_(torch.from_numpy(bias.copy()))
+    tensors = {"weight": node.input[1], **({"bias": node.input[2]} if bias is not None else {})}
+    return imp.add_layer(index, node, layer.eval(), tensors, [node.input[0]])
+
+
+def _linear(imp: _Importer, index, node, attrs):
+    matmul = node.op_type == "MatMul"
+    weight = imp.weight(node.input[1])
+    if weight is None or weight.ndim != 2 or node.input[0] in imp.constants:
+        return None
+    if not matmul and (attrs.get("transA", 0) or attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0):
+        return None
+    bias = imp.weight(node.input[2]) if not matmul and len(node.input) > 2 and node.input[2] else None
+    if not matmul and len(node.input) > 2 and node.input[2] and (bias is None or bias.size != (
+            weight.shape[0] if attrs.get("transB", 0) else weight.shape[1]) or bias.ndim > 2):
+        return None
+    rows = weight if (not matmul and attrs.get("transB", 0)) else weight.T  # torch's (out, in)
+    layer = nn.Linear(rows.shape[1], rows.shape[0], bias=bias is not None)
+    with torch.no_grad():
+        layer.weight.copy_(torch.from_numpy(np.ascontiguousarray(rows)))
+        if bias is not None:
+            layer.bias.copy_(torch.from_numpy(bias.reshape(-1)))
+    tensors = {"weight" if rows is weight else "weight.T": node.input[1],
+               **({"bias": node.input[2]} if bias is not None else {})}
+    return imp.add_layer(index, node, layer.eval(), tensors, [node.input[0]])
+
+
+def _batchnorm(imp: _Importer, index, node, attrs):
+    arrays = [imp.weight(name) for name in node.input[1:5]]
+    rank = imp.ranks.get(node.input[0])
+    if any(a is None or a.ndim != 1 for a in arrays) or attrs.get("training_mode", 0) or len(node.output) > 1 \
+            or rank not in (2, 3, 4, 5):
+        return None
+    layer = (nn.BatchNorm1d, nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)[rank - 2](
+        arrays[0].shape[0], eps=attrs.get("epsilon", 1e-5))
+    with torch.no_grad():
+        for tensor, array in zip((layer.weight, layer.bias, layer.running_mean, layer.running_var), arrays):
+            tensor.copy_(torch.from_numpy(array.copy()))
+    tensors = dict(zip(("weight", "bias", "running_mean", "running_var"), node.input[1:5]))
+    return imp.add_layer(index, node, layer.eval(), tensors, [node.input[0]])
+
+
+def _per_channel_value(imp: _Importer, name: str, rank: int | None) -> np.ndarray | None:
+    """A constant of shape (C, 1, ..) or (1, C, 1, ..) that broadcasts one value per channel of an
+    (N, C, ...) tensor, as (C, 1, ..): what PerChannel slices on dim 0."""
+    value = imp.weight(name)
+    if value is None or not rank or rank < 2 or value.size < 2:
+        return None
+    shape = list(value.shape)
+    if len(shape) == rank:
+        shape = shape[1:] if shape[0] == 1 else None
+    if shape is None or len(shape) != rank - 1 or any(s != 1 for s in shape[1:]):
+        return None
+    return value.reshape(shape)
+
+
+def _channel_constant(imp: _Importer, index, node, attrs):
+    ins = list(node.input)
+    if len(ins) != 2:
+        return None
+    first = ins[0] in imp.constants
+    x, c = (ins[1], ins[0]) if first else (ins[0], ins[1])
+    if x in imp.constants:
+        return None
+    value = _per_channel_value(imp, c, imp.ranks.get(x))
+    if value is None:
+        return None
+    return imp.add_layer(index, node, ChannelConstant(node.op_type, value, first), {"value": c}, [x])
+
+
+def _prelu(imp: _Importer, index, node, attrs):
+    value = _per_channel_value(imp, node.input[1], imp.ranks.get(node.input[0]))
+    if value is None or value.ndim < 1:
+        return None
+    layer = nn.PReLU(value.shape[0])
+    with torch.no_grad():
+        layer.weight.copy_(torch.from_numpy(value.reshape(-1)))
+    return imp.add_layer(index, node, layer.eval(), {"weight": node.input[1]}, [node.input[0]])
+
+
+LAYERS = {"Conv": _conv, "ConvTranspose": lambda *a: _conv(*a, transposed=True), "Gemm": _linear,
+          "MatMul": _linear, "BatchNormalization": _batchnorm, "PRelu": _prelu,
+          **{op: _channel_constant for op in CHANNEL_CONSTANT}}
+
+
+def value_shapes(proto, input_shape: tuple[int, ...]) -> dict[str, tuple[int | None, ...]]:
+    """Every value's shape (None for a dim inference leaves open), from ONNX shape inference with the input
+    fixed to ``input_shape``."""
+    import onnx
+
+    model = onnx.ModelProto()
+    model.CopyFrom(proto)
+    initial = {t.name for t in model.graph.initializer}
+    graph_input = next(i for i in model.graph.input if i.name not in initial)
+    dims = graph_input.type.tensor_type.shape.dim
+    for dim, size in zip(dims, input_shape):
+        dim.Clear()
+        dim.dim_value = size
+    del model.graph.value_info[:]
+    inferred = onnx.shape_inference.infer_shapes(model, data_prop=True)
+    shapes = {}
+    for info in [*inferred.graph.input, *inferred.graph.value_info, *inferred.graph.output]:
+        if info.type.tensor_type.HasField("shape"):
+            shapes[info.name] = tuple(d.dim_value if d.HasField("dim_value") else None
+                                      for d in info.type.tensor_type.shape.dim)
+    return shapes
+
+
+def import_onnx(proto, input_shape: tuple[int, ...], outputs: list[str] | None = None) -> ImportedOnnx:
+    """The torch.fx graph of ``proto`` at ``input_shape``, with the ONNX origin of every layer's tensors;
+    its outputs are the graph's, or the values named in ``outputs`` (the ops after them are left out)."""
+    return _Importer(proto, value_shapes(proto, input_shape), outputs).run()

@@ -1,0 +1,258 @@
+"""Pruning an ONNX file (docs/design.md, "Pruning ONNX files"): plan on the imported torch graph, write
+the smaller tensors back into the original graph, prove the result in ONNX Runtime.
+
+The written file is the input graph node for node: the same inputs and outputs (names, dtypes,
+dynamic dims), the same ops; only the tensors of the layers the plan slices are smaller (and a
+grouped Conv's ``group``). The proof runs the pruned file and the *masked original* (the input
+file with every removed channel's reader columns zeroed) in ONNX Runtime with every optimization
+off, on the example and on a second seeded input (batch 2 where the batch is dynamic); nothing is
+written when they differ.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from lit.errors import LitBug, LitError, first_line
+from lit.onnx_import import ImportedOnnx, constants_of, import_onnx
+from lit.prune import PruneResult, prune
+from lit.self_check import SELF_CHECK_TOLERANCE, masked_original
+
+IMPORT_TOLERANCE = 1e-4  # the imported torch graph against ONNX Runtime, of the largest output
+
+
+@dataclass
+class OnnxPruneResult:
+    proto: object  # the pruned onnx.ModelProto
+    # the plan and counts, from the imported graph; its max_output_change (pruned file vs input file) and
+    # self_check_error (pruned file vs masked original) are ONNX Runtime's, at the proof values
+    result: PruneResult
+    weights_before: int  # float entries of every initializer and Constant
+    weights_after: int
+
+
+def onnx_input_shape(proto, given: tuple[int, ...] | None) -> tuple[int, ...]:
+    """The shape to plan at: ``given``, or the file's own with a dynamic batch taken as 1."""
+    initial = {t.name for t in proto.graph.initializer}
+    graph_input = next((i for i in proto.graph.input if i.name not in initial), None)
+    if graph_input is None:
+        raise LitError("the ONNX file has no input")
+    dims = graph_input.type.tensor_type.shape.dim
+    if given is not None:
+        if len(given) != len(dims):
+            raise LitError(f"input {graph_input.name!r} has {len(dims)} dims; --input-shape gives {len(given)}")
+        return tuple(given)
+    shape = [d.dim_value if d.HasField("dim_value") and d.dim_value > 0 else None for d in dims]
+    if shape and shape[0] is None:
+        shape[0] = 1
+    if None in shape:
+        named = ["?" if s is None else str(s) for s in shape]
+        raise LitError(f"input {graph_input.name!r} has dynamic dims ({'x'.join(named)}); pass --input-shape, "
+                       f"e.g. --input-shape {','.join('64' if s is None else str(s) for s in shape)}")
+    return tuple(shape)
+
+
+def weight_count(proto) -> int:
+    from lit.onnx_io import onnx_constants
+
+    return int(sum(a.size for _, a in onnx_constants(proto).values() if np.issubdtype(a.dtype, np.floating)))
+
+
+def set_constant(proto, name: str, array: np.ndarray) -> None:
+    from onnx import numpy_helper
+
+    for k, init in enumerate(proto.graph.initializer):
+        if init.name == name:
+            proto.graph.initializer[k].CopyFrom(numpy_helper.from_array(array, name))
+            return
+    for node in proto.graph.node:
+        if node.op_type == "Constant" and node.output and node.output[0] == name:
+            node.attribute[0].t.CopyFrom(numpy_helper.from_array(array, node.attribute[0].t.name))
+            return
+    raise LitBug(f"ONNX tensor {name} vanished while writing the pruned file")
+
+
+def _onnx_layout(module, role: str, original: tuple[int, ...]) -> np.ndarray:
+    """A torch layer's tensor in the layout of the ONNX tensor it came from."""
+    tensor = getattr(module, role.removesuffix(".T")).detach().cpu().numpy()
+    if role.endswith(".T"):
+        return np.ascontiguousarray(tensor.T)
+    if tensor.ndim == len(original):
+        return np.ascontiguousarray(tensor)
+    shape = list(original)  # per-channel values: the one axis of the old width takes the new width
+    old = max(original)
+    shape[shape.index(old)] = tensor.shape[0] if tensor.ndim else 1
+    return np.ascontiguousarray(tensor.reshape(shape))
+
+
+def _sample_sizes(imported: ImportedOnnx, model, example: torch.Tensor) -> dict[str, int]:
+    """Per flattened value, its size per sample in ``model`` (the pruned graph has fewer channels)."""
+    from torch import fx
+
+    wanted = {imported.values[value]: value for value in imported.flattens.values()}
+    sizes: dict[str, int] = {}
+
+    class Recorder(fx.Interpreter):
+        def run_node(self, node):
+            result = super().run_node(node)
+            if node.name in wanted:
+                sizes[wanted[node.name]] = int(np.prod(result.shape[1:]))
+            return result
+
+    if wanted:
+        with torch.no_grad():
+            Recorder(model).run(example)
+    return sizes
+
+
+def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> object:
+    """A copy of ``proto`` with every imported layer's tensors taken from ``model`` (same layer names), and
+    each flattening Reshape's sample size computed anew."""
+    import onnx
+
+    out = onnx.ModelProto()
+    out.CopyFrom(proto)
+    for name, source in imported.sources.items():
+        module = model.get_submodule(name)
+        for role, (value, shape) in source.tensors.items():
+            set_constant(out, value, _onnx_layout(module, role, shape))
+        if hasattr(module, "groups"):
+            for attr in out.graph.node[source.node].attribute:
+                if attr.name == "group":
+                    attr.i = int(module.groups)
+    sizes = _sample_sizes(imported, model, example)
+    for shape_name, value in imported.flattens.items():
+        first, second = (int(v) for v in constants_of(proto)[shape_name])
+        set_constant(out, shape_name, np.array([first, -1 if second == -1 else sizes[value]], dtype=np.int64))
+    del out.graph.value_info[:]  # intermediate shapes changed; ORT infers them again
+    return out
+
+
+def proof_values(proto, layer_tensors: set[str]) -> list[str]:
+    """The values the proofs compare: for each graph output, the value it is computed from by a chain of
+    ops with one variable input and no layer tensor (a Sigmoid, a Softmax, a Reshape...). Those ops are
+    the same function in both files, so equal values there prove equal outputs, and they are compared
+    where float32 can resolve them: a saturated Sigmoid's output (1e-6 on a random input) cannot be
+    compared relative to its own largest value, its input can."""
+    producer = {o: node for node in proto.graph.node for o in node.output if o}
+    constants = set(constants_of(proto))
+    found: list[str] = []
+    for out in proto.graph.output:
+        value = out.name
+        while value in producer:
+            node = producer[value]
+            variable = [i for i in node.input if i and i not in constants]
+            if len(variable) != 1 or len([o for o in node.output if o]) != 1 or layer_tensors & set(node.input):
+                break
+            value = variable[0]
+        if value not in found:
+            found.append(value)
+    return found
+
+
+def _session(proto, values: list[str]):
+    import onnx
+    import onnxruntime as ort
+
+    extended = onnx.ModelProto()
+    extended.CopyFrom(proto)
+    declared = {o.name for o in extended.graph.output}
+    extended.graph.output.extend(onnx.ValueInfoProto(name=v) for v in values if v not in declared)
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    options.log_severity_level = 3
+    return ort.InferenceSession(extended.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+
+def run_values(proto, inputs: list[np.ndarray], values: list[str]) -> list[list[np.ndarray]]:
+    """Per input, the arrays of ``values`` in ONNX Runtime (every optimization off)."""
+    session = _session(proto, values)
+    name = session.get_inputs()[0].name
+    return [session.run(values, {name: x}) for x in inputs]
+
+
+def _run_imported(imported: ImportedOnnx, x: np.ndarray, values: list[str]) -> list[np.ndarray]:
+    from torch import fx
+
+    seen: dict[str, object] = {}
+
+    class Recorder(fx.Interpreter):
+        def run_node(self, node):
+            seen[node.name] = result = super().run_node(node)
+            return result
+
+    with torch.no_grad():
+        Recorder(imported.module).run(torch.from_numpy(x))
+    return [np.asarray(seen[imported.values[v]].detach()) if v in imported.values else x for v in values]
+
+
+def worst_change(references: list[list[np.ndarray]], candidates: list[list[np.ndarray]]) -> float:
+    """The largest difference of any compared value, relative to that value's largest magnitude."""
+    worst = 0.0
+    for ref_outputs, got_outputs in zip(references, candidates):
+        for ref, got in zip(ref_outputs, got_outputs):
+            if ref.shape != got.shape:
+                return float("inf")
+            if not np.issubdtype(ref.dtype, np.floating):
+                worst = max(worst, 0.0 if np.array_equal(ref, got) else float("inf"))
+                continue
+            scale = float(np.abs(ref).max()) or 1.0
+            worst = max(worst, float(np.abs(ref.astype(np.float64) - got).max()) / scale)
+    return worst
+
+
+def proof_inputs(proto, shape: tuple[int, ...]) -> list[np.ndarray]:
+    from onnx import helper
+
+    initial = {t.name for t in proto.graph.initializer}
+    graph_input = next(i for i in proto.graph.input if i.name not in initial)
+    dtype = helper.tensor_dtype_to_np_dtype(graph_input.type.tensor_type.elem_type)
+    first = graph_input.type.tensor_type.shape.dim[0] if graph_input.type.tensor_type.shape.dim else None
+    second = (2, *shape[1:]) if first is not None and not first.HasField("dim_value") else shape
+    generator = np.random.default_rng(0)
+    return [generator.standard_normal(s).astype(dtype) for s in (shape, second)]
+
+
+def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, round_to: int = 1,
+               target_macs: float | None = None, target_params: float | None = None,
+               criterion: str = "a4") -> OnnxPruneResult:
+    """Prune an ONNX model; the result is proved in ONNX Runtime (LitBug, nothing returned, otherwise)."""
+    shape = onnx_input_shape(proto, input_shape)
+    inputs = proof_inputs(proto, shape)
+    outputs = [o.name for o in proto.graph.output]
+    try:
+        run_values(proto, inputs[:1], outputs)
+    except Exception as exc:
+        raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)} ({first_line(exc)})") from exc
+    layer_tensors = {value for source in import_onnx(proto, shape).sources.values()
+                     for value, _ in source.tensors.values()}
+    values = proof_values(proto, layer_tensors)
+    imported = import_onnx(proto, shape, values)  # its outputs: what the proofs compare
+    original = run_values(proto, inputs, values)
+    try:
+        mine = _run_imported(imported, inputs[0], values)
+    except Exception as exc:
+        raise LitError(f"LIT's ONNX import cannot run this file ({first_line(exc)})") from exc
+    if worst_change(original[:1], [mine]) > IMPORT_TOLERANCE:
+        raise LitError(f"LIT's ONNX import does not reproduce this file (off by {worst_change(original[:1], [mine]):.1e} of "
+                       "the largest value); not pruned")
+    example = torch.from_numpy(inputs[0])
+    result = prune(imported.module, example, threshold, round_to, target_macs, target_params, criterion)
+    pruned = write_back(proto, imported, result.model, example)
+    masked = write_back(proto, imported, masked_original(imported.module, result.plan), example)
+    try:
+        got = run_values(pruned, inputs, values)
+    except Exception as exc:
+        raise LitBug(f"ONNX Runtime cannot run the pruned file ({first_line(exc)}); nothing written") from exc
+    error = worst_change(run_values(masked, inputs, values), got)
+    if not error <= SELF_CHECK_TOLERANCE:
+        raise LitBug(f"self-check failed: the pruned ONNX file differs from the masked original by {error:.2e} of "
+                     "the largest value in ONNX Runtime; nothing written")
+    change = worst_change(original, got)
+    shapes_kept = [a.shape for a in run_values(proto, inputs, outputs)[1]] == [a.shape for a in run_values(pruned, inputs, outputs)[1]]
+    if not shapes_kept:
+        raise LitBug("the pruned ONNX file's outputs changed shape; nothing written")
+    result = replace(result, max_output_change=change, self_check_error=error)
+    return OnnxPruneResult(pruned, result, weight_count(proto), weight_count(pruned))
