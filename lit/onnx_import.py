@@ -1,4 +1,4 @@
-"""ONNX -> torch.fx: a graph the pruner already understands (docs/design.md, "Pruning ONNX files").
+"""ONNX -> torch.fx: a graph the pruner already understands (docs/design.md, "ONNX").
 
 Each ONNX node becomes one of:
 - a torch layer holding the node's constant weights (Conv, ConvTranspose, Gemm and MatMul by a
@@ -6,7 +6,7 @@ Each ONNX node becomes one of:
   plan slices, each remembering which initializer or Constant node its tensors came from;
 - a torch op whose channel rule LIT has (Add/Sub/Mul/Div/Max/Min of two tensors, Concat, Flatten,
   GlobalAveragePool, ReduceMean, Reshape to (N, -1));
-- ``OnnxPointwise`` / ``OnnxSpatial``: an op that treats every channel alike and on its own
+- ``OnnxPointwise`` / ``OnnxSpatial`` (``lit.onnx_ops``): an op that treats every channel alike and on its own
   (activations, scalar arithmetic, pools, Resize, Pad over the spatial dims), computed by ONNX Runtime
   itself (a one-node model), so nothing about its arithmetic is reimplemented;
 - ``OnnxOp``: everything else, also computed by ONNX Runtime and kept whole (its
@@ -15,7 +15,6 @@ The torch graph is only for planning; the pruned file is the original graph with
 """
 from __future__ import annotations
 
-import hashlib
 import math
 import re
 from dataclasses import dataclass, field
@@ -25,129 +24,14 @@ import torch
 from torch import fx, nn
 
 from lit.errors import LitError
-from lit.rules import RULES, keep, per_channel_module, pointwise_module, spatial_module
+from lit.onnx_ops import BINARY, ChannelConstant, OnnxOp, OnnxPointwise, OnnxSpatial, outer_scope
 
 POINTWISE = {"Relu", "Sigmoid", "Tanh", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",
              "Softplus", "Softsign", "Abs", "Neg", "Exp", "Log", "Sqrt", "Reciprocal", "Erf", "Floor", "Ceil",
              "Round", "Sign", "Identity", "Dropout", "Cast", "Mish", "Gelu", "ThresholdedRelu", "Shrink",
              "Add", "Sub", "Mul", "Div", "Pow", "Max", "Min"}  # the last ones with scalar constants only
 SPATIAL = {"MaxPool", "AveragePool", "LpPool", "Resize", "Upsample", "Pad", "GlobalMaxPool", "GlobalLpPool"}
-BINARY = {"Add": torch.add, "Sub": torch.sub, "Mul": torch.mul, "Div": torch.div, "Max": torch.maximum,
-          "Min": torch.minimum}
 CHANNEL_CONSTANT = {"Add", "Sub", "Mul", "Div"}
-
-
-def outer_scope(node) -> list[str]:
-    """Values a node's subgraphs (If, Loop, Scan) read from the graph around them: inputs of the one-node
-    model that computes it."""
-    from onnx import AttributeProto
-
-    graphs = [a.g for a in node.attribute if a.type == AttributeProto.GRAPH]
-    graphs += [g for a in node.attribute if a.type == AttributeProto.GRAPHS for g in a.graphs]
-    found: list[str] = []
-    for graph in graphs:
-        local = {i.name for i in graph.input} | {t.name for t in graph.initializer}
-        for inner in graph.node:
-            for name in [*inner.input, *outer_scope(inner)]:
-                if name and name not in local and name not in found:
-                    found.append(name)
-            local.update(inner.output)
-    return found
-
-
-_SESSIONS: dict = {}  # (node and constants digest, opset, input dtypes) -> an ONNX Runtime session
-
-
-class OnnxOp(nn.Module):
-    """One ONNX node, computed by ONNX Runtime on its own (a one-node model per input dtypes); LIT keeps
-    its channels whole."""
-
-    def __init__(self, node, constants: dict[str, np.ndarray], opset: int):
-        super().__init__()
-        from onnx import numpy_helper
-
-        self.op_type = node.op_type
-        self.variable = [name for name in [*node.input, *outer_scope(node)] if name and name not in constants]
-        self.node_bytes = node.SerializeToString()
-        self.constant_bytes = [numpy_helper.from_array(v, n).SerializeToString() for n, v in constants.items()]
-        self.opset, self.outputs = opset, sum(1 for n in node.output if n)
-        self.key = hashlib.sha1(self.node_bytes + b"".join(self.constant_bytes)).hexdigest()
-
-    def _model(self, dtypes: tuple[np.dtype, ...] | None):
-        import onnx
-        from onnx import helper
-
-        node = onnx.NodeProto.FromString(self.node_bytes)
-        inputs = [helper.make_tensor_value_info(n, helper.np_dtype_to_tensor_dtype(d) if dtypes else 0, None)
-                  for n, d in zip(self.variable, dtypes or [None] * len(self.variable))]
-        constants = [onnx.TensorProto.FromString(b) for b in self.constant_bytes]
-        if dtypes and np.dtype(np.float64) in dtypes:  # the self-check's float64 retry: constants follow
-            from onnx import numpy_helper
-
-            constants = [numpy_helper.from_array(numpy_helper.to_array(c).astype(np.float64), c.name)
-                         if c.data_type == onnx.TensorProto.FLOAT else c for c in constants]
-        graph = helper.make_graph([node], "op", inputs, [onnx.ValueInfoProto(name=n) for n in node.output if n],
-                                  constants)
-        return helper.make_model(graph, opset_imports=[helper.make_opsetid("", self.opset)])
-
-    def _session(self, dtypes: tuple[np.dtype, ...]):
-        import onnxruntime as ort
-
-        model = self._model(dtypes)
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-        options.log_severity_level = 3
-        # one thread, no spinning: hundreds of these sessions run between torch's own ops
-        options.intra_op_num_threads = options.inter_op_num_threads = 1
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
-
-    def _reference(self, dtypes: tuple[np.dtype, ...]):
-        import onnx
-        from onnx.reference import ReferenceEvaluator
-
-        return ReferenceEvaluator(onnx.ModelProto.FromString(self._model(dtypes).SerializeToString()))
-
-    def forward(self, *inputs: torch.Tensor):
-        feeds = [x.detach().cpu().numpy() for x in inputs]
-        dtypes = tuple(f.dtype for f in feeds)
-        key = (self.key, self.opset, dtypes)
-        if key not in _SESSIONS:  # shared by copies of the module: the self-check copies the model
-            try:
-                _SESSIONS[key] = self._session(dtypes)
-            except Exception:  # no ONNX Runtime kernel for these dtypes (float64, in the self-check's retry)
-                _SESSIONS[key] = self._reference(dtypes)
-        results = _SESSIONS[key].run(None, dict(zip(self.variable, feeds)))
-        results = [torch.from_numpy(np.array(r)) for r in results]
-        return results[0] if self.outputs == 1 else tuple(results)
-
-
-class OnnxPointwise(OnnxOp):
-    """An ONNX node that maps every element on its own (an activation, arithmetic with a scalar)."""
-
-
-class OnnxSpatial(OnnxOp):
-    """An ONNX node over the dims after the channels (a pool, Resize, Pad of the spatial dims)."""
-
-
-class ChannelConstant(nn.Module):
-    """x (op) c for a constant c with one value per channel (MobileOne's scale and shift, a mean): sliced
-    with the channels like a BatchNorm."""
-
-    def __init__(self, op: str, value: np.ndarray, constant_first: bool):
-        super().__init__()
-        self.op, self.constant_first = op, constant_first
-        self.num_features = value.shape[0]
-        self.register_buffer("value", torch.from_numpy(value.copy()))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        a, b = (self.value, x) if self.constant_first else (x, self.value)
-        return BINARY[self.op](a, b)
-
-
-for _op_class, _rule in ((OnnxOp, keep), (OnnxPointwise, pointwise_module), (OnnxSpatial, spatial_module),
-                         (ChannelConstant, per_channel_module)):
-    RULES.register(_op_class, _rule)  # LIT's own classes: not user rules (lit.rules.REGISTERED)
 
 
 @dataclass

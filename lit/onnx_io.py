@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
+import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -147,9 +149,23 @@ def export(model, example: torch.Tensor, path, opset: int | None = None, exporte
         return _export(model, example, Path(path), opset, exporter, fold)
 
 
+@contextlib.contextmanager
+def _quiet_torch():
+    """The exporters' warnings, prints and torch's own error logs (a refused torch.export logs its trace)."""
+    logger = logging.getLogger("torch")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL + 1)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), \
+                contextlib.redirect_stderr(io.StringIO()):
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        logger.setLevel(level)
+
+
 def _torch_export(model, example, tmp: Path, outputs: list[str], opset, dynamo: bool, fold: bool) -> None:
-    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        warnings.simplefilter("ignore")
+    with _quiet_torch():
         if dynamo:
             shapes = ({0: torch.export.Dim("batch")},)
             torch.onnx.export(model, (example,), str(tmp), dynamo=True, optimize=fold, external_data=False,
@@ -172,8 +188,14 @@ def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporte
             try:
                 _torch_export(model, example, tmp, outputs, opset, True, fold)
                 onnx.checker.check_model(str(tmp))
+                first = onnx.load(str(tmp), load_external_data=False).graph.input[0].type.tensor_type.shape.dim[0]
+                if not first.dim_param:  # its fallback strategies can specialize the batch silently
+                    raise LitError("it fixed the batch dimension to the example's")
             except Exception as exc:  # the torch.export-based exporter refuses some models: say so, go on
-                used.update(exporter="torchscript", reason=first_line(exc, 160))
+                cause = exc
+                while cause.__cause__ is not None:  # the exporter wraps torch.export's own error
+                    cause = cause.__cause__
+                used.update(exporter="torchscript", reason=re.sub(r"\x1b\[[0-9;]*m", "", first_line(cause, 160)))
         if used["exporter"] == "torchscript":
             _torch_export(model, example, tmp, outputs, opset, False, fold)
         proto = onnx.load(str(tmp))

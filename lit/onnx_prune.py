@@ -1,4 +1,4 @@
-"""Pruning an ONNX file (docs/design.md, "Pruning ONNX files"): plan on the imported torch graph, write
+"""Pruning an ONNX file (docs/design.md, "ONNX"): plan on the imported torch graph, write
 the smaller tensors back into the original graph, prove the result in ONNX Runtime.
 
 The written file is the input graph node for node: the same inputs and outputs (names, dtypes,

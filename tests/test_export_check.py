@@ -157,3 +157,38 @@ def test_dict_output_model_through_prune_merge_export_check(tmp_path):
     assert "out" in result.stdout and "aux" in result.stdout and "match" in result.stdout
     pruned = torch.load(tmp_path / "seg.pruned.pt", weights_only=False)
     assert pruned.body[3].out_channels == 10
+
+
+class DataDependent(torch.nn.Module):
+    """Python control flow on a tensor's value: torch.export refuses it, TorchScript tracing records the
+    branch the example takes."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = torch.nn.Conv2d(3, 4, 3, padding=1)
+
+    def forward(self, x):
+        y = self.conv(x)
+        return y * 2 if float(y.mean()) > -1e9 else y
+
+
+def test_export_uses_the_torch_export_based_exporter_and_says_so(trained_like_ckpt, tmp_path, capsys):
+    out = tmp_path / "exported" / "m.onnx"
+    out.parent.mkdir()
+    assert main(["export", str(trained_like_ckpt), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "exporter dynamo" in printed and "refused" not in printed
+    assert main(["check", str(trained_like_ckpt), str(out)]) == 0
+    assert [p.name for p in out.parent.iterdir()] == ["m.onnx"]  # one self-contained file, no stray .data
+
+
+def test_export_falls_back_to_torchscript_where_torch_export_refuses(tmp_path, capsys):
+    from lit.onnx_io import export
+
+    model, x = DataDependent().eval(), torch.randn(1, 3, 8, 8)
+    names = export(model, x, tmp_path / "d.onnx")
+    assert names == ["output"] and names.exporter == "torchscript" and names.fallback_reason
+    session = ort_session(tmp_path / "d.onnx")
+    (y,) = session.run(None, {"input": x.numpy()})
+    with torch.no_grad():
+        np.testing.assert_allclose(y, model(x).numpy(), rtol=1e-5, atol=1e-5)

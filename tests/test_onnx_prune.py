@@ -187,3 +187,14 @@ def test_unknown_standard_ops_keep_their_channels(tmp_path):
     torch.onnx.export(model, (torch.randn(1, 3, 16, 16),), str(src), dynamo=False, input_names=["input"])
     assert main(["prune", str(src), "--thresh", "1e-6", "--round-to", "1", "-o", str(out)]) == 0
     assert weights(out) == weights(src)
+
+
+@needs_zoo
+def test_a_pruned_onnx_file_opens_in_the_viewer(tmp_path, monkeypatch):
+    from test_app import start
+
+    src = planted_onnx("tv/mobilenet_v2", tmp_path / "planted.onnx")
+    out = tmp_path / "pruned.onnx"
+    assert main(["prune", str(src), "--thresh", "1e-6", "-o", str(out)]) == 0
+    app = start(monkeypatch, out)
+    assert not app.error and app.caption[0].value.endswith("onnx")

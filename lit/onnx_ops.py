@@ -1,0 +1,131 @@
+"""The ONNX ops of an imported graph that are not torch layers (docs/design.md, "ONNX"): computed by ONNX
+Runtime itself on a one-node model, so nothing of their arithmetic is reimplemented, and given the
+channel rule that says what they do to channels: ``OnnxPointwise`` (every element on its own),
+``OnnxSpatial`` (over the dims after the channels), ``OnnxOp`` (anything else: kept whole).
+``ChannelConstant`` is the one torch layer here: x (op) a per-channel constant, sliced like a BatchNorm.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import torch
+from torch import nn
+
+from lit.rules import RULES, keep, per_channel_module, pointwise_module, spatial_module
+
+BINARY = {"Add": torch.add, "Sub": torch.sub, "Mul": torch.mul, "Div": torch.div, "Max": torch.maximum,
+          "Min": torch.minimum}
+
+
+def outer_scope(node) -> list[str]:
+    """Values a node's subgraphs (If, Loop, Scan) read from the graph around them: inputs of the one-node
+    model that computes it."""
+    from onnx import AttributeProto
+
+    graphs = [a.g for a in node.attribute if a.type == AttributeProto.GRAPH]
+    graphs += [g for a in node.attribute if a.type == AttributeProto.GRAPHS for g in a.graphs]
+    found: list[str] = []
+    for graph in graphs:
+        local = {i.name for i in graph.input} | {t.name for t in graph.initializer}
+        for inner in graph.node:
+            for name in [*inner.input, *outer_scope(inner)]:
+                if name and name not in local and name not in found:
+                    found.append(name)
+            local.update(inner.output)
+    return found
+
+
+_SESSIONS: dict = {}  # (node and constants digest, opset, input dtypes) -> an ONNX Runtime session
+
+
+class OnnxOp(nn.Module):
+    """One ONNX node, computed by ONNX Runtime on its own (a one-node model per input dtypes); LIT keeps
+    its channels whole."""
+
+    def __init__(self, node, constants: dict[str, np.ndarray], opset: int):
+        super().__init__()
+        from onnx import numpy_helper
+
+        self.op_type = node.op_type
+        self.variable = [name for name in [*node.input, *outer_scope(node)] if name and name not in constants]
+        self.node_bytes = node.SerializeToString()
+        self.constant_bytes = [numpy_helper.from_array(v, n).SerializeToString() for n, v in constants.items()]
+        self.opset, self.outputs = opset, sum(1 for n in node.output if n)
+        self.key = hashlib.sha1(self.node_bytes + b"".join(self.constant_bytes)).hexdigest()
+
+    def _model(self, dtypes: tuple[np.dtype, ...] | None):
+        import onnx
+        from onnx import helper
+
+        node = onnx.NodeProto.FromString(self.node_bytes)
+        inputs = [helper.make_tensor_value_info(n, helper.np_dtype_to_tensor_dtype(d) if dtypes else 0, None)
+                  for n, d in zip(self.variable, dtypes or [None] * len(self.variable))]
+        constants = [onnx.TensorProto.FromString(b) for b in self.constant_bytes]
+        if dtypes and np.dtype(np.float64) in dtypes:  # the self-check's float64 retry: constants follow
+            from onnx import numpy_helper
+
+            constants = [numpy_helper.from_array(numpy_helper.to_array(c).astype(np.float64), c.name)
+                         if c.data_type == onnx.TensorProto.FLOAT else c for c in constants]
+        graph = helper.make_graph([node], "op", inputs, [onnx.ValueInfoProto(name=n) for n in node.output if n],
+                                  constants)
+        return helper.make_model(graph, opset_imports=[helper.make_opsetid("", self.opset)])
+
+    def _session(self, dtypes: tuple[np.dtype, ...]):
+        import onnxruntime as ort
+
+        model = self._model(dtypes)
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        options.log_severity_level = 3
+        # one thread, no spinning: hundreds of these sessions run between torch's own ops
+        options.intra_op_num_threads = options.inter_op_num_threads = 1
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+    def _reference(self, dtypes: tuple[np.dtype, ...]):
+        import onnx
+        from onnx.reference import ReferenceEvaluator
+
+        return ReferenceEvaluator(onnx.ModelProto.FromString(self._model(dtypes).SerializeToString()))
+
+    def forward(self, *inputs: torch.Tensor):
+        feeds = [x.detach().cpu().numpy() for x in inputs]
+        dtypes = tuple(f.dtype for f in feeds)
+        key = (self.key, self.opset, dtypes)
+        if key not in _SESSIONS:  # shared by copies of the module: the self-check copies the model
+            try:
+                _SESSIONS[key] = self._session(dtypes)
+            except Exception:  # no ONNX Runtime kernel for these dtypes (float64, in the self-check's retry)
+                _SESSIONS[key] = self._reference(dtypes)
+        results = _SESSIONS[key].run(None, dict(zip(self.variable, feeds)))
+        results = [torch.from_numpy(np.array(r)) for r in results]
+        return results[0] if self.outputs == 1 else tuple(results)
+
+
+class OnnxPointwise(OnnxOp):
+    """An ONNX node that maps every element on its own (an activation, arithmetic with a scalar)."""
+
+
+class OnnxSpatial(OnnxOp):
+    """An ONNX node over the dims after the channels (a pool, Resize, Pad of the spatial dims)."""
+
+
+class ChannelConstant(nn.Module):
+    """x (op) c for a constant c with one value per channel (MobileOne's scale and shift, a mean): sliced
+    with the channels like a BatchNorm."""
+
+    def __init__(self, op: str, value: np.ndarray, constant_first: bool):
+        super().__init__()
+        self.op, self.constant_first = op, constant_first
+        self.num_features = value.shape[0]
+        self.register_buffer("value", torch.from_numpy(value.copy()))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a, b = (self.value, x) if self.constant_first else (x, self.value)
+        return BINARY[self.op](a, b)
+
+
+for _op_class, _rule in ((OnnxOp, keep), (OnnxPointwise, pointwise_module), (OnnxSpatial, spatial_module),
+                         (ChannelConstant, per_channel_module)):
+    RULES.register(_op_class, _rule)  # LIT's own classes: not user rules (lit.rules.REGISTERED)
