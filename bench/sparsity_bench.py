@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -136,30 +138,32 @@ def main() -> None:
     parser.add_argument("--optimizers", nargs="*", default=["adam", "sgd"])
     parser.add_argument("--budgets", nargs="*", type=float, default=[0.5, 0.3])
     parser.add_argument("--runs", nargs="*", default=list(RUNS), choices=list(RUNS))
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", nargs="*", type=int, default=[0], help="every run once per seed; the table "
+                        "shows the mean and the standard deviation")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", type=Path, default=None, help="append one JSON line per run here")
+    parser.add_argument("--table", nargs="*", type=Path, default=None,
+                        help="print the table of earlier --json files instead of training")
     args = parser.parse_args()
+    if args.table:
+        print_table([json.loads(line) for path in args.table for line in path.read_text().splitlines() if line])
+        return
     if args.threads:
         torch.set_num_threads(args.threads)
-    rows = []
+    records = []
     for task_name, (make_task, models) in TASKS.items():
         chosen = [m for m in models if args.only is None or f"{task_name}/{m}" in args.only]
         task = make_task() if chosen else None
-        for model_name in chosen:
+        for model_name, optimizer, seed in itertools.product(chosen, args.optimizers, args.seeds):
             build = task.models[model_name]
-            for optimizer in args.optimizers:
-                key = {"task": task_name, "model": model_name, "optimizer": optimizer}
-                base = run_base(task, build, optimizer, args.seed)
-                record(args.json, {**key, "run": "none", **base})
-                for budget in args.budgets:
-                    row = {**key, "budget": budget, "none": base}
-                    for run in args.runs:
-                        row[run] = RUNS[run](task, build, optimizer, args.seed, budget)
-                        record(args.json, {**key, "budget": budget, "run": run, **row[run]})
-                    rows.append(row)
-                    print(table_line(row), flush=True)
-    print_table(rows, args.runs)
+            key = {"task": task_name, "model": model_name, "optimizer": optimizer, "seed": seed}
+            records.append({**key, "run": "none", **run_base(task, build, optimizer, seed)})
+            record(args.json, records[-1])
+            for budget, run in itertools.product(args.budgets, args.runs):
+                records.append({**key, "budget": budget, "run": run, **RUNS[run](task, build, optimizer, seed, budget)})
+                record(args.json, records[-1])
+                print(json.dumps(records[-1]), flush=True)
+    print_table(records)
 
 
 def record(path: Path | None, entry: dict) -> None:
@@ -168,26 +172,33 @@ def record(path: Path | None, entry: dict) -> None:
             f.write(json.dumps(entry) + "\n")
 
 
-def _cell(result: dict | None, with_macs: bool = True) -> str:
-    if not result:
+def _cell(results: list[dict], with_macs: bool = True) -> str:
+    if not results:
         return "-"
-    return f"{result['metric']:.1f}" + (f" ({100 * result['macs']:.0f}%)" if with_macs else "")
+    metrics = [r["metric"] for r in results]
+    text = f"{statistics.mean(metrics):.1f}" + (f" ±{statistics.stdev(metrics):.1f}" if len(metrics) > 1 else "")
+    return text + (f" ({100 * statistics.mean(r['macs'] for r in results):.0f}%)" if with_macs else "")
 
 
-def table_line(row: dict) -> str:
-    lit_result = row.get("lit")
-    change = f"{lit_result['change']:.0e}" if lit_result else "-"
-    return (f"| {row['task']} | {row['model']} | {row['optimizer']} | {row['budget']:.0%} | "
-            f"{_cell(row['none'], False)} | {_cell(lit_result)} | {change} | {_cell(row.get('narrow'))} | "
-            f"{_cell(row.get('torch_pruning'))} |")
+def print_table(records: list[dict]) -> None:
+    """One row per task, model, optimizer and budget; each cell the mean over the seeds run (± their
+    standard deviation), MACs left in brackets; the LIT change is the largest over the seeds."""
+    def runs(key, run, budget=None):
+        return [r for r in records if (r["task"], r["model"], r["optimizer"]) == key and r["run"] == run
+                and (budget is None or r.get("budget") == budget)]
 
-
-def print_table(rows: list[dict], runs: list[str]) -> None:
-    print("\n| task | model | optimizer | MACs budget | no sparsity | LIT pruned (MACs left) | LIT output change "
+    print("| task | model | optimizer | MACs budget | seeds | no sparsity | LIT pruned (MACs left) | LIT output change "
           "| narrow from scratch | Torch-Pruning + fine-tune |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for row in rows:
-        print(table_line(row))
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    keys = list(dict.fromkeys((r["task"], r["model"], r["optimizer"]) for r in records))
+    for key in keys:
+        for budget in sorted({r["budget"] for r in records if "budget" in r and (r["task"], r["model"], r["optimizer"]) == key},
+                             reverse=True):
+            lit_runs = runs(key, "lit", budget)
+            change = f"{max(r['change'] for r in lit_runs):.0e}" if lit_runs else "-"
+            seeds = len(runs(key, "none"))
+            print(f"| {' | '.join(key)} | {budget:.0%} | {seeds} | {_cell(runs(key, 'none'), False)} | {_cell(lit_runs)} | "
+                  f"{change} | {_cell(runs(key, 'narrow', budget))} | {_cell(runs(key, 'torch_pruning', budget))} |")
 
 
 if __name__ == "__main__":

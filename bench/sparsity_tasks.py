@@ -154,7 +154,7 @@ def pose_task(samples: int = 2048, size: int = 64) -> Task:
     def loss(model, a, b):
         return F.mse_loss(model(a), b) * 1000.0  # examples/train_shg.py's gain: [0, 1] heatmaps give tiny MSEs
 
-    return Task("pose", {"shg": shg}, images, heatmaps, 16, 400, loss,
+    return Task("pose", {"shg": shg}, images, heatmaps, 16, 1000, loss,
                 lambda m: evaluate(m, 200, size)["pckh@0.5"], {"adam": 2e-3, "sgd": 0.02}, lambda m: list(m.scores))
 
 

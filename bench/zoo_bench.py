@@ -51,10 +51,15 @@ def main() -> None:
         if row.error >= 1e-4:
             wrong.append(name)
         merge = f"{row.merged_folded}/{row.merged_kept}" if args.export else ""
-        check = {None: "", True: "pass", False: "FAIL"}[row.check_passed]
+        check = {None: "", True: "pass", False: "FAIL"}[row.check_passed] + (f" ({row.exporter})" if row.exporter else "")
         print(f"| {name} | {row.params_before / 1e6:.1f}M | {100 * row.removed:.0f}% | {row.error:.1e} | "
               f"{seconds:.1f} | {merge} | {check} | {'; '.join(row.frozen)} |", flush=True)
     exact = sum(r.error < 1e-4 for r in rows)
+    if args.export:
+        passed = [r for r in rows if r.check_passed]
+        print(f"\nexport + lit check: {len(passed)}/{len(names)} pass; "
+              f"{sum(r.exporter == 'dynamo' for r in passed)} by the torch.export-based exporter, "
+              f"{sum(r.exporter == 'torchscript' for r in passed)} by the TorchScript fallback")
     print(f"\nsummary: {len(names)} architectures: {exact} exact, {len(wrong)} wrong, {len(refused)} refused, "
           f"{sum(r.removed >= 0.2 for r in rows)} removing >= 20% of parameters "
           f"({100 * model_zoo.fraction_removing(rows) * len(rows) / max(1, len(names)):.0f}%)")

@@ -151,9 +151,20 @@ class _Importer:
         scalar_rest = len(variable) == 1 and all(self.constants[n].size == 1 for n in ins if n and n != variable[0])
         if op in POINTWISE and scalar_rest and len(node.output) == 1 and ins[0] == variable[0]:
             return self.opaque(index, node, OnnxPointwise)
-        if op in SPATIAL and ins and ins[0] == variable[0] and len(variable) == 1 and len(node.output) == 1:
+        spatial = op in SPATIAL or (op == "Slice" and self.slices_spatial_dims(node))
+        if spatial and ins and ins[0] == variable[0] and len(variable) == 1 and len(node.output) == 1:
             return self.opaque(index, node, OnnxSpatial)  # its rule checks that N and C stay
         return self.opaque(index, node)
+
+    def slices_spatial_dims(self, node) -> bool:
+        """A Slice whose axes are all after the channels (a crop): N and C pass, in order."""
+        rank = self.ranks.get(node.input[0])
+        attrs = _attributes(node)
+        axes = attrs.get("axes") if "axes" in attrs else (
+            self.constants.get(node.input[3]) if len(node.input) > 3 and node.input[3] else None)
+        if rank is None or axes is None:
+            return False
+        return all(int(a) % rank >= 2 for a in np.asarray(axes).reshape(-1))
 
     def flattens_to_rows(self, value: str, shape_name: str, allowzero: int) -> bool:
         """Whether Reshape(value, shape) is flatten(value, 1) at every batch size: shape (0, -1), (-1, F) or

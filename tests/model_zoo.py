@@ -138,6 +138,7 @@ class ZooRow:
     merged_folded: int = 0
     merged_kept: int = 0
     check_passed: bool | None = None
+    exporter: str | None = None  # which exporter wrote the file (lit.onnx_io.export's choice)
 
     @property
     def removed(self) -> float:
@@ -170,11 +171,11 @@ def evaluate(name: str, with_export: bool = False, seed: int = 0) -> ZooRow:
     row = ZooRow(name, count_params(model), count_params(result.model), error,
                  [f"{why} ({n})" for why, n in reasons.most_common(3)], seconds)
     if with_export:
-        row.merged_folded, row.merged_kept, row.check_passed = _merge_and_check(result.model, example)
+        row.merged_folded, row.merged_kept, row.check_passed, row.exporter = _merge_and_check(result.model, example)
     return row
 
 
-def _merge_and_check(model: nn.Module, example: torch.Tensor) -> tuple[int, int, bool]:
+def _merge_and_check(model: nn.Module, example: torch.Tensor) -> tuple[int, int, bool, str]:
     import tempfile
     from pathlib import Path
 
@@ -186,10 +187,10 @@ def _merge_and_check(model: nn.Module, example: torch.Tensor) -> tuple[int, int,
     merged = merge_batchnorm(model, example)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.onnx"
-        export(merged.model, example, path)
+        exported = export(merged.model, example, path, fold=True)  # as `lit export` does
         inputs = np.random.default_rng(0).standard_normal((2, *example.shape[1:])).astype(np.float32)
         rows = parity_check(model, path, inputs, 1e-4, 1e-4)
-    return len(merged.folded), len(merged.kept), all(r.passed for r in rows)
+    return len(merged.folded), len(merged.kept), all(r.passed for r in rows), exported.exporter
 
 
 def available() -> bool:

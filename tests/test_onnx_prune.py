@@ -103,15 +103,16 @@ class ConvBN(nn.Module):
         super().__init__()
         self.a, self.bn = nn.Conv2d(3, 8, 3, padding=1), nn.BatchNorm2d(8)
         self.b, self.bn2 = nn.Conv2d(8, 4, 3, padding=1, bias=False), nn.BatchNorm2d(4)
+        self.up, self.bn3 = nn.ConvTranspose2d(4, 6, 2, stride=2, groups=2), nn.BatchNorm2d(6)
 
     def forward(self, x):
-        return self.bn2(self.b(torch.relu(self.bn(self.a(x)))))
+        return self.bn3(self.up(self.bn2(self.b(torch.relu(self.bn(self.a(x)))))))
 
 
 def bn_onnx(path: Path) -> Path:
     torch.manual_seed(0)
     model = ConvBN().eval()
-    for bn in (model.bn, model.bn2):
+    for bn in (model.bn, model.bn2, model.bn3):
         bn.running_mean.normal_()
         bn.running_var.uniform_(0.5, 2)
         bn.weight.data.uniform_(0.5, 2)
@@ -122,10 +123,10 @@ def bn_onnx(path: Path) -> Path:
 
 def test_merge_folds_batchnormalization_in_the_file_and_check_compares_two_files(tmp_path, capsys):
     src = bn_onnx(tmp_path / "bn.onnx")
-    assert sum(n.op_type == "BatchNormalization" for n in onnx.load(str(src)).graph.node) == 2
+    assert sum(n.op_type == "BatchNormalization" for n in onnx.load(str(src)).graph.node) == 3
     out = tmp_path / "merged.onnx"
-    assert main(["merge", str(src), "-o", str(out)]) == 0
-    assert "folded 2 BatchNormalization" in capsys.readouterr().out
+    assert main(["merge", str(src), "-o", str(out)]) == 0  # into a Conv, a Conv without bias, a grouped ConvTranspose
+    assert "folded 3 BatchNormalization" in capsys.readouterr().out
     assert not any(n.op_type == "BatchNormalization" for n in onnx.load(str(out)).graph.node)
     assert main(["check", str(src), str(out)]) == 0  # ORT with every optimization off, both files
     other = bn_onnx(tmp_path / "other.onnx")
@@ -198,3 +199,30 @@ def test_a_pruned_onnx_file_opens_in_the_viewer(tmp_path, monkeypatch):
     assert main(["prune", str(src), "--thresh", "1e-6", "-o", str(out)]) == 0
     app = start(monkeypatch, out)
     assert not app.error and app.caption[0].value.endswith("onnx")
+
+
+def test_a_spatial_crop_passes_channels_a_channel_reversal_keeps_them(tmp_path):
+    """Slice over H and W is a crop: the channels before it can go; Slice with step -1 over the channels
+    keeps its shape but reorders them, so it must keep them."""
+    class Net(nn.Module):
+        def __init__(self, flip):
+            super().__init__()
+            self.flip, self.a, self.b = flip, nn.Conv2d(3, 8, 3, padding=1), nn.Conv2d(8, 4, 1)
+
+        def forward(self, x):
+            y = self.a(x)
+            return self.b(y.flip(1) if self.flip else y[:, :, 1:-1, 2:])
+
+    removed = {}
+    for flip in (False, True):
+        model = Net(flip).eval()
+        with torch.no_grad():
+            model.b.weight[:, :4] = 0.0
+        src, out = tmp_path / f"s{flip}.onnx", tmp_path / f"p{flip}.onnx"
+        torch.onnx.export(model, (torch.randn(1, 3, 16, 16),), str(src), dynamo=False, input_names=["input"])
+        assert any(n.op_type == "Slice" for n in onnx.load(str(src)).graph.node)
+        assert main(["prune", str(src), "--thresh", "1e-6", "--round-to", "1", "-o", str(out)]) == 0
+        removed[flip] = weights(src) - weights(out)
+        x = np.random.default_rng(0).standard_normal((1, 3, 16, 16)).astype(np.float32)
+        assert np.allclose(run(src, x)[0], run(out, x)[0], atol=1e-5)
+    assert removed[False] > 0 and removed[True] == 0
