@@ -62,3 +62,23 @@ def test_pipeline_quick(tmp_path):
         assert set(doc[stage]) == {"params", "macs", "pckh@0.5", "median_error", "ort_ms", "ort_ms_1thread"}
     assert set(doc["check"]) == {"max_rel_err"} and doc["check"]["max_rel_err"] < 1e-4
     assert doc["pruned"]["params"] < doc["original"]["params"]
+
+
+def test_train_shg_uses_the_librarys_schedule():
+    """examples/train_shg.py --target-macs: the library's schedule, a few steps on a small SHG."""
+    import torch
+
+    import lit
+    from examples.train_shg import train
+    from lit.models.hourglass import StackedHourglass
+
+    from helpers import SMALL_SHG
+
+    torch.manual_seed(0)
+    model = StackedHourglass(**SMALL_SHG)
+    log = train(model, steps=12, batch_size=2, size=64, target_macs=0.5, log_every=4)
+    assert log["steps"] == 12 and "target 50%" in log["sparsity"]
+    result = lit.prune(model, torch.randn(1, 2, 64, 64), threshold=1e-9, round_to=1)
+    assert result.macs_after <= 0.52 * result.macs_before and result.max_output_change < 1e-5
+    with pytest.raises(ValueError, match="give steps"):
+        train(StackedHourglass(**SMALL_SHG), minutes=0.1, target_macs=0.5, size=64)
