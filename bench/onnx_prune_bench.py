@@ -7,9 +7,10 @@ Rows:
 - torchvision ResNet-18 and MobileNetV2 (random init, BatchNorm statistics randomized) with dead
   channels planted in every reader, exported by torch's TorchScript-based and torch.export-based
   exporters with their defaults (BatchNorm folded by the exporter), pruned at a threshold only exact
-  zeros pass (round-to 1);
+  zeros pass;
 - the trained PaddleOCR models in the rapidocr-onnxruntime wheel (det, cls, rec: weights in
-  Constant nodes, dynamic spatial dims), pruned at the default threshold 0.05 (round-to 8).
+  Constant nodes, dynamic spatial dims), pruned at the default threshold 0.05;
+both at `lit prune`'s default round-to 8 (the channels given back are zero ones: still exact).
 Columns: weights and conv/linear output channels before -> after, prune time (import, plan,
 write-back, both proofs), the largest output change against the input file in ONNX Runtime (at the
 values the proofs compare), and ONNX Runtime latency before/after (all optimizations on, 2
@@ -18,7 +19,9 @@ threads, paired in one process: a ratio, measured with the machine otherwise idl
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
+import io
 import sys
 import tempfile
 import time
@@ -65,8 +68,9 @@ def planted(name: str, path: Path, dynamo: bool) -> tuple[Path, None, float]:
     model_zoo.plant_dead_channels(model, example)
     kwargs = dict(dynamic_shapes=({0: torch.export.Dim("batch")},)) if dynamo else dict(
         dynamic_axes={"input": {0: "batch"}, "output": {0: "batch"}})
-    torch.onnx.export(model, (example,), str(path), dynamo=dynamo, input_names=["input"], output_names=["output"],
-                      **kwargs)
+    with contextlib.redirect_stdout(io.StringIO()):  # the torch.export-based exporter reports its steps
+        torch.onnx.export(model, (example,), str(path), dynamo=dynamo, input_names=["input"],
+                          output_names=["output"], **kwargs)
     return path, None, 1e-6
 
 
@@ -108,7 +112,7 @@ def main() -> None:
             path, shape, threshold = made
             proto = onnx.load(str(path))
             start = time.perf_counter()
-            done = prune_onnx(proto, shape, threshold, round_to=1 if threshold < 1e-3 else 8)
+            done = prune_onnx(proto, shape, threshold, round_to=8)  # lit prune's default
             seconds = time.perf_counter() - start
             shape = onnx_input_shape(proto, shape)
             times = paired({"before": latency(proto, shape),

@@ -1,6 +1,6 @@
 """Sparsity training against its alternatives, in loops nobody tuned for it (issue 19).
 
-    python bench/sparsity_bench.py                       # every task, model, optimizer, budget (~1 h on 2 cores)
+    python bench/sparsity_bench.py                       # every task, model, optimizer, budget (~2 h on 2 cores)
     python bench/sparsity_bench.py --only digits/resnet --optimizers adam --budgets 0.3 --json out.jsonl
 
 Per task (bench/sparsity_tasks.py), model, optimizer (Adam at a constant lr; SGD with momentum,

@@ -1,8 +1,8 @@
 """The tasks of bench/sparsity_bench.py: data that installs offline, models written here, a plain loop.
 
 - ``digits``: scikit-learn's handwritten digits (1,797 real 8x8 scans, shipped in its wheel), 10
-  classes, a fixed 1,347 / 450 split; metric: test accuracy (%).
-- ``pose``: the synthetic depth + IR pose data of examples/synthetic_pose.py at 64x64, 8 heatmaps;
+  classes, a fixed 1,347 / 450 split, 440 steps of batch 64; metric: test accuracy (%).
+- ``pose``: the synthetic depth + IR pose data of examples/synthetic_pose.py at 64x64, 8 heatmaps, 1,000 steps;
   metric: PCKh@0.5 (%) on 200 held-out samples (examples/evaluate.py).
 
 Models take a width multiplier, so that the same design narrowed to a budget can be trained from

@@ -168,7 +168,9 @@ def _torch_export(model, example, tmp: Path, outputs: list[str], opset, dynamo: 
     with _quiet_torch():
         if dynamo:
             shapes = ({0: torch.export.Dim("batch")},)
-            torch.onnx.export(model, (example,), str(tmp), dynamo=True, optimize=fold, external_data=False,
+            # torch.export specializes dims of size 1: a batch-1 example would fix the batch or fail
+            sample = example if example.shape[0] > 1 else torch.cat([example, example])
+            torch.onnx.export(model, (sample,), str(tmp), dynamo=True, optimize=fold, external_data=False,
                               input_names=["input"],
                               output_names=outputs, dynamic_shapes=shapes, opset_version=opset, verbose=False)
         else:

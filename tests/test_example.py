@@ -69,9 +69,9 @@ def test_train_shg_uses_the_librarys_schedule():
     import torch
 
     import lit
-    from examples.train_shg import train
     from lit.models.hourglass import StackedHourglass
 
+    from examples.train_shg import train
     from helpers import SMALL_SHG
 
     torch.manual_seed(0)
