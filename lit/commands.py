@@ -102,12 +102,18 @@ def run_prune(args) -> int:
     return 0
 
 
+def _require_onnx_output(out) -> None:
+    if out.suffix.lower() != ".onnx":
+        raise LitError(f"output {out} must end in .onnx: the input is an ONNX file and so is the output")
+
+
 def _prune_onnx_file(args, out, plan_path, say) -> int:
     """`lit prune MODEL.onnx`: the same report, a pruned ONNX file proved in ONNX Runtime."""
     from lit.fileio import atomic_write, atomic_write_text
     from lit.onnx_prune import prune_onnx
     from lit.prune import summary_lines, to_json
 
+    _require_onnx_output(out)
     loaded = _load(args)  # external data beside the file is read in (and checked); the output is one file
     done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, args.target_macs,
                       args.target_params, args.criterion)
@@ -163,6 +169,7 @@ def _merge_onnx_file(args, out, say) -> int:
     from lit.fileio import atomic_write
     from lit.onnx_merge import merge_onnx
 
+    _require_onnx_output(out)
     result = merge_onnx(_load(args).onnx_model, args.input_shape)
     say(f"folded {len(result.folded)} BatchNormalization nodes into the Conv before them")
     for bn, why in result.kept:

@@ -226,3 +226,12 @@ def test_a_spatial_crop_passes_channels_a_channel_reversal_keeps_them(tmp_path):
         x = np.random.default_rng(0).standard_normal((1, 3, 16, 16)).astype(np.float32)
         assert np.allclose(run(src, x)[0], run(out, x)[0], atol=1e-5)
     assert removed[False] > 0 and removed[True] == 0
+
+
+def test_an_onnx_input_gives_an_onnx_output(tmp_path, capsys):
+    src = bn_onnx(tmp_path / "bn.onnx")
+    for command in ("prune", "merge"):
+        assert main([command, str(src), "-o", str(tmp_path / "out.pt")]) == 2
+        assert "must end in .onnx" in capsys.readouterr().err
+    assert main(["prune", str(src), "--dry-run"]) == 0 and not (tmp_path / "bn.pruned.onnx").exists()
+    assert main(["merge", str(src)]) == 0 and (tmp_path / "bn.merged.onnx").exists()
