@@ -141,15 +141,14 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
     options = ort.SessionOptions()
     options.graph_optimization_level = levels[optimize]
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     options.enable_profiling, options.profile_file_prefix = True, str(Path(path).with_suffix("")) + "_profile"
     options.log_severity_level = 3
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    for _ in range(warmup):
+    start = time.perf_counter()  # over the same runs the profile holds (warm-up included), so that the
+    for _ in range(warmup + runs):  # layers' shares of a run add up to at most 100% even on a busy machine
         session.run(None, feed)
-    start = time.perf_counter()
-    for _ in range(runs):
-        session.run(None, feed)
-    wall = (time.perf_counter() - start) / runs * 1e3
+    wall = (time.perf_counter() - start) / (runs + warmup) * 1e3
     profile = Path(session.end_profiling())
     events = json.loads(profile.read_text())
     profile.unlink()

@@ -1,4 +1,6 @@
 """Fixtures shared by the test modules (plain helpers live in helpers.py)."""
+import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -35,3 +37,22 @@ def graded_ckpt(tmp_path) -> Path:
     path = tmp_path / "graded.pt"
     save_model_checkpoint(model, path, SMALL_SHAPE)
     return path
+
+
+# ONNX Runtime sessions made in Streamlit's script threads (the viewer's time measurement, in the
+# AppTest tests) can abort the interpreter's teardown after every test has run ("terminate called
+# without an active exception", exit 134; tests/test_costs.py alone: 2 runs in 6, at b0e2b82 too). The
+# results are final by then: the process leaves with pytest's own exit status instead.
+_EXIT_STATUS: list[int] = []
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT_STATUS.append(int(exitstatus))
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    if _EXIT_STATUS:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT_STATUS[-1])
