@@ -60,22 +60,34 @@ def _layer_weight(gm: fx.GraphModule, node: fx.Node):
     return None, None
 
 
-def plan_macs(gm: fx.GraphModule, the_plan: PrunePlan) -> int:
-    """The MACs a model pruned by ``the_plan`` would have, without building it (exact: each layer's
-    MACs scale with its kept inputs and outputs)."""
-    total = 0.0
+def layer_macs(gm: fx.GraphModule) -> dict[str | None, int]:
+    """MACs per sample of every conv/linear call, summed per owning module (None: a call no module owns)."""
+    found: dict[str | None, int] = {}
     for node in gm.graph.nodes:
         macs = node_macs(gm, node)
         if macs:
-            total += macs * the_plan.kept_cost_share(layer_owner(gm, node))
-    return int(round(total))
+            owner = layer_owner(gm, node)
+            found[owner] = found.get(owner, 0) + macs
+    return found
+
+
+def layer_params(gm: fx.GraphModule) -> dict[str, int]:
+    """The parameters each module of the traced model holds itself."""
+    model = gm.meta.get("source", gm)
+    return {name: own for name, module in model.named_modules() if (own := own_params(module))}
+
+
+def kept_cost(costs: dict[str | None, float], the_plan: PrunePlan) -> float:
+    """What of per-module ``costs`` (MACs or parameters) a model pruned by ``the_plan`` keeps."""
+    return sum(cost * the_plan.kept_cost_share(name) for name, cost in costs.items())
+
+
+def plan_macs(gm: fx.GraphModule, the_plan: PrunePlan) -> int:
+    """The MACs a model pruned by ``the_plan`` would have, without building it (exact: each layer's
+    MACs scale with its kept inputs and outputs)."""
+    return int(round(kept_cost(layer_macs(gm), the_plan)))
 
 
 def plan_params(gm: fx.GraphModule, the_plan: PrunePlan) -> int:
     """The parameter count a model pruned by ``the_plan`` would have, without building it."""
-    model = gm.meta.get("source", gm)
-    total = 0.0
-    for name, module in model.named_modules():
-        own = own_params(module)
-        total += own * the_plan.kept_cost_share(name) if own else 0
-    return int(round(total))
+    return int(round(kept_cost(layer_params(gm), the_plan)))

@@ -72,16 +72,10 @@ class OnnxOp(nn.Module):
         return helper.make_model(graph, opset_imports=[helper.make_opsetid("", self.opset)])
 
     def _session(self, dtypes: tuple[np.dtype, ...]):
-        import onnxruntime as ort
+        from lit.onnx_io import ort_session
 
-        model = self._model(dtypes)
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-        options.log_severity_level = 3
         # one thread, no spinning: hundreds of these sessions run between torch's own ops
-        options.intra_op_num_threads = options.inter_op_num_threads = 1
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+        return ort_session(self._model(dtypes).SerializeToString(), threads=1)
 
     def _reference(self, dtypes: tuple[np.dtype, ...]):
         import onnx

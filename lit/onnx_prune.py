@@ -153,17 +153,16 @@ def proof_values(proto, layer_tensors: set[str]) -> list[str]:
 
 
 def _session(proto, values: list[str]):
+    """ONNX Runtime (every optimization off) on ``proto`` with ``values`` added to its outputs."""
     import onnx
-    import onnxruntime as ort
+
+    from lit.onnx_io import ort_session
 
     extended = onnx.ModelProto()
     extended.CopyFrom(proto)
     declared = {o.name for o in extended.graph.output}
     extended.graph.output.extend(onnx.ValueInfoProto(name=v) for v in values if v not in declared)
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    options.log_severity_level = 3
-    return ort.InferenceSession(extended.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    return ort_session(extended.SerializeToString())
 
 
 def run_values(proto, inputs: list[np.ndarray], values: list[str]) -> list[list[np.ndarray]]:

@@ -13,11 +13,8 @@ import torch
 from torch import fx
 
 from lit.channels import ChannelGraph
-from lit.macs import node_macs, own_params
+from lit.macs import count_params, layer_macs, layer_params
 from lit.planner import Planner
-from lit.trace import layer_owner, source_module
-
-MEASURES = ("macs", "params")
 
 
 class ClassCosts:
@@ -27,19 +24,13 @@ class ClassCosts:
     def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, roots: list[int], measure: str = "macs"):
         self.planner = Planner(gm, graph=graph)
         self.roots = roots
-        cost: Counter[str] = Counter()
         if measure == "macs":
-            for node in gm.graph.nodes:
-                macs = node_macs(gm, node)
-                if macs:
-                    cost[layer_owner(gm, node) or ""] += macs
+            cost = layer_macs(gm)
             self.total = float(sum(cost.values()))
         else:
-            model = gm.meta.get("source", gm)
-            self.total = float(sum(p.numel() for p in model.parameters()))
-            for name in graph.layers:
-                cost[name] = own_params(source_module(gm, name))
-        self.layer_cost = {name: float(cost[name]) for name in graph.layers if cost[name]}
+            cost = layer_params(gm)
+            self.total = float(count_params(gm.meta.get("source", gm)))
+        self.layer_cost = {name: float(cost[name]) for name in graph.layers if cost.get(name)}
         self.saving = self._savings(graph)
 
     def _savings(self, graph: ChannelGraph) -> torch.Tensor:

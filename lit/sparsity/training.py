@@ -94,8 +94,8 @@ class ChannelSparsity:
             self.gm = trace_for_channels(self.model, example)  # shares the model's modules: sees every update
         self.graph = build_channel_graph(self.gm)
         self.roots = self.graph.prunable_classes()
-        self.parts = ClassParts(self.gm, self.graph, {root: k for k, root in enumerate(self.roots)},
-                                include_producers)
+        self.position = {root: k for k, root in enumerate(self.roots)}  # class root -> its index here
+        self.parts = ClassParts(self.gm, self.graph, self.position, include_producers)
         count = len(self.roots)
         self.dead = torch.zeros(count, dtype=torch.bool)  # at zero, and kept there
         self.fading = torch.zeros(count, dtype=torch.long)  # steps left until a removed class reaches zero
@@ -200,7 +200,7 @@ class ChannelSparsity:
         """Set to zero (and keep there) every class that ``lit prune --thresh threshold`` would remove, so
         that prune changes nothing. Returns how many classes it zeroed."""
         removed, _ = backtrace(Usage(self.gm, self.graph), self.graph, threshold)  # today's weights
-        position = {root: k for k, root in enumerate(self.roots)}
+        position = self.position
         newly = [position[root] for root in removed if root in position and not self.dead[position[root]]]
         if newly:
             self.dead[torch.tensor(newly, dtype=torch.long)] = True
