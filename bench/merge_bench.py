@@ -17,7 +17,7 @@ import torch
 
 from lit.merge import merge_batchnorm
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE
-from lit.onnx_io import export, ort_session, parity_check
+from lit.onnx.io import export, ort_session, parity_check
 from lit.timing import paired
 
 from common import randomized_shg

@@ -33,8 +33,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from lit.onnx_io import ort_session  # noqa: E402
-from lit.onnx_prune import onnx_input_shape, prune_onnx, weight_count  # noqa: E402
+from lit.onnx.io import ort_session  # noqa: E402
+from lit.onnx.prune import onnx_input_shape, prune_onnx, weight_count  # noqa: E402
 from lit.timing import paired  # noqa: E402
 
 import model_zoo  # noqa: E402
@@ -42,9 +42,9 @@ import model_zoo  # noqa: E402
 
 def channels(proto) -> int:
     """Output channels of every Conv, ConvTranspose and Gemm/MatMul by a constant."""
-    from lit.onnx_import import constants_of
+    from lit.onnx.graph import OnnxGraph
 
-    constants = constants_of(proto)
+    constants = OnnxGraph(proto).constants
     total = 0
     for node in proto.graph.node:
         weight = constants.get(node.input[1]) if len(node.input) > 1 else None

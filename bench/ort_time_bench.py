@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from lit import EXAMPLE_MODEL, load, merge, prune  # noqa: E402
 from lit.cost import profile_onnx  # noqa: E402
-from lit.onnx_io import export  # noqa: E402
+from lit.onnx.io import export  # noqa: E402
 
 from examples.evaluate import VALIDATION_SEED  # noqa: E402
 from examples.synthetic_pose import batch  # noqa: E402

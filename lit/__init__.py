@@ -32,8 +32,8 @@ from lit.load import LoadedModel, load  # noqa: E402
 from lit.macs import count_params  # noqa: E402
 from lit.merge import MergeResult  # noqa: E402
 from lit.merge import merge_batchnorm as merge
-from lit.onnx_io import OutputComparison  # noqa: E402
-from lit.onnx_io import export as export_onnx
+from lit.onnx.io import OutputComparison  # noqa: E402
+from lit.onnx.io import export as export_onnx
 from lit.plan import PrunePlan  # noqa: E402
 from lit.prune import PruneResult, prune  # noqa: E402
 from lit.report import LayerReport  # noqa: E402

@@ -9,7 +9,7 @@ from torch import nn
 
 from lit.layers import layers_of_module
 from lit.load import LoadedModel, load
-from lit.onnx_io import OutputComparison, parity_check
+from lit.onnx.io import OutputComparison, parity_check
 from lit.report import LayerReport, require_layers
 from lit.report import analyze as analyze_layers
 from lit.significance import DEFAULT_THRESHOLD
@@ -35,7 +35,7 @@ def check_onnx(model: nn.Module, onnx_path: str | Path, inputs: np.ndarray | tor
         if input_shape is None:
             import onnxruntime  # noqa: F401  (the file's declared input shape)
 
-            from lit.onnx_io import ort_session
+            from lit.onnx.io import ort_session
 
             declared = ort_session(onnx_path).get_inputs()[0].shape
             input_shape = tuple(d if isinstance(d, int) else 1 for d in declared)

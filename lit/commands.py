@@ -110,7 +110,7 @@ def _require_onnx_output(out) -> None:
 def _prune_onnx_file(args, out, plan_path, say) -> int:
     """`lit prune MODEL.onnx`: the same report, a pruned ONNX file proved in ONNX Runtime."""
     from lit.fileio import atomic_write, atomic_write_text
-    from lit.onnx_prune import prune_onnx
+    from lit.onnx.prune import prune_onnx
     from lit.prune import summary_lines, to_json
 
     _require_onnx_output(out)
@@ -167,7 +167,7 @@ def run_merge(args) -> int:
 def _merge_onnx_file(args, out, say) -> int:
     """`lit merge MODEL.onnx`: BatchNormalization folded into the Conv before it, in the file."""
     from lit.fileio import atomic_write
-    from lit.onnx_merge import merge_onnx
+    from lit.onnx.merge import merge_onnx
 
     _require_onnx_output(out)
     result = merge_onnx(_load(args).onnx_model, args.input_shape)
@@ -193,7 +193,7 @@ def _print_merge(result, say=print) -> None:
 def run_export(args) -> int:
     from lit.fileio import check_output, derived_path
     from lit.merge import merge_batchnorm
-    from lit.onnx_io import export
+    from lit.onnx.io import export
 
     out = args.output or derived_path(args.model, "merged" if not args.no_merge else "unmerged", ".onnx")
     if out.suffix.lower() != ".onnx":
@@ -213,7 +213,7 @@ def run_export(args) -> int:
 
 
 def run_check(args) -> int:
-    from lit.onnx_io import parity_check
+    from lit.onnx.io import parity_check
     from lit.trace import require_shape
 
     if args.samples < 1:
@@ -223,7 +223,7 @@ def run_check(args) -> int:
     if not args.onnx.exists():
         raise LitError(f"{args.onnx}: no such file")
     if args.model.suffix.lower() == ".onnx":  # two ONNX files: the first is the reference
-        from lit.onnx_prune import onnx_input_shape
+        from lit.onnx.prune import onnx_input_shape
 
         reference = _load(args).onnx_model
         module, shape = reference, args.input_shape or onnx_input_shape(reference, None)

@@ -22,7 +22,7 @@ from torch import fx, nn
 
 from lit.macs import count_params, node_macs, own_params
 from lit.modes import evaluating
-from lit.onnx_io import export
+from lit.onnx.io import export
 from lit.plan import PrunePlan
 from lit.trace import layer_owner, trace
 
@@ -162,7 +162,7 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
 
 def wall_ms(path: Path, feed: dict, threads: int, runs: int, warmup: int = 5) -> float:
     """Wall time per run at ORT's full optimization (the NCHWc layout pass included), profiler off."""
-    from lit.onnx_io import ort_session
+    from lit.onnx.io import ort_session
 
     session = ort_session(path, optimize=True, threads=threads)
     for _ in range(warmup):

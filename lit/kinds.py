@@ -13,6 +13,8 @@ one line in ``KINDS``; a rule (``lit.rules``) decides which modules are of which
 - ``depthwise``: groups == in == out channels: channel c in, channel c out.
 - ``per_channel``: one entry per channel on dim 0 of each own tensor (BatchNorm, InstanceNorm,
   PReLU, a learned per-channel scale).
+- ``pieces``: no tensors, but bounds: a split or slice along the channels (ONNX Split/Slice) whose
+  sizes follow the channels each piece keeps.
 """
 from __future__ import annotations
 
@@ -236,8 +238,33 @@ class PerChannel(LayerKind):
         return [ChannelEntries(p, 0, "in") for _, p in self._own_tensors(module, width) if isinstance(p, nn.Parameter)]
 
 
-DENSE, GROUPED, DEPTHWISE, PER_CHANNEL = Dense(), Grouped(), Depthwise(), PerChannel()
-KINDS: dict[str, LayerKind] = {kind.name: kind for kind in (DENSE, GROUPED, DEPTHWISE, PER_CHANNEL)}
+class Pieces(LayerKind):
+    """A module that cuts its input's channels into contiguous pieces (``module.pieces``: (start, stop)
+    per output): its inputs are every channel, its outputs the channels the pieces hold, in order.
+    Slicing recomputes the bounds from the kept channels, so each piece may lose its own."""
+
+    name = "pieces"
+    conv_or_linear = False
+
+    def widths(self, module):
+        return module.width, sum(stop - start for start, stop in module.pieces)
+
+    def slice(self, module, rows, cols):
+        kept = set(cols)
+        before = [sum(1 for c in range(start) if c in kept) for start, _ in module.pieces]
+        sizes = [sum(1 for c in range(start, stop) if c in kept) for start, stop in module.pieces]
+        module.pieces = [(b, b + n) for b, n in zip(before, sizes)]
+        module.width = len(cols)
+
+    def kept_share(self, kept_in, kept_out):
+        return 0.0  # no weights, no MACs
+
+    def entries(self, module, producers):
+        return []
+
+
+DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, PIECES = Dense(), Grouped(), Depthwise(), PerChannel(), Pieces()
+KINDS: dict[str, LayerKind] = {kind.name: kind for kind in (DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, PIECES)}
 
 
 def kind_named(name: str) -> LayerKind:

@@ -50,7 +50,7 @@ class LoadedModel:
         """The weighted layers, read once (for ONNX this converts every initializer)."""
         if self._layers is None:
             if self.kind == "onnx":
-                from lit.onnx_io import layers_of_onnx
+                from lit.onnx.io import layers_of_onnx
 
                 self._layers = layers_of_onnx(self.onnx_model)
             elif self.kind == "torchscript":

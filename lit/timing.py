@@ -24,7 +24,7 @@ def ort_latencies(models: dict, example, repeats: int, threads: int = 2) -> dict
     import tempfile
     from pathlib import Path
 
-    from lit.onnx_io import export, ort_session
+    from lit.onnx.io import export, ort_session
 
     with tempfile.TemporaryDirectory() as tmp:
         sessions = {}

@@ -138,7 +138,7 @@ class ZooRow:
     merged_folded: int = 0
     merged_kept: int = 0
     check_passed: bool | None = None
-    exporter: str | None = None  # which exporter wrote the file (lit.onnx_io.export's choice)
+    exporter: str | None = None  # which exporter wrote the file (lit.onnx.io.export's choice)
 
     @property
     def removed(self) -> float:
@@ -182,7 +182,7 @@ def _merge_and_check(model: nn.Module, example: torch.Tensor) -> tuple[int, int,
     import numpy as np
 
     from lit.merge import merge_batchnorm
-    from lit.onnx_io import export, parity_check
+    from lit.onnx.io import export, parity_check
 
     merged = merge_batchnorm(model, example)
     with tempfile.TemporaryDirectory() as tmp:

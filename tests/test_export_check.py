@@ -11,7 +11,7 @@ from lit.checkpoint import save_model_checkpoint
 from lit.cli import main
 from lit.load import load
 from lit.models.hourglass import StackedHourglass
-from lit.onnx_io import ort_session
+from lit.onnx.io import ort_session
 
 from helpers import SMALL_SHAPE, SMALL_SHG, run_lit
 
@@ -183,7 +183,7 @@ def test_export_uses_the_torch_export_based_exporter_and_says_so(trained_like_ck
 
 
 def test_export_falls_back_to_torchscript_where_torch_export_refuses(tmp_path, capsys):
-    from lit.onnx_io import export
+    from lit.onnx.io import export
 
     model, x = DataDependent().eval(), torch.randn(1, 3, 8, 8)
     names = export(model, x, tmp_path / "d.onnx")

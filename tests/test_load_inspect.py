@@ -100,9 +100,9 @@ def test_onnx_initializers(tmp_path, capsys):
     torch.onnx.export(Net().eval(), (torch.randn(1, 3, 8, 8),), str(path), dynamo=False, do_constant_folding=False)
     doc = inspect_json(path, capsys=capsys)
     assert_schema(doc)
-    conv = next(layer for layer in doc["layers"] if layer["name"] == "conv.weight")
+    conv = next(layer for layer in doc["layers"] if layer["name"] == "conv")  # module paths, as in PyTorch
     assert conv["type"] == "Conv" and conv["unused_channels"] == [1] and conv["unused_filters"] == [6]
-    dw = next(layer for layer in doc["layers"] if layer["name"] == "dw.weight")
+    dw = next(layer for layer in doc["layers"] if layer["name"] == "dw")
     assert dw["groups"] == 8
     assert any(layer["type"] == "ConvTranspose" and layer["filters"] == 4 for layer in doc["layers"])
 
@@ -117,7 +117,7 @@ def test_onnx_constant_node_weights(tmp_path, capsys):
     path = tmp_path / "const.onnx"
     onnx.save(helper.make_model(graph), str(path))
     doc = inspect_json(path, capsys=capsys)
-    assert [(layer["name"], layer["unused_channels"]) for layer in doc["layers"]] == [("conv_w", [1])]
+    assert [(layer["name"], layer["unused_channels"]) for layer in doc["layers"]] == [("w", [1])]  # its weight's name
 
 
 def test_layer_filter_and_json_file(tmp_path, capsys):

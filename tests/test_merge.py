@@ -108,7 +108,7 @@ def test_original_model_is_untouched(small_shg):
 def test_batchnorm_subclass_with_activation_folds_and_keeps_its_activation(tmp_path):
     import onnx
 
-    from lit.onnx_io import export
+    from lit.onnx.io import export
 
     import zoo
 

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 from torch import fx
 
 from lit.channels import Channels
+from lit.kinds import PIECES
 from lit.rules.base import norm_dim, one_tensor_call
 from lit.trace import node_arg
 
@@ -169,6 +170,22 @@ def split(b: Builder, node: fx.Node) -> Channels | None:
         b.parts[node] = [Channels(chans.ids, chans.dim - (dim < chans.dim))] * len(pieces)
     else:
         b.parts[node] = [chans] * len(pieces)
+    return None
+
+
+def pieces_module(b: Builder, node: fx.Node) -> Channels | None:
+    """A module that cuts its input's channels (dim 1) into pieces (``module.pieces``: (start, stop) each,
+    ``module.width`` the input's channel count; ``module.single``: it returns its one piece, not a
+    tuple): each output carries its piece's channels, and the bounds follow the channels the plan keeps."""
+    module = b.module(node.target)
+    chans = b.chans.get(node.args[0]) if node.args else None
+    if not one_tensor_call(b, node) or chans.dim != 1 or len(chans.ids) != module.width:
+        return b.keep(node, f"{node.target}: pieces of a tensor that does not hold these channels")
+    parts = [Channels(chans.ids[start:stop], 1) for start, stop in module.pieces]
+    b.record(node.target, PIECES, chans.ids, [i for part in parts for i in part.ids])
+    if module.single:
+        return parts[0]
+    b.parts[node] = parts
     return None
 
 

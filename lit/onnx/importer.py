@@ -4,9 +4,10 @@ Each ONNX node becomes one of:
 - a torch layer holding the node's constant weights (Conv, ConvTranspose, Gemm and MatMul by a
   constant, BatchNormalization, PRelu, Mul/Add/Sub/Div by a per-channel constant): the layers the
   plan slices, each remembering which initializer or Constant node its tensors came from;
+- ``ChannelPieces``: Split, or a Slice, along the channels (the plan gives each piece its own width);
 - a torch op whose channel rule LIT has (Add/Sub/Mul/Div/Max/Min of two tensors, Concat, Flatten,
   GlobalAveragePool, ReduceMean, Reshape to (N, -1));
-- ``OnnxPointwise`` / ``OnnxSpatial`` (``lit.onnx_ops``): an op that treats every channel alike and on its own
+- ``OnnxPointwise`` / ``OnnxSpatial`` (``lit.onnx.ops``): an op that treats every channel alike and on its own
   (activations, scalar arithmetic, pools, Resize, Pad over the spatial dims), computed by ONNX Runtime
   itself (a one-node model), so nothing about its arithmetic is reimplemented;
 - ``OnnxOp``: everything else, also computed by ONNX Runtime and kept whole (its
@@ -16,6 +17,7 @@ The torch graph is only for planning; the pruned file is the original graph with
 from __future__ import annotations
 
 import math
+import operator
 import re
 from dataclasses import dataclass, field
 
@@ -24,7 +26,8 @@ import torch
 from torch import fx, nn
 
 from lit.errors import LitError
-from lit.onnx_ops import BINARY, ChannelConstant, OnnxOp, OnnxPointwise, OnnxSpatial, outer_scope
+from lit.onnx.graph import STANDARD_DOMAINS, OnnxGraph, attributes, outer_scope, value_shapes
+from lit.onnx.ops import BINARY, ChannelConstant, ChannelPieces, OnnxOp, OnnxPointwise, OnnxSpatial
 
 POINTWISE = {"Relu", "Sigmoid", "Tanh", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",
              "Softplus", "Softsign", "Abs", "Neg", "Exp", "Log", "Sqrt", "Reciprocal", "Erf", "Floor", "Ceil",
@@ -51,32 +54,13 @@ class ImportedOnnx:
     flattens: dict[str, str] = field(default_factory=dict)  # Reshape shape constant -> the value it flattens
 
 
-def _attributes(node) -> dict:
-    from onnx import helper
-    return {a.name: helper.get_attribute_value(a) for a in node.attribute}
-
-
-def constants_of(proto) -> dict[str, np.ndarray]:
-    """Every initializer and Constant node output, as arrays."""
-    from lit.onnx_io import onnx_constants
-
-    return {name: array for name, (_, array) in onnx_constants(proto).items()}
-
-
 class _Importer:
     def __init__(self, proto, shapes: dict[str, tuple], outputs: list[str] | None):
-        self.proto, self.shapes = proto, shapes
+        self.proto, self.shapes, self.onnx = proto, shapes, OnnxGraph(proto)
         self.ranks = {name: len(shape) for name, shape in shapes.items()}
         self.flattens: dict[str, str] = {}  # Reshape-to-(N, -1) shape constant -> the value it reshapes
-        self.outputs = outputs or [o.name for o in proto.graph.output]
-        self.constants = constants_of(proto)
-        self.opset = next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), 13)
-        self.uses: dict[str, int] = {}
-        for node in proto.graph.node:
-            for name in node.input:
-                self.uses[name] = self.uses.get(name, 0) + 1
-        for out in proto.graph.output:
-            self.uses[out.name] = self.uses.get(out.name, 0) + 1
+        self.outputs = outputs or self.onnx.outputs
+        self.constants, self.uses, self.opset = self.onnx.constants, self.onnx.uses, self.onnx.opset
         self.graph, self.root, self.values = fx.Graph(), nn.Module(), {}
         self.sources: dict[str, Source] = {}
 
@@ -87,18 +71,40 @@ class _Importer:
             return None
         return value
 
-    def name_for(self, index: int, node) -> str:
-        """The node's own name as a module name (``p2o.Conv.3`` -> ``p2o_Conv_3``), unique."""
-        name = re.sub(r"\W", "_", node.name).strip("_") or f"{node.op_type.lower()}_{index}"
-        if not name[0].isalpha():
-            name = f"n{name}"
-        while hasattr(self.root, name):
+    def name_for(self, index: int, node, path: str | None = None) -> str:
+        """A unique module name: a layer's module path where the file records one (``layer1.0.conv1``),
+        else the node's own name (``p2o.Conv.3`` -> ``p2o_Conv_3``)."""
+        if path:
+            parts = [_identifier(p) for p in path.split(".")]
+            if all(parts) and not self._taken(parts):
+                return ".".join(parts)
+        name = _identifier(node.name) or f"{node.op_type.lower()}_{index}"
+        name = name if name[0].isalpha() else f"n{name}"
+        while self._taken([name]):
             name = f"{name}_{index}"
         return name
 
+    def _taken(self, parts: list[str]) -> bool:
+        """Whether the path is in use, or needs a container where a layer sits."""
+        module = self.root
+        for part in parts:
+            if part not in module._modules:
+                return hasattr(module, part) or type(module) is not nn.Module
+            module = module._modules[part]
+        return True
+
+    def _add(self, name: str, module: nn.Module) -> None:
+        parent = self.root
+        *path, last = name.split(".")
+        for part in path:
+            if part not in parent._modules:
+                parent.add_module(part, nn.Module())
+            parent = parent._modules[part]
+        parent.add_module(last, module)
+
     def add_layer(self, index: int, node, module: nn.Module, tensors: dict, inputs: list[str]):
-        name = self.name_for(index, node)
-        self.root.add_module(name, module)
+        name = self.name_for(index, node, self.onnx.layer_name(node, index))
+        self._add(name, module)
         self.sources[name] = Source(index, {role: (v, tuple(self.constants[v].shape)) for role, v in tensors.items()})
         return self.graph.call_module(name, tuple(self.values[i] for i in inputs))
 
@@ -106,44 +112,47 @@ class _Importer:
         name = self.name_for(index, node)
         needed = [*node.input, *outer_scope(node)]
         module = kind(node, {n: self.constants[n] for n in needed if n in self.constants}, self.opset)
-        self.root.add_module(name, module)
+        self._add(name, module)
         return self.graph.call_module(name, tuple(self.values[n] for n in module.variable))
 
     def run(self) -> ImportedOnnx:
-        initial = {t.name for t in self.proto.graph.initializer}
-        inputs = [i.name for i in self.proto.graph.input if i.name not in initial]
-        if len(inputs) != 1:
-            raise LitError(f"LIT prunes ONNX files with one input; this one has {len(inputs)}: {', '.join(inputs)}")
+        inputs = [self.onnx.input().name]
         self.values[inputs[0]] = self.graph.placeholder(re.sub(r"\W", "_", inputs[0]) or "input")
         for index, node in enumerate(self.proto.graph.node):
-            if node.op_type == "Constant":
+            if node.op_type == "Constant" and node.output[0] in self.constants:
                 continue
-            if node.domain not in ("", "ai.onnx"):
+            if node.domain not in STANDARD_DOMAINS:
                 raise LitError(f"node {node.name or index} is {node.domain}.{node.op_type}, an op outside the ONNX "
                                "standard: ONNX Runtime extensions and custom ops are not supported")
             result = self.convert(index, node)
-            outputs = [n for n in node.output if n]
-            if len(outputs) == 1:
-                self.values[outputs[0]] = result
-            else:
-                for k, name in enumerate(outputs):
-                    self.values[name] = self.graph.call_function(_item, (result, k))
+            module = self._module_of(result)
+            pieces = isinstance(module, ChannelPieces) and not module.single
+            if sum(1 for n in node.output if n) == 1 and node.output[0] and not pieces:
+                self.values[node.output[0]] = result
+                continue
+            pick = operator.getitem if pieces else _item
+            for k, name in enumerate(node.output):
+                if name:
+                    self.values[name] = self.graph.call_function(pick, (result, k))
         results = [self.values[name] for name in self.outputs]
         self.graph.output(results[0] if len(results) == 1 else tuple(results))
         names = {value: node.name for value, node in self.values.items()}
         return ImportedOnnx(fx.GraphModule(self.root, self.graph), self.sources, inputs[0], names, self.flattens)
 
+    def _module_of(self, result) -> nn.Module | None:
+        return self.root.get_submodule(result.target) if result.op == "call_module" else None
+
     def convert(self, index: int, node):
         op, ins = node.op_type, list(node.input)
         variable = [n for n in ins if n and n not in self.constants]
         layer = LAYERS.get(op)
-        made = layer(self, index, node, _attributes(node)) if layer else None
+        made = layer(self, index, node, attributes(node)) if layer else None
         if made is not None:
             return made
         if op in BINARY and len(variable) == 2 and len(ins) == 2:
             return self.graph.call_function(BINARY[op], (self.values[ins[0]], self.values[ins[1]]))
         if op == "Concat" and len(variable) == len(ins):
-            axis = _attributes(node)["axis"]
+            axis = attributes(node)["axis"]
             return self.graph.call_function(torch.cat, ([self.values[n] for n in ins], axis))
         shaped = self.shape_op(node, variable)
         if shaped is not None:
@@ -159,7 +168,7 @@ class _Importer:
     def slices_spatial_dims(self, node) -> bool:
         """A Slice whose axes are all after the channels (a crop): N and C pass, in order."""
         rank = self.ranks.get(node.input[0])
-        attrs = _attributes(node)
+        attrs = attributes(node)
         axes = attrs.get("axes") if "axes" in attrs else (
             self.constants.get(node.input[3]) if len(node.input) > 3 and node.input[3] else None)
         if rank is None or axes is None:
@@ -180,7 +189,7 @@ class _Importer:
 
     def shape_op(self, node, variable: list[str]):
         """Flatten, Reshape to (N, -1), GlobalAveragePool, ReduceMean: torch ops with LIT rules."""
-        op, attrs = node.op_type, _attributes(node)
+        op, attrs = node.op_type, attributes(node)
         if len(variable) != 1 or node.input[0] != variable[0]:
             return None
         x, rank = self.values[variable[0]], self.ranks.get(variable[0])
@@ -199,6 +208,11 @@ class _Importer:
                 axes = tuple(sorted(a % rank for a in axes))
                 return self.graph.call_function(torch.mean, (x, axes), {"keepdim": bool(attrs.get("keepdims", 1))})
         return None
+
+
+def _identifier(text: str) -> str:
+    part = re.sub(r"\W", "_", text).strip("_")
+    return part if not part or part[0].isalpha() or part.isdigit() else f"n{part}"
 
 
 def _item(values, k: int):
@@ -231,6 +245,55 @@ def _conv(imp: _Importer, index, node, attrs, transposed: bool = False):
             layer.bias.copy_(torch.from_numpy(bias.copy()))
     tensors = {"weight": node.input[1], **({"bias": node.input[2]} if bias is not None else {})}
     return imp.add_layer(index, node, layer.eval(), tensors, [node.input[0]])
+
+
+def _channel_width(imp: _Importer, value: str) -> int | None:
+    shape = imp.shapes.get(value)
+    return shape[1] if shape and len(shape) >= 2 and isinstance(shape[1], int) else None
+
+
+def _split(imp: _Importer, index, node, attrs):
+    """Split along the channels into pieces of known sizes (attribute, input, or equal parts)."""
+    width, rank = _channel_width(imp, node.input[0]), imp.ranks.get(node.input[0])
+    if width is None or node.input[0] in imp.constants or attrs.get("axis", 0) % rank != 1:
+        return None
+    sizes = attrs.get("split")
+    if sizes is None and len(node.input) > 1 and node.input[1]:
+        sizes = imp.constants.get(node.input[1])
+        if sizes is None:
+            return None
+    if sizes is None:  # equal parts (the last one smaller), as ONNX defines it
+        count = attrs.get("num_outputs", len(node.output))
+        size = -(-width // count)
+        sizes = [min(size, width - k * size) for k in range(count)]
+    sizes = [int(s) for s in np.asarray(sizes).reshape(-1)]
+    if len(sizes) != len(node.output) or sum(sizes) != width or min(sizes) < 0:
+        return None
+    starts = np.cumsum([0, *sizes[:-1]]).tolist()
+    module = ChannelPieces(width, [(a, a + n) for a, n in zip(starts, sizes)], single=False)
+    return imp.add_layer(index, node, module, {}, [node.input[0]])
+
+
+def _slice(imp: _Importer, index, node, attrs):
+    """Slice of one contiguous range of the channels, step 1, constant bounds."""
+    width, rank = _channel_width(imp, node.input[0]), imp.ranks.get(node.input[0])
+    if width is None or node.input[0] in imp.constants:
+        return None
+    if imp.opset < 10:
+        bounds = [attrs.get("starts"), attrs.get("ends"), attrs.get("axes"), None]
+    else:
+        names = [*node.input[1:], "", "", ""][:4]
+        if any(n and n not in imp.constants for n in names):
+            return None
+        bounds = [imp.constants[n] if n else None for n in names]
+    starts, ends, axes, steps = (None if b is None else [int(v) for v in np.asarray(b).reshape(-1)] for b in bounds)
+    axes = axes if axes is not None else list(range(len(starts or [])))
+    if starts is None or ends is None or len(starts) != 1 or [a % rank for a in axes] != [1] or (steps or [1]) != [1]:
+        return None
+    start, end = (min(max(v + width if v < 0 else v, 0), width) for v in (starts[0], ends[0]))
+    if start >= end:
+        return None
+    return imp.add_layer(index, node, ChannelPieces(width, [(start, end)], single=True), {}, [node.input[0]])
 
 
 def _linear(imp: _Importer, index, node, attrs):
@@ -309,31 +372,8 @@ def _prelu(imp: _Importer, index, node, attrs):
 
 
 LAYERS = {"Conv": _conv, "ConvTranspose": lambda *a: _conv(*a, transposed=True), "Gemm": _linear,
-          "MatMul": _linear, "BatchNormalization": _batchnorm, "PRelu": _prelu,
+          "MatMul": _linear, "BatchNormalization": _batchnorm, "PRelu": _prelu, "Split": _split, "Slice": _slice,
           **{op: _channel_constant for op in CHANNEL_CONSTANT}}
-
-
-def value_shapes(proto, input_shape: tuple[int, ...]) -> dict[str, tuple[int | None, ...]]:
-    """Every value's shape (None for a dim inference leaves open), from ONNX shape inference with the input
-    fixed to ``input_shape``."""
-    import onnx
-
-    model = onnx.ModelProto()
-    model.CopyFrom(proto)
-    initial = {t.name for t in model.graph.initializer}
-    graph_input = next(i for i in model.graph.input if i.name not in initial)
-    dims = graph_input.type.tensor_type.shape.dim
-    for dim, size in zip(dims, input_shape):
-        dim.Clear()
-        dim.dim_value = size
-    del model.graph.value_info[:]
-    inferred = onnx.shape_inference.infer_shapes(model, data_prop=True)
-    shapes = {}
-    for info in [*inferred.graph.input, *inferred.graph.value_info, *inferred.graph.output]:
-        if info.type.tensor_type.HasField("shape"):
-            shapes[info.name] = tuple(d.dim_value if d.HasField("dim_value") else None
-                                      for d in info.type.tensor_type.shape.dim)
-    return shapes
 
 
 def import_onnx(proto, input_shape: tuple[int, ...], outputs: list[str] | None = None) -> ImportedOnnx:

@@ -16,7 +16,11 @@ import numpy as np
 import torch
 
 from lit.errors import LitBug, LitError, first_line
-from lit.onnx_import import ImportedOnnx, constants_of, import_onnx
+from lit.onnx.graph import OnnxGraph
+from lit.onnx.importer import ImportedOnnx, import_onnx
+from lit.onnx.io import run_values
+from lit.onnx.ops import ChannelPieces
+from lit.onnx.rewrites import normalize, remove_unused
 from lit.prune import PruneResult, prune
 from lit.self_check import SELF_CHECK_TOLERANCE, masked_original
 
@@ -35,10 +39,7 @@ class OnnxPruneResult:
 
 def onnx_input_shape(proto, given: tuple[int, ...] | None) -> tuple[int, ...]:
     """The shape to plan at: ``given``, or the file's own with a dynamic batch taken as 1."""
-    initial = {t.name for t in proto.graph.initializer}
-    graph_input = next((i for i in proto.graph.input if i.name not in initial), None)
-    if graph_input is None:
-        raise LitError("the ONNX file has no input")
+    graph_input = OnnxGraph(proto).input()
     dims = graph_input.type.tensor_type.shape.dim
     if given is not None:
         if len(given) != len(dims):
@@ -55,13 +56,11 @@ def onnx_input_shape(proto, given: tuple[int, ...] | None) -> tuple[int, ...]:
 
 
 def weight_count(proto) -> int:
-    from lit.onnx_io import onnx_constants
-
-    return int(sum(a.size for _, a in onnx_constants(proto).values() if np.issubdtype(a.dtype, np.floating)))
+    return OnnxGraph(proto).float_weights()
 
 
 def set_constant(proto, name: str, array: np.ndarray) -> None:
-    from onnx import numpy_helper
+    from onnx import helper, numpy_helper
 
     for k, init in enumerate(proto.graph.initializer):
         if init.name == name:
@@ -69,7 +68,8 @@ def set_constant(proto, name: str, array: np.ndarray) -> None:
             return
     for node in proto.graph.node:
         if node.op_type == "Constant" and node.output and node.output[0] == name:
-            node.attribute[0].t.CopyFrom(numpy_helper.from_array(array, node.attribute[0].t.name))
+            del node.attribute[:]
+            node.attribute.add().CopyFrom(helper.make_attribute("value", numpy_helper.from_array(array)))
             return
     raise LitBug(f"ONNX tensor {name} vanished while writing the pruned file")
 
@@ -107,6 +107,48 @@ def _sample_sizes(imported: ImportedOnnx, model, example: torch.Tensor) -> dict[
     return sizes
 
 
+def _set_attribute(node, name: str, value) -> None:
+    from onnx import helper
+
+    for k, attr in enumerate(node.attribute):
+        if attr.name == name:
+            del node.attribute[k]
+            break
+    if value is not None:
+        node.attribute.append(helper.make_attribute(name, value))
+
+
+def _write_pieces(proto, node, module: ChannelPieces, opset: int) -> None:
+    """A Split's sizes or a Slice's bounds, from the module's pieces after the prune (new initializers:
+    the old ones may be shared with other nodes)."""
+    from onnx import numpy_helper
+
+    def fresh(role: str, values: list[int], like: str | None) -> str:
+        name = f"{node.output[0]}.lit_{role}"
+        dtype = OnnxGraph(proto).constants[like].dtype if like else np.int64
+        proto.graph.initializer.append(numpy_helper.from_array(np.array(values, dtype=dtype), name))
+        return name
+
+    if node.op_type == "Split":
+        sizes = [stop - start for start, stop in module.pieces]
+        if opset < 13:
+            _set_attribute(node, "split", sizes)
+            return
+        _set_attribute(node, "num_outputs", None)
+        like = node.input[1] if len(node.input) > 1 and node.input[1] else None
+        while len(node.input) < 2:
+            node.input.append("")
+        node.input[1] = fresh("split", sizes, like)
+        return
+    (start, stop), = module.pieces
+    if opset < 10:
+        _set_attribute(node, "starts", [start])
+        _set_attribute(node, "ends", [stop])
+        return
+    node.input[1] = fresh("starts", [start], node.input[1])
+    node.input[2] = fresh("ends", [stop], node.input[2])
+
+
 def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> object:
     """A copy of ``proto`` with every imported layer's tensors taken from ``model`` (same layer names), and
     each flattening Reshape's sample size computed anew."""
@@ -116,6 +158,8 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
     out.CopyFrom(proto)
     for name, source in imported.sources.items():
         module = model.get_submodule(name)
+        if isinstance(module, ChannelPieces):
+            _write_pieces(out, out.graph.node[source.node], module, OnnxGraph(proto).opset)
         for role, (value, shape) in source.tensors.items():
             set_constant(out, value, _onnx_layout(module, role, shape))
         if hasattr(module, "groups"):
@@ -124,10 +168,10 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
                     attr.i = int(module.groups)
     sizes = _sample_sizes(imported, model, example)
     for shape_name, value in imported.flattens.items():
-        first, second = (int(v) for v in constants_of(proto)[shape_name])
+        first, second = (int(v) for v in OnnxGraph(proto).constants[shape_name])
         set_constant(out, shape_name, np.array([first, -1 if second == -1 else sizes[value]], dtype=np.int64))
     del out.graph.value_info[:]  # intermediate shapes changed; ORT infers them again
-    return out
+    return remove_unused(out)
 
 
 def proof_values(proto, layer_tensors: set[str]) -> list[str]:
@@ -137,7 +181,7 @@ def proof_values(proto, layer_tensors: set[str]) -> list[str]:
     where float32 can resolve them: a saturated Sigmoid's output (1e-6 on a random input) cannot be
     compared relative to its own largest value, its input can."""
     producer = {o: node for node in proto.graph.node for o in node.output if o}
-    constants = set(constants_of(proto))
+    constants = set(OnnxGraph(proto).constants)
     found: list[str] = []
     for out in proto.graph.output:
         value = out.name
@@ -150,26 +194,6 @@ def proof_values(proto, layer_tensors: set[str]) -> list[str]:
         if value not in found:
             found.append(value)
     return found
-
-
-def _session(proto, values: list[str]):
-    """ONNX Runtime (every optimization off) on ``proto`` with ``values`` added to its outputs."""
-    import onnx
-
-    from lit.onnx_io import ort_session
-
-    extended = onnx.ModelProto()
-    extended.CopyFrom(proto)
-    declared = {o.name for o in extended.graph.output}
-    extended.graph.output.extend(onnx.ValueInfoProto(name=v) for v in values if v not in declared)
-    return ort_session(extended.SerializeToString())
-
-
-def run_values(proto, inputs: list[np.ndarray], values: list[str]) -> list[list[np.ndarray]]:
-    """Per input, the arrays of ``values`` in ONNX Runtime (every optimization off)."""
-    session = _session(proto, values)
-    name = session.get_inputs()[0].name
-    return [session.run(values, {name: x}) for x in inputs]
 
 
 def _run_imported(imported: ImportedOnnx, x: np.ndarray, values: list[str]) -> list[np.ndarray]:
@@ -205,13 +229,21 @@ def worst_change(references: list[list[np.ndarray]], candidates: list[list[np.nd
 def proof_inputs(proto, shape: tuple[int, ...]) -> list[np.ndarray]:
     from onnx import helper
 
-    initial = {t.name for t in proto.graph.initializer}
-    graph_input = next(i for i in proto.graph.input if i.name not in initial)
+    graph_input = OnnxGraph(proto).input()
     dtype = helper.tensor_dtype_to_np_dtype(graph_input.type.tensor_type.elem_type)
     first = graph_input.type.tensor_type.shape.dim[0] if graph_input.type.tensor_type.shape.dim else None
     second = (2, *shape[1:]) if first is not None and not first.HasField("dim_value") else shape
     generator = np.random.default_rng(0)
     return [generator.standard_normal(s).astype(dtype) for s in (shape, second)]
+
+
+def _layer_tensors(proto, imported: ImportedOnnx) -> set[str]:
+    """Every value the written file may change: the layers' tensors, the pieces' bounds."""
+    found = {value for source in imported.sources.values() for value, _ in source.tensors.values()}
+    for name, source in imported.sources.items():
+        if isinstance(imported.module.get_submodule(name), ChannelPieces):
+            found.update(n for n in proto.graph.node[source.node].input[1:] if n)
+    return found
 
 
 def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, round_to: int = 1,
@@ -225,10 +257,10 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
         run_values(proto, inputs[:1], outputs)
     except Exception as exc:
         raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)} ({first_line(exc)})") from exc
-    layer_tensors = {value for source in import_onnx(proto, shape).sources.values()
-                     for value, _ in source.tensors.values()}
-    values = proof_values(proto, layer_tensors)
-    imported = import_onnx(proto, shape, values)  # its outputs: what the proofs compare
+    work = normalize(proto, shape)  # constants folded, computed flattens as Flatten (lit.onnx.rewrites)
+    layer_tensors = _layer_tensors(work, import_onnx(work, shape))
+    values = proof_values(work, layer_tensors)
+    imported = import_onnx(work, shape, values)  # its outputs: what the proofs compare
     original = run_values(proto, inputs, values)
     try:
         mine = _run_imported(imported, inputs[0], values)
@@ -239,8 +271,8 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
                        "the largest value); not pruned")
     example = torch.from_numpy(inputs[0])
     result = prune(imported.module, example, threshold, round_to, target_macs, target_params, criterion)
-    pruned = write_back(proto, imported, result.model, example)
-    masked = write_back(proto, imported, masked_original(imported.module, result.plan), example)
+    pruned = write_back(work, imported, result.model, example)
+    masked = write_back(work, imported, masked_original(imported.module, result.plan), example)
     try:
         got = run_values(pruned, inputs, values)
     except Exception as exc:

@@ -10,8 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from lit.errors import LitBug
-from lit.onnx_import import constants_of
-from lit.onnx_prune import onnx_input_shape, proof_inputs, proof_values, run_values, set_constant, worst_change
+from lit.onnx.graph import OnnxGraph, attributes
+from lit.onnx.io import run_values
+from lit.onnx.prune import onnx_input_shape, proof_inputs, proof_values, set_constant, worst_change
+from lit.onnx.rewrites import fold_constants
 
 MERGE_TOLERANCE = 1e-4  # merged vs original in ONNX Runtime, of the largest compared value
 
@@ -40,19 +42,15 @@ def _why_not(node, producer, uses, constants, outputs) -> str | None:
 
 
 def merge_onnx(proto, input_shape: tuple[int, ...] | None = None) -> OnnxMergeResult:
-    import onnx
-    from onnx import helper, numpy_helper
+    from onnx import numpy_helper
 
-    merged = onnx.ModelProto()
-    merged.CopyFrom(proto)
-    graph = merged.graph
-    constants = constants_of(merged)
+    merged = fold_constants(proto)  # a copy: weights shared or computed on their way in become initializers
+    if merged is proto:
+        merged = type(proto)()
+        merged.CopyFrom(proto)
+    view = OnnxGraph(merged)
+    graph, constants, uses, outputs = merged.graph, view.constants, view.uses, set(view.outputs)
     producer = {o: node for node in graph.node for o in node.output if o}
-    uses: dict[str, int] = {}
-    for node in graph.node:
-        for name in node.input:
-            uses[name] = uses.get(name, 0) + 1
-    outputs = {o.name for o in graph.output}
     folded, kept, dropped = [], [], []
     for node in graph.node:
         if node.op_type != "BatchNormalization":
@@ -63,10 +61,10 @@ def merge_onnx(proto, input_shape: tuple[int, ...] | None = None) -> OnnxMergeRe
             continue
         conv = producer[node.input[0]]
         scale, shift, mean, var = (constants[n].astype(np.float64) for n in node.input[1:5])
-        eps = next((helper.get_attribute_value(a) for a in node.attribute if a.name == "epsilon"), 1e-5)
+        eps = attributes(node).get("epsilon", 1e-5)
         s = scale / np.sqrt(var + eps)
         weight = constants[conv.input[1]].astype(np.float64)
-        group = next((helper.get_attribute_value(a) for a in conv.attribute if a.name == "group"), 1)
+        group = attributes(conv).get("group", 1)
         if conv.op_type == "Conv":
             weight = weight * s.reshape(-1, *[1] * (weight.ndim - 1))
         else:  # ConvTranspose (Cin, Cout/g, k): output channel o is column o % (Cout/g) of group o // (Cout/g)

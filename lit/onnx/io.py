@@ -18,57 +18,34 @@ from lit.errors import CheckFailed, LitError, first_line
 from lit.fileio import atomic_write
 from lit.layers import Layer
 from lit.modes import evaluating
+from lit.onnx.graph import attributes
 from lit.outputs import leaves, named_leaves
 
 _LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
 
 
-def _array(tensor) -> np.ndarray:
-    """An ONNX tensor's values; a damaged one (data that does not fill its shape...) is bad input."""
-    from onnx import numpy_helper
-
-    try:
-        return numpy_helper.to_array(tensor)
-    except Exception as exc:  # onnx raises ValueError, TypeError... for damaged tensors
-        raise LitError(f"tensor {tensor.name or '(unnamed)'} is damaged ({first_line(exc)})") from exc
-
-
-def onnx_constants(model) -> dict[str, tuple[str, np.ndarray]]:
-    """Tensor name -> (layer name, array) for initializers and Constant nodes."""
-    found = {init.name: (init.name, _array(init)) for init in model.graph.initializer}
-    for node in model.graph.node:
-        if node.op_type == "Constant" and node.output:
-            for attr in node.attribute:
-                if attr.name == "value":
-                    found[node.output[0]] = (node.name or node.output[0], _array(attr.t))
-    return found
-
-
-def _attribute(node, name: str, default):
-    from onnx import helper
-
-    for attr in node.attribute:
-        if attr.name == name:
-            return helper.get_attribute_value(attr)
-    return default
-
-
 def layers_of_onnx(model) -> list[Layer]:
-    constants = onnx_constants(model)
+    """The conv/linear layers of an ONNX file (constant subgraphs folded first, so a weight shared or cast
+    on its way to the node is still read), named by module path where the file records one."""
+    from lit.onnx.graph import OnnxGraph
+    from lit.onnx.rewrites import fold_constants
+
+    graph = OnnxGraph(fold_constants(model))
+    constants = graph.constants
     layers = []
-    for node in model.graph.node:
+    for index, node in enumerate(graph.graph.node):
         weight_name = node.input[1] if len(node.input) > 1 else None
-        if weight_name not in constants:
+        if weight_name not in constants or node.op_type not in (*_LAYOUTS, "Gemm", "MatMul"):
             continue
-        name, array = constants[weight_name]
+        name, array = graph.layer_name(node, index), constants[weight_name]
         if not np.issubdtype(array.dtype, np.floating):
             continue
-        bias = constants.get(node.input[2])[1] if len(node.input) > 2 and node.input[2] in constants else None
+        bias = constants.get(node.input[2]) if len(node.input) > 2 and node.input[2] in constants else None
         if node.op_type in _LAYOUTS and array.ndim >= 3:
-            layout, groups, weight = _LAYOUTS[node.op_type], int(_attribute(node, "group", 1)), array
+            layout, groups, weight = _LAYOUTS[node.op_type], int(attributes(node).get("group", 1)), array
         elif node.op_type == "Gemm" and array.ndim == 2:
             layout, groups = "linear", 1
-            weight = array if _attribute(node, "transB", 0) else array.T
+            weight = array if attributes(node).get("transB", 0) else array.T
         elif node.op_type == "MatMul" and array.ndim == 2:
             layout, groups, weight, bias = "linear", 1, array.T, None
         else:
@@ -106,7 +83,7 @@ def drop_identity_batchnorms(proto) -> int:
         if node.op_type != "BatchNormalization" or len(node.output) != 1 or node.output[0] in graph_outputs:
             continue
         values = [constants.get(name) for name in node.input[1:5]]
-        if any(v is None for v in values) or _attribute(node, "epsilon", 1e-5) != 0.0:
+        if any(v is None for v in values) or attributes(node).get("epsilon", 1e-5) != 0.0:
             continue
         scale, bias, mean, var = values
         if (scale == 1).all() and (bias == 0).all() and (mean == 0).all() and (var == 1).all():
@@ -241,6 +218,24 @@ def ort_session(path, optimize: bool = False, threads: int | None = None):
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     source = path if isinstance(path, bytes) else str(path)  # a file, or a serialized model
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+
+
+def _session(proto, values: list[str]):
+    """ONNX Runtime (every optimization off) on ``proto`` with ``values`` added to its outputs."""
+    import onnx
+
+    extended = onnx.ModelProto()
+    extended.CopyFrom(proto)
+    declared = {o.name for o in extended.graph.output}
+    extended.graph.output.extend(onnx.ValueInfoProto(name=v) for v in values if v not in declared)
+    return ort_session(extended.SerializeToString())
+
+
+def run_values(proto, inputs: list[np.ndarray], values: list[str]) -> list[list[np.ndarray]]:
+    """Per input, the arrays of ``values`` in ONNX Runtime (every optimization off)."""
+    session = _session(proto, values)
+    name = session.get_inputs()[0].name
+    return [session.run(values, {name: x}) for x in inputs]
 
 
 def _fits(array: np.ndarray, declared) -> bool:

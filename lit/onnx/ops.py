@@ -12,28 +12,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from lit.onnx.graph import outer_scope
 from lit.rules import RULES, keep, per_channel_module, pointwise_module, spatial_module
+from lit.rules.shapes import pieces_module
 
 BINARY = {"Add": torch.add, "Sub": torch.sub, "Mul": torch.mul, "Div": torch.div, "Max": torch.maximum,
           "Min": torch.minimum}
-
-
-def outer_scope(node) -> list[str]:
-    """Values a node's subgraphs (If, Loop, Scan) read from the graph around them: inputs of the one-node
-    model that computes it."""
-    from onnx import AttributeProto
-
-    graphs = [a.g for a in node.attribute if a.type == AttributeProto.GRAPH]
-    graphs += [g for a in node.attribute if a.type == AttributeProto.GRAPHS for g in a.graphs]
-    found: list[str] = []
-    for graph in graphs:
-        local = {i.name for i in graph.input} | {t.name for t in graph.initializer}
-        for inner in graph.node:
-            for name in [*inner.input, *outer_scope(inner)]:
-                if name and name not in local and name not in found:
-                    found.append(name)
-            local.update(inner.output)
-    return found
 
 
 _SESSIONS: dict = {}  # (node and constants digest, opset, input dtypes) -> an ONNX Runtime session
@@ -72,7 +56,7 @@ class OnnxOp(nn.Module):
         return helper.make_model(graph, opset_imports=[helper.make_opsetid("", self.opset)])
 
     def _session(self, dtypes: tuple[np.dtype, ...]):
-        from lit.onnx_io import ort_session
+        from lit.onnx.io import ort_session
 
         # one thread, no spinning: hundreds of these sessions run between torch's own ops
         return ort_session(self._model(dtypes).SerializeToString(), threads=1)
@@ -120,6 +104,20 @@ class ChannelConstant(nn.Module):
         return BINARY[self.op](a, b)
 
 
+class ChannelPieces(nn.Module):
+    """ONNX Split or Slice along the channels: contiguous pieces (start, stop) of dim 1 (one piece and
+    ``single``: a Slice's one output). The ``pieces`` kind recomputes the bounds after a prune, and the
+    written file gets them as the node's split sizes or slice bounds."""
+
+    def __init__(self, width: int, pieces: list[tuple[int, int]], single: bool):
+        super().__init__()
+        self.width, self.pieces, self.single = width, list(pieces), single
+
+    def forward(self, x: torch.Tensor):
+        parts = tuple(x[:, start:stop] for start, stop in self.pieces)
+        return parts[0] if self.single else parts
+
+
 for _op_class, _rule in ((OnnxOp, keep), (OnnxPointwise, pointwise_module), (OnnxSpatial, spatial_module),
-                         (ChannelConstant, per_channel_module)):
+                         (ChannelConstant, per_channel_module), (ChannelPieces, pieces_module)):
     RULES.register(_op_class, _rule)  # LIT's own classes: not user rules (lit.rules.REGISTERED)

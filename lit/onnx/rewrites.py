@@ -1,0 +1,274 @@
+"""Rewrite rules that bring any exporter's ONNX to one normal form before LIT reads it.
+
+Exporters write the same model differently: the TorchScript-based one shares equal initializers
+behind Identity nodes, the torch.export-based one computes a bias-less Conv's zero bias from the
+weight's Shape and writes ``Constant(value_ints=...)``, a flatten becomes a Reshape to a shape
+computed from ``Shape(x)``. Each rule below is one of those patterns: what it matches, the check
+that makes the rewrite exact, the rewrite (tests/test_onnx_rewrites.py has a test beside each).
+``normalize`` applies them all; every command on an ONNX file starts from its result, and every
+proof compares against the file as given.
+
+- ``static_shapes``: ``Shape(x)`` (or one element of it, ``Gather(Shape(x), k)``) over dims that
+  shape inference gives as numbers in the file as written (the batch stays symbolic where it is)
+  becomes a Constant: the file computes that number already (a chunk's split point from the channel
+  count, a head's grid size), and ``fold_constants`` then folds what is computed from it;
+- ``fold_constants``: a node whose inputs are all constants is computed once (by ONNX Runtime) and
+  its value becomes an initializer where a non-constant node reads it; each reader of a value shared
+  through Identity nodes gets its own copy, so slicing one reader's tensor changes no other.
+- ``sequence_splits``: ``SplitToSequence`` read only by ``SequenceAt`` at constant positions (the
+  torch.export-based exporter's ``x.chunk(2, 1)``) is a plain ``Split`` with those outputs;
+- ``flatten_computed_reshapes``: ``Reshape(x, s)`` whose output is (N, everything else) at two batch
+  sizes is ``Flatten(x, 1)``, which stays right when the channels of x change.
+- ``remove_unused``: nodes and initializers nothing reads any more.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from lit.onnx.graph import STANDARD_DOMAINS, OnnxGraph, reads, subgraphs, value_types
+
+# random ops would change with every fold; quantization ops are the file's number format, not scaffolding
+NOT_FOLDED = {"RandomNormal", "RandomUniform", "RandomNormalLike", "RandomUniformLike", "Multinomial", "Bernoulli",
+              "QuantizeLinear", "DequantizeLinear", "DynamicQuantizeLinear"}
+
+
+def _copy(proto):
+    import onnx
+
+    out = onnx.ModelProto()
+    out.CopyFrom(proto)
+    return out
+
+
+def _foldable(node, known: set[str], types: dict[str, int]) -> bool:
+    if node.domain not in STANDARD_DOMAINS or node.op_type in NOT_FOLDED or subgraphs(node):
+        return False
+    if node.op_type == "CastLike":  # only the second input's element type is read
+        return node.input[0] in known and node.input[1] in types
+    return all(name in known for name in node.input if name)
+
+
+def _evaluate(nodes: list, proto, wanted: list[str], types: dict[str, int]) -> dict[str, np.ndarray] | None:
+    """The values ``wanted`` of a graph made of constant ``nodes`` (no inputs), by ONNX Runtime; None
+    when it cannot compute them (the fold is then skipped: nothing is guessed)."""
+    import onnx
+    from onnx import helper
+
+    from lit.onnx.io import ort_session
+
+    body = []
+    for node in nodes:
+        if node.op_type == "CastLike" and node.input[1] not in {i for n in nodes for i in n.output}:
+            node = helper.make_node("Cast", [node.input[0]], list(node.output), to=types[node.input[1]])
+        body.append(node)
+    needed = {name for node in body for name in node.input if name}
+    initializers = [t for t in proto.graph.initializer if t.name in needed]
+    graph = helper.make_graph(body, "fold", [], [onnx.ValueInfoProto(name=n) for n in wanted], initializers)
+    model = helper.make_model(graph, opset_imports=list(proto.opset_import), ir_version=proto.ir_version)
+    model.functions.extend(proto.functions)
+    try:
+        session = ort_session(model.SerializeToString())
+        return dict(zip(wanted, session.run(wanted, {})))
+    except Exception:  # no kernel, a type ORT refuses: keep the nodes as they are
+        return None
+
+
+def _static_dims(proto) -> dict[str, list[int | None]]:
+    import onnx
+
+    try:
+        inferred = onnx.shape_inference.infer_shapes(proto)
+    except Exception:  # inference is a help here: a file it cannot type keeps its Shape nodes
+        return {}
+    found = {}
+    for info in [*inferred.graph.input, *inferred.graph.value_info, *inferred.graph.output]:
+        if info.type.tensor_type.HasField("shape"):
+            found[info.name] = [d.dim_value if d.HasField("dim_value") else None
+                                for d in info.type.tensor_type.shape.dim]
+    return found
+
+
+def static_shapes(proto):
+    """Pattern: ``Shape(x)`` with ``start``/``end``, or ``Gather(Shape(x), k)`` with constant k. Check: those
+    dims of x are numbers in the file's own shape inference. Rewrite: a Constant of them."""
+    from onnx import helper
+
+    graph = OnnxGraph(proto)
+    shapes_nodes = [k for k, n in enumerate(proto.graph.node) if n.op_type == "Shape" and n.domain in STANDARD_DOMAINS]
+    if not shapes_nodes:
+        return proto
+    dims = _static_dims(proto)
+    replaced: dict[int, list[int]] = {}
+    for k in shapes_nodes:
+        node = proto.graph.node[k]
+        known = dims.get(node.input[0])
+        if known is None:
+            continue
+        attrs = {a.name: a.i for a in node.attribute}
+        start, end = attrs.get("start", 0), attrs.get("end", len(known))
+        picked = known[slice(start, end)]
+        if None not in picked:
+            replaced[k] = picked
+            continue
+        for j, reader in enumerate(proto.graph.node):
+            if reader.op_type != "Gather" or reader.input[0] != node.output[0] or reader.input[1] not in graph.constants:
+                continue
+            index = graph.constants[reader.input[1]]
+            axis = next((a.i for a in reader.attribute if a.name == "axis"), 0)
+            values = [picked[int(i)] if -len(picked) <= int(i) < len(picked) else None for i in index.reshape(-1)]
+            if axis == 0 and None not in values:
+                replaced[j] = values if index.ndim else values[0]
+    if not replaced:
+        return proto
+    out = _copy(proto)
+    for k, values in replaced.items():
+        node = out.graph.node[k]
+        constant = helper.make_node("Constant", [], [node.output[0]], name=node.name,
+                                    value=helper.make_tensor(node.output[0], 7, np.shape(values), np.ravel(values)))
+        out.graph.node[k].CopyFrom(constant)
+    return remove_unused(out)
+
+
+def fold_constants(proto):
+    """Pattern: nodes whose every input is a constant. Check: ONNX Runtime computes them. Rewrite: each
+    value such a node makes that a non-constant node (or a graph output) reads becomes an initializer."""
+    from onnx import numpy_helper
+
+    graph = OnnxGraph(proto)
+    types = value_types(proto)
+    known = set(graph.constants)
+    folded = []
+    for node in proto.graph.node:
+        if _foldable(node, known, types):
+            folded.append(node)
+            known.update(n for n in node.output if n)
+    if not folded:
+        return proto
+    made = {n for node in folded for n in node.output if n}
+    kept = [node for node in proto.graph.node if not any(node is f for f in folded)]
+    frontier = sorted({n for node in kept for n in reads(node) if n in made} | (set(graph.outputs) & made))
+    values = _evaluate(folded, proto, frontier, types) if frontier else {}
+    if values is None:
+        return proto
+    out = _copy(proto)
+    del out.graph.node[:]
+    out.graph.node.extend(kept)
+    out.graph.initializer.extend(numpy_helper.from_array(np.asarray(values[n]), n) for n in frontier)
+    return remove_unused(out)
+
+
+def sequence_splits(proto):
+    """Pattern: ``SplitToSequence(x, split)`` whose every reader is ``SequenceAt(seq, k)``, k constant.
+    Check: the sizes are known (a constant list, or a constant piece size over a dim that shape inference
+    gives as a number). Rewrite: ``Split(x, sizes)``, output k being what ``SequenceAt(seq, k)`` made."""
+    from onnx import helper, numpy_helper
+
+    graph = OnnxGraph(proto)
+    found = [k for k, n in enumerate(proto.graph.node) if n.op_type == "SplitToSequence" and len(n.input) > 1
+             and n.input[1] in graph.constants]
+    if not found or graph.opset < 13:  # Split takes its sizes as an input from opset 13
+        return proto
+    dims, out, removed = _static_dims(proto), _copy(proto), set()
+    for k in found:
+        node = out.graph.node[k]
+        axis = next((a.i for a in node.attribute if a.name == "axis"), 0)
+        split = graph.constants[node.input[1]]
+        known = dims.get(node.input[0])
+        if split.ndim == 1:
+            sizes = [int(v) for v in split]
+        elif known is not None and isinstance(known[axis], int) and int(split) > 0:
+            width, size = known[axis], int(split)
+            sizes = [size] * (width // size) + ([width % size] if width % size else [])
+        else:
+            continue
+        readers = [j for j, n in enumerate(out.graph.node) if node.output[0] in reads(n)]
+        picks = {}
+        for j in readers:
+            reader = out.graph.node[j]
+            index = graph.constants.get(reader.input[1]) if reader.op_type == "SequenceAt" else None
+            if index is None or index.ndim or reader.input[0] != node.output[0]:
+                picks = None
+                break
+            picks.setdefault(int(index) % len(sizes), []).append(j)
+        if not picks or node.output[0] in graph.outputs:
+            continue
+        names = [f"{node.output[0]}.piece{p}" for p in range(len(sizes))]
+        for p, js in picks.items():
+            names[p] = out.graph.node[js[0]].output[0]
+            for j in js[1:]:  # a second read of the same piece: an Identity of the first
+                out.graph.node[j].CopyFrom(helper.make_node("Identity", [names[p]], list(out.graph.node[j].output)))
+            removed.add(js[0])
+        sizes_name = f"{node.output[0]}.sizes"
+        out.graph.initializer.append(numpy_helper.from_array(np.array(sizes, np.int64), sizes_name))
+        split_node = helper.make_node("Split", [node.input[0], sizes_name], names, name=node.name, axis=axis)
+        split_node.metadata_props.extend(node.metadata_props)
+        node.CopyFrom(split_node)
+    for j in sorted(removed, reverse=True):
+        del out.graph.node[j]
+    return remove_unused(out) if removed else proto
+
+
+def flatten_computed_reshapes(proto, input_shape: tuple[int, ...]):
+    """Pattern: ``Reshape(x, s)`` with ``s`` computed in the graph. Check: run at two batch sizes (one
+    where the file fixes the batch), its output is (N, prod(x's other dims)) for both. Rewrite:
+    ``Flatten(x, axis=1)``; the nodes that computed ``s`` go when nothing else reads them."""
+    from onnx import helper
+
+    from lit.onnx.io import run_values
+
+    graph = OnnxGraph(proto)
+    candidates = [k for k, node in enumerate(proto.graph.node) if node.op_type == "Reshape"
+                  and len(node.input) > 1 and node.input[1] not in graph.constants]
+    if not candidates:
+        return proto
+    graph_input = graph.input().type.tensor_type
+    dynamic = bool(graph_input.shape.dim) and not graph_input.shape.dim[0].HasField("dim_value")
+    dtype = helper.tensor_dtype_to_np_dtype(graph_input.elem_type)
+    inputs = [np.zeros((b, *input_shape[1:]), dtype) for b in ((2, 3) if dynamic else (input_shape[0],))]
+    names = [name for k in candidates for name in (proto.graph.node[k].input[0], proto.graph.node[k].output[0])]
+    try:
+        runs = run_values(proto, inputs, names)
+    except Exception:  # a file ORT cannot run at this shape is refused later, with the reason
+        return proto
+    flattened = [k for j, k in enumerate(candidates)
+                 if all(_is_flatten(run[2 * j].shape, run[2 * j + 1].shape, x.shape[0]) for x, run in zip(inputs, runs))]
+    if not flattened:
+        return proto
+    out = _copy(proto)
+    for k in flattened:
+        node = out.graph.node[k]
+        flatten = helper.make_node("Flatten", [node.input[0]], list(node.output), name=node.name, axis=1)
+        flatten.metadata_props.extend(node.metadata_props)
+        out.graph.node[k].CopyFrom(flatten)
+    return remove_unused(out)
+
+
+def _is_flatten(before: tuple, after: tuple, batch: int) -> bool:
+    return len(before) >= 2 and before[0] == batch and tuple(after) == (batch, math.prod(before[1:]))
+
+
+def remove_unused(proto):
+    """Pattern: nodes none of whose outputs is read, initializers nobody reads. Rewrite: gone (ONNX's
+    standard ops have no side effects)."""
+    out = _copy(proto)
+    while True:
+        graph = OnnxGraph(out)
+        dead = [k for k, node in enumerate(out.graph.node)
+                if node.domain in STANDARD_DOMAINS and not any(graph.uses.get(n) for n in node.output if n)]
+        if not dead:
+            break
+        for k in reversed(dead):
+            del out.graph.node[k]
+    uses, inputs = OnnxGraph(out).uses, {i.name for i in out.graph.input}
+    kept = [t for t in out.graph.initializer if uses.get(t.name) or t.name in inputs]
+    if len(kept) != len(out.graph.initializer):
+        del out.graph.initializer[:]
+        out.graph.initializer.extend(kept)
+    return out
+
+
+def normalize(proto, input_shape: tuple[int, ...]):
+    """The file in LIT's normal form (see the module's docstring); the input proto is not changed."""
+    return flatten_computed_reshapes(sequence_splits(fold_constants(static_shapes(proto))), input_shape)

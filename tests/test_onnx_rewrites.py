@@ -1,0 +1,256 @@
+"""Issue 27: the ONNX graph layer and its rewrite rules, each on a small graph written as text, checked in
+ONNX Runtime; the importer's Split/Slice pieces; parity of the ONNX prune with the torch prune."""
+import numpy as np
+import onnx
+import onnx.parser
+import pytest
+import torch
+from onnx import helper, numpy_helper
+from torch import nn
+
+from lit.onnx.graph import OnnxGraph, constant_array
+from lit.onnx.io import run_values
+from lit.onnx.prune import prune_onnx
+from lit.onnx.rewrites import (
+    flatten_computed_reshapes,
+    fold_constants,
+    normalize,
+    remove_unused,
+    sequence_splits,
+    static_shapes,
+)
+
+
+def parse(text: str, **initializers: np.ndarray):
+    model = onnx.parser.parse_model(text)
+    model.graph.initializer.extend(numpy_helper.from_array(v, k) for k, v in initializers.items())
+    onnx.checker.check_model(model)
+    return model
+
+
+def outputs(model, x: np.ndarray) -> list[np.ndarray]:
+    return run_values(model, [x], [o.name for o in model.graph.output])[0]
+
+
+def ops(model) -> list[str]:
+    return [n.op_type for n in model.graph.node]
+
+
+HEADER = '<ir_version: 8, opset_import: ["" : 17]>'
+rng = np.random.default_rng(0)
+X = rng.standard_normal((2, 4, 6, 6)).astype(np.float32)
+
+
+@pytest.mark.parametrize("attribute, expected", [
+    ("value_ints = [1, -1]", np.array([1, -1])), ("value_floats = [0.5, 2.0]", np.array([0.5, 2.0], np.float32)),
+    ("value_int = 3", np.array(3)), ("value_float = 1.5", np.array(1.5, np.float32)),
+    ("value_strings = [\"a\", \"b\"]", np.array(["a", "b"], dtype=object))])
+def test_constant_nodes_are_read_in_every_attribute_form(attribute, expected):
+    model = parse(f'{HEADER} g (float[N] x) => (float[N] y) {{ c = Constant <{attribute}> () y = Identity(x) }}')
+    value = constant_array(model.graph.node[0])
+    assert value.dtype == expected.dtype and np.array_equal(value, expected)
+    assert np.array_equal(OnnxGraph(model).constants["c"], expected)
+
+
+def test_sparse_constant_is_read_dense():
+    sparse = helper.make_sparse_tensor(numpy_helper.from_array(np.array([5.0, 7.0], np.float32), "v"),
+                                       numpy_helper.from_array(np.array([1, 3], np.int64), "i"), [4])
+    node = helper.make_node("Constant", [], ["c"], sparse_value=sparse)
+    assert constant_array(node).tolist() == [0.0, 5.0, 0.0, 7.0]
+
+
+def test_fold_gives_each_reader_of_a_shared_initializer_its_own_copy():
+    """The TorchScript exporter's dedup: two Convs read one bias through Identity nodes."""
+    text = f'''{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 4, 6, 6] y) {{
+        b1 = Identity(b) b2 = Identity(b) h = Conv(x, w1, b1) y = Conv(h, w2, b2) }}'''
+    w = rng.standard_normal((4, 4, 1, 1)).astype(np.float32)
+    model = parse(text, b=np.ones(4, np.float32), w1=w, w2=w.copy())
+    folded = fold_constants(model)
+    assert ops(folded) == ["Conv", "Conv"]
+    graph = OnnxGraph(folded)
+    assert graph.uses["b1"] == graph.uses["b2"] == 1 and "b" not in graph.constants  # one copy each, old one gone
+    assert np.array_equal(outputs(model, X)[0], outputs(folded, X)[0])
+    assert len(model.graph.node) == 4  # the input proto is not changed
+
+
+def test_fold_computes_castlike_and_shape_of_constants():
+    """The torch.export-based exporter's zero bias: Expand(CastLike(0, x), Shape(w)[0:1])."""
+    text = f'''{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 3, 6, 6] y) {{
+        s = Shape <start = 0, end = 1> (w) zero = Constant <value_float = 0.0> ()
+        z = CastLike(zero, x) bias = Expand(z, s) y = Conv(x, w, bias) }}'''
+    model = parse(text, w=rng.standard_normal((3, 4, 1, 1)).astype(np.float32))
+    folded = fold_constants(model)
+    assert ops(folded) == ["Conv"] and OnnxGraph(folded).constants["bias"].tolist() == [0.0, 0.0, 0.0]
+    assert OnnxGraph(folded).uses["w"] == 1  # the Shape that read the weight is gone
+    assert np.array_equal(outputs(model, X)[0], outputs(folded, X)[0])
+
+
+def test_fold_leaves_random_and_quantize_ops():
+    text = f'''{HEADER} g (float[N, 4] x) => (float[N, 4] y) {{
+        q = DequantizeLinear(qw, scale) y = Add(x, q) }}'''
+    model = parse(text, qw=np.arange(4, dtype=np.int8), scale=np.array(0.5, np.float32))
+    assert ops(fold_constants(model)) == ["DequantizeLinear", "Add"]
+
+
+def test_static_shapes_become_constants_and_the_batch_stays():
+    """A chunk's split point from the channel count (TorchScript's export of ``x.chunk(2, 1)``)."""
+    text = f'''{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 2, 6, 6] y, int64[1] n) {{
+        s = Shape(x) one = Constant <value_int = 1> () c = Gather(s, one) two = Constant <value_int = 2> ()
+        half = Div(c, two) ends = Unsqueeze(half, zero) y = Slice(x, zero, ends, zero_one)
+        n = Shape <start = 0, end = 1> (x) }}'''
+    model = parse(text, zero=np.array([0], np.int64), zero_one=np.array([1], np.int64))
+    rewritten = fold_constants(static_shapes(model))
+    assert "Gather" not in ops(rewritten) and ops(rewritten).count("Shape") == 1  # the batch's Shape stays
+    assert OnnxGraph(rewritten).constants["ends"].tolist() == [2]
+    for a, b in zip(outputs(model, X), outputs(rewritten, X)):
+        assert np.array_equal(a, b)
+
+
+def test_split_to_sequence_read_at_constant_positions_is_a_split():
+    text = f'''{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 2, 6, 6] y) {{
+        seq = SplitToSequence <axis = 1> (x, two) a = SequenceAt(seq, zero) b = SequenceAt(seq, last)
+        y = Sub(a, b) }}'''
+    model = parse(text, two=np.array(2, np.int64), zero=np.array(0, np.int64), last=np.array(-1, np.int64))
+    rewritten = sequence_splits(model)
+    assert ops(rewritten) == ["Split", "Sub"] and OnnxGraph(rewritten).constants["seq.sizes"].tolist() == [2, 2]
+    assert np.array_equal(outputs(model, X)[0], outputs(rewritten, X)[0])
+
+
+def test_computed_flatten_becomes_flatten_and_other_reshapes_stay():
+    """The torch.export-based exporter's ``x.view(x.size(0), -1)``; a reshape to (N, 2, -1) is not a flatten."""
+    text = f'''{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 144] y, float[N, 2, 72] z) {{
+        s = Shape <start = 0, end = 1> (x) flat = Concat <axis = 0> (s, minus) y = Reshape(x, flat)
+        split = Concat <axis = 0> (s, two_minus) z = Reshape(x, split) }}'''
+    model = parse(text, minus=np.array([-1], np.int64), two_minus=np.array([2, -1], np.int64))
+    rewritten = flatten_computed_reshapes(model, (1, 4, 6, 6))
+    assert ops(rewritten).count("Flatten") == 1 and ops(rewritten).count("Reshape") == 1
+    for a, b in zip(outputs(model, X), outputs(rewritten, X)):
+        assert np.array_equal(a, b)
+
+
+def test_remove_unused_drops_dead_nodes_and_initializers():
+    text = f'{HEADER} g (float[N] x) => (float[N] y) {{ dead = Neg(x) dead2 = Add(dead, c) y = Relu(x) }}'
+    cleaned = remove_unused(parse(text, c=np.ones(1, np.float32)))
+    assert ops(cleaned) == ["Relu"] and not cleaned.graph.initializer
+
+
+def _pieces_file(split_text: str) -> onnx.ModelProto:
+    """Conv -> a split of its 8 channels -> a Conv on each piece; the second reader reads 2 of its columns
+    as zero, the first reader 1."""
+    text = f'''{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 3, 6, 6] y) {{
+        h = Conv(x, w0) {split_text} ya = Conv(a, wa) yb = Conv(b, wb) y = Add(ya, yb) }}'''
+    wa, wb = rng.standard_normal((3, 3, 1, 1)).astype(np.float32), rng.standard_normal((3, 5, 1, 1)).astype(np.float32)
+    wa[:, 1] = 0
+    wb[:, [0, 4]] = 0
+    return parse(text, w0=rng.standard_normal((8, 4, 1, 1)).astype(np.float32), wa=wa, wb=wb,
+                 sizes=np.array([3, 5], np.int64), starts=np.array([3], np.int64), ends=np.array([8], np.int64),
+                 ends_a=np.array([3], np.int64), zero=np.array([0], np.int64), axis=np.array([1], np.int64))
+
+
+@pytest.mark.parametrize("split_text", ["a, b = Split <axis = 1> (h, sizes)",
+                                        "a = Slice(h, zero, ends_a, axis) b = Slice(h, starts, ends, axis)"])
+def test_split_and_slice_along_channels_prune_each_piece(split_text):
+    model = _pieces_file(split_text)
+    result = prune_onnx(model, (1, 4, 6, 6), threshold=1e-6)
+    pruned = OnnxGraph(result.proto)
+    assert pruned.constants["w0"].shape[0] == 5  # 1 + 2 of the 8 channels removed, each from its own piece
+    assert pruned.constants["wa"].shape[1] == 2 and pruned.constants["wb"].shape[1] == 3
+    assert result.result.max_output_change < 1e-6
+    assert np.allclose(outputs(model, X)[0], outputs(result.proto, X)[0], atol=1e-5)
+
+
+class ParityNet(nn.Module):
+    """What exporters write differently: a bias-less conv + BatchNorm, shared-looking zero biases, a
+    chunk along the channels, a residual, x.view(x.size(0), -1) before a Linear."""
+
+    def __init__(self):
+        super().__init__()
+        self.stem = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1, bias=False), nn.BatchNorm2d(8), nn.ReLU())
+        self.a = nn.Conv2d(4, 4, 3, padding=1)
+        self.b = nn.Conv2d(4, 4, 3, padding=1)
+        self.mix = nn.Conv2d(8, 8, 1)
+        self.head = nn.Linear(8 * 4 * 4, 5)
+
+    def forward(self, x):
+        h = self.stem(x)
+        left, right = h.chunk(2, 1)
+        h = torch.cat([self.a(left), self.b(right)], 1) + h
+        h = nn.functional.max_pool2d(self.mix(h), 2)
+        return self.head(h.view(h.size(0), -1))
+
+
+def parity_net() -> tuple[nn.Module, torch.Tensor]:
+    torch.manual_seed(0)
+    model = ParityNet().eval()
+    with torch.no_grad():
+        model.stem[1].running_mean.uniform_(-0.1, 0.1)
+        model.mix.weight[:, [1, 6]] = 0  # two channels of the residual stream die in their one reader...
+        model.head.weight.view(5, 8, 16)[:, 3] = 0  # ... and a filter of mix, read by the head only
+        model.a.weight[:, 2] = 0  # a column of a piece of the chunk
+    return model, torch.randn(1, 3, 8, 8)
+
+
+def _export(model, x, path, how: str):
+    names = dict(input_names=["input"], output_names=["output"])
+    if how == "dynamo":
+        torch.onnx.export(model, (torch.cat([x, x]),), str(path), dynamo=True, optimize=False, external_data=False,
+                          dynamic_shapes=({0: torch.export.Dim("batch")},), **names)
+    elif how == "dynamo-optimized":
+        torch.onnx.export(model, (torch.cat([x, x]),), str(path), dynamo=True, external_data=False,
+                          dynamic_shapes=({0: torch.export.Dim("batch")},), **names)
+    else:
+        torch.onnx.export(model, (x,), str(path), dynamo=False, do_constant_folding=how == "torchscript-folded",
+                          opset_version=17, dynamic_axes={"input": {0: "batch"}, "output": {0: "batch"}}, **names)
+    return onnx.load(str(path))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["dynamo", "dynamo-optimized", "torchscript", "torchscript-folded"])
+def test_onnx_prune_removes_what_the_torch_prune_removes_whichever_exporter(tmp_path, how):
+    import lit
+
+    model, x = parity_net()
+    torch_result = lit.prune(model, x, threshold=1e-6, round_to=1)
+    proto = _export(model, x, tmp_path / "net.onnx", how)
+    onnx_result = prune_onnx(proto, None, threshold=1e-6)
+    widths = lambda plan: sorted(len(k) for name, k in plan.keep_out.items() if plan.layers[name].kind.reads_channels)
+    assert widths(onnx_result.result.plan) == widths(torch_result.plan)
+    assert onnx_result.result.max_output_change < 1e-5
+    before, after = (outputs(p, np.random.default_rng(3).standard_normal((3, 3, 8, 8)).astype(np.float32))[0]
+                     for p in (proto, onnx_result.proto))
+    assert np.abs(before - after).max() <= 1e-5 * np.abs(before).max()
+
+
+def test_normalize_leaves_the_exported_file_equal(tmp_path):
+    model, x = parity_net()
+    proto = _export(model, x, tmp_path / "net.onnx", "dynamo")
+    normal = normalize(proto, (1, 3, 8, 8))
+    assert {"Shape", "Expand", "CastLike", "Constant", "SplitToSequence"}.isdisjoint(ops(normal))
+    sample = np.random.default_rng(1).standard_normal((2, 3, 8, 8)).astype(np.float32)
+    assert np.array_equal(outputs(proto, sample)[0], outputs(normal, sample)[0])
+
+
+@pytest.mark.slow
+def test_random_networks_exported_both_ways_prune_as_onnx_exactly_or_are_refused(tmp_path):
+    """The ONNX side of the random-architecture property: each random network, written by both exporters
+    (constant folding on and off), is pruned exactly (ONNX Runtime proof) or refused as bad input (exit 2)
+    — never an internal error (exit 3)."""
+    import random_nets
+
+    from lit.cli import main
+
+    codes, cases = [], 0
+    for seed in range(6):
+        model = random_nets.build(seed, 8)
+        x = random_nets.example(seed)[:1]
+        for how in ("dynamo", "torchscript", "torchscript-folded"):
+            try:
+                _export(model, x, tmp_path / f"{seed}-{how}.onnx", how)
+            except Exception:  # the exporter's own refusal is not LIT's to test
+                continue
+            cases += 1
+            code = main(["prune", str(tmp_path / f"{seed}-{how}.onnx"), "--thresh", "0.05",
+                         "-o", str(tmp_path / f"{seed}-{how}.pruned.onnx")])
+            codes.append(code)
+    assert cases >= 12 and set(codes) <= {0, 2}, codes
+    assert codes.count(0) >= cases // 2, codes
