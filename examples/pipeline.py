@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 from lit.load import load  # noqa: E402
 from lit.macs import count_macs, count_params  # noqa: E402
 from lit.merge import merge_batchnorm  # noqa: E402
-from lit.onnx_io import export, parity_check  # noqa: E402
+from lit.onnx.io import export, parity_check  # noqa: E402
 from lit.prune import prune, summary_lines  # noqa: E402
 from lit.report import analyze  # noqa: E402
 from lit.timing import ort_latencies  # noqa: E402

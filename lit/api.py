@@ -35,7 +35,7 @@ def check_onnx(model: nn.Module, onnx_path: str | Path, inputs: np.ndarray | tor
         if input_shape is None:
             import onnxruntime  # noqa: F401  (the file's declared input shape)
 
-            from lit.onnx.io import ort_session
+            from lit.onnx.runtime import ort_session
 
             declared = ort_session(onnx_path).get_inputs()[0].shape
             input_shape = tuple(d if isinstance(d, int) else 1 for d in declared)

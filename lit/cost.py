@@ -162,7 +162,7 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
 
 def wall_ms(path: Path, feed: dict, threads: int, runs: int, warmup: int = 5) -> float:
     """Wall time per run at ORT's full optimization (the NCHWc layout pass included), profiler off."""
-    from lit.onnx.io import ort_session
+    from lit.onnx.runtime import ort_session
 
     session = ort_session(path, optimize=True, threads=threads)
     for _ in range(warmup):

@@ -11,7 +11,7 @@ from lit.checkpoint import save_model_checkpoint
 from lit.cli import main
 from lit.load import load
 from lit.models.hourglass import StackedHourglass
-from lit.onnx.io import ort_session
+from lit.onnx.runtime import ort_session
 
 from helpers import SMALL_SHAPE, SMALL_SHG, run_lit
 

@@ -9,7 +9,6 @@ from onnx import helper, numpy_helper
 from torch import nn
 
 from lit.onnx.graph import OnnxGraph, constant_array
-from lit.onnx.io import run_values
 from lit.onnx.prune import prune_onnx
 from lit.onnx.rewrites import (
     flatten_computed_reshapes,
@@ -19,6 +18,7 @@ from lit.onnx.rewrites import (
     sequence_splits,
     static_shapes,
 )
+from lit.onnx.runtime import run_values
 
 
 def parse(text: str, **initializers: np.ndarray):
@@ -235,9 +235,9 @@ def test_random_networks_exported_both_ways_prune_as_onnx_exactly_or_are_refused
     """The ONNX side of the random-architecture property: each random network, written by both exporters
     (constant folding on and off), is pruned exactly (ONNX Runtime proof) or refused as bad input (exit 2)
     — never an internal error (exit 3)."""
-    import random_nets
-
     from lit.cli import main
+
+    import random_nets
 
     codes, cases = [], 0
     for seed in range(6):

@@ -63,7 +63,16 @@ def test_no_import_cycle_between_lit_modules():
 
 def test_loading_does_not_depend_on_pruning():
     graph = _graph()
-    assert not graph["lit.load"] & {"lit.prune", "lit.planner", "lit.surgery", "lit.plan"}
+    assert not graph["lit.load"] & {"lit.prune", "lit.planner", "lit.surgery", "lit.plan", "lit.onnx.prune",
+                                    "lit.onnx.importer", "lit.onnx.rewrites"}
+
+
+def test_the_onnx_graph_layer_is_below_everything_else_onnx():
+    """lit.onnx.graph reads files and imports no other LIT ONNX module; rewrites use only it (and ONNX Runtime through lit.onnx.runtime)."""
+    graph = _graph()
+    assert not {name for name in graph["lit.onnx.graph"] if name.startswith("lit.onnx")}
+    assert {name for name in graph["lit.onnx.rewrites"] if name.startswith("lit.onnx")} <= {"lit.onnx.graph",
+                                                                                            "lit.onnx.runtime"}
 
 
 @pytest.mark.parametrize("path", sorted(LIT.rglob("*.py")), ids=lambda p: str(p.relative_to(LIT)))

@@ -11,9 +11,9 @@ import numpy as np
 
 from lit.errors import LitBug
 from lit.onnx.graph import OnnxGraph, attributes
-from lit.onnx.io import run_values
 from lit.onnx.prune import onnx_input_shape, proof_inputs, proof_values, set_constant, worst_change
 from lit.onnx.rewrites import fold_constants
+from lit.onnx.runtime import run_values
 
 MERGE_TOLERANCE = 1e-4  # merged vs original in ONNX Runtime, of the largest compared value
 

@@ -56,7 +56,7 @@ class OnnxOp(nn.Module):
         return helper.make_model(graph, opset_imports=[helper.make_opsetid("", self.opset)])
 
     def _session(self, dtypes: tuple[np.dtype, ...]):
-        from lit.onnx.io import ort_session
+        from lit.onnx.runtime import ort_session
 
         # one thread, no spinning: hundreds of these sessions run between torch's own ops
         return ort_session(self._model(dtypes).SerializeToString(), threads=1)

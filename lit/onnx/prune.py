@@ -18,9 +18,9 @@ import torch
 from lit.errors import LitBug, LitError, first_line
 from lit.onnx.graph import OnnxGraph
 from lit.onnx.importer import ImportedOnnx, import_onnx
-from lit.onnx.io import run_values
 from lit.onnx.ops import ChannelPieces
 from lit.onnx.rewrites import normalize, remove_unused
+from lit.onnx.runtime import run_values
 from lit.prune import PruneResult, prune
 from lit.self_check import SELF_CHECK_TOLERANCE, masked_original
 

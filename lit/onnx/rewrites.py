@@ -56,7 +56,7 @@ def _evaluate(nodes: list, proto, wanted: list[str], types: dict[str, int]) -> d
     import onnx
     from onnx import helper
 
-    from lit.onnx.io import ort_session
+    from lit.onnx.runtime import ort_session
 
     body = []
     for node in nodes:
@@ -216,7 +216,7 @@ def flatten_computed_reshapes(proto, input_shape: tuple[int, ...]):
     ``Flatten(x, axis=1)``; the nodes that computed ``s`` go when nothing else reads them."""
     from onnx import helper
 
-    from lit.onnx.io import run_values
+    from lit.onnx.runtime import run_values
 
     graph = OnnxGraph(proto)
     candidates = [k for k, node in enumerate(proto.graph.node) if node.op_type == "Reshape"

@@ -1,0 +1,39 @@
+"""ONNX Runtime for every proof, fold and timing: one place for its session options."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def ort_session(path, optimize: bool = False, threads: int | None = None):
+    """ONNX Runtime on the CPU. By default every graph optimization is off: the parity check must not
+    let ORT repair what we exported. ``optimize=True`` is the deployment setting, for timing."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimize
+                                        else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
+    options.log_severity_level = 3
+    if threads:
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+        # idle pool threads of one session must not spin while another session runs (paired timing)
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    source = path if isinstance(path, bytes) else str(path)  # a file, or a serialized model
+    return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+
+
+def _session(proto, values: list[str]):
+    """ONNX Runtime (every optimization off) on ``proto`` with ``values`` added to its outputs."""
+    import onnx
+
+    extended = onnx.ModelProto()
+    extended.CopyFrom(proto)
+    declared = {o.name for o in extended.graph.output}
+    extended.graph.output.extend(onnx.ValueInfoProto(name=v) for v in values if v not in declared)
+    return ort_session(extended.SerializeToString())
+
+
+def run_values(proto, inputs: list[np.ndarray], values: list[str]) -> list[list[np.ndarray]]:
+    """Per input, the arrays of ``values`` in ONNX Runtime (every optimization off)."""
+    session = _session(proto, values)
+    name = session.get_inputs()[0].name
+    return [session.run(values, {name: x}) for x in inputs]
