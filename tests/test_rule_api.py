@@ -179,8 +179,21 @@ def test_an_unknown_op_keeps_every_channel_it_touches():
 
 
 def test_every_kind_is_named_in_plans_and_found_again():
-    assert set(KINDS) == {"dense", "grouped", "depthwise", "per_channel"}
+    assert set(KINDS) == {"dense", "grouped", "depthwise", "per_channel", "pieces"}
     bn = nn.BatchNorm2d(8)
     PER_CHANNEL.slice(bn, [0, 3, 5], [0, 3, 5])
     assert bn.num_features == 3 and tuple(bn.running_var.shape) == (3,) and tuple(bn.weight.shape) == (3,)
     assert PER_CHANNEL.widths(LayerScale(7)) == (7, 7)
+
+
+def test_pieces_kind_recomputes_each_piece_from_the_channels_it_keeps():
+    from lit.kinds import PIECES
+    from lit.onnx.ops import ChannelPieces
+
+    split = ChannelPieces(8, [(0, 3), (3, 8)], single=False)
+    PIECES.slice(split, [0, 2, 3, 5, 6], [0, 2, 3, 5, 6])  # piece 1 keeps 0 and 2, piece 2 keeps 3, 5, 6
+    assert split.pieces == [(0, 2), (2, 5)] and PIECES.widths(split) == (5, 5)
+    part = ChannelPieces(8, [(4, 8)], single=True)
+    PIECES.slice(part, [1, 6], [1, 6, 7])
+    assert part.pieces == [(1, 3)] and part.width == 3
+    assert torch.equal(part(torch.arange(3.0).view(1, 3, 1, 1)).flatten(), torch.tensor([1.0, 2.0]))
