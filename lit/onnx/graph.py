@@ -8,6 +8,7 @@ imported where it is used (it costs a second at start-up).
 """
 from __future__ import annotations
 
+import ast
 from functools import cached_property
 
 import numpy as np
@@ -109,9 +110,18 @@ class OnnxGraph:
         return found
 
     @cached_property
-    def producer(self) -> dict[str, int]:
-        """Value name -> index of the node that makes it."""
-        return {name: k for k, node in enumerate(self.graph.node) for name in node.output if name}
+    def producer(self) -> dict[str, object]:
+        """Value name -> the node that makes it."""
+        return {name: node for node in self.graph.node for name in node.output if name}
+
+    @cached_property
+    def readers(self) -> dict[str, list[int]]:
+        """Value name -> indices of the nodes that read it (inputs and subgraphs' outer-scope reads)."""
+        found: dict[str, list[int]] = {}
+        for k, node in enumerate(self.graph.node):
+            for name in dict.fromkeys(reads(node)):
+                found.setdefault(name, []).append(k)
+        return found
 
     @cached_property
     def uses(self) -> dict[str, int]:
@@ -127,10 +137,6 @@ class OnnxGraph:
     @cached_property
     def opset(self) -> int:
         return next((o.version for o in self.proto.opset_import if o.domain in STANDARD_DOMAINS), 13)
-
-    def node_of(self, value: str):
-        index = self.producer.get(value)
-        return None if index is None else self.graph.node[index]
 
     @property
     def outputs(self) -> list[str]:
@@ -154,7 +160,10 @@ class OnnxGraph:
         exporter's name scopes, or a weight named ``<module>.weight``), else the node's own name."""
         for prop in node.metadata_props:
             if prop.key == "pkg.torch.onnx.name_scopes":
-                scopes = [s.strip(" '\"") for s in prop.value.strip("[]").split(",")]
+                try:
+                    scopes = [str(s) for s in ast.literal_eval(prop.value)]
+                except (ValueError, SyntaxError):  # metadata is free text: unreadable means unused
+                    continue
                 modules = [s for s in scopes[:-1] if s]  # the last scope is the op itself
                 if modules:
                     return modules[-1]
@@ -166,19 +175,20 @@ class OnnxGraph:
         return node.name or weight or f"{node.op_type.lower()}_{index}"
 
 
-def value_shapes(proto, input_shape: tuple[int, ...]) -> dict[str, tuple[int | None, ...]]:
+def value_shapes(proto, input_shape: tuple[int, ...] | None = None) -> dict[str, tuple[int | None, ...]]:
     """Every value's shape (None for a dim inference leaves open), from ONNX shape inference with the input
-    fixed to ``input_shape``."""
+    fixed to ``input_shape`` (or as the file declares it, a dynamic batch staying open)."""
     import onnx
 
     model = onnx.ModelProto()
     model.CopyFrom(proto)
-    dims = OnnxGraph(model).input().type.tensor_type.shape.dim
-    for dim, size in zip(dims, input_shape):
-        dim.Clear()
-        dim.dim_value = size
-    del model.graph.value_info[:]
-    inferred = onnx.shape_inference.infer_shapes(model, data_prop=True)
+    if input_shape is not None:
+        dims = OnnxGraph(model).input().type.tensor_type.shape.dim
+        for dim, size in zip(dims, input_shape):
+            dim.Clear()
+            dim.dim_value = size
+        del model.graph.value_info[:]
+    inferred = onnx.shape_inference.infer_shapes(model, data_prop=input_shape is not None)
     shapes = {}
     for info in [*inferred.graph.input, *inferred.graph.value_info, *inferred.graph.output]:
         if info.type.tensor_type.HasField("shape"):

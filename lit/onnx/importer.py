@@ -12,7 +12,7 @@ Each ONNX node becomes one of:
   itself (a one-node model), so nothing about its arithmetic is reimplemented;
 - ``OnnxOp``: everything else, also computed by ONNX Runtime and kept whole (its
   channels are never pruned): unknown means keep.
-The torch graph is only for planning; the pruned file is the original graph with smaller tensors.
+The torch graph is only for planning; the pruned file is the (normalized) ONNX graph with smaller tensors.
 """
 from __future__ import annotations
 

@@ -50,7 +50,7 @@ def merge_onnx(proto, input_shape: tuple[int, ...] | None = None) -> OnnxMergeRe
         merged.CopyFrom(proto)
     view = OnnxGraph(merged)
     graph, constants, uses, outputs = merged.graph, view.constants, view.uses, set(view.outputs)
-    producer = {o: node for node in graph.node for o in node.output if o}
+    producer = view.producer
     folded, kept, dropped = [], [], []
     for node in graph.node:
         if node.op_type != "BatchNormalization":

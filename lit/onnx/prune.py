@@ -1,9 +1,10 @@
 """Pruning an ONNX file (docs/design.md, "ONNX"): plan on the imported torch graph, write
 the smaller tensors back into the original graph, prove the result in ONNX Runtime.
 
-The written file is the input graph node for node: the same inputs and outputs (names, dtypes,
-dynamic dims), the same ops; only the tensors of the layers the plan slices are smaller (and a
-grouped Conv's ``group``). The proof runs the pruned file and the *masked original* (the input
+The written file is the input graph in LIT's normal form (``lit.onnx.rewrites``: the exporter's
+constant scaffolding folded) with the same inputs and outputs (names, dtypes, dynamic dims); only
+the tensors of the layers the plan slices are smaller (and a grouped Conv's ``group``, a Split's
+sizes, a Slice's bounds). The proof runs the pruned file and the *masked original* (the input
 file with every removed channel's reader columns zeroed) in ONNX Runtime with every optimization
 off, on the example and on a second seeded input (batch 2 where the batch is dynamic); nothing is
 written when they differ.
@@ -118,14 +119,16 @@ def _set_attribute(node, name: str, value) -> None:
         node.attribute.append(helper.make_attribute(name, value))
 
 
-def _write_pieces(proto, node, module: ChannelPieces, opset: int) -> None:
+def _write_pieces(proto, node, module: ChannelPieces, source: OnnxGraph) -> None:
     """A Split's sizes or a Slice's bounds, from the module's pieces after the prune (new initializers:
-    the old ones may be shared with other nodes)."""
+    the old ones may be shared with other nodes; each keeps the integer type of the one it replaces)."""
     from onnx import numpy_helper
+
+    opset = source.opset
 
     def fresh(role: str, values: list[int], like: str | None) -> str:
         name = f"{node.output[0]}.lit_{role}"
-        dtype = OnnxGraph(proto).constants[like].dtype if like else np.int64
+        dtype = source.constants[like].dtype if like else np.int64
         proto.graph.initializer.append(numpy_helper.from_array(np.array(values, dtype=dtype), name))
         return name
 
@@ -154,12 +157,13 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
     each flattening Reshape's sample size computed anew."""
     import onnx
 
+    view = OnnxGraph(proto)
     out = onnx.ModelProto()
     out.CopyFrom(proto)
     for name, source in imported.sources.items():
         module = model.get_submodule(name)
         if isinstance(module, ChannelPieces):
-            _write_pieces(out, out.graph.node[source.node], module, OnnxGraph(proto).opset)
+            _write_pieces(out, out.graph.node[source.node], module, view)
         for role, (value, shape) in source.tensors.items():
             set_constant(out, value, _onnx_layout(module, role, shape))
         if hasattr(module, "groups"):
@@ -168,7 +172,7 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
                     attr.i = int(module.groups)
     sizes = _sample_sizes(imported, model, example)
     for shape_name, value in imported.flattens.items():
-        first, second = (int(v) for v in OnnxGraph(proto).constants[shape_name])
+        first, second = (int(v) for v in view.constants[shape_name])
         set_constant(out, shape_name, np.array([first, -1 if second == -1 else sizes[value]], dtype=np.int64))
     del out.graph.value_info[:]  # intermediate shapes changed; ORT infers them again
     return remove_unused(out)
@@ -180,8 +184,8 @@ def proof_values(proto, layer_tensors: set[str]) -> list[str]:
     the same function in both files, so equal values there prove equal outputs, and they are compared
     where float32 can resolve them: a saturated Sigmoid's output (1e-6 on a random input) cannot be
     compared relative to its own largest value, its input can."""
-    producer = {o: node for node in proto.graph.node for o in node.output if o}
-    constants = set(OnnxGraph(proto).constants)
+    graph = OnnxGraph(proto)
+    producer, constants = graph.producer, set(graph.constants)
     found: list[str] = []
     for out in proto.graph.output:
         value = out.name

@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from lit.onnx.graph import STANDARD_DOMAINS, OnnxGraph, reads, subgraphs, value_types
+from lit.onnx.graph import STANDARD_DOMAINS, OnnxGraph, reads, subgraphs, value_shapes, value_types
 
 # random ops would change with every fold; quantization ops are the file's number format, not scaffolding
 NOT_FOLDED = {"RandomNormal", "RandomUniform", "RandomNormalLike", "RandomUniformLike", "Multinomial", "Bernoulli",
@@ -58,9 +58,9 @@ def _evaluate(nodes: list, proto, wanted: list[str], types: dict[str, int]) -> d
 
     from lit.onnx.runtime import ort_session
 
-    body = []
+    body, made = [], {name for node in nodes for name in node.output}
     for node in nodes:
-        if node.op_type == "CastLike" and node.input[1] not in {i for n in nodes for i in n.output}:
+        if node.op_type == "CastLike" and node.input[1] not in made:
             node = helper.make_node("Cast", [node.input[0]], list(node.output), to=types[node.input[1]])
         body.append(node)
     needed = {name for node in body for name in node.input if name}
@@ -75,19 +75,13 @@ def _evaluate(nodes: list, proto, wanted: list[str], types: dict[str, int]) -> d
         return None
 
 
-def _static_dims(proto) -> dict[str, list[int | None]]:
-    import onnx
-
+def _declared_shapes(proto) -> dict[str, tuple[int | None, ...]]:
+    """Shapes as the file's own inference gives them; none where it cannot type the file (the rules that
+    ask then change nothing)."""
     try:
-        inferred = onnx.shape_inference.infer_shapes(proto)
-    except Exception:  # inference is a help here: a file it cannot type keeps its Shape nodes
+        return value_shapes(proto)
+    except Exception:  # inference is a help here, not a check: a file it cannot type is still a file
         return {}
-    found = {}
-    for info in [*inferred.graph.input, *inferred.graph.value_info, *inferred.graph.output]:
-        if info.type.tensor_type.HasField("shape"):
-            found[info.name] = [d.dim_value if d.HasField("dim_value") else None
-                                for d in info.type.tensor_type.shape.dim]
-    return found
 
 
 def static_shapes(proto):
@@ -99,7 +93,7 @@ def static_shapes(proto):
     shapes_nodes = [k for k, n in enumerate(proto.graph.node) if n.op_type == "Shape" and n.domain in STANDARD_DOMAINS]
     if not shapes_nodes:
         return proto
-    dims = _static_dims(proto)
+    dims = _declared_shapes(proto)
     replaced: dict[int, list[int]] = {}
     for k in shapes_nodes:
         node = proto.graph.node[k]
@@ -112,7 +106,8 @@ def static_shapes(proto):
         if None not in picked:
             replaced[k] = picked
             continue
-        for j, reader in enumerate(proto.graph.node):
+        for j in graph.readers.get(node.output[0], []):
+            reader = proto.graph.node[j]
             if reader.op_type != "Gather" or reader.input[0] != node.output[0] or reader.input[1] not in graph.constants:
                 continue
             index = graph.constants[reader.input[1]]
@@ -137,17 +132,18 @@ def fold_constants(proto):
     from onnx import numpy_helper
 
     graph = OnnxGraph(proto)
-    types = value_types(proto)
+    types = value_types(proto) if any(n.op_type == "CastLike" for n in proto.graph.node) else {}
     known = set(graph.constants)
-    folded = []
-    for node in proto.graph.node:
+    folded_at: set[int] = set()
+    for k, node in enumerate(proto.graph.node):
         if _foldable(node, known, types):
-            folded.append(node)
+            folded_at.add(k)
             known.update(n for n in node.output if n)
-    if not folded:
+    if not folded_at:
         return proto
+    folded = [node for k, node in enumerate(proto.graph.node) if k in folded_at]
+    kept = [node for k, node in enumerate(proto.graph.node) if k not in folded_at]
     made = {n for node in folded for n in node.output if n}
-    kept = [node for node in proto.graph.node if not any(node is f for f in folded)]
     frontier = sorted({n for node in kept for n in reads(node) if n in made} | (set(graph.outputs) & made))
     values = _evaluate(folded, proto, frontier, types) if frontier else {}
     if values is None:
@@ -170,7 +166,7 @@ def sequence_splits(proto):
              and n.input[1] in graph.constants]
     if not found or graph.opset < 13:  # Split takes its sizes as an input from opset 13
         return proto
-    dims, out, removed = _static_dims(proto), _copy(proto), set()
+    dims, out, removed = _declared_shapes(proto), _copy(proto), set()
     for k in found:
         node = out.graph.node[k]
         axis = next((a.i for a in node.attribute if a.name == "axis"), 0)
@@ -183,9 +179,8 @@ def sequence_splits(proto):
             sizes = [size] * (width // size) + ([width % size] if width % size else [])
         else:
             continue
-        readers = [j for j, n in enumerate(out.graph.node) if node.output[0] in reads(n)]
         picks = {}
-        for j in readers:
+        for j in graph.readers.get(node.output[0], []):
             reader = out.graph.node[j]
             index = graph.constants.get(reader.input[1]) if reader.op_type == "SequenceAt" else None
             if index is None or index.ndim or reader.input[0] != node.output[0]:
