@@ -1,4 +1,4 @@
-"""A library call leaves the caller's model as it was: its mode included."""
+"""A library call leaves the caller's model as it was: its mode and its attributes included."""
 from __future__ import annotations
 
 from collections.abc import Iterator
@@ -10,11 +10,25 @@ from torch import nn
 @contextmanager
 def evaluating(model: nn.Module) -> Iterator[nn.Module]:
     """``model`` in eval mode for the block; afterwards every submodule has its own training flag back
-    (a model may mix modes, e.g. a frozen backbone kept in eval)."""
-    flags = [(module, module.training) for module in model.modules()]
-    model.eval()
-    try:
+    (a model may mix modes, e.g. a frozen backbone kept in eval), and whatever its forward() cached."""
+    with attributes_restored(model):
+        model.eval()
         yield model
+
+
+@contextmanager
+def attributes_restored(model: nn.Module):
+    """Put back every plain attribute, parameter and buffer slot a traced forward() set on ``model``'s
+    modules (the tracer runs forward() with proxies: an ``self.anchors = ...`` would keep one)."""
+    saved = [(m, dict(m.__dict__), dict(m._parameters), dict(m._buffers)) for m in model.modules()]
+    try:
+        yield
     finally:
-        for module, training in flags:
-            module.training = training
+        for module, attributes, parameters, buffers in saved:
+            for name in set(module.__dict__) - set(attributes):
+                del module.__dict__[name]
+            module.__dict__.update(attributes)
+            module._parameters.clear()
+            module._parameters.update(parameters)
+            module._buffers.clear()
+            module._buffers.update(buffers)

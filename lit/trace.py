@@ -7,6 +7,8 @@ from torch import fx, nn
 from torch.fx.passes.shape_prop import ShapeProp
 
 from lit.errors import LitError, first_line
+from lit.modes import attributes_restored
+from lit.tracer import ExampleTracer
 
 
 def require_shape(shape: tuple[int, ...] | None, source: str) -> tuple[int, ...]:
@@ -20,42 +22,21 @@ def example_input(shape: tuple[int, ...] | None, source: str, seed: int = 0) -> 
     return torch.randn(*require_shape(shape, source), generator=generator)
 
 
-class _PartialTracer(fx.Tracer):
-    """torch.fx's tracer, with some submodules kept whole (leaves), and a note of the innermost module
-    whose forward() failed to trace."""
-
-    def __init__(self, leaves: set[str], leaf_types: tuple[type, ...] = ()):
-        super().__init__()
-        self.leaves, self.leaf_types = leaves, leaf_types
-        self.culprit: str | None = None
-
-    def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
-        return qualname in self.leaves or type(m) in self.leaf_types or super().is_leaf_module(m, qualname)
-
-    def call_module(self, m, forward, args, kwargs):
-        qualname = self.path_of_module(m)
-        try:
-            return super().call_module(m, forward, args, kwargs)
-        except Exception:
-            if self.culprit is None and not self.is_leaf_module(m, qualname):
-                self.culprit = qualname
-            raise
-
-
-def _trace_graph(model: nn.Module, leaf_types: tuple[type, ...],
-                 max_leaves: int = 200) -> tuple[fx.Graph, dict[str, str]]:
+def _trace_graph(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...],
+                 max_leaves: int = 200) -> tuple[fx.GraphModule, dict[str, str]]:
     """Trace; a submodule that cannot be traced becomes a leaf (kept whole), and tracing starts over.
     Only a model whose own forward() cannot be traced is refused."""
     untraced: dict[str, str] = {}
     for _ in range(max_leaves):
-        tracer = _PartialTracer(set(untraced), leaf_types)
-        try:
-            return tracer.trace(model), untraced
-        except Exception as exc:
-            if tracer.culprit is None or tracer.culprit in untraced:
-                raise LitError(f"cannot trace {type(model).__name__} with torch.fx ({first_line(exc)}); "
-                               "data-dependent control flow or untraceable Python in forward()") from exc
-            untraced[tracer.culprit] = first_line(exc, 120)
+        tracer = ExampleTracer(example, set(untraced), leaf_types)
+        with attributes_restored(model):
+            try:
+                return fx.GraphModule(model, tracer.trace(model)), untraced
+            except Exception as exc:  # whatever a forward() raises under tracing
+                if tracer.culprit is None or tracer.culprit in untraced:
+                    raise LitError(f"cannot trace {type(model).__name__} with torch.fx ({first_line(exc)}); "
+                                   "data-dependent control flow or untraceable Python in forward()") from exc
+                untraced[tracer.culprit] = first_line(exc, 120)
     raise LitError(f"cannot trace {type(model).__name__} with torch.fx: more than {max_leaves} untraceable submodules")
 
 
@@ -63,8 +44,7 @@ def trace(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...] 
     """Symbolically trace ``model`` (torch.nn layers stay leaves, and so do the classes in ``leaf_types``
     and submodules that cannot be traced: ``gm.meta["untraced"]`` names them) and record every node's
     output shape. ``model`` is run once on ``example`` (in its own mode: call it in eval mode)."""
-    graph, untraced = _trace_graph(model, tuple(leaf_types))
-    module = fx.GraphModule(model, graph)
+    module, untraced = _trace_graph(model, example, tuple(leaf_types))
     module.meta["source"] = model  # get_attr-only owners (a BN read through F.batch_norm) are plain Modules in gm
     module.meta["untraced"] = untraced
     try:
