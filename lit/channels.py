@@ -64,6 +64,8 @@ class ChannelGraph:
     layers: dict[str, LayerUse] = field(default_factory=dict)
     spaces: dict[str, list[int]] = field(default_factory=dict)  # producer module -> its filters' ids
     equal: list[list[list[int]]] = field(default_factory=list)  # segments that must keep equal widths (groups)
+    part_owners: list[tuple[str, list[int]]] = field(default_factory=list)  # module whose forward() cut equal
+    # parts along the channels (chunk), and the ids of its first part: the plan updates the part width it stores
 
     def fresh(self, count: int) -> list[int]:
         return self.ids.add(count)

@@ -33,6 +33,7 @@ class PrunePlan:
     keep: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept input positions
     keep_out: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept output positions
     criterion: str = "a4"  # what the threshold was compared with (lit.criteria)
+    attributes: dict[str, dict[str, int]] = field(default_factory=dict)  # module -> int attributes to set (part widths)
 
     @property
     def removes_anything(self) -> bool:
@@ -60,7 +61,7 @@ class PrunePlan:
         return {"threshold": self.threshold, "round_to": self.round_to, "criterion": self.criterion,
                 "groups": [{"members": g.members, "width_before": g.width_before, "width_after": g.width_after,
                             "kept": g.kept, "frozen": g.frozen} for g in self.groups],
-                "layers": self.layers_json()}
+                "layers": self.layers_json(), "attributes": self.attributes}
 
     @classmethod
     def from_json(cls, doc: dict) -> PrunePlan:
@@ -73,7 +74,9 @@ class PrunePlan:
                 keep[name], keep_out[name] = [int(i) for i in entry["keep_in"]], [int(i) for i in entry["keep_out"]]
             groups = [Group(g["members"], g["width_before"], g["width_after"], g["kept"], g.get("frozen"))
                       for g in doc.get("groups", [])]
+            attributes = {str(m): {str(a): int(v) for a, v in values.items()}
+                          for m, values in (doc.get("attributes") or {}).items()}
             return cls(float(doc.get("threshold", 0.0)), int(doc.get("round_to", 1)), groups, layers, keep, keep_out,
-                       str(doc.get("criterion", "a4")))
+                       str(doc.get("criterion", "a4")), attributes)
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise LitError(f"not a LIT prune plan (missing or bad {exc}); write one with `lit prune --plan`") from exc

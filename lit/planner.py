@@ -19,6 +19,7 @@ from lit.graph import build_channel_graph
 from lit.macs import plan_macs, plan_params
 from lit.plan import Group, PrunePlan
 from lit.significance import check_threshold
+from lit.trace import source_module
 
 DEFAULT_ROUND_TO = 8  # measured, bench/prune_bench.py: multiples of 8 turn 87% of the MAC saving into speed
 
@@ -116,7 +117,23 @@ class Planner:
             groups.append(Group(members, len(space), len(kept[members[0]]), kept, "; ".join(reasons[:3]) or None))
         keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
         keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
-        return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion)
+        return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion,
+                         self._part_widths(removed))
+
+    def _part_widths(self, removed: set[int]) -> dict[str, dict[str, int]]:
+        """A module that chunks a tensor into equal parts and stores the part width (C2f's ``self.c``, read by
+        its other forward paths): its one int attribute equal to the old width gets the new one. With none,
+        or several (which one is it?), nothing is set; the forward() the self-check runs needs none."""
+        found: dict[str, dict[str, int]] = {}
+        for owner, part in self.graph.part_owners:
+            new = sum(self.graph.find(i) not in removed for i in part)
+            if new == len(part):
+                continue
+            module = source_module(self.gm, owner)
+            names = [k for k, v in vars(module).items() if type(v) is int and v == len(part) and not k.startswith("_")]
+            if len(names) == 1:
+                found.setdefault(owner, {})[names[0]] = new
+        return found
 
     def for_budget(self, target: float, measure: str = "macs", round_to: int = 1) -> PrunePlan:
         """The plan with the lowest threshold whose MACs (or parameters) are at most ``target`` of the

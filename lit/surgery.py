@@ -17,7 +17,14 @@ def apply(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
         if len(rows) == len(use.outputs) and len(cols) == len(use.inputs):
             continue
         use.kind.slice(pruned.get_submodule(name), rows, cols)
+    _set_attributes(pruned, the_plan)
     return pruned
+
+
+def _set_attributes(model: nn.Module, the_plan: PrunePlan) -> None:
+    for name, values in the_plan.attributes.items():
+        for attribute, value in values.items():
+            setattr(model.get_submodule(name), attribute, value)
 
 
 def apply_plan(model: nn.Module, the_plan: PrunePlan | dict) -> nn.Module:

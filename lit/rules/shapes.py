@@ -150,9 +150,10 @@ def concat(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def split(b: Builder, node: fx.Node) -> Channels | None:
-    """split/chunk/unbind/tensor_split along another dim: every part carries the channels; along them: keep.
-
-    Along the channels, the sizes are numbers in the user's forward() that must keep fitting."""
+    """split/chunk/unbind/tensor_split along another dim: every part carries the channels. Along them,
+    ``chunk(n)`` / ``tensor_split(x, n)`` into equal parts: each part its own channels, all keeping the
+    same count (the pruned forward() cuts the narrower tensor into n equal parts again); split sizes,
+    unbind and unequal parts are numbers in the user's forward() that must keep fitting: keep."""
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
     name = node.target if node.op == "call_method" else node.target.__name__
@@ -163,6 +164,17 @@ def split(b: Builder, node: fx.Node) -> Channels | None:
         return None
     dim = norm_dim(dim, len(shape))
     if dim == chans.dim:
+        widths = [piece.shape[dim] for piece in pieces]
+        count = node_arg(node, 1, "chunks" if name == "chunk" else "sections")
+        if name in ("chunk", "tensor_split") and isinstance(count, int) and len(set(widths)) == 1 and len(widths) > 1:
+            # equal parts computed from the width: any width works, if every part keeps the same count
+            parts = [chans.ids[i * widths[0]:(i + 1) * widths[0]] for i in range(len(widths))]
+            b.graph.equal.append(parts)
+            stack = node.meta.get("nn_module_stack") or {}
+            if stack:
+                b.graph.part_owners.append((list(stack.values())[-1][0], parts[0]))
+            b.parts[node] = [Channels(part, dim) for part in parts]
+            return None
         b.graph.freeze(chans.ids, f"{node.name}: {name} along channels (its sizes are fixed in forward())")
         b.parts[node] = [None] * len(pieces)
         return None
