@@ -14,19 +14,25 @@ from lit.channels import ChannelGraph
 from lit.criteria import batchnorm_scales, check_criterion, reader_patches
 from lit.significance import significance_from_patches
 from lit.trace import source_module
+from lit.zeros import zero_reader_inputs
 
 
 class Usage:
-    """Per reader: its importance matrix (F, C/groups), computed once."""
+    """Per reader: its importance matrix (F, C/groups), computed once. Columns of input channels that are
+    zero for every input (``lit.zeros``: dead at their producer) count as zero: they multiply nothing."""
 
     def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, criterion: str = "a4"):
         self.graph = graph
         scales = batchnorm_scales(gm, graph) if check_criterion(criterion) == "bn-scale" else None
+        zero_inputs = zero_reader_inputs(gm)
         self.readers = []  # (use, patches (F, C/groups), groups)
         for use in graph.layers.values():
             if use.kind.reads_channels:
                 module = source_module(gm, use.name)
                 patches = reader_patches(module, graph, use, criterion, scales)
+                zero = zero_inputs.get(use.name)
+                if zero is not None and use.dim == 1 and len(zero) == len(use.inputs):
+                    patches = _without_zero_inputs(patches, zero)
                 self.readers.append((use, patches, getattr(module, "groups", 1)))
 
     def scores(self, removed: set[int]) -> dict[int, float]:
@@ -46,6 +52,16 @@ class Usage:
                 if sig[pos] > best.get(root, -1.0):
                     best[root] = float(sig[pos])
         return best
+
+
+def _without_zero_inputs(patches: np.ndarray, zero: np.ndarray) -> np.ndarray:
+    """Zero the patches on input channels that are always zero (channel c is column c % (C/groups) of the
+    filters of group c // (C/groups))."""
+    filters, per_group = patches.shape
+    groups = len(zero) // per_group
+    blocks = patches.reshape(groups, filters // groups, per_group).copy()
+    blocks[zero.reshape(groups, per_group)[:, None, :].repeat(filters // groups, axis=1)] = 0.0
+    return blocks.reshape(filters, per_group)
 
 
 def backtrace(usage: Usage, graph: ChannelGraph, threshold: float,
