@@ -56,7 +56,6 @@ def _write_json(args, document: dict) -> None:
 
 
 def run_prune(args) -> int:
-    from lit.checkpoint import save_like
     from lit.fileio import atomic_write_text, check_output, derived_path
     from lit.planner import check_round_to
     from lit.prune import prune, summary_lines, to_json
@@ -92,7 +91,8 @@ def run_prune(args) -> int:
     else:
         meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": result.plan.threshold,
                 "round_to": args.round_to}
-        save_like(loaded.kind, result.model, out, shape, meta)
+        _save_like_source(loaded, result.model, out, shape, meta, _pruned_companions(loaded, result.plan, example, say),
+                          say)
         if result.plan.removes_anything:
             say(f"wrote {out}")
         else:
@@ -100,6 +100,31 @@ def run_prune(args) -> int:
     document["output"] = None if args.dry_run else str(out)
     _write_json(args, document)
     return 0
+
+
+def _pruned_companions(loaded, the_plan, example, say) -> dict:
+    """The container's other copies of the model (an EMA), pruned with the same plan."""
+    from lit.prune import prune_alike
+
+    found = {}
+    for key, companion in loaded.companions().items():
+        found[key], change = prune_alike(companion, the_plan, example)
+        say(f"{key!r} (another copy of the model in the file): pruned with the same plan, output change {change:.2e}")
+    return found
+
+
+def _save_like_source(loaded, model, out, shape, meta, companions, say) -> None:
+    """Write ``model`` as the same kind of file as the source (its container, dtype and other copies too)."""
+    from lit.checkpoint import save, save_like
+    from lit.load import is_optimizer_state
+
+    if loaded.container is None and loaded.dtype is None:
+        save_like(loaded.kind, model, out, shape, meta)
+        return
+    save(loaded.saved_like(model, shape, meta, companions), out)
+    dropped = [key for key, value in (loaded.container or {}).items() if is_optimizer_state(value)]
+    if dropped:
+        say(f"dropped {', '.join(map(repr, dropped))} from the file: an optimizer state for the old shapes")
 
 
 def _require_onnx_output(out) -> None:
@@ -140,7 +165,6 @@ def _prune_onnx_file(args, out, plan_path, say) -> int:
 
 
 def run_merge(args) -> int:
-    from lit.checkpoint import save_like
     from lit.fileio import check_output, derived_path
     from lit.merge import merge_batchnorm
 
@@ -154,7 +178,9 @@ def run_merge(args) -> int:
         say("note: the model was saved in train mode; merged from its running statistics (eval mode)")
     result = merge_batchnorm(module, example)
     _print_merge(result, say)
-    save_like(loaded.kind, result.model, out, shape, {**loaded.meta, "merged_from": str(args.model)})
+    companions = {key: merge_batchnorm(other, example).model for key, other in loaded.companions().items()}
+    _save_like_source(loaded, result.model, out, shape, {**loaded.meta, "merged_from": str(args.model)}, companions,
+                      say)
     say(f"wrote {out}")
     _write_json(args, {"model": str(args.model), "output": str(out),
                        "folded": [{"layer": layer, "batchnorm": b} for layer, b in result.folded],

@@ -5,6 +5,7 @@ first opened with ``weights_only=True``, whose unpickler refuses any class or fu
 """
 from __future__ import annotations
 
+import copy
 import pickle
 import zipfile
 from dataclasses import dataclass, field
@@ -38,6 +39,9 @@ class LoadedModel:
     input_shape: tuple[int, ...] | None = None
     meta: dict = field(default_factory=dict)
     was_training: bool = False  # a pickled module saved in train mode (we always switch to eval)
+    dtype: torch.dtype | None = None  # a pickled module stored in float16/bfloat16: opened in float32, saved back in it
+    container: dict | None = None  # the pickled dict the module came from ({"model": ..., "ema": ..., ...})
+    module_key: str | None = None  # the container's key of ``module``
     _layers: list[Layer] | None = field(default=None, repr=False)
 
     @property
@@ -60,6 +64,37 @@ class LoadedModel:
             else:
                 self._layers = layers_of_state_dict(self.state or {})
         return self._layers
+
+
+    def companions(self) -> dict[str, nn.Module]:
+        """The container's other modules with ``module``'s architecture (an EMA copy), by key: copies in
+        float32 and eval mode, as ``module`` is opened."""
+        if self.container is None:
+            return {}
+        shapes = {k: v.shape for k, v in self.module.state_dict().items()}
+        return {key: copy.deepcopy(value).float().eval() for key, value in self.container.items()
+                if key != self.module_key and type(value) is type(self.module)
+                and {k: v.shape for k, v in value.state_dict().items()} == shapes}
+
+    def saved_like(self, model: nn.Module, input_shape, meta: dict | None = None,
+                   companions: dict[str, nn.Module] | None = None) -> object:
+        """What to torch.save so that ``model`` (made from this file's module) is the same kind of file:
+        in the file's dtype, inside its container (``companions`` replacing the container's other copies,
+        an optimizer state dropped: its shapes are the old model's)."""
+        def stored(m: nn.Module) -> nn.Module:
+            return copy.deepcopy(m).to(self.dtype) if self.dtype is not None else m
+
+        obj = checkpoint.like_source(self.kind, stored(model), input_shape, meta)
+        if self.container is None:
+            return obj
+        out = {key: None if is_optimizer_state(value) else value for key, value in self.container.items()}
+        out[self.module_key] = obj
+        out.update({key: stored(m) for key, m in (companions or {}).items()})
+        return out
+
+
+def is_optimizer_state(value: object) -> bool:
+    return isinstance(value, dict) and "state" in value and "param_groups" in value
 
 
 def load(path: str | Path, trust_pickle: bool = False, upload: bool = False) -> LoadedModel:
@@ -210,17 +245,29 @@ def _load_trusted_pickle(path: Path) -> object:
 def _interpret(path: Path, obj: object) -> LoadedModel:
     if isinstance(obj, nn.Module):
         was_training = obj.training
-        return LoadedModel(path, "pickle", module=obj.eval(), input_shape=_recorded_shape(obj), was_training=was_training)
+        dtype = _low_precision_dtype(obj)
+        module = obj.float() if dtype is not None else obj
+        return LoadedModel(path, "pickle", module=module.eval(), input_shape=_recorded_shape(obj),
+                           was_training=was_training, dtype=dtype)
     if checkpoint.is_checkpoint(obj):
         return _from_checkpoint(path, obj)
     if isinstance(obj, dict):
-        modules = [v for v in obj.values() if isinstance(v, nn.Module)]
-        if len(modules) == 1:  # {"model": model, "epoch": ...}, a common training-script layout
-            return _interpret(path, modules[0])
+        modules = [key for key, value in obj.items() if isinstance(value, nn.Module)]
+        if modules:  # {"model": model, "epoch": ...}, a training script's layout: the first module is the model
+            loaded = _interpret(path, obj[modules[0]])
+            loaded.container, loaded.module_key = obj, modules[0]
+            return loaded
         tensors = _largest_state_dict(obj)
         if tensors:
             return LoadedModel(path, "state_dict", state=tensors)
     raise LitError(f"{path}: holds a {type(obj).__name__}, not a model, checkpoint or state_dict")
+
+
+def _low_precision_dtype(module: nn.Module) -> torch.dtype | None:
+    """float16 or bfloat16 when every floating tensor of ``module`` is stored in it (Ultralytics saves its
+    models in float16): such a module is analysed and pruned in float32."""
+    dtypes = {t.dtype for t in [*module.parameters(), *module.buffers()] if t.is_floating_point()}
+    return dtypes.pop() if len(dtypes) == 1 and dtypes & {torch.float16, torch.bfloat16} else None
 
 
 def _largest_state_dict(obj: dict) -> dict[str, torch.Tensor]:

@@ -87,6 +87,19 @@ def prune_planned(planner: Planner, model: nn.Module, example: torch.Tensor, thr
                        plan_macs(gm, the_plan), max_relative_change(reference, got), proof.max_error)
 
 
+def prune_alike(model: nn.Module, the_plan: PrunePlan, example: torch.Tensor) -> tuple[nn.Module, float]:
+    """Apply a plan made for another copy of the same architecture (an EMA copy of the weights) to ``model``,
+    proved by the self-check like any prune. Returns the pruned copy and its output change against ``model``
+    (what removing those channels costs this copy's weights)."""
+    with evaluating(model):
+        pruned = apply(model, the_plan).eval()
+        proof = self_check(model, pruned, the_plan, [example, second_input(example)])
+        if not proof.passed:
+            raise LitBug(f"self-check failed on a copy pruned with the same plan ({proof.max_error:.2e}); nothing written")
+        with torch.no_grad():
+            return pruned, max_relative_change(model(example), pruned(example))
+
+
 def members_text(members: list[str], limit: int = 3) -> str:
     more = f" +{len(members) - limit} more" if len(members) > limit else ""
     return ", ".join(members[:limit]) + more
