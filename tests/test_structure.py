@@ -78,3 +78,19 @@ def test_the_onnx_graph_layer_is_below_everything_else_onnx():
 @pytest.mark.parametrize("path", sorted(LIT.rglob("*.py")), ids=lambda p: str(p.relative_to(LIT)))
 def test_no_module_over_450_lines(path):
     assert len(path.read_text().splitlines()) <= MAX_LINES
+
+
+def _third_party_imports(path: Path) -> set[str]:
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {alias.name.split(".")[0] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            found.add(node.module.split(".")[0])
+    return found
+
+
+def test_nothing_in_the_package_imports_ultralytics():
+    """Ultralytics is AGPL-3.0: a test/bench extra only (README, "Ultralytics YOLO")."""
+    paths = [*LIT.rglob("*.py"), *LIT.parent.joinpath("lit_app").rglob("*.py")]
+    assert [p.name for p in paths if "ultralytics" in _third_party_imports(p)] == []
