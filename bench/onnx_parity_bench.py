@@ -23,6 +23,8 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+import yolo_models  # noqa: E402
+
 import lit  # noqa: E402
 from lit.errors import LitBug, LitError  # noqa: E402
 from lit.onnx.prune import prune_onnx  # noqa: E402
@@ -40,32 +42,6 @@ def export(model: nn.Module, x: torch.Tensor, path: Path, how: str) -> None:
         return
     torch.onnx.export(model, (x,), str(path), dynamo=False, do_constant_folding=how == "torchscript-folded",
                       opset_version=17, input_names=["input"], dynamic_axes={"input": {0: "batch"}})
-
-
-def plant_yolo(model: nn.Module, shape, fraction: float = 0.4, seed: int = 0) -> None:
-    generator = torch.Generator().manual_seed(seed)
-    blocks = [m for m in model.modules() if isinstance(getattr(m, "conv", None), nn.Conv2d)
-              and isinstance(getattr(m, "bn", None), nn.BatchNorm2d)]
-    with torch.no_grad():
-        for block in blocks:
-            if torch.rand(1, generator=generator).item() < fraction:
-                dead = torch.randperm(block.bn.num_features, generator=generator)[: block.bn.num_features // 2]
-                block.bn.weight[dead] = 0
-                block.bn.bias[dead] = 0
-        seen: dict[nn.Module, torch.Tensor] = {}
-
-        def record(conv, args):
-            peak = args[0].abs().amax(dim=(0, 2, 3))
-            seen[conv] = torch.maximum(seen.get(conv, torch.zeros_like(peak)), peak)
-
-        hooks = [c.register_forward_pre_hook(record) for c in model.modules()
-                 if isinstance(c, nn.Conv2d) and c.groups == 1]
-        for s in range(2):
-            model(torch.randn(*shape, generator=torch.Generator().manual_seed(100 + s)))
-        for hook in hooks:
-            hook.remove()
-        for conv, peak in seen.items():
-            conv.weight[:, peak == 0] = 0
 
 
 def row(name: str, model: nn.Module, x: torch.Tensor, folder: Path) -> None:
@@ -115,12 +91,10 @@ def main() -> None:
             row(name, model, x, Path(folder))
         if args.yolo:
             import_vision("torchvision")  # Ultralytics imports it; its compiled ops are not needed here
-            from ultralytics import YOLO
-
             for name in args.yolo:
-                model = YOLO(name).model.eval()
+                model = yolo_models.build(name)
                 x = torch.randn(1, 3, 64, 64)
-                plant_yolo(model, x.shape)
+                yolo_models.plant(model, x.shape)
                 row(name, model, x, Path(folder))
 
 

@@ -30,6 +30,10 @@ import yolo_models  # noqa: E402
 
 import lit  # noqa: E402
 from lit.errors import LitBug, LitError  # noqa: E402
+from lit.graph import trace_for_channels  # noqa: E402
+from lit.modes import evaluating  # noqa: E402
+from lit.planner import Planner  # noqa: E402
+from lit.prune import prune_planned  # noqa: E402
 
 ATTENTION = ("Attn", "Attention", "PSA", "AIFI", "Transformer", "Decoder", "A2C2f")
 
@@ -47,10 +51,13 @@ def row(name: str, producer_only: bool) -> dict:
     planted = yolo_models.plant(model, shape, readers=not producer_only)
     x = torch.randn(*shape, generator=torch.Generator().manual_seed(1))
     start = time.perf_counter()
-    result = lit.prune(model, x, threshold=1e-6)
+    with evaluating(model):
+        planner = Planner(trace_for_channels(model, x))
+        result = prune_planned(planner, model, x, threshold=1e-6)
     seconds = time.perf_counter() - start
     keep = result.plan.keep
     total, removed = yolo_models.planted_removed(planted, keep)
+    tied = tied_to_live(planner, planted, keep)
     outside = {k: v for k, v in planted.items() if not in_attention(model, k)}
     total_out, removed_out = yolo_models.planted_removed(outside, keep)
     change = result.max_output_change
@@ -60,9 +67,24 @@ def row(name: str, producer_only: bool) -> dict:
     return {"model": name, "class": type(model).__name__, "change": change,
             "float64": change != result.max_output_change,
             "planted": removed / max(1, total), "outside": removed_out / max(1, total_out),
+            "dead": removed / max(1, total - tied),
             "params": 1 - result.params_after / result.params_before,
             "macs": 1 - result.macs_after / result.macs_before, "seconds": seconds,
             "kept": "; ".join(f"{n}x {r}" for r, n in reasons.most_common(3))}
+
+
+def tied_to_live(planner: Planner, planted: dict[str, list[int]], keep: dict[str, list[int]]) -> int:
+    """Planted channels kept because a live channel shares their class (a residual add, RepConv's branch sum):
+    not dead in the function the model computes, so no exact prune can take them."""
+    graph, scores = planner.graph, planner.usage.scores(set())
+    frozen = graph.frozen_classes()
+    count = 0
+    for name, channels in planted.items():
+        kept = set(keep.get(name, range(len(graph.layers[name].outputs))))
+        for c in channels:
+            root = graph.find(graph.layers[name].outputs[c])
+            count += c in kept and root not in frozen and scores.get(root, 0.0) > 0
+    return count
 
 
 def float64_change(model, pruned, x) -> float:
@@ -86,15 +108,19 @@ def latency(name: str) -> str:
             block.bn.weight[dead] = 0
             block.bn.bias[dead] = 0
     x = torch.randn(*shape)
-    pruned = lit.prune(model, x, threshold=1e-6, round_to=8).model
+    result = lit.prune(model, x, threshold=1e-6, round_to=8)
+    pruned = result.model
     with tempfile.TemporaryDirectory() as folder:
         paths = [Path(folder) / "original.onnx", Path(folder) / "pruned.onnx"]
         for m, path in zip((model, pruned), paths):
             lit.export_onnx(m, x, path)
         sessions = [ort_session(p, optimize=True, threads=2) for p in paths]
         feed = {sessions[0].get_inputs()[0].name: x.numpy()}
-        times = paired([lambda s=s: s.run(None, feed) for s in sessions], repeats=20)
-    return f"| {name} | {times[0] * 1e3:.1f} ms | {times[1] * 1e3:.1f} ms | {times[0] / times[1]:.2f}x |"
+        times = paired({"original": lambda: sessions[0].run(None, feed),
+                        "pruned": lambda: sessions[1].run(None, feed)}, repeats=20)
+    before, after = times["original"], times["pruned"]
+    macs = 1 - result.macs_after / result.macs_before
+    return f"| {name} | {macs:.0%} | {before * 1e3:.1f} ms | {after * 1e3:.1f} ms | {before / after:.2f}x |"
 
 
 def main() -> None:
@@ -102,33 +128,37 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", default=None)
     parser.add_argument("--producer-only", action="store_true")
     parser.add_argument("--latency", action="store_true")
+    parser.add_argument("--latency-only", action="store_true")
     args = parser.parse_args()
     if not yolo_models.available():
         sys.exit("yolo_bench needs ultralytics installed (pip install ultralytics==8.4.190)")
-    print("| model | class | outcome | planted removed | outside attention | params removed | MACs removed "
-          "| prune s | kept because |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    if not args.latency_only:
+        print("| model | class | outcome | planted removed | outside attention | of those dead in the function "
+              "| params removed | MACs removed | prune s | kept because |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
     exact = wrong = refused = 0
-    for name in args.only or yolo_models.ARCHITECTURES:
+    for name in [] if args.latency_only else args.only or yolo_models.ARCHITECTURES:
         try:
             r = row(name, args.producer_only)
         except LitBug as exc:
             wrong += 1
-            print(f"| {name} | | INTERNAL ERROR ({str(exc)[:100]}) | | | | | | |", flush=True)
+            print(f"| {name} | | INTERNAL ERROR ({str(exc)[:100]}) | | | | | | | |", flush=True)
             continue
         except LitError as exc:
             refused += 1
-            print(f"| {name} | | refused ({str(exc)[:100]}) | | | | | | |", flush=True)
+            print(f"| {name} | | refused ({str(exc)[:100]}) | | | | | | | |", flush=True)
             continue
         ok = r["change"] < 1e-5
         exact += ok
         wrong += not ok
         print(f"| {name} | {r['class']} | {'exact' if ok else 'WRONG'} ({r['change']:.0e}{', float64' if r['float64'] else ''}) | {r['planted']:.0%} "
-              f"| {r['outside']:.0%} | {r['params']:.1%} | {r['macs']:.1%} | {r['seconds']:.1f} | {r['kept']} |",
+              f"| {r['outside']:.0%} | {r['dead']:.0%} | {r['params']:.1%} | {r['macs']:.1%} | {r['seconds']:.1f} | {r['kept']} |",
               flush=True)
-    print(f"\n{exact} exact, {wrong} wrong, {refused} refused")
-    if args.latency:
-        print("\n| model (640x640, half of each block dead) | original | pruned | speedup |\n|---|---|---|---|")
+    if not args.latency_only:
+        print(f"\n{exact} exact, {wrong} wrong, {refused} refused")
+    if args.latency or args.latency_only:
+        print("\n| model (640x640, half of each block dead) | MACs removed | original | pruned | speedup |\n"
+              "|---|---|---|---|---|")
         for name in ("yolov8n.yaml", "yolo11n.yaml"):
             print(latency(name), flush=True)
 
