@@ -122,3 +122,30 @@ def test_an_unreachable_target_is_reported_not_looped_on():
 def test_bad_arguments_are_clear_errors(kwargs, message):
     with pytest.raises(LitError, match=message):
         lit.ChannelSparsity(ResNetLike(), torch.randn(1, 3, 8, 8), **kwargs)
+
+
+def test_an_ema_copy_gets_the_same_zeros_and_prunes_as_exactly():
+    """Trainers save an EMA of the weights (Ultralytics does): zero_copy keeps its classes at zero too."""
+    import copy
+
+    torch.manual_seed(0)
+    model = ResNetLike()
+    ema = copy.deepcopy(model).eval()
+    x = torch.randn(32, 3, 8, 8)
+    target = torch.tanh(x[:, :2] * 2.0)
+    sparsity = lit.ChannelSparsity(model, x[:1], target_macs=0.5, total_steps=40)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    model.train()
+    for _ in range(40):
+        F.mse_loss(model(x), target).backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        sparsity.step()
+        with torch.no_grad():
+            for kept, live in zip(ema.state_dict().values(), model.state_dict().values()):
+                if kept.is_floating_point():
+                    kept.mul_(0.9).add_(live, alpha=0.1)
+        sparsity.zero_copy(ema)
+    pruned = [lit.prune(m.eval(), x[:1], threshold=1e-9, round_to=1) for m in (model, ema)]
+    assert pruned[1].macs_after == pruned[0].macs_after <= 0.5 * pruned[0].macs_before * 1.01
+    assert pruned[1].max_output_change < 1e-5

@@ -95,3 +95,32 @@ def test_a_pruned_ultralytics_checkpoint_goes_back_into_ultralytics(tmp_path):
         best = YOLO(str(tmp_path / "runs" / "slim" / "weights" / "last.pt"))
         assert [p.shape for p in best.model.parameters()] == shapes
     shutil.rmtree(tmp_path / "runs", ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_sparsity_inside_ultralytics_training_leaves_exact_zeros_in_the_checkpoint_it_saves(tmp_path):
+    """issue 29: `yolo train` with LIT's callbacks; the checkpoint Ultralytics writes (its EMA copy of the
+    weights) prunes to the budget with no output change."""
+    import json
+
+    from ultralytics import YOLO
+
+    data = yolo_models.write_dataset(tmp_path / "data", images=16)
+    callbacks = lit.sparsity.ultralytics_callbacks(target_macs=0.5)
+    with yolo_models.quiet(), yolo_models.pure_torch_nms():
+        model = YOLO("yolov8n.yaml")
+        for event, callback in callbacks.items():
+            model.add_callback(event, callback)
+        model.train(data=str(data), epochs=3, imgsz=64, batch=4, nbs=4, workers=0, device="cpu",
+                    project=str(tmp_path / "runs"), name="sparse", exist_ok=True, plots=False, amp=False,
+                    verbose=False)
+    summary = callbacks["on_train_end"].sparsity.summary()
+    assert summary.steps > 0 and summary.macs_if_pruned <= 0.5 * summary.macs_before * 1.01
+    best = tmp_path / "runs" / "sparse" / "weights" / "best.pt"
+    report = tmp_path / "prune.json"
+    done = run_lit("prune", best, "--trust-pickle", "--input-shape", "1,3,64,64", "--thresh", "1e-9",
+                   "--round-to", "1", "-o", tmp_path / "slim.pt", "--json", report)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(report.read_text())
+    assert result["macs_after"] <= 0.5 * result["macs_before"] * 1.01
+    assert result["max_output_change"] < 1e-5

@@ -66,11 +66,13 @@ def flush_tiny(param: nn.Parameter) -> None:
 class ClassParts:
     """Every tensor entry of every prunable class of ``graph`` (classes numbered by ``index``)."""
 
-    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, index: dict[int, int], include_producers: bool):
+    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, index: dict[int, int], include_producers: bool,
+                 model: nn.Module | None = None):
+        """``model``: the tensors of another copy of the traced model (same module names and shapes)."""
         self.count = len(index)
         self.slices: list[ClassSlice] = []
         for use in graph.layers.values():
-            module = source_module(gm, use.name)
+            module = model.get_submodule(use.name) if model is not None else source_module(gm, use.name)
             for entry in use.kind.entries(module, include_producers):
                 ids = use.inputs if entry.side == "in" else use.outputs
                 classes = torch.tensor([index.get(graph.find(i), -1) for i in ids], dtype=torch.long)

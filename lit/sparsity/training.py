@@ -95,7 +95,9 @@ class ChannelSparsity:
         self.graph = build_channel_graph(self.gm)
         self.roots = self.graph.prunable_classes()
         self.position = {root: k for k, root in enumerate(self.roots)}  # class root -> its index here
+        self.include_producers = include_producers
         self.parts = ClassParts(self.gm, self.graph, self.position, include_producers)
+        self._copies: dict[int, ClassParts] = {}  # other copies of the model (an EMA), by id
         count = len(self.roots)
         self.dead = torch.zeros(count, dtype=torch.bool)  # at zero, and kept there
         self.fading = torch.zeros(count, dtype=torch.long)  # steps left until a removed class reaches zero
@@ -207,6 +209,16 @@ class ChannelSparsity:
             self.fading[self.dead] = 0
             self.parts.scale((~self.dead).double())
         return len(newly)
+
+    def zero_copy(self, other: nn.Module) -> None:
+        """Set to zero, in another copy of the model (an EMA of its weights, which trainers save), every class
+        this one holds at zero: the copy then prunes as exactly as the model. Call it after the copy's update."""
+        parts = self._copies.get(id(other))
+        if parts is None:
+            parts = self._copies[id(other)] = ClassParts(self.gm, self.graph, self.position, self.include_producers,
+                                                         model=other)
+        if bool(self.dead.any()):
+            parts.scale((~self.dead).double())
 
     def group_norms(self) -> torch.Tensor:
         """Per class, the L2 norm of all its entries (0 exactly when the class is at zero)."""
