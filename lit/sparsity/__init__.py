@@ -9,9 +9,9 @@
 
 Modules: ``training`` (``ChannelSparsity``), ``schedule`` (when classes go), ``budget`` (what a
 prune would leave), ``classes`` (the tensor entries of each channel class), ``proximal`` (the
-fixed-strength expert mode), ``trainers`` (callbacks for trainers people use: Ultralytics).
+fixed-strength expert mode), ``trainers`` (callbacks for trainers people use: Ultralytics, Lightning).
 """
-from lit.sparsity.trainers import ultralytics_callbacks
+from lit.sparsity.trainers import lightning_callback, ultralytics_callbacks
 from lit.sparsity.training import ChannelSparsity, SparsitySummary
 
-__all__ = ["ChannelSparsity", "SparsitySummary", "ultralytics_callbacks"]
+__all__ = ["ChannelSparsity", "SparsitySummary", "lightning_callback", "ultralytics_callbacks"]

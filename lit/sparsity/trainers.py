@@ -1,4 +1,4 @@
-"""Sparsity inside the trainers people use, without patching them (issue 29).
+"""Sparsity inside the trainers people use, without patching them (issue 29): Ultralytics and Lightning.
 
 ``ultralytics_callbacks``: for ``yolo train`` (Ultralytics' trainer keeps an EMA copy of the weights and
 saves that copy; it may accumulate gradients and use AMP)::
@@ -57,3 +57,28 @@ def ultralytics_callbacks(target_macs: float | None = None, *, target_params: fl
     on_train_end.sparsity = None
     return {"on_pretrain_routine_end": on_pretrain_routine_end, "on_train_batch_end": on_train_batch_end,
             "on_train_end": on_train_end}
+
+
+def lightning_callback(example: torch.Tensor, target_macs: float | None = None, *,
+                       target_params: float | None = None, **options):
+    """A PyTorch Lightning callback that trains the LightningModule toward ``target_macs`` (or
+    ``target_params``) with ``lit.ChannelSparsity``: ``Trainer(callbacks=[lit.sparsity.lightning_callback(
+    example, target_macs=0.5)])``. ``example``: one input batch of the module's ``forward``. The step count is
+    Lightning's own ``estimated_stepping_batches`` (gradient accumulation included); the checkpoints
+    Lightning writes hold the exact zeros. Lightning is imported when this is called, never by ``lit``."""
+    from lightning.pytorch import Callback
+
+    class ChannelSparsityCallback(Callback):
+        sparsity: ChannelSparsity | None = None
+
+        def on_train_start(self, trainer, pl_module) -> None:
+            total = trainer.estimated_stepping_batches
+            self.sparsity = ChannelSparsity(pl_module, example.to(pl_module.device), target_macs,
+                                            target_params=target_params,
+                                            total_steps=max(1, int(total)) if math.isfinite(total) else None,
+                                            **options)
+
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+            self.sparsity.step()  # after the optimizer step (a micro-batch of accumulation is no step)
+
+    return ChannelSparsityCallback()
