@@ -5,7 +5,9 @@
 Prints a table (parameters, MACs, PCKh@0.5, median error, ONNX Runtime latency per stage) and
 writes, with --json, exactly {"original"|"pruned"|"finetuned"|"merged": {"params", "macs",
 "pckh@0.5", "median_error", "ort_ms", "ort_ms_1thread"}, "check": {"max_rel_err"}} (ONNX
-Runtime with 2 threads, this machine's cores, and with 1). --quick runs the same
+Runtime with 2 threads, this machine's cores, and with 1). Every stage is timed as it is deployed:
+exported as ``lit export`` writes it (BatchNorm merged, exporter folding on), all ORT optimizations,
+paired in one process; so the speedup is against the original as deployed, not an unmerged export. --quick runs the same
 mechanics small (for CI) and asserts them, not the accuracy.
 """
 from __future__ import annotations
@@ -104,8 +106,8 @@ def main() -> int:
           f"{'match' if all(c.passed for c in comparison) else 'MISMATCH'}")
     o, m = rows["original"], rows["merged"]
     print(f"original -> final: {100 * (1 - m['params'] / o['params']):.1f}% fewer parameters, "
-          f"{o['ort_ms'] / m['ort_ms']:.2f}x faster in ONNX Runtime ({o['ort_ms_1thread'] / m['ort_ms_1thread']:.2f}x on "
-          f"1 thread), PCKh@0.5 {o['pckh@0.5']:.2f} -> {m['pckh@0.5']:.2f}")
+          f"{o['ort_ms'] / m['ort_ms']:.2f}x faster in ONNX Runtime, both as deployed "
+          f"({o['ort_ms_1thread'] / m['ort_ms_1thread']:.2f}x on 1 thread), PCKh@0.5 {o['pckh@0.5']:.2f} -> {m['pckh@0.5']:.2f}")
 
     document = {**rows, "check": check}
     if args.json:

@@ -218,19 +218,18 @@ def _print_merge(result, say=print) -> None:
 
 def run_export(args) -> int:
     from lit.fileio import check_output, derived_path
-    from lit.merge import merge_batchnorm
-    from lit.onnx.io import export
+    from lit.onnx.io import export, export_deployed
 
     out = args.output or derived_path(args.model, "merged" if not args.no_merge else "unmerged", ".onnx")
     if out.suffix.lower() != ".onnx":
         raise LitError(f"output {out} must end in .onnx")
     check_output(out, [args.model], args.force)
     loaded, module, example, _ = _open_module(args, "export")
-    if not args.no_merge:
-        result = merge_batchnorm(module, example)
-        _print_merge(result)
-        module = result.model
-    names = export(module, example, out, args.opset, args.exporter, fold=not args.no_merge)
+    if args.no_merge:
+        names = export(module, example, out, args.opset, args.exporter, tidy=True)
+    else:
+        merged, names = export_deployed(module, example, out, args.opset, args.exporter)
+        _print_merge(merged)
     if names.fallback_reason:
         print(f"note: the torch.export-based exporter refused this model ({names.fallback_reason}); "
               "exported with the TorchScript-based one")

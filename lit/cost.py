@@ -22,7 +22,7 @@ from torch import fx, nn
 
 from lit.macs import count_params, node_macs, own_params
 from lit.modes import evaluating
-from lit.onnx.io import export
+from lit.onnx.io import export_deployed
 from lit.plan import PrunePlan
 from lit.trace import layer_owner, trace
 
@@ -175,16 +175,16 @@ def wall_ms(path: Path, feed: dict, threads: int, runs: int, warmup: int = 5) ->
 
 def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = None, runs: int = 30,
                  warmup: int = 5) -> TimeProfile:
-    """Export ``model`` (as ``lit export`` does), run it ``runs`` times in ONNX Runtime with its profiler
-    on, and attribute each convolution's or matmul's kernel time to its module; then time the whole run
-    at ORT's full optimization too."""
+    """Export ``model`` as ``lit export`` does (BatchNorm merged, folding on: what is deployed), run it
+    ``runs`` times in ONNX Runtime with its profiler on, and attribute each convolution's or matmul's
+    kernel time to its module; then time the whole run at ORT's full optimization too."""
     import onnx
     import onnxruntime as ort
 
     threads = threads or min(4, os.cpu_count() or 1)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.onnx"
-        export(model, example, path)
+        export_deployed(model, example, path)
         owners = _weight_owners(onnx.load(str(path)))
         feed = {"input": example.detach().cpu().numpy()}
         wall, nodes = profile_onnx(path, feed, threads, runs, warmup)

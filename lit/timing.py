@@ -20,17 +20,18 @@ def paired(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, floa
 
 
 def ort_latencies(models: dict, example, repeats: int, threads: int = 2) -> dict[str, float]:
-    """Median seconds of one ONNX Runtime run (optimizations on, as deployed) for each model, paired."""
+    """Median seconds of one ONNX Runtime run for each model as it is deployed (exported as ``lit export``
+    writes it: BatchNorm merged, exporter folding on; every ORT optimization on), paired."""
     import tempfile
     from pathlib import Path
 
-    from lit.onnx.io import export, ort_session
+    from lit.onnx.io import export_deployed, ort_session
 
     with tempfile.TemporaryDirectory() as tmp:
         sessions = {}
         for index, (name, model) in enumerate(models.items()):
             path = Path(tmp) / f"{index}.onnx"
-            export(model, example, path)
+            export_deployed(model, example, path)
             sessions[name] = ort_session(path, optimize=True, threads=threads)
         feed = {"input": example.numpy()}
         return paired({name: (lambda s=s: s.run(None, feed)) for name, s in sessions.items()}, repeats)

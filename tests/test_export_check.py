@@ -55,12 +55,16 @@ def test_export_merged_and_unmerged(trained_like_ckpt, tmp_path):
     assert count_ops(unmerged, "BatchNormalization") == count_bn(trained_like_ckpt) > 0
     assert count_ops(merged, "BatchNormalization") == 0
     assert count_ops(merged, "Conv") == count_ops(unmerged, "Conv")
+    for scaffolding in ("Expand", "CastLike", "Shape"):  # --no-merge: a plain file, BatchNorm kept, nothing else
+        assert count_ops(unmerged, scaffolding) == 0, scaffolding
     session = ort_session(merged)
     assert session.get_inputs()[0].name == "input"
     x = np.random.default_rng(0).standard_normal((3, *SMALL_SHAPE[1:])).astype(np.float32)  # dynamic batch
     (y,) = session.run(None, {"input": x})
     with torch.no_grad():
         expected = load(trained_like_ckpt).module(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(y, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
+    (y,) = ort_session(unmerged).run(None, {"input": x})
     np.testing.assert_allclose(y, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
 
 

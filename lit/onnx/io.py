@@ -113,18 +113,30 @@ class Exported(list):
 
 
 def export(model, example: torch.Tensor, path, opset: int | None = None, exporter: str = "dynamo",
-           fold: bool = False) -> Exported:
+           fold: bool = False, tidy: bool = False) -> Exported:
     """Export to ONNX in eval mode (the model's own mode is restored afterwards), dynamic batch dimension.
 
     ``exporter="dynamo"``: torch's torch.export-based exporter, falling back to the TorchScript-based one
     where it refuses the model (``result.fallback_reason`` says why). ``fold=False`` (the default) turns
     every exporter-side folding off, so the file holds exactly the model it was given, BatchNorm
     included: a test of LIT's merge must not pass because the exporter folded BatchNorm itself. ``lit
-    export`` folds (onnxscript's optimizer) only after LIT's own merge, for a clean deployed graph."""
+    export`` folds (onnxscript's optimizer) only after LIT's own merge, for a clean deployed graph.
+    ``tidy``: with ``fold=False``, the exporter's constant scaffolding (a BatchNorm's bias computed by
+    ``Expand(CastLike(0, x), Shape(w))``) is computed into constants, every BatchNormalization kept: a plain
+    standard file (``lit export --no-merge``), not one slowed by ops ONNX Runtime cannot fuse."""
     if exporter not in EXPORTERS:
         raise LitError(f"unknown exporter {exporter!r} (known: {', '.join(EXPORTERS)})")
     with evaluating(model):
-        return _export(model, example, Path(path), opset, exporter, fold)
+        return _export(model, example, Path(path), opset, exporter, fold, tidy)
+
+
+def export_deployed(model, example: torch.Tensor, path, opset: int | None = None, exporter: str = "dynamo"):
+    """What ``lit export`` writes, as a model is deployed: BatchNorm merged by LIT (``lit.merge``), then
+    exported with the exporter's folding on. Returns (the merge's result, the export's)."""
+    from lit.merge import merge_batchnorm
+
+    merged = merge_batchnorm(model, example)
+    return merged, export(merged.model, example, path, opset, exporter, fold=True)
 
 
 @contextlib.contextmanager
@@ -157,7 +169,8 @@ def _torch_export(model, example, tmp: Path, outputs: list[str], opset, dynamo: 
                               input_names=["input"], output_names=outputs, dynamic_axes=axes, opset_version=opset)
 
 
-def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporter: str, fold: bool) -> Exported:
+def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporter: str, fold: bool,
+            tidy: bool) -> Exported:
     outputs = output_names(model, example)
     used = {"exporter": exporter, "reason": None}
 
@@ -179,7 +192,12 @@ def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporte
         if used["exporter"] == "torchscript":
             _torch_export(model, example, tmp, outputs, opset, False, fold)
         proto = onnx.load(str(tmp))
-        if drop_identity_batchnorms(proto):
+        changed = drop_identity_batchnorms(proto)
+        if tidy and not fold:
+            from lit.onnx.rewrites import fold_constants, remove_unused
+
+            proto, changed = remove_unused(fold_constants(proto)), True
+        if changed:
             onnx.save(proto, str(tmp))
         onnx.checker.check_model(str(tmp))
 
