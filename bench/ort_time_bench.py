@@ -3,7 +3,8 @@ profiler, and what is left outside the kernels, with 2 threads (this machine's c
 
     python bench/ort_time_bench.py [MODEL] [--thresh 0.05] [--round-to 8] [--runs 200]
 
-Both models are BatchNorm-merged and exported the same way, run on one real 2x128x128 frame.
+Both models exported as ``lit export`` writes them (BatchNorm merged, folding on), run on one real
+2x128x128 frame.
 """
 from __future__ import annotations
 
@@ -15,9 +16,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from lit import EXAMPLE_MODEL, load, merge, prune  # noqa: E402
+from lit import EXAMPLE_MODEL, load, prune  # noqa: E402
 from lit.cost import profile_onnx  # noqa: E402
-from lit.onnx.io import export  # noqa: E402
+from lit.onnx.io import export_deployed  # noqa: E402
 
 from examples.evaluate import VALIDATION_SEED  # noqa: E402
 from examples.synthetic_pose import batch  # noqa: E402
@@ -42,14 +43,14 @@ def main() -> None:
     loaded = load(args.model)
     example = batch(1, VALIDATION_SEED, size=loaded.input_shape[-1])[0]
     pruned = prune(loaded.module, example, args.thresh, args.round_to)
-    models = {"original": merge(loaded.module, example).model, "pruned": merge(pruned.model, example).model}
+    models = {"original": loaded.module, "pruned": pruned.model}
     print(f"MACs {pruned.macs_before / 1e6:.1f} M -> {pruned.macs_after / 1e6:.1f} M "
           f"({pruned.macs_before / pruned.macs_after:.2f}x fewer)")
     with tempfile.TemporaryDirectory() as tmp:
         paths = {}
         for name, model in models.items():
             paths[name] = Path(tmp) / f"{name}.onnx"
-            export(model, example, paths[name])
+            export_deployed(model, example, paths[name])
         feed = {"input": example.numpy()}
         for threads in (2, 1):
             rows = {name: profile(path, feed, threads, args.runs) for name, path in paths.items()}

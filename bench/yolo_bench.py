@@ -32,6 +32,7 @@ import lit  # noqa: E402
 from lit.errors import LitBug, LitError  # noqa: E402
 from lit.graph import trace_for_channels  # noqa: E402
 from lit.modes import evaluating  # noqa: E402
+from lit.onnx.io import export_deployed  # noqa: E402
 from lit.planner import Planner  # noqa: E402
 from lit.prune import prune_planned  # noqa: E402
 
@@ -113,7 +114,7 @@ def latency(name: str) -> str:
     with tempfile.TemporaryDirectory() as folder:
         paths = [Path(folder) / "original.onnx", Path(folder) / "pruned.onnx"]
         for m, path in zip((model, pruned), paths):
-            lit.export_onnx(m, x, path)
+            export_deployed(m, x, path)
         sessions = [ort_session(p, optimize=True, threads=2) for p in paths]
         feed = {sessions[0].get_inputs()[0].name: x.numpy()}
         times = paired({"original": lambda: sessions[0].run(None, feed),

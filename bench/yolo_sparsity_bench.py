@@ -8,7 +8,7 @@ best.pt (Ultralytics' EMA copy) pruned by ``lit prune`` at exact zeros.
 
 Prints per model: mAP50 on the validation images of the dense run, of the LIT run, and of its pruned file
 (Ultralytics' own val), MACs, the prune's output change, and ONNX Runtime latency of dense vs pruned (both
-exported BN-folded by ``lit.export_onnx``, all optimizations, 2 threads, paired in one process). CPU only;
+exported as ``lit export`` writes them (BatchNorm merged, folding on), all optimizations, 2 threads, paired in one process). CPU only;
 run it on an otherwise idle machine.
 """
 from __future__ import annotations
@@ -25,6 +25,7 @@ import yolo_models  # noqa: E402
 
 import lit  # noqa: E402
 from lit.checkpoint import save  # noqa: E402
+from lit.onnx.io import export_deployed  # noqa: E402
 from lit.onnx.runtime import ort_session  # noqa: E402
 from lit.timing import paired  # noqa: E402
 
@@ -53,7 +54,7 @@ def latency(dense: Path, slim: Path, imgsz: int, folder: Path) -> tuple[float, f
     for weights in (dense, slim):
         model = lit.load(weights, trust_pickle=True).module
         path = folder / f"{weights.parent.parent.name}.onnx"
-        lit.export_onnx(model, x, path)
+        export_deployed(model, x, path)
         paths.append(path)
     sessions = [ort_session(p, optimize=True, threads=2) for p in paths]
     feed = {sessions[0].get_inputs()[0].name: x.numpy()}
