@@ -18,6 +18,7 @@ from lit.errors import LitError
 from lit.graph import build_channel_graph
 from lit.macs import plan_macs, plan_params
 from lit.plan import Group, PrunePlan
+from lit.rules import RuleTable
 from lit.significance import check_threshold
 from lit.trace import source_module
 
@@ -81,9 +82,10 @@ class Planner:
     """The channel graph and every reader's patch activations of one traced model, computed once; plans
     for any threshold come from them (the budget search asks for many)."""
 
-    def __init__(self, gm: fx.GraphModule, criterion: str = "a4", graph: ChannelGraph | None = None):
+    def __init__(self, gm: fx.GraphModule, criterion: str = "a4", graph: ChannelGraph | None = None,
+                 rules: RuleTable | None = None):
         self.gm = gm
-        self.graph = graph or build_channel_graph(gm)  # a graph of the same gm may be passed in: it is reused
+        self.graph = graph or build_channel_graph(gm, rules)  # a graph of the same gm may be passed in: it is reused
         self.criterion = check_criterion(criterion)
         self.member_sets = _groups(self.graph)
 

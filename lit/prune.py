@@ -19,7 +19,7 @@ from lit.modes import evaluating
 from lit.outputs import max_relative_change, same_structure
 from lit.plan import PrunePlan
 from lit.planner import Planner
-from lit.rules import registered_rules_hint
+from lit.rules import RuleTable, registered_rules_hint
 from lit.self_check import second_input, self_check
 from lit.significance import DEFAULT_THRESHOLD
 from lit.surgery import apply
@@ -38,11 +38,13 @@ class PruneResult:
 
 
 def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
-          target_macs: float | None = None, target_params: float | None = None, criterion: str = "a4") -> PruneResult:
+          target_macs: float | None = None, target_params: float | None = None, criterion: str = "a4",
+          rules: RuleTable | None = None) -> PruneResult:
     """Plan, apply and prove: the pruned model must compute what the masked original computes, on
     ``example`` and on a second seeded input (``SelfCheck``); otherwise LitBug is raised and nothing
     is returned. ``max_output_change`` is what the threshold cost (pruned vs the original).
-    ``criterion`` picks the importance (lit.criteria: "a4", the default, or "bn-scale").
+    ``criterion`` picks the importance (lit.criteria: "a4", the default, or "bn-scale"); ``rules`` the op
+    rule table (default: ``lit.rules.RULES``).
 
     With ``target_macs`` (or ``target_params``), a fraction of the original's, the threshold is the
     lowest that meets the budget (``result.plan.threshold``) and ``threshold`` is ignored. ``model``
@@ -50,7 +52,7 @@ def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_TH
     if target_macs is not None and target_params is not None:
         raise LitError("give one budget: --target-macs or --target-params")
     with evaluating(model):
-        planner = Planner(trace_for_channels(model, example), criterion)
+        planner = Planner(trace_for_channels(model, example, rules), criterion, rules=rules)
         return prune_planned(planner, model, example, threshold, round_to, target_macs, target_params)
 
 

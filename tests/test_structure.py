@@ -94,3 +94,14 @@ def test_nothing_in_the_package_imports_ultralytics():
     """Ultralytics is AGPL-3.0: a test/bench extra only (README, "Ultralytics YOLO")."""
     paths = [*LIT.rglob("*.py"), *LIT.parent.joinpath("lit_app").rglob("*.py")]
     assert [p.name for p in paths if "ultralytics" in _third_party_imports(p)] == []
+
+
+def test_no_module_changes_the_default_rule_table_at_import():
+    """ONNX's own op classes go into a copy (lit.onnx.ops.onnx_rules), never into lit.rules.RULES."""
+    import subprocess
+    import sys
+
+    code = ("from lit.rules import RULES; before = (set(RULES.modules), set(RULES.functions), set(RULES.methods)); "
+            "import lit, lit.onnx.prune, lit.onnx.merge, lit.sparsity, lit.explain; "
+            "assert before == (set(RULES.modules), set(RULES.functions), set(RULES.methods))")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

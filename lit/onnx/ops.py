@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from lit.onnx.graph import outer_scope
-from lit.rules import RULES, keep, per_channel_module, pointwise_module, spatial_module
+from lit.rules import RULES, RuleTable, keep, per_channel_module, pointwise_module, spatial_module
 from lit.rules.shapes import pieces_module
 
 BINARY = {"Add": torch.add, "Sub": torch.sub, "Mul": torch.mul, "Div": torch.div, "Max": torch.maximum,
@@ -118,6 +118,14 @@ class ChannelPieces(nn.Module):
         return parts[0] if self.single else parts
 
 
-for _op_class, _rule in ((OnnxOp, keep), (OnnxPointwise, pointwise_module), (OnnxSpatial, spatial_module),
-                         (ChannelConstant, per_channel_module), (ChannelPieces, pieces_module)):
-    RULES.register(_op_class, _rule)  # LIT's own classes: not user rules (lit.rules.REGISTERED)
+ONNX_OP_RULES = ((OnnxOp, keep), (OnnxPointwise, pointwise_module), (OnnxSpatial, spatial_module),
+                 (ChannelConstant, per_channel_module), (ChannelPieces, pieces_module))
+
+
+def onnx_rules(base: RuleTable | None = None) -> RuleTable:
+    """The rule table for an imported ONNX graph: a copy of ``base`` (the default table, with whatever
+    ``lit.register_rule`` added) and the rules of the classes above; no shared table is changed."""
+    table = (base or RULES).copy()
+    for op_class, rule in ONNX_OP_RULES:
+        table.register(op_class, rule)
+    return table

@@ -19,7 +19,7 @@ import torch
 from lit.errors import LitBug, LitError, first_line
 from lit.onnx.graph import OnnxGraph
 from lit.onnx.importer import ImportedOnnx, import_onnx
-from lit.onnx.ops import ChannelPieces
+from lit.onnx.ops import ChannelPieces, onnx_rules
 from lit.onnx.rewrites import normalize, remove_unused
 from lit.onnx.runtime import run_values
 from lit.prune import PruneResult, prune
@@ -274,7 +274,8 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
         raise LitError(f"LIT's ONNX import does not reproduce this file (off by {worst_change(original[:1], [mine]):.1e} of "
                        "the largest value); not pruned")
     example = torch.from_numpy(inputs[0])
-    result = prune(imported.module, example, threshold, round_to, target_macs, target_params, criterion)
+    result = prune(imported.module, example, threshold, round_to, target_macs, target_params, criterion,
+                   rules=onnx_rules())
     pruned = write_back(work, imported, result.model, example)
     masked = write_back(work, imported, masked_original(imported.module, result.plan), example)
     try:
