@@ -21,13 +21,13 @@ def build_architecture(spec: str, kwargs: dict | None = None) -> nn.Module:
         raise LitError(f"--arch must be MODULE:CALLABLE, e.g. torchvision.models:resnet18, got {spec!r}")
     try:
         target = importlib.import_module(module_name)
-    except Exception as exc:
+    except Exception as exc:  # the user's module: importing it may raise anything
         raise LitError(f"--arch: cannot import {module_name} ({first_line(exc)})") from exc
     try:
         for part in attribute.split("."):
             target = getattr(target, part)
         model = target(**(kwargs or {}))
-    except Exception as exc:
+    except Exception as exc:  # the user's constructor may raise anything
         raise LitError(f"--arch: {spec}({', '.join(kwargs or {})}) failed ({first_line(exc)})") from exc
     if not isinstance(model, nn.Module):
         raise LitError(f"--arch: {spec} returned a {type(model).__name__}, not an nn.Module")

@@ -322,7 +322,7 @@ def _read_inputs(path: Path):
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = [archive[k] for k in archive.files]
-    except Exception as exc:
+    except Exception as exc:  # numpy raises several types for a damaged archive (ValueError, OSError, BadZipFile)
         raise LitError(f"{path}: not a readable .npz file ({first_line(exc)})") from exc
     if len(arrays) != 1:
         raise LitError(f"{path} holds {len(arrays)} arrays; lit check needs exactly one (the model input)")

@@ -141,7 +141,7 @@ def _load_onnx(path: Path, upload: bool = False) -> LoadedModel:
 
     try:
         proto = onnx.load(str(path), load_external_data=False)
-    except Exception as exc:
+    except Exception as exc:  # onnx's parser raises DecodeError, ValueError, OSError... for a damaged file
         raise LitError(f"{path}: not a readable ONNX file ({first_line(exc)})") from exc
     external = external_locations(proto)
     if external and upload:
@@ -152,7 +152,7 @@ def _load_onnx(path: Path, upload: bool = False) -> LoadedModel:
             from onnx.external_data_helper import load_external_data_for_model
 
             load_external_data_for_model(proto, str(path.parent))
-        except Exception as exc:
+        except Exception as exc:  # onnx raises several types for missing or damaged external data
             raise LitError(f"{path}: its external data cannot be read ({first_line(exc)})") from exc
     if not proto.graph.node and not proto.graph.initializer:
         raise LitError(f"{path}: not a readable ONNX file (empty graph)")
@@ -194,7 +194,7 @@ def _load_safetensors(path: Path) -> LoadedModel:
 
     try:
         state = load_file(str(path))
-    except Exception as exc:
+    except Exception as exc:  # safetensors raises its own SafetensorError, OSError, ValueError
         raise LitError(f"{path}: not a readable safetensors file ({first_line(exc)})") from exc
     return LoadedModel(path, "safetensors", state=state)
 
@@ -213,7 +213,7 @@ def _load_torch(path: Path, trust_pickle: bool) -> LoadedModel:
     if is_torchscript(path):
         try:
             module = torch.jit.load(str(path), map_location="cpu")
-        except Exception as exc:
+        except Exception as exc:  # torch.jit.load raises RuntimeError, ValueError, OSError for damaged archives
             raise LitError(f"{path}: not a readable TorchScript archive ({first_line(exc)})") from exc
         return LoadedModel(path, "torchscript", module=module.eval())
     try:
@@ -224,7 +224,7 @@ def _load_torch(path: Path, trust_pickle: bool) -> LoadedModel:
         if not trust_pickle:
             raise LitError(f"{path} is a full pickle that needs unpickling; {TRUST_HINT}") from exc
         obj = _load_trusted_pickle(path)
-    except Exception as exc:
+    except Exception as exc:  # torch.load's weights-only unpickler raises many types for a damaged file
         raise LitError(f"{path}: not a readable PyTorch file ({first_line(exc)})") from exc
     return _interpret(path, obj)
 
@@ -238,7 +238,7 @@ def _needs_globals(exc: pickle.UnpicklingError) -> bool:
 def _load_trusted_pickle(path: Path) -> object:
     try:
         return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
+    except Exception as exc:  # unpickling runs the file's code: it may raise anything
         raise LitError(f"{path}: unpickling failed ({first_line(exc)}); are its classes importable here?") from exc
 
 

@@ -73,7 +73,7 @@ def prune_planned(planner: Planner, model: nn.Module, example: torch.Tensor, thr
             reference = model(example)
             try:
                 got = pruned(example)
-            except Exception as exc:
+            except Exception as exc:  # any failure of the sliced model is a wrong rule: reported as a bug
                 raise LitBug(f"the pruned model does not run ({first_line(exc, 160)}): an op rule of the channel "
                              f"graph is wrong for this model{registered_rules_hint()}; nothing written") from exc
         if not same_structure(reference, got):

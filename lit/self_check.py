@@ -56,7 +56,7 @@ def _in_double(masked: nn.Module, pruned: nn.Module, inputs: list[torch.Tensor])
         doubles = [x.double() for x in inputs]
         return _worst_change(_run_all(copy.deepcopy(masked).double(), doubles),
                              _run_all(copy.deepcopy(pruned).double(), doubles))
-    except Exception:
+    except Exception:  # a model that cannot run in float64 (a dtype-fixed op) has no float64 answer
         return None
 
 
@@ -73,7 +73,7 @@ def first_divergence(masked: nn.Module, pruned: nn.Module, the_plan: PrunePlan, 
         with torch.no_grad():
             masked(x)
             pruned(x)
-    except Exception:
+    except Exception:  # hooks on the user's modules: any failure means no layer can be named
         return None
     finally:
         for hook in hooks:
@@ -94,7 +94,7 @@ def self_check(model: nn.Module, pruned: nn.Module, the_plan: PrunePlan, inputs:
     masked = masked_original(model, the_plan)
     try:
         error = _worst_change(_run_all(masked, inputs), _run_all(pruned, inputs))
-    except Exception:
+    except Exception:  # any failure of the pruned model is a failed proof
         return SelfCheck(float("inf"), False, first_divergence(masked, pruned, the_plan, inputs[0], tolerance))
     if error <= tolerance:
         return SelfCheck(error, True)

@@ -50,7 +50,7 @@ def trace(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...] 
     try:
         with torch.no_grad():
             ShapeProp(module).propagate(example)
-    except Exception as exc:
+    except Exception as exc:  # the user's forward() may raise anything
         raise LitError(f"the model does not run on an input of shape {tuple(example.shape)} "
                        f"({first_line(exc)}); pass the right --input-shape") from exc
     return module

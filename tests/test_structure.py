@@ -105,3 +105,14 @@ def test_no_module_changes_the_default_rule_table_at_import():
             "import lit, lit.onnx.prune, lit.onnx.merge, lit.sparsity, lit.explain; "
             "assert before == (set(RULES.modules), set(RULES.functions), set(RULES.methods))")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_every_broad_except_says_why():
+    """``except Exception`` only where a caller's code or a library can raise anything: a comment says so."""
+    unexplained = []
+    for path in [*LIT.rglob("*.py"), *LIT.parent.joinpath("lit_app").rglob("*.py")]:
+        lines = path.read_text().splitlines()
+        for number, line in enumerate(lines):
+            if "except Exception" in line and "#" not in line and "#" not in lines[number - 1]:
+                unexplained.append(f"{path.name}:{number + 1}")
+    assert unexplained == []

@@ -205,7 +205,7 @@ def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporte
         atomic_write(path, write)
     except LitError:
         raise
-    except Exception as exc:
+    except Exception as exc:  # the exporters raise errors of every type (torch, onnxscript, onnx)
         raise LitError(f"ONNX export failed ({first_line(exc)})") from exc
     return Exported(outputs, used["exporter"], used["reason"])
 
@@ -252,7 +252,7 @@ def parity_check(model, onnx_path, inputs: np.ndarray, rtol: float, atol_scale: 
     same inputs and compare every output."""
     try:
         session = ort_session(onnx_path)
-    except Exception as exc:
+    except Exception as exc:  # onnxruntime raises its own untyped errors
         raise LitError(f"{onnx_path}: ONNX Runtime cannot load it ({first_line(exc)})") from exc
     declared = session.get_inputs()
     if len(declared) != 1:
@@ -262,14 +262,14 @@ def parity_check(model, onnx_path, inputs: np.ndarray, rtol: float, atol_scale: 
                        f"got inputs of shape {list(inputs.shape)}")
     try:
         candidate = session.run(None, {declared[0].name: inputs})
-    except Exception as exc:
+    except Exception as exc:  # onnxruntime raises its own untyped errors
         raise LitError(f"ONNX Runtime failed on inputs of shape {list(inputs.shape)} "
                        f"({first_line(exc)})") from exc
     if isinstance(model, torch.nn.Module):
         try:
             with torch.no_grad(), evaluating(model):
                 out = model(torch.from_numpy(inputs))
-        except Exception as exc:
+        except Exception as exc:  # the user's forward() may raise anything
             raise LitError(f"the PyTorch model failed on inputs of shape {list(inputs.shape)} "
                            f"({first_line(exc)})") from exc
         reference = [t.numpy() for t in leaves(out)]
@@ -277,7 +277,7 @@ def parity_check(model, onnx_path, inputs: np.ndarray, rtol: float, atol_scale: 
         try:
             session = ort_session(model.SerializeToString())
             reference = session.run(None, {session.get_inputs()[0].name: inputs})
-        except Exception as exc:
+        except Exception as exc:  # onnxruntime raises its own untyped errors
             raise LitError(f"ONNX Runtime failed on the reference file ({first_line(exc)})") from exc
     names = [o.name for o in session.get_outputs()]
     if len(reference) != len(candidate):

@@ -259,7 +259,7 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     outputs = [o.name for o in proto.graph.output]
     try:
         run_values(proto, inputs[:1], outputs)
-    except Exception as exc:
+    except Exception as exc:  # onnxruntime raises its own untyped errors (Fail, InvalidArgument, ...)
         raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)} ({first_line(exc)})") from exc
     work = normalize(proto, shape)  # constants folded, computed flattens as Flatten (lit.onnx.rewrites)
     layer_tensors = _layer_tensors(work, import_onnx(work, shape))
@@ -268,7 +268,7 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     original = run_values(proto, inputs, values)
     try:
         mine = _run_imported(imported, inputs[0], values)
-    except Exception as exc:
+    except Exception as exc:  # the imported graph runs ops of every kind: any failure means the import is wrong
         raise LitError(f"LIT's ONNX import cannot run this file ({first_line(exc)})") from exc
     if worst_change(original[:1], [mine]) > IMPORT_TOLERANCE:
         raise LitError(f"LIT's ONNX import does not reproduce this file (off by {worst_change(original[:1], [mine]):.1e} of "
@@ -280,7 +280,7 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     masked = write_back(work, imported, masked_original(imported.module, result.plan), example)
     try:
         got = run_values(pruned, inputs, values)
-    except Exception as exc:
+    except Exception as exc:  # onnxruntime's untyped errors: a pruned file it cannot run is LIT's bug
         raise LitBug(f"ONNX Runtime cannot run the pruned file ({first_line(exc)}); nothing written") from exc
     error = worst_change(run_values(masked, inputs, values), got)
     if not error <= SELF_CHECK_TOLERANCE:
