@@ -28,7 +28,8 @@ from lit.load import load  # noqa: E402
 from lit.macs import count_macs, count_params  # noqa: E402
 from lit.merge import merge_batchnorm  # noqa: E402
 from lit.onnx.io import export, parity_check  # noqa: E402
-from lit.prune import prune, summary_lines  # noqa: E402
+from lit.presentation import summary_lines  # noqa: E402
+from lit.prune import prune  # noqa: E402
 from lit.report import analyze  # noqa: E402
 from lit.timing import ort_latencies  # noqa: E402
 from lit.trace import trace  # noqa: E402

@@ -58,7 +58,8 @@ def _write_json(args, document: dict) -> None:
 def run_prune(args) -> int:
     from lit.fileio import atomic_write_text, check_output, derived_path
     from lit.planner import check_round_to
-    from lit.prune import prune, summary_lines, to_json
+    from lit.presentation import summary_lines, to_json
+    from lit.prune import prune
     from lit.significance import check_threshold
 
     say = _reporter(args)
@@ -82,7 +83,7 @@ def run_prune(args) -> int:
     if plan_path:
         atomic_write_text(plan_path, json.dumps(document, indent=1))
         say(f"wrote {plan_path}")
-    if hasattr(result.model, "current_config") and loaded.kind == "checkpoint" and result.plan.removes_anything:
+    if loaded.kind == "checkpoint" and result.plan.removes_anything:  # LIT's own architecture: it has current_config
         say("slim architecture (module: out, bottleneck widths), stored in the checkpoint config:")
         for name, widths in result.model.current_config()["widths"].items():
             say(f"  {name}: {'/'.join(map(str, widths))}")
@@ -136,7 +137,7 @@ def _prune_onnx_file(args, out, plan_path, say) -> int:
     """`lit prune MODEL.onnx`: the same report, a pruned ONNX file proved in ONNX Runtime."""
     from lit.fileio import atomic_write, atomic_write_text
     from lit.onnx.prune import prune_onnx
-    from lit.prune import summary_lines, to_json
+    from lit.presentation import summary_lines, to_json
 
     _require_onnx_output(out)
     loaded = _load(args)  # external data beside the file is read in (and checked); the output is one file
@@ -146,9 +147,7 @@ def _prune_onnx_file(args, out, plan_path, say) -> int:
     if args.target_macs is not None or args.target_params is not None:
         which = "MACs" if args.target_macs is not None else "parameters"
         say(f"budget {args.target_macs or args.target_params:.0%} of the {which}: threshold {result.plan.threshold:.4g}")
-    lines = summary_lines(result)
-    lines[-1] = f"self-check in ONNX Runtime (pruned file vs masked original, 2 inputs): {result.self_check_error:.1e} - exact"
-    say("\n".join([*lines, f"weights in the file {done.weights_before:,} -> {done.weights_after:,}"]))
+    say("\n".join([*summary_lines(result), f"weights in the file {done.weights_before:,} -> {done.weights_after:,}"]))
     document = {**to_json(result, str(args.model)), "weights_before": done.weights_before,
                 "weights_after": done.weights_after}
     if plan_path:

@@ -3,7 +3,7 @@
 The pieces live one concept to a module: the channel graph (``lit.graph``, ``lit.rules``,
 ``lit.kinds``), the backtrace (``lit.backtrace``), plans and budgets (``lit.planner``,
 ``lit.plan``), counting (``lit.macs``), slicing (``lit.surgery``) and the proof
-(``lit.self_check``). This module puts them together and formats the result.
+(``lit.self_check``). This module puts them together; ``lit.presentation`` formats the result.
 """
 from __future__ import annotations
 
@@ -35,6 +35,7 @@ class PruneResult:
     macs_after: int
     max_output_change: float  # max |pruned - original| / max |original| on the example input
     self_check_error: float = 0.0  # max |pruned - masked original| / max |masked original|: the proof, ~0
+    proved_in: str = "PyTorch"  # where the self-check ran (an ONNX file's: ONNX Runtime)
 
 
 def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
@@ -100,41 +101,3 @@ def prune_alike(model: nn.Module, the_plan: PrunePlan, example: torch.Tensor) ->
             raise LitBug(f"self-check failed on a copy pruned with the same plan ({proof.max_error:.2e}); nothing written")
         with torch.no_grad():
             return pruned, max_relative_change(model(example), pruned(example))
-
-
-def members_text(members: list[str], limit: int = 3) -> str:
-    more = f" +{len(members) - limit} more" if len(members) > limit else ""
-    return ", ".join(members[:limit]) + more
-
-
-def summary_lines(result: PruneResult) -> list[str]:
-    """The terminal summary: one row per group, then totals."""
-    groups = result.plan.groups
-    width = max([len(members_text(g.members)) for g in groups] + [6])
-    lines = [f"{'group (producer layers)':{width}}  {'width':>13}  note"]
-    for g in groups:
-        change = f"{g.width_before} -> {g.width_after}"
-        lines.append(f"{members_text(g.members):{width}}  {change:>13}  {'kept: ' + g.frozen if g.frozen else ''}")
-    pct = lambda a, b: 100.0 * (a - b) / a if a else 0.0
-    lines.append(f"parameters {result.params_before:,} -> {result.params_after:,} "
-                 f"({pct(result.params_before, result.params_after):.1f}% removed)")
-    lines.append(f"MACs/sample {result.macs_before:,} -> {result.macs_after:,} "
-                 f"({pct(result.macs_before, result.macs_after):.1f}% removed)")
-    lines.append(f"output change on the example input: {result.max_output_change:.2e} of its largest value")
-    lines.append(f"self-check (pruned vs masked original, 2 inputs): {result.self_check_error:.1e} - exact")
-    return lines
-
-
-def to_json(result: PruneResult, model_name: str) -> dict:
-    plan = result.plan.to_json()
-    doc = {
-        "model": model_name, "threshold": plan.pop("threshold"), "round_to": plan.pop("round_to"),
-        "params_before": result.params_before, "params_after": result.params_after,
-        "macs_before": result.macs_before, "macs_after": result.macs_after,
-        "max_output_change": result.max_output_change,
-        "self_check_error": result.self_check_error,
-        **plan,
-    }
-    if hasattr(result.model, "current_config"):
-        doc["architecture"] = result.model.current_config()
-    return doc

@@ -20,8 +20,9 @@ from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
 from lit.modes import evaluating
 from lit.outputs import max_relative_change
 from lit.planner import Planner
-from lit.prune import members_text, prune_planned
-from lit.prune import to_json as plan_json
+from lit.presentation import members_text
+from lit.presentation import to_json as plan_json
+from lit.prune import prune_planned
 from lit.report import LayerReport, to_json
 from lit.surgery import apply
 from lit.trace import example_input

@@ -290,5 +290,5 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     shapes_kept = [a.shape for a in run_values(proto, inputs, outputs)[1]] == [a.shape for a in run_values(pruned, inputs, outputs)[1]]
     if not shapes_kept:
         raise LitBug("the pruned ONNX file's outputs changed shape; nothing written")
-    result = replace(result, max_output_change=change, self_check_error=error)
+    result = replace(result, max_output_change=change, self_check_error=error, proved_in="ONNX Runtime")
     return OnnxPruneResult(pruned, result, weight_count(proto), weight_count(pruned))

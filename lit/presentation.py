@@ -1,0 +1,49 @@
+"""How a prune is shown: the terminal summary and the JSON document, the same for a torch model and an
+ONNX file, for the CLI, the viewer and the examples (``lit.prune`` computes, this module only formats)."""
+from __future__ import annotations
+
+from lit.prune import PruneResult
+
+
+def members_text(members: list[str], limit: int = 3) -> str:
+    more = f" +{len(members) - limit} more" if len(members) > limit else ""
+    return ", ".join(members[:limit]) + more
+
+
+def _removed(before: int, after: int) -> float:
+    return 100.0 * (before - after) / before if before else 0.0
+
+
+def summary_lines(result: PruneResult) -> list[str]:
+    """The terminal summary: one row per group, then totals and the proof."""
+    groups = result.plan.groups
+    width = max([len(members_text(g.members)) for g in groups] + [6])
+    lines = [f"{'group (producer layers)':{width}}  {'width':>13}  note"]
+    for g in groups:
+        change = f"{g.width_before} -> {g.width_after}"
+        lines.append(f"{members_text(g.members):{width}}  {change:>13}  {'kept: ' + g.frozen if g.frozen else ''}")
+    lines.append(f"parameters {result.params_before:,} -> {result.params_after:,} "
+                 f"({_removed(result.params_before, result.params_after):.1f}% removed)")
+    lines.append(f"MACs/sample {result.macs_before:,} -> {result.macs_after:,} "
+                 f"({_removed(result.macs_before, result.macs_after):.1f}% removed)")
+    lines.append(f"output change on the example input: {result.max_output_change:.2e} of its largest value")
+    lines.append(f"self-check in {result.proved_in} (pruned vs masked original, 2 inputs): "
+                 f"{result.self_check_error:.1e} - exact")
+    return lines
+
+
+def to_json(result: PruneResult, model_name: str) -> dict:
+    """What ``lit prune --json`` and ``--plan`` write: totals, the proof and the plan."""
+    plan = result.plan.to_json()
+    doc = {
+        "model": model_name, "threshold": plan.pop("threshold"), "round_to": plan.pop("round_to"),
+        "params_before": result.params_before, "params_after": result.params_after,
+        "macs_before": result.macs_before, "macs_after": result.macs_after,
+        "max_output_change": result.max_output_change,
+        "self_check_error": result.self_check_error,
+        **plan,
+    }
+    current_config = getattr(result.model, "current_config", None)  # LIT's own architectures rebuild from it
+    if callable(current_config):
+        doc["architecture"] = current_config()
+    return doc
