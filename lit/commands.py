@@ -354,8 +354,9 @@ def run_inspect(args) -> int:
         return 0
     print(format_table(reports, cost))
     if cost is not None and cost.time is not None:
-        print(f"ONNX Runtime: {cost.time.total_ms:.2f} ms per run at input {list(cost.input_shape)} with graph "
-              f"optimizations up to 'extended' (per-layer times), {cost.time.deployed_ms:.2f} ms with all of them; "
+        print(f"ONNX Runtime, the model as `lit export` deploys it (BatchNorm merged): {cost.time.total_ms:.2f} ms "
+              f"per run at input {list(cost.input_shape)} with graph optimizations up to 'extended' (per-layer "
+              f"times), {cost.time.deployed_ms:.2f} ms with all of them; "
               f"{cost.time.threads} thread(s), {cost.time.machine}")
     if json_path:
         atomic_write_text(json_path, json.dumps(document, indent=1))

@@ -22,7 +22,8 @@ def _ask_for_time(label: str) -> None:
 
 
 def _time_caption(profile: TimeProfile, what: str) -> None:
-    st.caption(f"ONNX Runtime time of {what}: {profile.total_ms:.2f} ms per run at the example input, mean of "
+    st.caption(f"ONNX Runtime time of {what}, exported as it is deployed (`lit export`: BatchNorm merged): "
+               f"{profile.total_ms:.2f} ms per run at the example input, mean of "
                f"{profile.runs} profiled runs on {profile.machine}, {profile.threads} thread(s), graph optimizations "
                "up to 'extended' (BatchNorm and activations fused into the convolutions, each layer's node keeps "
                "its name). ORT % is of that run; the rest is pooling, adds, resizes and time outside kernels. "
