@@ -289,3 +289,9 @@ def cost_bars(names: list[str], macs_share: list[float], time_share: list[float]
     if len(names) <= 40:
         ax.set_xticks(x, names, rotation=90, fontsize=6)
     return fig
+
+
+def unused_chart(rows: list[dict]) -> bytes:
+    """The overview's unused fraction per layer, as PNG bytes (rows: ``lit_app.data.overview_rows``)."""
+    return to_png(unused_fraction_chart([r["layer"] for r in rows], [r["unused channels %"] / 100 for r in rows],
+                                        [r["unused filters %"] / 100 for r in rows]))

@@ -1,0 +1,32 @@
+"""The report as a document on the page, and the same as one self-contained HTML (and JSON) file."""
+from __future__ import annotations
+
+import streamlit as st
+
+from lit.errors import LitBug, LitError
+from lit_app import cache, costs, data, figures
+from lit_app.views import Page
+
+TITLE = "Report"
+
+
+def render(page: Page) -> None:
+    opened, threshold, round_to = page.opened, page.threshold, page.round_to
+    reports = cache.layer_reports(opened.key, threshold, opened)
+    rows, _ = costs.overview_rows(opened, data.overview_rows(reports))
+    pictures, preview = {"unused": figures.unused_chart(rows)}, None
+    if opened.loaded.prunable:
+        try:
+            preview = cache.cached_prune(opened.key, threshold, round_to, opened)
+            pictures["curve"] = figures.to_png(figures.pruning_curve(cache.cached_curve(opened.key, round_to, opened),
+                                                                     preview.threshold))
+            pictures["profile"] = figures.to_png(figures.width_profile(preview.groups))
+        except (LitError, LitBug) as exc:
+            st.error(str(exc))
+    html = data.report_html(opened.label, rows, threshold, pictures, preview)
+    stem = opened.loaded.path.stem
+    left, right = st.columns(2)
+    left.download_button("report (.html)", html, f"{stem}.lit.html", "text/html", on_click="ignore")
+    right.download_button("report (.json)", data.report_json(opened.label, reports, threshold), f"{stem}.lit.json",
+                          "application/json", on_click="ignore")
+    st.html(html)
