@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch import nn
 
 import lit
-from lit.sparsity import ChannelSparsity
+from lit.sparsity import ChannelPenalty
 
 import zoo
 from helpers import TESTS, run_lit
@@ -57,7 +57,7 @@ def test_classes_reach_exact_zeros_and_prune_removes_them_exactly():
     torch.manual_seed(0)
     model = ResNetLike()
     example = torch.randn(1, 3, 8, 8)
-    sparsity = ChannelSparsity(model, example, strength=50)
+    sparsity = ChannelPenalty(model, example, strength=50)
     before = sparsity.summary()
     assert before.zero_classes == 0 and before.classes == 16 + 32  # the stream class (16) and a's hidden 32
     train(model, sparsity)
@@ -78,7 +78,7 @@ def test_the_penalty_chooses_channels_within_a_layer_whatever_its_scale():
     with torch.no_grad():
         scaled.a[0].weight.mul_(100.0)  # BN after it: the same function
     example = torch.randn(1, 3, 8, 8)
-    one, other = ChannelSparsity(model, example, strength=50), ChannelSparsity(scaled, example, strength=50)
+    one, other = ChannelPenalty(model, example, strength=50), ChannelPenalty(scaled, example, strength=50)
     assert torch.allclose(one.parts.relative_norms(), other.parts.relative_norms())
     torch.manual_seed(1)
     nudge(model)
@@ -93,7 +93,7 @@ def test_classes_at_zero_stay_at_zero():
     """Adam moves zero weights by about lr whatever their gradient: a class once at zero is kept there."""
     torch.manual_seed(0)
     model = ResNetLike()
-    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), strength=50)
+    sparsity = ChannelPenalty(model, torch.randn(1, 3, 8, 8), strength=50)
     train(model, sparsity, steps=40)
     dead = sparsity.summary().zero_classes
     assert dead > 0
@@ -106,7 +106,7 @@ def test_settle_makes_prune_at_the_threshold_exact():
     torch.manual_seed(0)
     model = ResNetLike()
     example = torch.randn(1, 3, 8, 8)
-    sparsity = ChannelSparsity(model, example, strength=20)
+    sparsity = ChannelPenalty(model, example, strength=20)
     train(model, sparsity, steps=30)
     x = torch.randn(4, 3, 8, 8)
     assert lit.prune(model, example, threshold=0.3, round_to=1).max_output_change > 1e-3  # small, not zero
@@ -121,7 +121,7 @@ def test_settle_makes_prune_at_the_threshold_exact():
 def test_frozen_classes_are_never_penalized():
     torch.manual_seed(0)
     model = ResNetLike().train()
-    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), strength=1e9)
+    sparsity = ChannelPenalty(model, torch.randn(1, 3, 8, 8), strength=1e9)
     nudge(model)
     first, head_bias = model.stem[0].weight.clone(), model.head.bias.clone()
     sparsity.step(1.0)
@@ -133,7 +133,7 @@ def test_frozen_classes_are_never_penalized():
 def test_producers_option_zeroes_filters_and_bn_too():
     torch.manual_seed(0)
     model = ResNetLike()
-    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), strength=1e9, include_producers=True)
+    sparsity = ChannelPenalty(model, torch.randn(1, 3, 8, 8), strength=1e9, include_producers=True)
     nudge(model)
     sparsity.step(1.0)
     assert not model.a[0].weight.any() and not model.a[1].weight.any() and not model.a[1].bias.any()

@@ -117,7 +117,7 @@ def test_an_unreachable_target_is_reported_not_looped_on():
     (dict(target_macs=0.3, total_steps=2.5), "total_steps must be"),
     (dict(), "give one budget"),
     (dict(target_macs=0.3, target_params=0.3, total_steps=5), "give one budget"),
-    (dict(target_macs=0.3, total_steps=5, strength=2), "not both"),
+    (dict(target_macs=0.3, total_steps=5, strength=2), "ChannelPenalty"),
 ])
 def test_bad_arguments_are_clear_errors(kwargs, message):
     with pytest.raises(LitError, match=message):

@@ -7,11 +7,14 @@
         sparsity.step()                     # after every optimizer step
     slim = lit.prune(model.eval(), example, threshold=1e-9)   # exact: the removed classes are zero
 
-Modules: ``training`` (``ChannelSparsity``), ``schedule`` (when classes go), ``budget`` (what a
-prune would leave), ``classes`` (the tensor entries of each channel class), ``proximal`` (the
-fixed-strength expert mode), ``trainers`` (callbacks for trainers people use: Ultralytics, Lightning).
+Modules: ``base`` (what both methods share), ``training`` (``ChannelSparsity``: the schedule),
+``schedule`` (when classes go), ``budget`` (what a prune would leave), ``classes`` (the tensor entries
+of each channel class), ``proximal`` (``ChannelPenalty``: the fixed-strength expert mode), ``trainers``
+(callbacks for the trainers people use: Ultralytics, Lightning).
 """
+from lit.sparsity.base import SparsitySummary
+from lit.sparsity.proximal import ChannelPenalty
 from lit.sparsity.trainers import lightning_callback, ultralytics_callbacks
-from lit.sparsity.training import ChannelSparsity, SparsitySummary
+from lit.sparsity.training import ChannelSparsity
 
-__all__ = ["ChannelSparsity", "SparsitySummary", "lightning_callback", "ultralytics_callbacks"]
+__all__ = ["ChannelPenalty", "ChannelSparsity", "SparsitySummary", "lightning_callback", "ultralytics_callbacks"]
