@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -55,11 +57,20 @@ def _write_json(args, document: dict) -> None:
         atomic_write_text(Path(args.json), json.dumps(document, indent=1))
 
 
+@dataclass
+class _Pruned:
+    """One format's prune (a torch model, an ONNX file), for the one report ``run_prune`` prints."""
+
+    result: object  # lit.prune.PruneResult
+    lines: list[str]  # summary lines of this format, after the common ones
+    document: dict  # JSON fields of this format
+    write: Callable[[], None]  # writes the output (not called on --dry-run)
+
+
 def run_prune(args) -> int:
     from lit.fileio import atomic_write_text, check_output, derived_path
     from lit.planner import check_round_to
     from lit.presentation import summary_lines, to_json
-    from lit.prune import prune
     from lit.significance import check_threshold
 
     say = _reporter(args)
@@ -71,36 +82,42 @@ def run_prune(args) -> int:
         check_output(out, [args.model], args.force)
     if plan_path:
         check_output(plan_path, [args.model, out], args.force)
-    if args.model.suffix.lower() == ".onnx":
-        return _prune_onnx_file(args, out, plan_path, say)
-    loaded, module, example, shape = _open_module(args, "prune")
-    result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params, args.criterion)
+    pruned = (_prune_onnx_file if args.model.suffix.lower() == ".onnx" else _prune_torch_file)(args, out, say)
+    result = pruned.result
     if args.target_macs is not None or args.target_params is not None:
         which = "MACs" if args.target_macs is not None else "parameters"
         say(f"budget {args.target_macs or args.target_params:.0%} of the {which}: threshold {result.plan.threshold:.4g}")
-    say("\n".join(summary_lines(result)))
-    document = to_json(result, str(args.model))
+    say("\n".join([*summary_lines(result), *pruned.lines]))
+    document = {**to_json(result, str(args.model)), **pruned.document}
     if plan_path:
         atomic_write_text(plan_path, json.dumps(document, indent=1))
         say(f"wrote {plan_path}")
-    if loaded.kind == "checkpoint" and result.plan.removes_anything:  # LIT's own architecture: it has current_config
-        say("slim architecture (module: out, bottleneck widths), stored in the checkpoint config:")
-        for name, widths in result.model.current_config()["widths"].items():
-            say(f"  {name}: {'/'.join(map(str, widths))}")
     if args.dry_run:
         say("dry run: nothing written")
     else:
-        meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": result.plan.threshold,
-                "round_to": args.round_to}
-        _save_like_source(loaded, result.model, out, shape, meta, _pruned_companions(loaded, result.plan, example, say),
-                          say)
-        if result.plan.removes_anything:
-            say(f"wrote {out}")
-        else:
-            say(f"nothing unused at threshold {args.thresh}: wrote {out} unchanged")
+        pruned.write()
+        say(f"wrote {out}" if result.plan.removes_anything else f"nothing unused at threshold {args.thresh}: wrote {out} unchanged")
     document["output"] = None if args.dry_run else str(out)
     _write_json(args, document)
     return 0
+
+
+def _prune_torch_file(args, out, say) -> _Pruned:
+    from lit.prune import prune
+
+    loaded, module, example, shape = _open_module(args, "prune")
+    result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params, args.criterion)
+    lines = []
+    if loaded.kind == "checkpoint" and result.plan.removes_anything:  # LIT's own architecture: it has current_config
+        lines.append("slim architecture (module: out, bottleneck widths), stored in the checkpoint config:")
+        lines += [f"  {name}: {'/'.join(map(str, widths))}" for name, widths in result.model.current_config()["widths"].items()]
+
+    def write() -> None:
+        meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": result.plan.threshold,
+                "round_to": args.round_to}
+        companions = _pruned_companions(loaded, result.plan, example, say)
+        _save_like_source(loaded, result.model, out, shape, meta, companions, say)
+    return _Pruned(result, lines, {}, write)
 
 
 def _pruned_companions(loaded, the_plan, example, say) -> dict:
@@ -133,34 +150,18 @@ def _require_onnx_output(out) -> None:
         raise LitError(f"output {out} must end in .onnx: the input is an ONNX file and so is the output")
 
 
-def _prune_onnx_file(args, out, plan_path, say) -> int:
+def _prune_onnx_file(args, out, say) -> _Pruned:
     """`lit prune MODEL.onnx`: the same report, a pruned ONNX file proved in ONNX Runtime."""
-    from lit.fileio import atomic_write, atomic_write_text
+    from lit.fileio import atomic_write
     from lit.onnx.prune import prune_onnx
-    from lit.presentation import summary_lines, to_json
 
     _require_onnx_output(out)
     loaded = _load(args)  # external data beside the file is read in (and checked); the output is one file
     done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, args.target_macs,
                       args.target_params, args.criterion)
-    result = done.result
-    if args.target_macs is not None or args.target_params is not None:
-        which = "MACs" if args.target_macs is not None else "parameters"
-        say(f"budget {args.target_macs or args.target_params:.0%} of the {which}: threshold {result.plan.threshold:.4g}")
-    say("\n".join([*summary_lines(result), f"weights in the file {done.weights_before:,} -> {done.weights_after:,}"]))
-    document = {**to_json(result, str(args.model)), "weights_before": done.weights_before,
-                "weights_after": done.weights_after}
-    if plan_path:
-        atomic_write_text(plan_path, json.dumps(document, indent=1))
-        say(f"wrote {plan_path}")
-    if args.dry_run:
-        say("dry run: nothing written")
-    else:
-        atomic_write(out, lambda tmp: tmp.write_bytes(done.proto.SerializeToString()))
-        say(f"wrote {out}" if result.plan.removes_anything else f"nothing unused at threshold {args.thresh}: wrote {out} unchanged")
-    document["output"] = None if args.dry_run else str(out)
-    _write_json(args, document)
-    return 0
+    return _Pruned(done.result, [f"weights in the file {done.weights_before:,} -> {done.weights_after:,}"],
+                   {"weights_before": done.weights_before, "weights_after": done.weights_after},
+                   lambda: atomic_write(out, lambda tmp: tmp.write_bytes(done.proto.SerializeToString())))
 
 
 def run_merge(args) -> int:
