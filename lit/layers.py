@@ -6,10 +6,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from lit.families import CONVS, TRANSPOSED_CONVS
 from lit.significance import Layout
-
-_CONV = (nn.Conv1d, nn.Conv2d, nn.Conv3d)
-_TRANSPOSED = (nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)
 
 
 @dataclass
@@ -40,9 +38,9 @@ class Layer:
 
 def module_layout(module: nn.Module) -> Layout | None:
     """The weight layout of a module LIT analyses, or None for every other module."""
-    if isinstance(module, _CONV):
+    if isinstance(module, CONVS):
         return "conv"
-    if isinstance(module, _TRANSPOSED):
+    if isinstance(module, TRANSPOSED_CONVS):
         return "transposed"
     if isinstance(module, nn.Linear):
         return "linear"
@@ -78,7 +76,7 @@ def layers_of_scripted(model: torch.jit.ScriptModule) -> list[Layer]:
 
 
 def _layout_by_class_name(kind: str) -> Layout | None:
-    for classes, layout in ((_CONV, "conv"), (_TRANSPOSED, "transposed"), ((nn.Linear,), "linear")):
+    for classes, layout in ((CONVS, "conv"), (TRANSPOSED_CONVS, "transposed"), ((nn.Linear,), "linear")):
         if kind in {c.__name__ for c in classes}:
             return layout
     return None

@@ -7,6 +7,7 @@ from torch import fx, nn
 from torch.fx.passes.shape_prop import ShapeProp
 
 from lit.errors import LitError, first_line
+from lit.families import LAYER_FUNCTIONS
 from lit.modes import attributes_restored
 from lit.tracer import ExampleTracer
 
@@ -100,7 +101,6 @@ def batch_norm_owner(gm: fx.GraphModule, node: fx.Node) -> str | None:
     return None
 
 
-_LAYER_FUNCTIONS = {F.linear: (nn.Linear,), F.conv1d: (nn.Conv1d,), F.conv2d: (nn.Conv2d,), F.conv3d: (nn.Conv3d,)}
 
 
 def layer_owner(gm: fx.GraphModule, node: fx.Node) -> str | None:
@@ -109,11 +109,11 @@ def layer_owner(gm: fx.GraphModule, node: fx.Node) -> str | None:
 
     if node.op == "call_module":
         return node.target if module_layout(gm.get_submodule(node.target)) is not None else None
-    if node.op == "call_function" and node.target in _LAYER_FUNCTIONS:
+    if node.op == "call_function" and node.target in LAYER_FUNCTIONS:
         params = [node_arg(node, 1, "weight"), node_arg(node, 2, "bias")]
         if params[0] is None:
             return None
-        return param_owner(gm, params, ("weight", "bias"), _LAYER_FUNCTIONS[node.target])
+        return param_owner(gm, params, ("weight", "bias"), (LAYER_FUNCTIONS[node.target],))
     return None
 
 

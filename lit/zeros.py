@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import fx, nn
 
+from lit.families import BATCH_NORMS, CONVS
 from lit.trace import layer_owner, node_arg, output_shape, source_module
 
 _ZERO_TO_ZERO_MODULES = (
@@ -37,7 +38,6 @@ _ZERO_TO_ZERO_FUNCTIONS = (
 )
 _ZERO_TO_ZERO_METHODS = ("relu", "relu_", "tanh", "abs", "neg", "contiguous", "clone", "detach", "float", "to",
                          "type_as")
-_BATCH_NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)  # exact types: a subclass may differ
 _SPLIT_METHODS = ("split", "chunk", "tensor_split")
 _SPLIT_FUNCTIONS = (torch.split, torch.chunk, torch.tensor_split)
 _SUMS = (operator.add, operator.sub, operator.iadd, operator.isub, torch.add, torch.sub)
@@ -80,9 +80,9 @@ def _mask(gm: fx.GraphModule, node: fx.Node, zeros: dict, width: int) -> np.ndar
     if node.op == "call_module":
         module = source_module(gm, node.target)
         linear_on_features = type(module) is nn.Linear and len(output_shape(node)) == 2
-        if type(module) in (nn.Conv1d, nn.Conv2d, nn.Conv3d) or linear_on_features:
+        if type(module) in CONVS or linear_on_features:
             return _zero_filters(module.weight, module.bias)
-        if type(module) in _BATCH_NORMS and not module.training:
+        if type(module) in BATCH_NORMS and not module.training:
             return _batch_norm_zeros(module, _input_mask(zeros, x, width))
         if type(module) in _ZERO_TO_ZERO_MODULES and (not isinstance(module, nn.Hardtanh)
                                                       or module.min_val <= 0 <= module.max_val):

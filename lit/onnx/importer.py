@@ -26,6 +26,7 @@ import torch
 from torch import fx, nn
 
 from lit.errors import LitError
+from lit.families import CONVS, TRANSPOSED_CONVS
 from lit.onnx.graph import STANDARD_DOMAINS, OnnxGraph, attributes, outer_scope, value_shapes
 from lit.onnx.ops import BINARY, ChannelConstant, ChannelPieces, OnnxOp, OnnxPointwise, OnnxSpatial
 
@@ -234,11 +235,11 @@ def _conv(imp: _Importer, index, node, attrs, transposed: bool = False):
     common = dict(stride=attrs.get("strides", [1] * dims), padding=pads[:dims],
                   dilation=attrs.get("dilations", [1] * dims), groups=groups, bias=bias is not None)
     if transposed:
-        layer = (nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)[dims - 1](
+        layer = TRANSPOSED_CONVS[dims - 1](
             weight.shape[0], weight.shape[1] * groups, kernel, output_padding=attrs.get("output_padding", [0] * dims),
             **common)
     else:
-        layer = (nn.Conv1d, nn.Conv2d, nn.Conv3d)[dims - 1](weight.shape[1] * groups, weight.shape[0], kernel, **common)
+        layer = CONVS[dims - 1](weight.shape[1] * groups, weight.shape[0], kernel, **common)
     with torch.no_grad():
         layer.weight.copy_(torch.from_numpy(weight.copy()))
         if bias is not None:

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from lit.families import BATCH_NORMS, DENSE_LAYERS, INSTANCE_NORMS, LAYER_FUNCTIONS
 from lit.rules.base import Rule
 from lit.rules.pointwise import (
     elementwise,
@@ -57,10 +58,7 @@ _SPATIAL_MODULES = (
     nn.ZeroPad1d, nn.ZeroPad2d, nn.ZeroPad3d, nn.ConstantPad1d, nn.ConstantPad2d, nn.ConstantPad3d,
     nn.ReflectionPad1d, nn.ReflectionPad2d, nn.ReplicationPad1d, nn.ReplicationPad2d, nn.ReplicationPad3d,
 )
-_PER_CHANNEL_MODULES = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm, nn.InstanceNorm1d,
-                        nn.InstanceNorm2d, nn.InstanceNorm3d, nn.PReLU)
-_DENSE_MODULES = (nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d,
-                  nn.Linear)
+_PER_CHANNEL_MODULES = (*BATCH_NORMS, *INSTANCE_NORMS, nn.PReLU)
 _POINTWISE_FUNCTIONS = (
     F.relu, F.relu_, F.relu6, F.leaky_relu, F.elu, F.selu, F.celu, F.gelu, F.silu, F.mish, F.hardswish,
     F.hardsigmoid, F.hardtanh, F.softplus, F.sigmoid, F.tanh, torch.relu, torch.relu_, torch.sigmoid, torch.tanh,
@@ -81,7 +79,7 @@ def _builtin_table() -> RuleTable:
         *[(cls, pointwise_module) for cls in _POINTWISE_MODULES],
         *[(cls, spatial_module) for cls in _SPATIAL_MODULES],
         *[(cls, per_channel_module) for cls in _PER_CHANNEL_MODULES],
-        *[(cls, dense_module) for cls in _DENSE_MODULES],
+        *[(cls, dense_module) for cls in DENSE_LAYERS],
         (nn.Softmax, softmax_module), (nn.LogSoftmax, softmax_module), (nn.Flatten, flatten_module),
         (nn.LayerNorm, keep_norm), (nn.GroupNorm, keep_norm),
         *[(fn, elementwise) for fn in _POINTWISE_FUNCTIONS],
@@ -94,7 +92,7 @@ def _builtin_table() -> RuleTable:
         (torch.permute, permute), (torch.transpose, transpose), (torch.swapaxes, transpose), (torch.movedim, movedim),
         (torch.mean, reduction), (torch.sum, reduction), (torch.amax, reduction),
         (F.batch_norm, batch_norm_function),
-        *[(fn, layer_function) for fn in (F.linear, F.conv1d, F.conv2d, F.conv3d)],
+        *[(fn, layer_function) for fn in LAYER_FUNCTIONS],
         (F.layer_norm, keep_norm), (F.group_norm, keep_norm), (F.normalize, keep_norm),
         # library functions torch.fx keeps as calls (torch.fx.wrap), by qualified name: LIT does not import them
         ("torchvision.ops.stochastic_depth.stochastic_depth", eval_identity),
