@@ -69,25 +69,31 @@ class LoadedModel:
     def companions(self) -> dict[str, nn.Module]:
         """The container's other modules with ``module``'s architecture (an EMA copy), by key: copies in
         float32 and eval mode, as ``module`` is opened."""
+        return {key: copy.deepcopy(self.container[key]).float().eval() for key in self._companion_keys()}
+
+    def _companion_keys(self) -> list[str]:
         if self.container is None:
-            return {}
+            return []
         shapes = {k: v.shape for k, v in self.module.state_dict().items()}
-        return {key: copy.deepcopy(value).float().eval() for key, value in self.container.items()
+        return [key for key, value in self.container.items()
                 if key != self.module_key and type(value) is type(self.module)
-                and {k: v.shape for k, v in value.state_dict().items()} == shapes}
+                and {k: v.shape for k, v in value.state_dict().items()} == shapes]
 
     def saved_like(self, model: nn.Module, input_shape, meta: dict | None = None,
                    companions: dict[str, nn.Module] | None = None) -> object:
         """What to torch.save so that ``model`` (made from this file's module) is the same kind of file:
-        in the file's dtype, inside its container (``companions`` replacing the container's other copies,
-        an optimizer state dropped: its shapes are the old model's)."""
+        in the file's dtype, inside its container (``companions`` replacing the container's other copies of
+        the model, which are dropped, None, when not given; an optimizer state dropped: its shapes are the
+        old model's)."""
         def stored(m: nn.Module) -> nn.Module:
             return copy.deepcopy(m).to(self.dtype) if self.dtype is not None else m
 
         obj = checkpoint.like_source(self.kind, stored(model), input_shape, meta)
         if self.container is None:
             return obj
-        out = {key: None if is_optimizer_state(value) else value for key, value in self.container.items()}
+        stale = set(self._companion_keys())
+        out = {key: None if is_optimizer_state(value) or key in stale else value
+               for key, value in self.container.items()}
         out[self.module_key] = obj
         out.update({key: stored(m) for key, m in (companions or {}).items()})
         return out

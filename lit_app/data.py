@@ -11,7 +11,6 @@ from pathlib import Path
 
 import torch
 
-from lit.checkpoint import like_source
 from lit.errors import LitError
 from lit.graph import trace_for_channels
 from lit.load import LoadedModel, is_torchscript, load
@@ -207,7 +206,9 @@ def prune_preview(loaded: LoadedModel, graph: ModelGraph, threshold: float, roun
                   target_macs: float | None = None) -> PrunePreview:
     result = prune_planned(graph.planner, loaded.module, graph.example, threshold, round_to, target_macs=target_macs)
     buffer = io.BytesIO()
-    torch.save(like_source(loaded.kind, result.model, loaded.input_shape, {"pruned_from": loaded.path.name}), buffer)
+    # the file's own layout and dtype (a training checkpoint's other copies of the model are left out: the
+    # preview prunes one model; `lit prune` prunes them alike)
+    torch.save(loaded.saved_like(result.model, loaded.input_shape, {"pruned_from": loaded.path.name}), buffer)
     groups = [{"members": members_text(g.members), "before": g.width_before, "after": g.width_after,
                "kept because": g.frozen or ""} for g in result.plan.groups]
     return PrunePreview(groups, (result.params_before, result.params_after), (result.macs_before, result.macs_after),

@@ -173,3 +173,17 @@ def test_the_tracer_keeps_fx_semantics_for_a_plain_module():
     assert isinstance(gm, fx.GraphModule)
     with torch.no_grad():
         torch.testing.assert_close(gm(X), model(X))
+
+
+def test_a_container_saved_without_its_other_copies_drops_them(tmp_path):
+    """The viewer's download prunes one model: the file must not carry the unpruned EMA beside it (Ultralytics
+    would load that one)."""
+    model = planted_model()
+    source = tmp_path / "last.pt"
+    torch.save({"model": copy.deepcopy(model).half(), "ema": copy.deepcopy(model).half(), "epoch": 1}, source)
+    loaded = lit.load(source, trust_pickle=True)
+    assert loaded.dtype == torch.float16 and loaded.module.stem.conv.weight.dtype == torch.float32
+    pruned = lit.prune(loaded.module, X, threshold=1e-6).model
+    saved = loaded.saved_like(pruned, X.shape)
+    assert saved["ema"] is None and saved["epoch"] == 1
+    assert saved["model"].stem.conv.out_channels == 10 and saved["model"].stem.conv.weight.dtype == torch.float16
