@@ -1,0 +1,78 @@
+"""Each ONNX op handler of the importer on its own (issue 28): a one-op graph written as text with
+``onnx.parser``, imported into torch.fx, checked for what the op became (a torch layer the plan slices,
+channel pieces, an op ONNX Runtime computes) and for computing what ONNX Runtime computes."""
+import numpy as np
+import onnx.parser
+import pytest
+import torch
+from onnx import numpy_helper
+from torch import nn
+
+from lit.onnx.importer import import_onnx
+from lit.onnx.ops import ChannelConstant, ChannelPieces, OnnxOp, OnnxPointwise, OnnxSpatial
+from lit.onnx.runtime import run_values
+
+RNG = np.random.default_rng(0)
+X = RNG.standard_normal((1, 4, 6, 6)).astype(np.float32)
+
+
+def weights(*shape) -> np.ndarray:
+    return RNG.standard_normal(shape).astype(np.float32)
+
+
+def one_op(body: str, out: str, inputs: str = "float[1,4,6,6] X", **initializers: np.ndarray):
+    text = f"""<ir_version: 8, opset_import: ["" : 17]>
+    g ({inputs}) => ({out}) {{ {body} }}"""
+    model = onnx.parser.parse_model(text)
+    model.graph.initializer.extend(numpy_helper.from_array(v, k) for k, v in initializers.items())
+    onnx.checker.check_model(model)
+    return model
+
+
+CASES = {
+    "Conv": (lambda: one_op("Y = Conv(X, W, B)", "float[1,3,6,6] Y", W=weights(3, 4, 1, 1), B=weights(3)),
+             nn.Conv2d),
+    "ConvTranspose": (lambda: one_op("Y = ConvTranspose <strides = [2, 2]> (X, W)", "float[1,3,12,12] Y",
+                                     W=weights(4, 3, 2, 2)), nn.ConvTranspose2d),
+    "BatchNormalization": (lambda: one_op("Y = BatchNormalization(X, S, B, M, V)", "float[1,4,6,6] Y", S=weights(4),
+                                          B=weights(4), M=weights(4), V=np.abs(weights(4)) + 0.5), nn.BatchNorm2d),
+    "PRelu": (lambda: one_op("Y = PRelu(X, A)", "float[1,4,6,6] Y", A=weights(4, 1, 1)), nn.PReLU),
+    "Mul by a per-channel constant": (lambda: one_op("Y = Mul(X, K)", "float[1,4,6,6] Y", K=weights(1, 4, 1, 1)),
+                                      ChannelConstant),
+    "Split along channels": (lambda: one_op("A, B = Split <axis = 1> (X, S)\nY = Add(A, B)", "float[1,2,6,6] Y",
+                                            S=np.array([2, 2], dtype=np.int64)), ChannelPieces),
+    "Slice of channels": (lambda: one_op("Y = Slice(X, S, E, A)", "float[1,2,6,6] Y", S=np.array([1]), E=np.array([3]),
+                                         A=np.array([1])), ChannelPieces),
+    "Relu": (lambda: one_op("Y = Relu(X)", "float[1,4,6,6] Y"), OnnxPointwise),
+    "MaxPool": (lambda: one_op("Y = MaxPool <kernel_shape = [2, 2], strides = [2, 2]> (X)", "float[1,4,3,3] Y"),
+                OnnxSpatial),
+    "LRN (no rule: kept whole)": (lambda: one_op("Y = LRN <size = 3> (X)", "float[1,4,6,6] Y"), OnnxOp),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_an_onnx_op_is_imported_as_what_the_plan_needs_and_computes_the_same(name):
+    build, expected = CASES[name]
+    proto = build()
+    imported = import_onnx(proto, X.shape)
+    kinds = [type(m) for m in imported.module.modules()]
+    assert expected in kinds, kinds
+    with torch.no_grad():
+        mine = imported.module(torch.from_numpy(X))
+    mine = mine[0] if isinstance(mine, (tuple, list)) else mine
+    (reference,) = run_values(proto, [X], [proto.graph.output[0].name])[0]
+    np.testing.assert_allclose(mine.numpy(), reference, rtol=1e-5, atol=1e-5)
+
+
+def test_gemm_and_matmul_by_a_constant_become_linear_layers():
+    inputs = "float[2,4] X"
+    for body, extra in (("Y = Gemm <transB = 1> (X, W, B)", dict(W=weights(3, 4), B=weights(3))),
+                        ("Y = MatMul(X, W)", dict(W=weights(4, 3)))):
+        proto = one_op(body, "float[2,3] Y", inputs, **extra)
+        x = RNG.standard_normal((2, 4)).astype(np.float32)
+        imported = import_onnx(proto, x.shape)
+        assert nn.Linear in [type(m) for m in imported.module.modules()]
+        with torch.no_grad():
+            mine = imported.module(torch.from_numpy(x))
+        (reference,) = run_values(proto, [x], ["Y"])[0]
+        np.testing.assert_allclose(mine.numpy(), reference, rtol=1e-5, atol=1e-5)
