@@ -11,7 +11,7 @@ import numpy as np
 from torch import fx
 
 from lit.channels import ChannelGraph
-from lit.criteria import batchnorm_scales, check_criterion, reader_patches
+from lit.criteria import Criterion, criterion_named
 from lit.significance import significance_from_patches
 from lit.trace import source_module
 from lit.zeros import zero_reader_inputs
@@ -21,15 +21,16 @@ class Usage:
     """Per reader: its importance matrix (F, C/groups), computed once. Columns of input channels that are
     zero for every input (``lit.zeros``: dead at their producer) count as zero: they multiply nothing."""
 
-    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, criterion: str = "a4"):
+    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, criterion: str | Criterion = "a4"):
         self.graph = graph
-        scales = batchnorm_scales(gm, graph) if check_criterion(criterion) == "bn-scale" else None
+        criterion = criterion_named(criterion)
+        criterion.prepare(gm, graph)
         zero_inputs = zero_reader_inputs(gm)
         self.readers = []  # (use, patches (F, C/groups), groups)
         for use in graph.layers.values():
             if use.kind.reads_channels:
                 module = source_module(gm, use.name)
-                patches = reader_patches(module, graph, use, criterion, scales)
+                patches = criterion.patches(module, graph, use)
                 zero = zero_inputs.get(use.name)
                 if zero is not None and use.dim == 1 and len(zero) == len(use.inputs):
                     patches = _without_zero_inputs(patches, zero)

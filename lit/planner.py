@@ -13,7 +13,7 @@ from torch import fx
 
 from lit.backtrace import Usage, backtrace
 from lit.channels import ChannelGraph, UnionFind
-from lit.criteria import check_criterion
+from lit.criteria import Criterion, criterion_named
 from lit.errors import LitError
 from lit.graph import build_channel_graph
 from lit.macs import plan_macs, plan_params
@@ -82,11 +82,11 @@ class Planner:
     """The channel graph and every reader's patch activations of one traced model, computed once; plans
     for any threshold come from them (the budget search asks for many)."""
 
-    def __init__(self, gm: fx.GraphModule, criterion: str = "a4", graph: ChannelGraph | None = None,
+    def __init__(self, gm: fx.GraphModule, criterion: str | Criterion = "a4", graph: ChannelGraph | None = None,
                  rules: RuleTable | None = None):
         self.gm = gm
         self.graph = graph or build_channel_graph(gm, rules)  # a graph of the same gm may be passed in: it is reused
-        self.criterion = check_criterion(criterion)
+        self.criterion = criterion_named(criterion)
         self.member_sets = _groups(self.graph)
 
     @cached_property
@@ -119,7 +119,7 @@ class Planner:
             groups.append(Group(members, len(space), len(kept[members[0]]), kept, "; ".join(reasons[:3]) or None))
         keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
         keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
-        return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion,
+        return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion.name,
                          self._part_widths(removed))
 
     def _part_widths(self, removed: set[int]) -> dict[str, dict[str, int]]:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from lit.criteria import Criterion
 from lit.errors import LitBug, LitError, first_line
 from lit.graph import trace_for_channels
 from lit.macs import count_macs, count_params, plan_macs
@@ -39,12 +40,13 @@ class PruneResult:
 
 
 def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
-          target_macs: float | None = None, target_params: float | None = None, criterion: str = "a4",
+          target_macs: float | None = None, target_params: float | None = None, criterion: str | Criterion = "a4",
           rules: RuleTable | None = None) -> PruneResult:
     """Plan, apply and prove: the pruned model must compute what the masked original computes, on
     ``example`` and on a second seeded input (``SelfCheck``); otherwise LitBug is raised and nothing
     is returned. ``max_output_change`` is what the threshold cost (pruned vs the original).
-    ``criterion`` picks the importance (lit.criteria: "a4", the default, or "bn-scale"); ``rules`` the op
+    ``criterion`` picks the importance (lit.criteria: "a4", the default, "bn-scale", or a Criterion object of
+    your own); ``rules`` the op
     rule table (default: ``lit.rules.RULES``).
 
     With ``target_macs`` (or ``target_params``), a fraction of the original's, the threshold is the

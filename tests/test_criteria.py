@@ -75,3 +75,25 @@ def test_unknown_criterion_is_bad_input():
     model = ConvBN().eval()
     with pytest.raises(lit.LitError, match="unknown criterion"):
         lit.prune(model, torch.randn(1, 3, 8, 8), criterion="l2")
+
+
+def test_a_criterion_of_your_own_is_an_object_the_planner_takes():
+    """issue 28: criteria are values; a user's (here: every column equally important) plans like a built-in."""
+    import numpy as np
+
+    from lit.criteria import Criterion
+
+    class Flat(Criterion):
+        name = "flat"
+
+        def patches(self, module, graph, use):
+            shape = use.kind.patches(module).shape
+            return np.ones(shape)
+
+    model = nn.Sequential(nn.Conv2d(3, 8, 1), nn.ReLU(), nn.Conv2d(8, 4, 1)).eval()
+    with torch.no_grad():
+        model[2].weight[:, :3] *= 1e-4  # A.4 calls these unused; the flat criterion never does
+    x = torch.randn(1, 3, 4, 4)
+    assert lit.prune(model, x, threshold=0.05).model[2].in_channels == 5
+    flat = lit.prune(model, x, threshold=0.05, criterion=Flat())
+    assert flat.model[2].in_channels == 8 and flat.plan.criterion == "flat"
