@@ -19,12 +19,16 @@ def evaluating(model: nn.Module) -> Iterator[nn.Module]:
 @contextmanager
 def attributes_restored(model: nn.Module):
     """Put back every plain attribute, parameter and buffer slot a traced forward() set on ``model``'s
-    modules (the tracer runs forward() with proxies: an ``self.anchors = ...`` would keep one)."""
-    saved = [(m, dict(m.__dict__), dict(m._parameters), dict(m._buffers)) for m in model.modules()]
+    modules (the tracer runs forward() with proxies: an ``self.anchors = ...`` would keep one). A lazy
+    module that its first call initialized (it becomes its concrete class) keeps that state: the
+    initialization happened in place and cannot be taken back consistently."""
+    saved = [(m, type(m), dict(m.__dict__), dict(m._parameters), dict(m._buffers)) for m in model.modules()]
     try:
         yield
     finally:
-        for module, attributes, parameters, buffers in saved:
+        for module, cls, attributes, parameters, buffers in saved:
+            if type(module) is not cls:
+                continue
             for name in set(module.__dict__) - set(attributes):
                 del module.__dict__[name]
             module.__dict__.update(attributes)

@@ -70,3 +70,13 @@ def test_every_api_call_leaves_the_model_as_it_was(model, tmp_path):
     assert sparsity.summary().classes == 8
     _assert_untouched(model, state)
     assert model.calls, "the hook is still the caller's: it ran when LIT ran the model"
+
+
+def test_a_lazy_module_initialized_by_the_trace_stays_consistent():
+    """Attributes a forward() sets are put back (tests/test_written_like_yolo.py), but a lazy module's first
+    call initializes it in place: it keeps that state, whole (class, weights, in_channels), and runs."""
+    model = nn.Sequential(nn.LazyConv2d(8, 3), nn.ReLU(), nn.Conv2d(8, 4, 1)).eval()
+    x = torch.randn(1, 3, 8, 8)
+    lit.prune(model, x, threshold=1e-6)
+    assert type(model[0]) is nn.Conv2d and model[0].in_channels == 3 and model[0].weight.shape == (8, 3, 3, 3)
+    assert model(x).shape == (1, 4, 6, 6)
