@@ -47,6 +47,7 @@ class Builder:
         self.parts: dict[fx.Node, list[Channels | None]] = {}  # tuple-valued nodes (split, chunk)
         self.param_readers: set[fx.Node] = set()  # nodes whose rule accounted for the parameters they read
         self.records: list[NodeRecord] = []
+        self.recorded_now: list[str] = []  # the layers the current node's rule recorded
 
     # -- what rules use ------------------------------------------------------------------
     def module(self, name: str) -> nn.Module:
@@ -87,6 +88,7 @@ class Builder:
 
     def record(self, name: str, kind: LayerKind, inputs: list[int], outputs: list[int], dim: int = 1) -> None:
         """Note a sliceable module of ``kind``; a module called again must see the same channels."""
+        self.recorded_now.append(name)
         seen = self.graph.layers.get(name)
         if seen is None:
             self.graph.layers[name] = LayerUse(name, kind, inputs, outputs, dim)
@@ -117,12 +119,29 @@ class Builder:
                     continue  # shape arithmetic and the like
                 found, what = self.rules.lookup(self, node)
                 rule = getattr(found, "__name__", "rule") if found is not None else "keep"
+                self.recorded_now = []
                 chans = found(self, node) if found is not None else self.keep(node, f"{what} is not understood")
+                if found is not None and not getattr(found, "__module__", "").startswith("lit."):
+                    self._check_contract(node, rule, chans)
             if chans is not None:
                 self.chans[node] = chans
             self.records.append(NodeRecord(node.name, what, rule, chans))
         self._keep_parameters_read_elsewhere()
         return self.graph
+
+    def _check_contract(self, node: fx.Node, rule: str, chans: Channels | None) -> None:
+        """A rule of the user's must account for every tensor operand (tie, map, record or keep it); one it
+        left alone is kept, so that a rule that forgets an operand costs channels, never a wrong model.
+        (LIT's own rules are held to this by tests/test_rules_each.py.)"""
+        find = self.graph.find
+        accounted = {find(i) for i in (chans.ids if chans is not None else [])}
+        accounted |= {find(i) for part in self.parts.get(node, []) if part is not None for i in part.ids}
+        accounted |= {find(i) for name in self.recorded_now for i in self.graph.layers[name].inputs}
+        frozen = set(self.graph.frozen_classes())
+        for arg in self.tensor_operands(node):
+            ids = self.chans[arg].ids if arg in self.chans else []
+            if any(find(i) not in accounted and find(i) not in frozen for i in ids):
+                self.graph.freeze(ids, f"{node.name}: rule {rule} did not account for operand {arg.name}")
 
     def _reads_parts(self, node: fx.Node) -> bool:
         found = []

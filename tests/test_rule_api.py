@@ -197,3 +197,37 @@ def test_pieces_kind_recomputes_each_piece_from_the_channels_it_keeps():
     PIECES.slice(part, [1, 6], [1, 6, 7])
     assert part.pieces == [(1, 3)] and part.width == 3
     assert torch.equal(part(torch.arange(3.0).view(1, 3, 1, 1)).flatten(), torch.tensor([1.0, 2.0]))
+
+
+class Gate(nn.Module):
+    """Two inputs: ``a`` scaled by the mean over ``b``'s channels (every channel of ``b`` is used)."""
+
+    def forward(self, a, b):
+        return a * torch.sigmoid(b.mean(1, keepdim=True))
+
+
+class GatedNet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.a, self.g, self.gate, self.d = nn.Conv2d(3, 6, 1), nn.Conv2d(3, 6, 1), Gate(), nn.Conv2d(6, 2, 1)
+
+    def forward(self, x):
+        return self.d(self.gate(self.a(x), self.g(x)))
+
+
+def test_an_operand_a_registered_rule_forgets_is_kept_not_pruned(isolated_rules):
+    """issue 28: the builder checks the rule contract (every tensor operand accounted for) for rules that
+    are not LIT's own; what a rule leaves alone is kept, so the prune stays exact instead of failing."""
+    def passes_the_first(b, node):  # forgets that g's channels all feed the gate
+        return b.chans[node.args[0]]
+
+    torch.manual_seed(0)
+    model = GatedNet().eval()
+    _zero_columns(model.d, [1, 2])
+    lit.register_rule(Gate, passes_the_first)
+    x = torch.randn(1, 3, 8, 8)
+    explained = lit.explain(model, x)
+    assert any("did not account for operand" in why for why in explained.kept("g").values())
+    result = lit.prune(model, x, 1e-6, 1)
+    assert result.model.a.out_channels == 4 and result.model.g.out_channels == 6
+    assert result.max_output_change < 1e-5
