@@ -53,6 +53,11 @@ def _old_pass_through(b, node):
     return b.chans[x] if x in b.chans else b.keep(node, "x")
 
 
+# The positive controls stand for a bug in one of LIT's own rules, which the builder trusts (it checks the
+# rule contract only for rules of the user's, tests/test_rule_api.py): the self-check must catch them.
+_old_pass_through.__module__ = "lit.rules.broken_on_purpose"
+
+
 def test_positive_control_broken_rule_is_caught(monkeypatch, tmp_path):
     monkeypatch.setitem(rules.RULES.functions, torch.clamp, _old_pass_through)
     torch.manual_seed(0)
@@ -67,6 +72,7 @@ def test_positive_control_broken_tie_is_caught_on_random_nets(monkeypatch):
     def untied_add(b, node):
         return _old_pass_through(b, node)
 
+    untied_add.__module__ = _old_pass_through.__module__
     import operator
     monkeypatch.setitem(rules.RULES.functions, operator.add, untied_add)
     caught = 0
@@ -81,13 +87,15 @@ def test_positive_control_broken_tie_is_caught_on_random_nets(monkeypatch):
 
 @pytest.mark.slow
 def test_cli_exit_3_when_the_self_check_fails(tmp_path):
-    """A real `lit` process with a broken rule (installed through a sitecustomize) exits 3, writes nothing."""
+    """A real `lit` process with a broken rule (installed through a sitecustomize, standing for a bug in one of
+    LIT's own rules, which the builder trusts) exits 3, writes nothing."""
     torch.manual_seed(0)
     src = tmp_path / "clamp.pt"
     torch.save(ClampNet().eval(), src)
     (tmp_path / "sitecustomize.py").write_text(
         "import torch\nimport lit\n"
         "def broken(b, node):\n    x = node.args[0]\n    return b.chans[x]\n"
+        "broken.__module__ = 'lit.rules.broken_on_purpose'\n"
         "lit.register_rule(torch.clamp, broken)\n")
     import os
     import subprocess
