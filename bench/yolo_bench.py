@@ -10,7 +10,7 @@ Per model: exact or not (pruned vs planted original, max relative output change)
 (all, and outside attention blocks), parameters and MACs removed, prune seconds (trace, plan, slice and
 self-check, 2 cores), and the main reasons channels were kept. ``--producer-only`` plants the channels dead
 at their producer only (BatchNorm weight and bias zero, readers untouched: what network slimming leaves).
-``--latency``: ONNX Runtime latency before/after (both BN-folded by ``lit export``, paired in one process)
+``--latency``: ONNX Runtime latency before/after (both exported as ``lit export`` writes them, paired)
 for yolov8n and yolo11n with about half of each block's channels dead. Run it on an otherwise idle machine.
 """
 from __future__ import annotations
@@ -96,18 +96,13 @@ def float64_change(model, pruned, x) -> float:
 
 
 def latency(name: str) -> str:
-    """Paired ORT latency of the planted and pruned model, both exported BN-folded by lit."""
+    """Paired ORT latency of the planted and pruned model, both exported as ``lit export`` writes them."""
     from lit.onnx.runtime import ort_session
     from lit.timing import paired
 
     model = yolo_models.build(name)
     shape = (1, 3, 640, 640)
-    with torch.no_grad():  # about half of each block's channels dead
-        for block in yolo_models.conv_bn_blocks(model).values():
-            dead = torch.randperm(block.bn.num_features, generator=torch.Generator().manual_seed(0))
-            dead = dead[: block.bn.num_features // 2]
-            block.bn.weight[dead] = 0
-            block.bn.bias[dead] = 0
+    yolo_models.plant(model, shape, fraction=1.0, readers=False)  # half of every block's channels dead
     x = torch.randn(*shape)
     result = lit.prune(model, x, threshold=1e-6, round_to=8)
     pruned = result.model

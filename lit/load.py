@@ -65,7 +65,6 @@ class LoadedModel:
                 self._layers = layers_of_state_dict(self.state or {})
         return self._layers
 
-
     def companions(self) -> dict[str, nn.Module]:
         """The container's other modules with ``module``'s architecture (an EMA copy), by key: copies in
         float32 and eval mode, as ``module`` is opened."""

@@ -46,8 +46,7 @@ def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_TH
     ``example`` and on a second seeded input (``SelfCheck``); otherwise LitBug is raised and nothing
     is returned. ``max_output_change`` is what the threshold cost (pruned vs the original).
     ``criterion`` picks the importance (lit.criteria: "a4", the default, "bn-scale", or a Criterion object of
-    your own); ``rules`` the op
-    rule table (default: ``lit.rules.RULES``).
+    your own); ``rules`` the op rule table (default: ``lit.rules.RULES``).
 
     With ``target_macs`` (or ``target_params``), a fraction of the original's, the threshold is the
     lowest that meets the budget (``result.plan.threshold``) and ``threshold`` is ignored. ``model``

@@ -30,7 +30,7 @@ def ultralytics_callbacks(target_macs: float | None = None, *, target_params: fl
     """Ultralytics trainer callbacks (event -> function) that train toward ``target_macs`` (or
     ``target_params``), a share of the original's, with ``lit.ChannelSparsity`` (``options`` go to it).
     The sparsity object is at ``callbacks["on_train_end"].sparsity`` once training has started."""
-    state: dict[str, object] = {}
+    hooks: list = []  # the optimizer post-hook, removed at the end
 
     def on_pretrain_routine_end(trainer) -> None:
         model = getattr(trainer.model, "module", trainer.model)  # DDP
@@ -42,17 +42,17 @@ def ultralytics_callbacks(target_macs: float | None = None, *, target_params: fl
         total = steps_per_epoch * (int(trainer.epochs) - int(getattr(trainer, "start_epoch", 0)))
         sparsity = ChannelSparsity(model, example, target_macs, target_params=target_params,
                                    total_steps=max(1, total), **options)
-        state["sparsity"] = on_train_end.sparsity = sparsity
-        state["hook"] = trainer.optimizer.register_step_post_hook(lambda optimizer, args, kwargs: sparsity.step())
+        on_train_end.sparsity = sparsity
+        hooks.append(trainer.optimizer.register_step_post_hook(lambda optimizer, args, kwargs: sparsity.step()))
 
     def on_train_batch_end(trainer) -> None:
         ema = getattr(getattr(trainer, "ema", None), "ema", None)
-        if ema is not None and "sparsity" in state:
-            state["sparsity"].zero_copy(ema)
+        if ema is not None and on_train_end.sparsity is not None:
+            on_train_end.sparsity.zero_copy(ema)
 
     def on_train_end(trainer) -> None:
-        if "hook" in state:
-            state.pop("hook").remove()
+        while hooks:
+            hooks.pop().remove()
 
     on_train_end.sparsity = None
     return {"on_pretrain_routine_end": on_pretrain_routine_end, "on_train_batch_end": on_train_batch_end,
