@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import json
+from dataclasses import replace
 from pathlib import Path
 
 from torch import nn
@@ -59,8 +60,7 @@ def with_architecture(loaded: LoadedModel, model: nn.Module, plan: dict | None =
     except RuntimeError as exc:
         raise LitError(f"{loaded.path}: {_key_mismatch(state, model)}; "
                        f"is --arch the model these weights came from{' (and --arch-plan its plan)' if plan is None else ''}?") from exc
-    loaded.module = model.eval()
-    return loaded
+    return replace(loaded, module=model.eval())
 
 
 def _matching_keys(state: dict, expected: dict) -> dict:

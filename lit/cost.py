@@ -24,7 +24,7 @@ from lit.macs import count_params, node_macs, own_params
 from lit.modes import evaluating
 from lit.onnx.io import export_deployed
 from lit.plan import PrunePlan
-from lit.trace import layer_owner, trace
+from lit.trace import layer_owner, source_module, trace
 
 _LAYER_OPS = {"Conv", "ConvTranspose", "Gemm", "MatMul"}
 
@@ -64,7 +64,7 @@ def layer_costs(model: nn.Module, example: torch.Tensor, gm: fx.GraphModule | No
         if owner is None:
             continue
         if owner not in costs:
-            module = gm.meta.get("source", gm).get_submodule(owner)
+            module = source_module(gm, owner)
             costs[owner] = LayerCost(owner, 0, own_params(module), 0)
         costs[owner].macs += node_macs(gm, node)
         costs[owner].activation_bytes += _output_bytes(node)

@@ -53,6 +53,36 @@ class Explanation:
         return "\n".join(lines)
 
 
+@dataclass
+class ChannelGroup:
+    """The channel group a layer's input belongs to: who produces those channels, who else reads them."""
+
+    producers: list[str]
+    readers: list[str]  # the other layers reading any of these channels
+    kept: str | None  # why these channels are never removed, if they are not
+
+
+def channel_groups(graph: ChannelGraph) -> dict[str, ChannelGroup]:
+    """Per layer that reads channels (conv, linear): its input's channel group."""
+    find, frozen = graph.find, graph.frozen_classes()
+    producers_of: dict[int, list[str]] = {}
+    for name, ids in graph.spaces.items():
+        for cls in {find(i) for i in ids}:
+            producers_of.setdefault(cls, []).append(name)
+    readers = {name: {find(i) for i in use.inputs} for name, use in graph.layers.items() if use.kind.conv_or_linear}
+    readers_of: dict[int, list[str]] = {}
+    for name, classes in readers.items():
+        for cls in classes:
+            readers_of.setdefault(cls, []).append(name)
+    groups = {}
+    for name, classes in readers.items():
+        producers = sorted({p for c in classes for p in producers_of.get(c, [])})
+        others = sorted({r for c in classes for r in readers_of.get(c, [])} - {name})
+        reasons = sorted({frozen[c] for c in classes if c in frozen})
+        groups[name] = ChannelGroup(producers, others, "; ".join(reasons[:2]) or None)
+    return groups
+
+
 def explain(model: nn.Module, example: torch.Tensor, rules: RuleTable | None = None) -> Explanation:
     """Trace ``model`` on ``example`` and walk it with ``rules`` (default: ``lit.rules.RULES``, with every
     registered rule); ``model`` is left as it was."""

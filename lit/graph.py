@@ -22,7 +22,7 @@ from torch import fx, nn
 from lit.channels import ChannelGraph, Channels, LayerUse
 from lit.kinds import LayerKind
 from lit.rules import RULES, RuleTable
-from lit.trace import output_shape, source_module, trace
+from lit.trace import output_shape, source_module, trace, untraced_submodules
 
 
 @dataclass
@@ -101,7 +101,7 @@ class Builder:
 
     # -- the walk --------------------------------------------------------------------------
     def run(self) -> ChannelGraph:
-        untraced = self.gm.meta.get("untraced", {})
+        untraced = untraced_submodules(self.gm)
         for node in self.gm.graph.nodes:
             if node.op == "placeholder":
                 chans, rule, what = self.new(node, "model input"), "model input", "input"

@@ -8,8 +8,9 @@ from __future__ import annotations
 import copy
 import pickle
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Literal
 
 import torch
 from torch import nn
@@ -25,12 +26,25 @@ SUPPORTED = "LIT reads .pt/.pth/.ckpt (PyTorch, TorchScript), .safetensors and .
 TRUST_HINT = "pass --trust-pickle only if you trust the file (unpickling runs code from it)"
 
 
-@dataclass
+ModelKind = Literal["checkpoint", "pickle", "state_dict", "safetensors", "torchscript", "onnx"]
+
+
+@dataclass(frozen=True)
 class LoadedModel:
-    """A model file, opened. ``module`` is None for weights-only formats (state_dict, safetensors, ONNX)."""
+    """A model file, opened; what it holds depends on ``kind``:
+
+    - ``checkpoint`` (LIT's own): ``module`` built from ``architecture`` and ``config``, ``input_shape``, ``meta``;
+    - ``pickle`` (a trusted nn.Module, alone or the first module of a dict): ``module``; ``container`` and
+      ``module_key`` when it came from a dict; ``dtype`` when it is stored in float16/bfloat16;
+    - ``torchscript``: ``module`` (a ScriptModule: analysed, never rebuilt);
+    - ``state_dict`` / ``safetensors``: ``state`` (and ``module`` once the user's code gives the architecture:
+      ``lit.with_architecture``);
+    - ``onnx``: ``onnx_model``, the ModelProto.
+
+    Frozen: a changed view of a file is a new LoadedModel (``dataclasses.replace``)."""
 
     path: Path
-    kind: str  # checkpoint | pickle | state_dict | safetensors | torchscript | onnx
+    kind: ModelKind
     module: nn.Module | None = None
     state: dict | None = None
     onnx_model: object = None
@@ -42,7 +56,7 @@ class LoadedModel:
     dtype: torch.dtype | None = None  # a pickled module stored in float16/bfloat16: opened in float32, saved back in it
     container: dict | None = None  # the pickled dict the module came from ({"model": ..., "ema": ..., ...})
     module_key: str | None = None  # the container's key of ``module``
-    _layers: list[Layer] | None = field(default=None, repr=False)
+    _layers: list[Layer] = field(default_factory=list, init=False, repr=False, compare=False)  # filled by layers()
 
     @property
     def prunable(self) -> bool:
@@ -52,18 +66,20 @@ class LoadedModel:
 
     def layers(self) -> list[Layer]:
         """The weighted layers, read once (for ONNX this converts every initializer)."""
-        if self._layers is None:
-            if self.kind == "onnx":
-                from lit.onnx.io import layers_of_onnx
-
-                self._layers = layers_of_onnx(self.onnx_model)
-            elif self.kind == "torchscript":
-                self._layers = layers_of_scripted(self.module)
-            elif self.module is not None:
-                self._layers = layers_of_module(self.module)
-            else:
-                self._layers = layers_of_state_dict(self.state or {})
+        if not self._layers:
+            self._layers.extend(self._read_layers())
         return self._layers
+
+    def _read_layers(self) -> list[Layer]:
+        if self.kind == "onnx":
+            from lit.onnx.io import layers_of_onnx
+
+            return layers_of_onnx(self.onnx_model)
+        if self.kind == "torchscript":
+            return layers_of_scripted(self.module)
+        if self.module is not None:
+            return layers_of_module(self.module)
+        return layers_of_state_dict(self.state or {})
 
     def companions(self) -> dict[str, nn.Module]:
         """The container's other modules with ``module``'s architecture (an EMA copy), by key: copies in
@@ -259,9 +275,7 @@ def _interpret(path: Path, obj: object) -> LoadedModel:
     if isinstance(obj, dict):
         modules = [key for key, value in obj.items() if isinstance(value, nn.Module)]
         if modules:  # {"model": model, "epoch": ...}, a training script's layout: the first module is the model
-            loaded = _interpret(path, obj[modules[0]])
-            loaded.container, loaded.module_key = obj, modules[0]
-            return loaded
+            return replace(_interpret(path, obj[modules[0]]), container=obj, module_key=modules[0])
         tensors = _largest_state_dict(obj)
         if tensors:
             return LoadedModel(path, "state_dict", state=tensors)

@@ -10,7 +10,7 @@ from torch import fx, nn
 
 from lit.layers import module_layout
 from lit.plan import PrunePlan
-from lit.trace import layer_owner, output_shape
+from lit.trace import layer_owner, output_shape, source_model
 
 _FUNCTIONAL_LAYOUTS = {F.linear: "linear", F.conv1d: "conv", F.conv2d: "conv", F.conv3d: "conv",
                        F.conv_transpose1d: "transposed", F.conv_transpose2d: "transposed",
@@ -73,7 +73,7 @@ def layer_macs(gm: fx.GraphModule) -> dict[str | None, int]:
 
 def layer_params(gm: fx.GraphModule) -> dict[str, int]:
     """The parameters each module of the traced model holds itself."""
-    model = gm.meta.get("source", gm)
+    model = source_model(gm)
     return {name: own for name, module in model.named_modules() if (own := own_params(module))}
 
 

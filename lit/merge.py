@@ -21,7 +21,15 @@ from lit.errors import LitBug
 from lit.layers import module_layout
 from lit.modes import evaluating
 from lit.outputs import max_relative_change
-from lit.trace import batch_norm_owner, compute_nodes, layer_owner, output_shape, source_module, trace
+from lit.trace import (
+    batch_norm_owner,
+    compute_nodes,
+    layer_owner,
+    output_shape,
+    source_module,
+    trace,
+    untraced_submodules,
+)
 
 MERGE_TOLERANCE = 1e-4  # of the largest output; folding in float64 stays orders of magnitude below
 
@@ -138,7 +146,7 @@ def merge_batchnorm(model: nn.Module, example: torch.Tensor) -> MergeResult:
         else:
             make_identity(bn)
         result.folded.append((layer_name, bn_name))
-    for leaf in gm.meta.get("untraced", {}):
+    for leaf in untraced_submodules(gm):
         for name, module in merged.get_submodule(leaf).named_modules():
             if isinstance(module, nn.modules.batchnorm._BatchNorm):
                 result.kept.append((f"{leaf}.{name}" if name else leaf, f"inside {leaf}, which could not be traced"))

@@ -15,7 +15,7 @@ from torch import nn
 from lit.criteria import Criterion
 from lit.errors import LitBug, LitError, first_line
 from lit.graph import trace_for_channels
-from lit.macs import count_macs, count_params, plan_macs
+from lit.macs import count_macs, count_params, plan_macs, plan_params
 from lit.modes import evaluating
 from lit.outputs import max_relative_change, same_structure
 from lit.plan import PrunePlan
@@ -102,3 +102,30 @@ def prune_alike(model: nn.Module, the_plan: PrunePlan, example: torch.Tensor) ->
             raise LitBug(f"self-check failed on a copy pruned with the same plan ({proof.max_error:.2e}); nothing written")
         with torch.no_grad():
             return pruned, max_relative_change(model(example), pruned(example))
+
+
+CURVE_THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
+
+
+@dataclass(frozen=True)
+class CurvePoint:
+    threshold: float
+    params_left: float  # share of the parameters a prune at this threshold leaves (exact, from the plan)
+    macs_left: float
+    output_change: float  # on the example input, the plan applied and run
+
+
+def pruning_curve(planner: Planner, model: nn.Module, example: torch.Tensor, round_to: int = 1,
+                  thresholds: tuple[float, ...] = CURVE_THRESHOLDS) -> list[CurvePoint]:
+    """What a prune of ``model`` (traced into ``planner``) leaves at each threshold; ``model`` is left as it was."""
+    gm = planner.gm
+    macs0, params0 = plan_macs(gm, planner.plan(0.0, 1)), count_params(model)
+    with torch.no_grad(), evaluating(model):
+        reference = model(example)
+        points = []
+        for threshold in thresholds:
+            the_plan = planner.plan(threshold, round_to)
+            change = max_relative_change(reference, apply(model, the_plan).eval()(example))
+            points.append(CurvePoint(threshold, plan_params(gm, the_plan) / params0, plan_macs(gm, the_plan) / macs0,
+                                     change))
+    return points

@@ -41,13 +41,18 @@ def _trace_graph(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type
     raise LitError(f"cannot trace {type(model).__name__} with torch.fx: more than {max_leaves} untraceable submodules")
 
 
+# What a trace knows beside its graph, kept in the GraphModule's meta (fx's own place for it, which fx
+# passes and copies carry along) and read only through source_model() and untraced_submodules().
+_SOURCE, _UNTRACED = "lit.source", "lit.untraced"
+
+
 def trace(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...] = ()) -> fx.GraphModule:
     """Symbolically trace ``model`` (torch.nn layers stay leaves, and so do the classes in ``leaf_types``
-    and submodules that cannot be traced: ``gm.meta["untraced"]`` names them) and record every node's
+    and submodules that cannot be traced: ``untraced_submodules`` names them) and record every node's
     output shape. ``model`` is run once on ``example`` (in its own mode: call it in eval mode)."""
     module, untraced = _trace_graph(model, example, tuple(leaf_types))
-    module.meta["source"] = model  # get_attr-only owners (a BN read through F.batch_norm) are plain Modules in gm
-    module.meta["untraced"] = untraced
+    module.meta[_SOURCE] = model
+    module.meta[_UNTRACED] = untraced
     try:
         with torch.no_grad():
             ShapeProp(module).propagate(example)
@@ -57,9 +62,21 @@ def trace(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...] 
     return module
 
 
+def source_model(gm: fx.GraphModule) -> nn.Module:
+    """The model ``gm`` was traced from (``gm`` itself for a graph LIT did not trace). Its submodules have
+    their own classes; in ``gm`` a module read only through its tensors (a BatchNorm applied with
+    F.batch_norm) is a plain Module holding them."""
+    return gm.meta.get(_SOURCE, gm)
+
+
+def untraced_submodules(gm: fx.GraphModule) -> dict[str, str]:
+    """The submodules tracing could not enter, kept whole as leaves: name -> why."""
+    return dict(gm.meta.get(_UNTRACED, {}))
+
+
 def source_module(gm: fx.GraphModule, name: str) -> nn.Module:
     """The model's own submodule ``name`` (with its class), not GraphModule's attribute holder."""
-    return gm.meta.get("source", gm).get_submodule(name)
+    return source_model(gm).get_submodule(name)
 
 
 def param_owner(gm: fx.GraphModule, params: list, names: tuple[str, ...], kind: tuple[type, ...]) -> str | None:

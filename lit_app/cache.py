@@ -8,7 +8,9 @@ import threading
 import streamlit as st
 
 from lit.cost import LayerCost, TimeProfile, layer_costs, measure_time
+from lit.explain import ChannelGroup, channel_groups
 from lit.macs import count_params
+from lit.prune import CurvePoint, pruning_curve
 from lit.report import LayerReport
 from lit.significance import Significance, check_threshold, significance
 from lit_app import data, figures
@@ -91,8 +93,8 @@ def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.
 
 
 @st.cache_resource(max_entries=6, show_spinner="Tracing the channel graph…")
-def cached_channel_groups(model_key: str, _opened: data.OpenedModel) -> dict:
-    return data.channel_groups(cached_model_graph(model_key, _opened))
+def cached_channel_groups(model_key: str, _opened: data.OpenedModel) -> dict[str, ChannelGroup]:
+    return channel_groups(cached_model_graph(model_key, _opened).planner.graph)
 
 
 @st.cache_resource(max_entries=6, show_spinner=False)
@@ -110,8 +112,9 @@ def cached_time(model_key: str, _module, _example) -> TimeProfile:
 
 
 @st.cache_data(max_entries=8, show_spinner="Computing the pruning curve…")
-def cached_curve(model_key: str, round_to: int, _opened: data.OpenedModel) -> list[dict]:
-    return data.pruning_curve(_opened.loaded, cached_model_graph(model_key, _opened), round_to)
+def cached_curve(model_key: str, round_to: int, _opened: data.OpenedModel) -> list[CurvePoint]:
+    graph = cached_model_graph(model_key, _opened)
+    return pruning_curve(graph.planner, _opened.loaded.module, graph.example, round_to)
 
 
 

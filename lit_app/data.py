@@ -6,7 +6,7 @@ import hashlib
 import io
 import json
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import torch
@@ -14,16 +14,13 @@ import torch
 from lit.errors import LitError
 from lit.graph import trace_for_channels
 from lit.load import LoadedModel, is_torchscript, load
-from lit.macs import count_params, plan_macs, plan_params
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
 from lit.modes import evaluating
-from lit.outputs import max_relative_change
 from lit.planner import Planner
 from lit.presentation import members_text
 from lit.presentation import to_json as plan_json
-from lit.prune import prune_planned
+from lit.prune import CurvePoint, prune_planned
 from lit.report import LayerReport, to_json
-from lit.surgery import apply
 from lit.trace import example_input
 
 SAFE_UPLOAD_SUFFIXES = (".pt", ".pth", ".ckpt", ".safetensors", ".onnx")
@@ -45,13 +42,13 @@ def open_path(path: str | Path, trust_pickle: bool = False, arch: dict | None = 
     the example input of a model that records none (lit view --input-shape)."""
     loaded = load(path, trust_pickle)
     if input_shape:
-        loaded.input_shape = tuple(input_shape)
+        loaded = replace(loaded, input_shape=tuple(input_shape))
     if arch:
         from lit.architecture import attach_architecture
 
         loaded = attach_architecture(loaded, arch["spec"], arch.get("kwargs"), arch.get("plan"))
         if arch.get("input_shape"):
-            loaded.input_shape = tuple(arch["input_shape"])
+            loaded = replace(loaded, input_shape=tuple(arch["input_shape"]))
     key = open_path_key(path, trust_pickle) + (json.dumps(arch) if arch else "") + str(input_shape or "")
     return OpenedModel(loaded, str(path), key)
 
@@ -82,8 +79,7 @@ def open_upload(name: str, data: bytes) -> OpenedModel:
         if is_torchscript(path):
             raise LitError(f"{name}: TorchScript is not accepted as an upload; run `lit view {name}` instead")
         loaded = load(path, trust_pickle=False, upload=True)  # everything is read into memory here
-    loaded.path = Path(name)
-    return OpenedModel(loaded, f"upload: {name}", f"upload:{digest}")
+    return OpenedModel(replace(loaded, path=Path(name)), f"upload: {name}", f"upload:{digest}")
 
 
 def overview_rows(reports: list[LayerReport]) -> list[dict]:
@@ -128,45 +124,6 @@ def compare_rows(a: list[LayerReport], b: list[LayerReport]) -> list[dict]:
 
 def report_json(label: str, reports: list[LayerReport], threshold: float) -> str:
     return json.dumps(to_json(label, reports, threshold), indent=1)
-
-
-def report_html(label: str, rows: list[dict], threshold: float, pictures: dict[str, bytes],
-                preview: PrunePreview | None) -> str:
-    """The report as one self-contained HTML page (pictures inlined): totals, the per-layer table,
-    and, where the model can be pruned, the prune figures and the kept-because list."""
-    import base64
-    import html
-
-    def picture(key: str, caption: str) -> str:
-        if key not in pictures:
-            return ""
-        data_uri = base64.b64encode(pictures[key]).decode()
-        return f'<figure><img src="data:image/png;base64,{data_uri}" alt="{caption}"><figcaption>{caption}</figcaption></figure>'
-
-    total_c = sum(r["channels"] for r in rows)
-    unused_c = sum(r["channels"] - r["used channels"] for r in rows)
-    parts = [f"<h1>LIT report: {html.escape(label)}</h1>",
-             f"<p>{len(rows)} layers, {sum(r['params'] for r in rows):,} parameters in them; {unused_c} of {total_c} "
-             f"input channels unused at threshold {threshold:.3g} (appendix A.4 significance).</p>"]
-    if preview is not None:
-        (p0, p1), (m0, m1) = preview.params, preview.macs
-        parts.append(f"<h2>Prune at threshold {preview.threshold:.3g}</h2><p>parameters {p0:,} &rarr; {p1:,}, "
-                     f"MACs {m0:,} &rarr; {m1:,}; output change {preview.output_change:.1e}; self-check "
-                     f"{preview.self_check_error:.0e} (the pruned model computes the masked original)</p>")
-        parts += [picture("curve", "pruning curve"), picture("profile", "width profile")]
-        kept = [g for g in preview.groups if g["kept because"]]
-        if kept:
-            parts.append("<h3>Kept because</h3><ul>" + "".join(
-                f"<li><b>{html.escape(g['members'])}</b> ({g['before']} channels): {html.escape(g['kept because'])}</li>"
-                for g in kept) + "</ul>")
-    parts.append(picture("unused", "unused fraction per layer"))
-    keys = list(rows[0]) if rows else []
-    table = "".join("<tr>" + "".join(f"<td>{html.escape(str(r[k]))}</td>" for k in keys) + "</tr>" for r in rows)
-    parts.append("<h2>Layers</h2><table><tr>" + "".join(f"<th>{html.escape(k)}</th>" for k in keys) + f"</tr>{table}</table>")
-    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse;"
-             "font-size:12px}td,th{border:1px solid #ccc;padding:2px 6px}img{max-width:100%}")
-    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>LIT report: {html.escape(label)}</title>"
-            f"<style>{style}</style></head><body>{''.join(parts)}</body></html>")
 
 
 @dataclass
@@ -217,64 +174,9 @@ def prune_preview(loaded: LoadedModel, graph: ModelGraph, threshold: float, roun
                         result.plan.threshold, round_to, result.self_check_error, result.model, result.plan)
 
 
-@dataclass
-class ChannelGroup:
-    """The channel group a layer's input belongs to: who produces those channels, who else reads them."""
-
-    producers: list[str]
-    readers: list[str]  # the other layers reading any of these channels
-    kept: str | None  # why these channels are never removed, if they are not
-
-
-def channel_groups(model: ModelGraph) -> dict[str, ChannelGroup]:
-    """Per layer that reads channels (conv, linear): its input's channel group, from the channel graph."""
-    graph = model.planner.graph
-    find, frozen = graph.find, graph.frozen_classes()
-    producers_of: dict[int, list[str]] = {}
-    for name, ids in graph.spaces.items():
-        for cls in {find(i) for i in ids}:
-            producers_of.setdefault(cls, []).append(name)
-    readers_of: dict[int, list[str]] = {}
-    for name, use in graph.layers.items():
-        if use.kind.conv_or_linear:
-            for cls in {find(i) for i in use.inputs}:
-                readers_of.setdefault(cls, []).append(name)
-    groups = {}
-    for name, use in graph.layers.items():
-        if not use.kind.conv_or_linear:
-            continue
-        classes = {find(i) for i in use.inputs}
-        producers = sorted({p for c in classes for p in producers_of.get(c, [])})
-        readers = sorted({r for c in classes for r in readers_of.get(c, [])} - {name})
-        reasons = sorted({frozen[c] for c in classes if c in frozen})
-        groups[name] = ChannelGroup(producers, readers, "; ".join(reasons[:2]) or None)
-    return groups
-
-
-CURVE_THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
-
-
-def pruning_curve(loaded: LoadedModel, model: ModelGraph, round_to: int, thresholds=CURVE_THRESHOLDS) -> list[dict]:
-    """Per threshold: share of parameters and MACs left (exact, from the plan) and the output change on
-    the example input (the plan applied and run)."""
-    planner, gm, example = model.planner, model.planner.gm, model.example
-    full = planner.plan(0.0, 1)
-    macs0, params0 = plan_macs(gm, full), count_params(loaded.module)
-    with torch.no_grad(), evaluating(loaded.module):
-        reference = loaded.module(example)
-    rows = []
-    for threshold in thresholds:
-        the_plan = planner.plan(threshold, round_to)
-        with torch.no_grad():
-            change = max_relative_change(reference, apply(loaded.module, the_plan).eval()(example))
-        rows.append({"threshold": threshold, "params_left": plan_params(gm, the_plan) / params0,
-                     "macs_left": plan_macs(gm, the_plan) / macs0, "output_change": change})
-    return rows
-
-
-def curve_csv(rows: list[dict]) -> str:
-    keys = ["threshold", "params_left", "macs_left", "output_change"]
-    return "\n".join([",".join(keys)] + [",".join(f"{r[k]:.6g}" for k in keys) for r in rows]) + "\n"
+def curve_csv(points: list[CurvePoint]) -> str:
+    keys = [f.name for f in fields(CurvePoint)]
+    return "\n".join([",".join(keys)] + [",".join(f"{getattr(p, k):.6g}" for k in keys) for p in points]) + "\n"
 
 
 def preview_as_model(opened: OpenedModel, preview: PrunePreview) -> OpenedModel:

@@ -22,6 +22,7 @@ from matplotlib.patches import StepPatch
 from matplotlib.ticker import MaxNLocator
 
 from lit.layers import Layer
+from lit.prune import CurvePoint
 from lit.significance import Significance, all_finite, filter_major
 
 # odd N: the middle entry, where 0 lands with symmetric limits, is exactly white
@@ -228,19 +229,19 @@ def unused_fraction_chart(names: list[str], channel_fraction: list[float], filte
     return fig
 
 
-def pruning_curve(rows: list[dict], threshold: float) -> Figure:
+def pruning_curve(points: list[CurvePoint], threshold: float) -> Figure:
     """Parameters and MACs left, and the output change, against the threshold; the current one marked."""
     fig = _figure(figsize=(7, 3.2), layout="constrained")
     ax = fig.subplots()
-    x = [r["threshold"] for r in rows]
-    ax.plot(x, [r["params_left"] for r in rows], color=USED, label="parameters left")
-    ax.plot(x, [r["macs_left"] for r in rows], color=UNUSED, label="MACs left")
+    x = [p.threshold for p in points]
+    ax.plot(x, [p.params_left for p in points], color=USED, label="parameters left")
+    ax.plot(x, [p.macs_left for p in points], color=UNUSED, label="MACs left")
     ax.set_xlabel("threshold")
     ax.set_ylabel("share of the original")
     ax.set_ylim(0, 1.02)
     ax.axvline(threshold, color="black", linewidth=1, linestyle="--", label=f"threshold {threshold:.3g}")
     change = ax.twinx()
-    change.plot(x, [max(r["output_change"], 1e-9) for r in rows], color="grey", linestyle=":", label="output change")
+    change.plot(x, [max(p.output_change, 1e-9) for p in points], color="grey", linestyle=":", label="output change")
     change.set_yscale("log")
     change.set_ylabel("output change (max rel.)")
     lines = ax.get_lines() + change.get_lines()

@@ -79,14 +79,18 @@ def test_overview_and_prune_preview(monkeypatch, graded_ckpt):
 
 def test_pruning_curve_is_monotone_and_exact_where_nothing_goes(small_ckpt):
     from lit.load import load
+    from lit.prune import pruning_curve
     from lit_app import data
 
     loaded = load(small_ckpt)
-    rows = data.pruning_curve(loaded, data.model_graph(loaded), round_to=1)
-    assert rows[0]["threshold"] == 0.0 and rows[0]["params_left"] == 1.0 and rows[0]["output_change"] == 0.0
-    assert all(a["macs_left"] >= b["macs_left"] for a, b in zip(rows, rows[1:]))
-    assert rows[-1]["macs_left"] < 1.0 and rows[-1]["output_change"] > 0
-    assert data.curve_csv(rows).splitlines()[0] == "threshold,params_left,macs_left,output_change"
+    graph = data.model_graph(loaded)
+    before = {k: v.clone() for k, v in loaded.module.state_dict().items()}
+    points = pruning_curve(graph.planner, loaded.module, graph.example, round_to=1)
+    assert points[0].threshold == 0.0 and points[0].params_left == 1.0 and points[0].output_change == 0.0
+    assert all(a.macs_left >= b.macs_left for a, b in zip(points, points[1:]))
+    assert points[-1].macs_left < 1.0 and points[-1].output_change > 0
+    assert all(torch.equal(v, loaded.module.state_dict()[k]) for k, v in before.items())
+    assert data.curve_csv(points).splitlines()[0] == "threshold,params_left,macs_left,output_change"
 
 
 @pytest.mark.slow
@@ -208,6 +212,19 @@ def test_report_json_keeps_the_inspect_schema(graded_ckpt):
     assert doc["threshold"] == 0.3 and any(layer["name"] == "stem_conv.conv" for layer in doc["layers"])
 
 
+def test_report_html_totals_come_from_the_reports_and_the_label_is_escaped(graded_ckpt):
+    from lit.load import load
+    from lit.report import analyze
+    from lit_app.report import report_html
+
+    reports = analyze(load(graded_ckpt).layers(), 0.3)
+    unused, total = sum(len(r.unused_channels) for r in reports), sum(r.layer.channels for r in reports)
+    page = report_html("<b>graded</b>", reports, data.overview_rows(reports), 0.3, {}, None)
+    assert 0 < unused < total and f"{unused} of {total} input channels unused at threshold 0.3" in page
+    assert "&lt;b&gt;graded&lt;/b&gt;" in page and "<b>graded</b>" not in page
+    assert page.count("<tr>") == len(reports) + 1 and "$" not in page
+
+
 @pytest.mark.slow
 def test_state_dict_with_arch_gets_a_prune_preview(monkeypatch, tmp_path):
     """lit view unet.pt --arch zoo:TinyUNet --input-shape ...: the viewer prunes a state_dict."""
@@ -234,10 +251,11 @@ def test_state_dict_with_arch_gets_a_prune_preview(monkeypatch, tmp_path):
 @pytest.mark.slow
 def test_channel_group_of_a_residual_stream_and_navigation(monkeypatch, small_ckpt):
     """A layer reading the SHG's residual stream: its producers and other readers, clickable."""
+    from lit.explain import channel_groups
     from lit.load import load
     from lit_app import data
 
-    groups = data.channel_groups(data.model_graph(load(small_ckpt)))
+    groups = channel_groups(data.model_graph(load(small_ckpt)).planner.graph)
     stream_reader = next(n for n, g in groups.items() if len(g.producers) > 1 and len(g.readers) > 1)
     group = groups[stream_reader]
     assert all(p in groups or p.endswith("conv") or "." in p for p in group.producers)

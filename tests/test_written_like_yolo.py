@@ -10,7 +10,7 @@ from pattern_models import ConvBN, SplitBlock, WrittenLikeYolo, kill_at_producer
 from torch import fx, nn
 
 import lit
-from lit.trace import trace
+from lit.trace import trace, untraced_submodules
 from lit.zeros import zero_channels
 
 from helpers import run_lit
@@ -49,7 +49,7 @@ def test_a_model_written_like_yolo_prunes_as_given_and_is_left_as_it_was():
 def test_the_shape_guard_is_answered_for_the_example_and_a_value_guard_is_not():
     model = planted_model()
     gm = trace(model, X)
-    assert "branch" in gm.meta["untraced"] and "mean" not in str(gm.graph)
+    assert "branch" in untraced_submodules(gm) and "mean" not in str(gm.graph)
     assert any(n.target is torch.arange for n in gm.graph.nodes)  # the cache was built in the graph
     assert [n.name for n in gm.graph.nodes if n.op == "placeholder"] == ["x"]  # *args, **kwargs, flags: none
 

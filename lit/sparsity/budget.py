@@ -15,6 +15,7 @@ from torch import fx
 from lit.channels import ChannelGraph
 from lit.macs import count_params, layer_macs, layer_params
 from lit.planner import Planner
+from lit.trace import source_model
 
 
 class ClassCosts:
@@ -29,7 +30,7 @@ class ClassCosts:
             self.total = float(sum(cost.values()))
         else:
             cost = layer_params(gm)
-            self.total = float(count_params(gm.meta.get("source", gm)))
+            self.total = float(count_params(source_model(gm)))
         self.layer_cost = {name: float(cost[name]) for name in graph.layers if cost.get(name)}
         self.saving = self._savings(graph)
 

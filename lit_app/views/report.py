@@ -5,6 +5,7 @@ import streamlit as st
 
 from lit.errors import LitBug, LitError
 from lit_app import cache, costs, data, figures
+from lit_app.report import report_html
 from lit_app.views import Page
 
 TITLE = "Report"
@@ -23,7 +24,7 @@ def render(page: Page) -> None:
             pictures["profile"] = figures.to_png(figures.width_profile(preview.groups))
         except (LitError, LitBug) as exc:
             st.error(str(exc))
-    html = data.report_html(opened.label, rows, threshold, pictures, preview)
+    html = report_html(opened.label, reports, rows, threshold, pictures, preview)
     stem = opened.loaded.path.stem
     left, right = st.columns(2)
     left.download_button("report (.html)", html, f"{stem}.lit.html", "text/html", on_click="ignore")
