@@ -105,6 +105,22 @@ def test_a_registered_per_channel_module_is_sliced_and_the_prune_is_exact(isolat
         assert float((result.model(x) - model(x)).abs().max() / model(x).abs().max()) < 1e-5
 
 
+def test_a_rule_table_as_a_value_reaches_explain_prune_and_sparsity_and_leaves_the_default_alone():
+    torch.manual_seed(0)
+    model = ScaledNet().eval()
+    _zero_columns(model.b, [2, 3, 7])
+    x = torch.randn(2, 3, 8, 8)
+    table = RULES.copy()
+    table.register(LayerScale, lit.rules.per_channel_module)
+    table.register(Swish2, lit.rules.pointwise_module)
+    assert lit.explain(model, x[:1], rules=table).rule("scale") == "per_channel_module"
+    assert lit.prune(model, x[:1], 1e-6, 1, rules=table).model.a.out_channels == 9
+    assert lit.prune(model, x[:1], 1e-6, 1).model.a.out_channels == 12  # RULES itself was not changed
+    assert lit.ChannelSparsity(model, x[:1], target_macs=0.5, total_steps=10, rules=table).summary().classes == 12
+    with pytest.raises(lit.LitError, match="100% of the macs are left"):  # by default the scale keeps them all
+        lit.ChannelSparsity(model, x[:1], target_macs=0.5, total_steps=10)
+
+
 def test_a_wrong_registered_rule_is_caught_by_the_self_check_and_named(isolated_rules):
     def forgets_the_scale(b, node):  # claims the module passes channels but never slices gamma
         return b.chans[node.args[0]]

@@ -13,6 +13,7 @@ from lit.graph import build_channel_graph, trace_for_channels
 from lit.macs import count_macs, plan_macs
 from lit.modes import evaluating
 from lit.planner import Planner
+from lit.rules import RuleTable
 from lit.significance import DEFAULT_THRESHOLD
 from lit.sparsity.classes import ClassParts
 
@@ -40,14 +41,16 @@ class SparsitySummary:
 
 class ChannelTraining:
     """The channel classes of ``model`` and their entries (``model``: the network, a DistributedDataParallel
-    wrapper unwrapped; its modules are shared, not copied; ``example``: one input batch, for tracing).
-    Subclasses say what a step does (``_step``)."""
+    wrapper unwrapped; its modules are shared, not copied; ``example``: one input batch, for tracing;
+    ``rules``: the rule table the channel classes come from, the one the prune will use; default
+    ``lit.rules.RULES``). Subclasses say what a step does (``_step``)."""
 
-    def __init__(self, model: nn.Module, example: torch.Tensor, include_producers: bool = False):
+    def __init__(self, model: nn.Module, example: torch.Tensor, include_producers: bool = False,
+                 rules: RuleTable | None = None):
         self.model = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
         with evaluating(self.model):
-            self.gm = trace_for_channels(self.model, example)  # shares the model's modules: sees every update
-        self.graph = build_channel_graph(self.gm)
+            self.gm = trace_for_channels(self.model, example, rules)  # shares the model's modules: sees every update
+        self.graph = build_channel_graph(self.gm, rules)
         self.roots = self.graph.prunable_classes()
         self.position = {root: k for k, root in enumerate(self.roots)}  # class root -> its index here
         self.include_producers = include_producers

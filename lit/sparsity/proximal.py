@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from lit.errors import LitError
+from lit.rules import RuleTable
 from lit.sparsity.base import ChannelTraining, SparsitySummary
 from lit.sparsity.classes import ClassParts
 
@@ -27,13 +28,14 @@ class ChannelPenalty(ChannelTraining):
     """The expert mode: after each optimizer step, ``step(lr)`` shrinks every channel class by one proximal
     step of group lasso at ``strength`` (no target, no schedule: the effect depends on the learning rate,
     the optimizer and the steps). ``include_producers``: also shrink what makes a class (filters, biases,
-    BatchNorm). A class that reaches zero is kept there."""
+    BatchNorm); ``rules``: as for ``ChannelSparsity``. A class that reaches zero is kept there."""
 
-    def __init__(self, model: nn.Module, example: torch.Tensor, strength: float, *, include_producers: bool = False):
+    def __init__(self, model: nn.Module, example: torch.Tensor, strength: float, *, include_producers: bool = False,
+                 rules: RuleTable | None = None):
         if isinstance(strength, bool) or not isinstance(strength, int | float) or strength < 0:
             raise LitError(f"strength must be a number >= 0, got {strength!r}")
         self.strength = float(strength)
-        super().__init__(model, example, include_producers)
+        super().__init__(model, example, include_producers, rules)
 
     def step(self, lr: float | None = None) -> None:
         """Call right after ``optimizer.step()`` with the optimizer's current learning rate."""

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from lit.errors import LitError
+from lit.rules import RuleTable
 from lit.significance import DEFAULT_THRESHOLD
 from lit.sparsity.base import ChannelTraining, SparsitySummary
 from lit.sparsity.budget import ClassCosts
@@ -58,11 +59,13 @@ class ChannelSparsity(ChannelTraining):
         settle_threshold: at the end of the removals and after the last step, classes that ``lit prune
             --thresh`` this would still remove are zeroed too, so that such a prune changes nothing
             (None: not done).
+        rules: the rule table the channel classes come from (give the prune the same); default ``lit.rules.RULES``.
     """
 
     def __init__(self, model: nn.Module, example: torch.Tensor, target_macs: float | None = None,
                  total_steps: int | None = None, *, target_params: float | None = None, strength: float | None = None,
-                 include_producers: bool = False, settle_threshold: float | None = DEFAULT_THRESHOLD):
+                 include_producers: bool = False, settle_threshold: float | None = DEFAULT_THRESHOLD,
+                 rules: RuleTable | None = None):
         if strength is not None:
             raise LitError("strength= is the fixed-strength expert mode, a class of its own: "
                            "lit.sparsity.ChannelPenalty(model, example, strength=S)")
@@ -71,7 +74,7 @@ class ChannelSparsity(ChannelTraining):
         self.measure = "params" if target_params is not None else "macs"
         self.target = target_params if target_params is not None else target_macs
         self.schedule = Schedule(int(total_steps))
-        super().__init__(model, example, include_producers)
+        super().__init__(model, example, include_producers, rules)
         count = len(self.roots)
         self.fading = torch.zeros(count, dtype=torch.long)  # steps left until a removed class reaches zero
         self.importance = torch.zeros(count, dtype=torch.float64)
