@@ -296,9 +296,10 @@ def run_view(args) -> int:
         arch = {"spec": args.arch, "kwargs": args.arch_kwargs,
                 "plan": str(args.arch_plan.resolve()) if args.arch_plan else None,
                 "input_shape": list(args.input_shape) if args.input_shape else None}
-        from lit_app.data import open_path
+        from lit.architecture import attach_architecture
 
-        open_path(args.model, args.trust_pickle, arch)  # fail here, with exit 2, before any server starts
+        # fail here, with exit 2, before any server starts
+        attach_architecture(load(args.model, args.trust_pickle), args.arch, args.arch_kwargs, arch["plan"])
     for path in (args.model, args.compare):
         if path is not None:
             load(path, args.trust_pickle)  # fail here, with exit 2, before any server starts

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -97,4 +98,39 @@ def layers_of_state_dict(state: dict[str, torch.Tensor]) -> list[Layer]:
         layout: Layout = "linear" if tensor.dim() == 2 else "conv"
         kind = "Linear" if layout == "linear" else f"Conv{tensor.dim() - 2}d"
         layers.append(Layer(name, kind, tensor, layout, 1, params))
+    return layers
+
+
+_ONNX_LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
+
+
+def layers_of_onnx(model) -> list[Layer]:
+    """The conv/linear layers of an ONNX file (constant subgraphs folded first, so a weight shared or cast
+    on its way to the node is still read), named by module path where the file records one."""
+    from lit.onnx.graph import OnnxGraph, attributes
+    from lit.onnx.rewrites import fold_constants
+
+    graph = OnnxGraph(fold_constants(model))
+    constants = graph.constants
+    layers = []
+    for index, node in enumerate(graph.graph.node):
+        weight_name = node.input[1] if len(node.input) > 1 else None
+        if weight_name not in constants or node.op_type not in (*_ONNX_LAYOUTS, "Gemm", "MatMul"):
+            continue
+        name, array = graph.layer_name(node, index), constants[weight_name]
+        if not np.issubdtype(array.dtype, np.floating):
+            continue
+        bias = constants.get(node.input[2]) if len(node.input) > 2 and node.input[2] in constants else None
+        if node.op_type in _ONNX_LAYOUTS and array.ndim >= 3:
+            layout, groups, weight = _ONNX_LAYOUTS[node.op_type], int(attributes(node).get("group", 1)), array
+        elif node.op_type == "Gemm" and array.ndim == 2:
+            layout, groups = "linear", 1
+            weight = array if attributes(node).get("transB", 0) else array.T
+        elif node.op_type == "MatMul" and array.ndim == 2:
+            layout, groups, weight, bias = "linear", 1, array.T, None
+        else:
+            continue
+        params = array.size + (bias.size if bias is not None else 0)
+        tensor = torch.from_numpy(np.array(weight, dtype=np.float32))
+        layers.append(Layer(name, node.op_type, tensor, layout, groups, int(params)))
     return layers

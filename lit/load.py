@@ -17,7 +17,7 @@ from torch import nn
 
 from lit import checkpoint, models
 from lit.errors import LitError, first_line
-from lit.layers import Layer, layers_of_module, layers_of_scripted, layers_of_state_dict
+from lit.layers import Layer, layers_of_module, layers_of_onnx, layers_of_scripted, layers_of_state_dict
 from lit.security import untrusted_files_refused_reason
 from lit.significance import all_finite
 
@@ -72,8 +72,6 @@ class LoadedModel:
 
     def _read_layers(self) -> list[Layer]:
         if self.kind == "onnx":
-            from lit.onnx.io import layers_of_onnx
-
             return layers_of_onnx(self.onnx_model)
         if self.kind == "torchscript":
             return layers_of_scripted(self.module)

@@ -1,10 +1,12 @@
 """Issue 20: the structure rules of docs/design.md hold — imports go one way, modules stay short."""
 import ast
+import re
 from pathlib import Path
 
 import pytest
 
-LIT = Path(__file__).resolve().parent.parent / "lit"
+ROOT = Path(__file__).resolve().parent.parent
+LIT = ROOT / "lit"
 MAX_LINES = 450
 
 
@@ -59,6 +61,46 @@ def test_no_import_cycle_between_lit_modules():
     graph = _graph()
     assert "lit.graph" in graph["lit.explain"] and "lit.rules" in graph["lit.graph"]  # the scan sees imports
     assert _cycle(graph) is None, " -> ".join(_cycle(graph))
+
+
+def _design_layers() -> list[list[str]]:
+    """docs/design.md's "Layers of the code" table, top first: per layer, the module names it lists."""
+    text = (ROOT / "docs" / "design.md").read_text().split("## Layers of the code", 1)[1].split("\n## ", 1)[0]
+    layers = []
+    for row in text.splitlines():
+        cells = row.split("|")
+        if len(cells) < 4 or not cells[2].strip().startswith("`"):
+            continue
+        names = [n for n in re.findall(r"`([\w/]+(?:\.py|/))`", cells[2])]
+        layers.append(["lit." + n.removesuffix(".py").removesuffix("/").replace("/", ".") for n in names])
+    return layers
+
+
+def _layer_of(module: str, layers: list[list[str]]) -> int | None:
+    for index, names in enumerate(layers):
+        if any(module == n or module.startswith(n + ".") or n.endswith(".__init__") and module == n[:-9]
+               for n in names):
+            return index
+    return None
+
+
+def test_imports_follow_the_layers_of_design_md():
+    layers, graph = _design_layers(), _graph()
+    assert len(layers) == 5 and "lit.graph" in layers[3]  # the table was found and read
+    unlisted = sorted(m for m in graph if _layer_of(m, layers) is None)
+    assert not unlisted, f"modules docs/design.md does not place: {unlisted}"
+    upward = sorted(f"{m} -> {d}" for m, deps in graph.items() for d in deps
+                    if _layer_of(d, layers) is not None and _layer_of(d, layers) < _layer_of(m, layers))
+    assert not upward, f"imports against docs/design.md's layers: {upward}"
+
+
+def test_the_library_never_imports_the_viewer_and_the_viewer_not_the_cli():
+    for path in LIT.rglob("*.py"):
+        if _module_name(path) != "lit.commands":
+            assert "lit_app" not in path.read_text(), f"{path.relative_to(ROOT)} imports the viewer"
+    for path in (ROOT / "lit_app").rglob("*.py"):
+        text = path.read_text()
+        assert "lit.commands" not in text and "lit.cli" not in text, f"{path.relative_to(ROOT)} imports the CLI"
 
 
 def test_loading_does_not_depend_on_pruning():

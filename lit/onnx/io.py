@@ -16,46 +16,10 @@ import torch
 
 from lit.errors import CheckFailed, LitError, first_line
 from lit.fileio import atomic_write
-from lit.layers import Layer
 from lit.modes import evaluating
 from lit.onnx.graph import attributes
 from lit.onnx.runtime import ort_session
 from lit.outputs import leaves, named_leaves
-
-_LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
-
-
-def layers_of_onnx(model) -> list[Layer]:
-    """The conv/linear layers of an ONNX file (constant subgraphs folded first, so a weight shared or cast
-    on its way to the node is still read), named by module path where the file records one."""
-    from lit.onnx.graph import OnnxGraph
-    from lit.onnx.rewrites import fold_constants
-
-    graph = OnnxGraph(fold_constants(model))
-    constants = graph.constants
-    layers = []
-    for index, node in enumerate(graph.graph.node):
-        weight_name = node.input[1] if len(node.input) > 1 else None
-        if weight_name not in constants or node.op_type not in (*_LAYOUTS, "Gemm", "MatMul"):
-            continue
-        name, array = graph.layer_name(node, index), constants[weight_name]
-        if not np.issubdtype(array.dtype, np.floating):
-            continue
-        bias = constants.get(node.input[2]) if len(node.input) > 2 and node.input[2] in constants else None
-        if node.op_type in _LAYOUTS and array.ndim >= 3:
-            layout, groups, weight = _LAYOUTS[node.op_type], int(attributes(node).get("group", 1)), array
-        elif node.op_type == "Gemm" and array.ndim == 2:
-            layout, groups = "linear", 1
-            weight = array if attributes(node).get("transB", 0) else array.T
-        elif node.op_type == "MatMul" and array.ndim == 2:
-            layout, groups, weight, bias = "linear", 1, array.T, None
-        else:
-            continue
-        params = array.size + (bias.size if bias is not None else 0)
-        tensor = torch.from_numpy(np.array(weight, dtype=np.float32))
-        layers.append(Layer(name, node.op_type, tensor, layout, groups, int(params)))
-    return layers
-
 
 # --- export ------------------------------------------------------------------------------
 
