@@ -10,10 +10,13 @@ same seed in the same loop:
 - LIT: ``lit.ChannelSparsity(model, example, target_macs=budget, total_steps=steps)`` and
   ``sparsity.step()`` after each optimizer step, then ``lit.prune(threshold=1e-9, round_to=1)``, no
   fine-tune; its MACs left and its output change (of the largest output) are printed;
+- LIT slim: the same, and once the removals end ``sparsity.shrink(optimizer)``: the recovery trains
+  the slim network (the optimizer state sliced alike); its training time against LIT's is printed;
 - narrow: the same design with every width scaled so its MACs fit the budget, trained from scratch;
 - Torch-Pruning: its GroupNormPruner's regularization for 60% of the steps, a global prune to the
   budget (the pruning ratio bisected on copies), then a fine-tune for the remaining 40%.
-Accuracy (digits) and PCKh@0.5 (pose) are in %. Nothing here is timed.
+Accuracy (digits) and PCKh@0.5 (pose) are in %. Only the training of the two LIT runs is timed
+(in one process, one after the other: run it on an otherwise idle machine).
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import itertools
 import json
 import statistics
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -57,7 +61,7 @@ def train(task: Task, model: nn.Module, optimizer: str, steps: int, seed: int, f
             before_step()
         opt.step()
         if after_step:
-            after_step()
+            model = after_step(opt) or model  # a hook may hand back the model to train from here on
     return model.eval()
 
 
@@ -67,14 +71,29 @@ def run_base(task, build, optimizer, seed) -> dict:
     return {"metric": task.metric(model), "macs": 1.0}
 
 
-def run_lit(task, build, optimizer, seed, budget) -> dict:
+def run_lit(task, build, optimizer, seed, budget, shrink: bool = False) -> dict:
+    """``shrink``: once the removals end, train the slim network (``ChannelSparsity.shrink``)."""
     seeded(seed)
     model = build(1.0)
+    full = macs_of(build(1.0), task.example)
     sparsity = lit.ChannelSparsity(model, task.example, target_macs=budget, total_steps=task.steps)
-    train(task, model, optimizer, task.steps, seed, after_step=sparsity.step)
+
+    def after_step(opt):
+        sparsity.step()
+        if shrink and sparsity.removals_done and not sparsity.finished:
+            return sparsity.shrink(opt)
+        return None
+
+    start = time.perf_counter()
+    model = train(task, model, optimizer, task.steps, seed, after_step=after_step)
+    seconds = time.perf_counter() - start
     result = lit.prune(model, task.example, threshold=1e-9, round_to=1)
-    return {"metric": task.metric(result.model), "macs": result.macs_after / result.macs_before,
-            "change": result.max_output_change, "unpruned_metric": task.metric(model)}
+    return {"metric": task.metric(result.model), "macs": result.macs_after / full,
+            "change": result.max_output_change, "unpruned_metric": task.metric(model), "train_s": round(seconds, 1)}
+
+
+def run_lit_slim(task, build, optimizer, seed, budget) -> dict:
+    return run_lit(task, build, optimizer, seed, budget, shrink=True)
 
 
 def narrow_width(build, example, budget) -> float:
@@ -128,7 +147,7 @@ def run_torch_pruning(task, build, optimizer, seed, budget) -> dict:
     return {"metric": task.metric(model), "macs": macs_of(model, task.example) / full}
 
 
-RUNS = {"lit": run_lit, "narrow": run_narrow, "torch_pruning": run_torch_pruning}
+RUNS = {"lit": run_lit, "lit_slim": run_lit_slim, "narrow": run_narrow, "torch_pruning": run_torch_pruning}
 TASKS = {"digits": (digits_task, ("resnet", "mobilenet")), "pose": (pose_task, ("shg",))}
 
 
@@ -188,8 +207,8 @@ def print_table(records: list[dict]) -> None:
                 and (budget is None or r.get("budget") == budget)]
 
     print("| task | model | optimizer | MACs budget | seeds | no sparsity | LIT pruned (MACs left) | LIT output change "
-          "| narrow from scratch | Torch-Pruning + fine-tune |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| LIT slim (training time vs LIT) | narrow from scratch | Torch-Pruning + fine-tune |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     keys = list(dict.fromkeys((r["task"], r["model"], r["optimizer"]) for r in records))
     for key in keys:
         for budget in sorted({r["budget"] for r in records if "budget" in r and (r["task"], r["model"], r["optimizer"]) == key},
@@ -198,7 +217,16 @@ def print_table(records: list[dict]) -> None:
             change = f"{max(r['change'] for r in lit_runs):.0e}" if lit_runs else "-"
             seeds = len(runs(key, "none"))
             print(f"| {' | '.join(key)} | {budget:.0%} | {seeds} | {_cell(runs(key, 'none'), False)} | {_cell(lit_runs)} | "
-                  f"{change} | {_cell(runs(key, 'narrow', budget))} | {_cell(runs(key, 'torch_pruning', budget))} |")
+                  f"{change} | {_slim_cell(runs(key, 'lit_slim', budget), lit_runs)} | {_cell(runs(key, 'narrow', budget))} | "
+                  f"{_cell(runs(key, 'torch_pruning', budget))} |")
+
+
+def _slim_cell(slim: list[dict], masked: list[dict]) -> str:
+    if not slim:
+        return "-"
+    seconds = {r["seed"]: r["train_s"] for r in masked}
+    ratios = [r["train_s"] / seconds[r["seed"]] for r in slim if r["seed"] in seconds]
+    return _cell(slim) + (f", {statistics.mean(ratios):.2f}x" if ratios else "")
 
 
 if __name__ == "__main__":

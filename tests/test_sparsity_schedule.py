@@ -149,3 +149,77 @@ def test_an_ema_copy_gets_the_same_zeros_and_prunes_as_exactly():
     pruned = [lit.prune(m.eval(), x[:1], threshold=1e-9, round_to=1) for m in (model, ema)]
     assert pruned[1].macs_after == pruned[0].macs_after <= 0.5 * pruned[0].macs_before * 1.01
     assert pruned[1].max_output_change < 1e-5
+
+
+def _train_to_the_end(name: str, shrink: bool):
+    torch.manual_seed(0)
+    model = ResNetLike()
+    # no settle: the masked run's at the last step would zero a few more classes, which the slim run has no use
+    # for (it is pruned already); everything else must be the same
+    sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40,
+                                   settle_threshold=None)
+    optimizer = OPTIMIZERS[name](model.parameters())
+    generator = torch.Generator().manual_seed(1)
+    x = torch.randn(32, 3, 8, 8, generator=generator)
+    target = torch.tanh(x[:, :2] * 2.0)
+    model.train()
+    for _ in range(40):
+        F.mse_loss(model(x), target).backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        sparsity.step()
+        if shrink and sparsity.removals_done and not sparsity.finished:
+            model = sparsity.shrink(optimizer)
+            assert model.training and all(a is b for a, b in zip(optimizer.param_groups[0]["params"], model.parameters()))
+    return model.eval(), sparsity
+
+
+@pytest.mark.parametrize("name", ["adam", "sgd-cosine"])
+def test_shrinking_once_the_removals_end_trains_the_slim_network_as_the_masked_one(name):
+    """The slim network with the optimizer's state sliced alike computes, step after step, what the
+    masked network computes: the recovery trains fewer weights, not other ones."""
+    masked, _ = _train_to_the_end(name, shrink=False)
+    slim, sparsity = _train_to_the_end(name, shrink=True)
+    assert sparsity.finished and sparsity.steps == sparsity.schedule.last  # its step() did nothing after
+    example = torch.randn(1, 3, 8, 8)
+    before, after = (lit.prune(m, example, threshold=1e-12, round_to=1) for m in (masked, slim))
+    assert after.macs_before == before.macs_after <= 0.5 * before.macs_before * 1.02
+    assert after.macs_after == after.macs_before  # nothing left to remove
+    # compared as trained, in train mode: a conv bias before a BatchNorm has a gradient of float noise only,
+    # which Adam scales up to steps of the learning rate's size, differently in the two runs; batch
+    # statistics cancel it, running statistics (eval mode) carry it
+    x = torch.randn(16, 3, 8, 8)
+    with torch.no_grad():
+        outputs = [m.train()(x) for m in (masked, slim)]
+    assert float((outputs[1] - outputs[0]).abs().max() / outputs[0].abs().max()) < 1e-5
+
+
+def test_shrink_is_refused_before_the_removals_end():
+    torch.manual_seed(0)
+    model = ResNetLike()
+    sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40)
+    with pytest.raises(LitError, match="once the removals end: after step 24 of 40, this is step 0"):
+        sparsity.shrink()
+
+
+def test_kept_indices_follow_every_kind_of_slicing():
+    """Where each pruned tensor's entries came from, read off the prune itself: grouped and depthwise convs,
+    splits and chunks, transposed convs and linears of random networks."""
+    import random
+
+    import random_nets
+
+    from lit.sparsity.shrink import kept_indices
+
+    checked = 0
+    for seed in range(4):
+        model = random_nets.build(seed, 10)
+        random_nets.plant_dead_columns(model, random.Random(seed))
+        result = lit.prune(model, random_nets.example(seed)[:1], threshold=1e-12, round_to=1)
+        original = dict(model.named_parameters())
+        for name, where in kept_indices(model, result.plan).items():
+            sliced = dict(result.model.named_parameters())[name]
+            assert where is not None and torch.equal(original[name].detach().reshape(-1)[where.reshape(-1)],
+                                                     sliced.detach().reshape(-1))
+            checked += sliced.numel() < original[name].numel()
+    assert checked >= 8

@@ -48,6 +48,7 @@ class ChannelTraining:
     def __init__(self, model: nn.Module, example: torch.Tensor, include_producers: bool = False,
                  rules: RuleTable | None = None):
         self.model = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+        self.example, self.rules = example.detach().clone(), rules
         with evaluating(self.model):
             self.gm = trace_for_channels(self.model, example, rules)  # shares the model's modules: sees every update
         self.graph = build_channel_graph(self.gm, rules)
@@ -58,6 +59,7 @@ class ChannelTraining:
         self._copies: dict[int, ClassParts] = {}  # other copies of the model (an EMA), by id
         self.dead = torch.zeros(len(self.roots), dtype=torch.bool)  # at zero, and kept there
         self.steps = 0
+        self.finished = False  # the model was shrunk: this object's work is done
         self._fingerprint = self._parameters_now()
 
     def _parameters_now(self) -> list[torch.Tensor]:
@@ -71,7 +73,7 @@ class ChannelTraining:
     def step(self, *args) -> None:
         """Call right after ``optimizer.step()``. A call after which the parameters did not change (a
         gradient-accumulation micro-step, a step GradScaler skipped) is not a step."""
-        if not self.roots or not self._optimizer_stepped():
+        if not self.roots or self.finished or not self._optimizer_stepped():
             return
         self.steps += 1
         self._step(*args)

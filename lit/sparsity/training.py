@@ -24,11 +24,15 @@ import torch
 from torch import nn
 
 from lit.errors import LitError
+from lit.prune import prune
 from lit.rules import RuleTable
 from lit.significance import DEFAULT_THRESHOLD
 from lit.sparsity.base import ChannelTraining, SparsitySummary
 from lit.sparsity.budget import ClassCosts
 from lit.sparsity.schedule import Schedule
+from lit.sparsity.shrink import kept_indices, move_optimizer
+
+SHRINK_TOLERANCE = 1e-5  # of the largest output: only exact zeros go, so float rounding is all there is
 
 
 def _check_share(name: str, value: float) -> float:
@@ -139,6 +143,29 @@ class ChannelSparsity(ChannelTraining):
         newly = super().settle(threshold)
         self.fading[self.dead] = 0
         return newly
+
+    @property
+    def removals_done(self) -> bool:
+        """Whether the schedule has removed all it will: from here on the removed classes only stay at zero."""
+        return self.steps >= self.schedule.last
+
+    def shrink(self, optimizer: torch.optim.Optimizer | None = None) -> nn.Module:
+        """Once ``removals_done``: the slim network (the removed classes pruned, exactly: they are zero) to
+        train on, ``optimizer`` moved onto it in place with its state sliced alike (``lit.sparsity.shrink``),
+        in the model's training mode. Train and save the returned model from here on (wrap it in DDP
+        again if you use it); this object's work is done, its ``step()`` does nothing after."""
+        if not self.removals_done:
+            raise LitError(f"shrink() once the removals end: after step {self.schedule.last} of "
+                           f"{self.schedule.total_steps}, this is step {self.steps}")
+        result = prune(self.model, self.example, threshold=1e-12, round_to=1, rules=self.rules)
+        if result.max_output_change > SHRINK_TOLERANCE:
+            raise LitError(f"shrinking would change the model's output by {result.max_output_change:.1e}: "
+                           "were its weights changed outside the optimizer step?")
+        slim = result.model.train(self.model.training)
+        if optimizer is not None:
+            move_optimizer(optimizer, self.model, slim, kept_indices(self.model, result.plan))
+        self.finished = True
+        return slim
 
     def summary(self) -> SparsitySummary:
         return self._summary(None, self.target)
