@@ -46,9 +46,10 @@ def macs_of(model: nn.Module, example: torch.Tensor) -> int:
 
 
 def train(task: Task, model: nn.Module, optimizer: str, steps: int, seed: int, first: int = 0,
-          before_step=None, after_step=None) -> nn.Module:
-    """Steps ``first`` .. ``first + steps`` of a ``task.steps``-long run (the lr schedule knows the whole run)."""
-    opt = make_optimizer(optimizer, model, task.lr[optimizer])
+          before_step=None, after_step=None, opt: torch.optim.Optimizer | None = None) -> nn.Module:
+    """Steps ``first`` .. ``first + steps`` of a ``task.steps``-long run (the lr schedule knows the whole run);
+    ``opt``: the optimizer ``optimizer`` names, made already (default: made here)."""
+    opt = opt or make_optimizer(optimizer, model, task.lr[optimizer])
     stream = task.batches(seed + first)
     model.train()
     for step in range(first, first + steps):
@@ -76,7 +77,8 @@ def run_lit(task, build, optimizer, seed, budget, shrink: bool = False) -> dict:
     seeded(seed)
     model = build(1.0)
     full = macs_of(build(1.0), task.example)
-    sparsity = lit.ChannelSparsity(model, task.example, target_macs=budget, total_steps=task.steps)
+    opt = make_optimizer(optimizer, model, task.lr[optimizer])
+    sparsity = lit.ChannelSparsity(model, task.example, target_macs=budget, total_steps=task.steps, optimizer=opt)
 
     def after_step(opt):
         sparsity.step()
@@ -85,7 +87,7 @@ def run_lit(task, build, optimizer, seed, budget, shrink: bool = False) -> dict:
         return None
 
     start = time.perf_counter()
-    model = train(task, model, optimizer, task.steps, seed, after_step=after_step)
+    model = train(task, model, optimizer, task.steps, seed, after_step=after_step, opt=opt)
     seconds = time.perf_counter() - start
     result = lit.prune(model, task.example, threshold=1e-9, round_to=1)
     return {"metric": task.metric(result.model), "macs": result.macs_after / full,
@@ -156,7 +158,8 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", default=None, help="task/model pairs, e.g. digits/resnet pose/shg")
     parser.add_argument("--optimizers", nargs="*", default=["adam", "sgd"])
     parser.add_argument("--budgets", nargs="*", type=float, default=[0.5, 0.3])
-    parser.add_argument("--runs", nargs="*", default=list(RUNS), choices=list(RUNS))
+    parser.add_argument("--runs", nargs="*", default=["none", *RUNS], choices=["none", *RUNS],
+                        help="none: the model trained without sparsity (each row's reference)")
     parser.add_argument("--seeds", nargs="*", type=int, default=[0], help="every run once per seed; the table "
                         "shows the mean and the standard deviation")
     parser.add_argument("--threads", type=int, default=None)
@@ -176,9 +179,10 @@ def main() -> None:
         for model_name, optimizer, seed in itertools.product(chosen, args.optimizers, args.seeds):
             build = task.models[model_name]
             key = {"task": task_name, "model": model_name, "optimizer": optimizer, "seed": seed}
-            records.append({**key, "run": "none", **run_base(task, build, optimizer, seed)})
-            record(args.json, records[-1])
-            for budget, run in itertools.product(args.budgets, args.runs):
+            if "none" in args.runs:
+                records.append({**key, "run": "none", **run_base(task, build, optimizer, seed)})
+                record(args.json, records[-1])
+            for budget, run in itertools.product(args.budgets, [r for r in args.runs if r != "none"]):
                 records.append({**key, "budget": budget, "run": run, **RUNS[run](task, build, optimizer, seed, budget)})
                 record(args.json, records[-1])
                 print(json.dumps(records[-1]), flush=True)

@@ -41,7 +41,7 @@ def ultralytics_callbacks(target_macs: float | None = None, *, target_params: fl
         steps_per_epoch = math.ceil(len(trainer.train_loader) / max(1, int(trainer.accumulate)))
         total = steps_per_epoch * (int(trainer.epochs) - int(getattr(trainer, "start_epoch", 0)))
         sparsity = ChannelSparsity(model, example, target_macs, target_params=target_params,
-                                   total_steps=max(1, total), **options)
+                                   total_steps=max(1, total), optimizer=trainer.optimizer, **options)
         on_train_end.sparsity = sparsity
         hooks.append(trainer.optimizer.register_step_post_hook(lambda optimizer, args, kwargs: sparsity.step()))
 
@@ -73,10 +73,11 @@ def lightning_callback(example: torch.Tensor, target_macs: float | None = None, 
 
         def on_train_start(self, trainer, pl_module) -> None:
             total = trainer.estimated_stepping_batches
+            optimizers = list(trainer.optimizers)
             self.sparsity = ChannelSparsity(pl_module, example.to(pl_module.device), target_macs,
                                             target_params=target_params,
                                             total_steps=max(1, int(total)) if math.isfinite(total) else None,
-                                            **options)
+                                            optimizer=optimizers[0] if len(optimizers) == 1 else None, **options)
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
             self.sparsity.step()  # after the optimizer step (a micro-batch of accumulation is no step)
