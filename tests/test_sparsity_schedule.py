@@ -225,51 +225,34 @@ def test_kept_indices_follow_every_kind_of_slicing():
     assert checked >= 8
 
 
-def _adam_run(optimizer_given: bool, amsgrad: bool = False):
-    torch.manual_seed(0)
-    model = ResNetLike()
-    x = torch.randn(32, 3, 8, 8)
-    target = torch.tanh(x[:, :2] * 2.0)
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2, amsgrad=amsgrad)
-    sparsity = lit.ChannelSparsity(model, x[:1], target_macs=0.5, total_steps=40,
-                                   optimizer=optimizer if optimizer_given else None)
-    seen = []
-    model.train()
-    for _ in range(40):
-        F.mse_loss(model(x), target).backward()
-        squares = {p: p.grad.detach().square() for p in model.parameters()}
-        optimizer.step()
-        sparsity.step()
-        seen.append(squares)
-        optimizer.zero_grad()
-        if sparsity.steps == sparsity.schedule.last:
-            moments = {p: dict(optimizer.state[p]) for p in model.parameters()}
-            moments = {p: {k: v.clone() for k, v in state.items()} for p, state in moments.items()}
-            window = seen[-sparsity._window:] if optimizer_given else []
-    return model.eval(), x, moments, window
+@pytest.mark.parametrize("name", ["adam", "sgd-cosine"])
+def test_the_optimizer_state_starts_afresh_when_the_removals_end(name):
+    """Given the optimizer, the recovery's statistics are of the network it trains: the state is cleared once,
+    at the last removal, and rebuilt by the optimizer's next step; without it the state runs on."""
+    def step_counts(given: bool) -> list[int]:
+        torch.manual_seed(0)
+        model = ResNetLike()
+        x = torch.randn(32, 3, 8, 8)
+        target = torch.tanh(x[:, :2] * 2.0)
+        optimizer = OPTIMIZERS[name](model.parameters())
+        sparsity = lit.ChannelSparsity(model, x[:1], target_macs=0.5, total_steps=40,
+                                       optimizer=optimizer if given else None)
+        counts, key = [], "step" if name == "adam" else "momentum_buffer"
+        model.train()
+        for _ in range(40):
+            F.mse_loss(model(x), target).backward()
+            optimizer.step()
+            optimizer.zero_grad()
+            sparsity.step()
+            state = optimizer.state.get(model.head.weight, {})
+            counts.append(int(state["step"]) if key == "step" and state else int(key in state))
+        assert lit.prune(model.eval(), x[:1], threshold=1e-9, round_to=1).max_output_change < 1e-5
+        return counts, sparsity.schedule.last
 
-
-def test_the_second_moments_are_refreshed_from_the_last_steps_when_the_removals_end():
-    """Given the optimizer: at the last removal each second-moment estimate becomes, bias-corrected, the mean
-    squared gradient of the window (at least the first moment's memory, 10 steps for Adam); first moments
-    and step counts stay."""
-    model, x, refreshed, window = _adam_run(True)
-    _, _, untouched, _ = _adam_run(False)
-    assert len(window) == 10
-    for parameter, state in refreshed.items():
-        step = float(state["step"])
-        mean = sum(squares[parameter] for squares in window) / len(window)
-        assert torch.allclose(state["exp_avg_sq"] / (1 - 0.999 ** step), mean, rtol=1e-5, atol=1e-12)
-    other = dict(zip(refreshed, untouched.values()))
-    assert all(torch.equal(refreshed[p]["exp_avg"], other[p]["exp_avg"]) for p in refreshed)
-    assert any(not torch.allclose(refreshed[p]["exp_avg_sq"], other[p]["exp_avg_sq"]) for p in refreshed)
-    assert lit.prune(model, x[:1], threshold=1e-9, round_to=1).max_output_change < 1e-5
-
-
-def test_amsgrad_maximum_is_refreshed_too_and_sgd_is_left_alone():
-    _, _, refreshed, _ = _adam_run(True, amsgrad=True)
-    assert all(torch.equal(s["max_exp_avg_sq"], s["exp_avg_sq"]) for s in refreshed.values())
-    model = ResNetLike()
-    sgd = torch.optim.SGD(model.parameters(), lr=0.05, momentum=0.9)
-    assert lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40,
-                               optimizer=sgd)._squares is None  # nothing gathered: no second moment to refresh
+    counts, last = step_counts(True)
+    if name == "adam":
+        assert counts[:last - 1] == list(range(1, last)) and counts[last - 1] == 0  # cleared after step `last`
+        assert counts[last:] == list(range(1, 40 - last + 1))
+        assert step_counts(False)[0] == list(range(1, 41))
+    else:
+        assert counts[last - 1] == 0 and all(counts[last:]) and all(counts[:last - 1])

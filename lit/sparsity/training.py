@@ -29,7 +29,6 @@ from lit.rules import RuleTable
 from lit.significance import DEFAULT_THRESHOLD
 from lit.sparsity.base import ChannelTraining, SparsitySummary
 from lit.sparsity.budget import ClassCosts
-from lit.sparsity.moments import GradientSquares, refresh_window
 from lit.sparsity.schedule import Schedule
 from lit.sparsity.shrink import kept_indices, move_optimizer
 
@@ -65,10 +64,11 @@ class ChannelSparsity(ChannelTraining):
             --thresh`` this would still remove are zeroed too, so that such a prune changes nothing
             (None: not done).
         rules: the rule table the channel classes come from (give the prune the same); default ``lit.rules.RULES``.
-        optimizer: the optimizer training ``model``: when the removals end, its second-moment estimates
-            (Adam's, AdamW's) are refreshed from the last steps' gradients, so that the recovery's step
-            sizes are those of the network it trains, not of the wider one the removals went through
-            (``lit.sparsity.moments``; measured: pose SHG at 30% of the MACs 83.3 -> 89.6 PCKh).
+        optimizer: the optimizer training ``model``: its state is cleared when the removals end, so that the
+            recovery starts from statistics of the network it trains. Adam's second-moment estimate
+            (beta2 = 0.999) otherwise remembers the gradients of the wider network the removals went
+            through and holds the recovery's steps down (measured, bench/sparsity_bench.py: pose SHG at
+            30% of the MACs 85.6 -> 89.3 PCKh over three seeds, no sparsity 90.0; SGD rows unchanged).
     """
 
     def __init__(self, model: nn.Module, example: torch.Tensor, target_macs: float | None = None,
@@ -90,8 +90,6 @@ class ChannelSparsity(ChannelTraining):
         self.importance = torch.zeros(count, dtype=torch.float64)
         self._loss_squares, self._seen = torch.zeros(count, dtype=torch.float64), 0
         self.costs = ClassCosts(self.gm, self.graph, self.roots, self.measure)
-        self._window = refresh_window(optimizer, self.schedule.every) if optimizer is not None else 0
-        self._squares = GradientSquares() if self._window else None
         floor = self.costs.share_left(set(self.roots))
         if floor > self.target:
             raise LitError(f"target_{self.measure} {self.target:g} cannot be reached: with every prunable "
@@ -122,11 +120,8 @@ class ChannelSparsity(ChannelTraining):
         self.parts.scale(factors)
         if self.settle_threshold is not None and steps in (schedule.last, schedule.total_steps):
             self.settle(self.settle_threshold)
-        if self._squares is not None and steps > schedule.last - self._window:
-            self._squares.add(self.optimizer)
-            if steps == schedule.last:
-                self._squares.refresh(self.optimizer)
-                self._squares = None
+        if steps == schedule.last and self.optimizer is not None:
+            self.optimizer.state.clear()  # each parameter's state starts afresh at its next step
 
     def _removed_roots(self, chosen: torch.Tensor) -> set[int]:
         return {self.roots[k] for k in chosen.nonzero().flatten().tolist()}
