@@ -16,9 +16,10 @@ OPTIMIZERS = {
 }
 
 
-def fit(model, sparsity, optimizer, steps, accumulate=1, seed=0, anneal=True):
+def fit(model, sparsity, optimizer, steps, accumulate=1, seed=0, anneal=True, after_step=None):
     """A plain loop; with ``accumulate`` > 1, ``sparsity.step()`` is called after every micro-batch (only
-    every ``accumulate``-th follows an optimizer step)."""
+    every ``accumulate``-th follows an optimizer step). ``after_step(model)`` after each ``sparsity.step()``
+    may hand back the model to train from there on."""
     generator = torch.Generator().manual_seed(seed)
     x = torch.randn(32, 3, 8, 8, generator=generator)
     target = torch.tanh(x[:, :2] * 2.0)
@@ -31,6 +32,8 @@ def fit(model, sparsity, optimizer, steps, accumulate=1, seed=0, anneal=True):
                 optimizer.step()
                 optimizer.zero_grad()
             sparsity.step()
+            if after_step:
+                model = after_step(model) or model
         if schedule:
             schedule.step()
     return model.eval()
@@ -131,21 +134,17 @@ def test_an_ema_copy_gets_the_same_zeros_and_prunes_as_exactly():
     torch.manual_seed(0)
     model = ResNetLike()
     ema = copy.deepcopy(model).eval()
-    x = torch.randn(32, 3, 8, 8)
-    target = torch.tanh(x[:, :2] * 2.0)
-    sparsity = lit.ChannelSparsity(model, x[:1], target_macs=0.5, total_steps=40)
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
-    model.train()
-    for _ in range(40):
-        F.mse_loss(model(x), target).backward()
-        optimizer.step()
-        optimizer.zero_grad()
-        sparsity.step()
+    x = torch.randn(1, 3, 8, 8)
+    sparsity = lit.ChannelSparsity(model, x, target_macs=0.5, total_steps=40)
+
+    def update_ema(live):
         with torch.no_grad():
-            for kept, live in zip(ema.state_dict().values(), model.state_dict().values()):
+            for kept, value in zip(ema.state_dict().values(), live.state_dict().values()):
                 if kept.is_floating_point():
-                    kept.mul_(0.9).add_(live, alpha=0.1)
+                    kept.mul_(0.9).add_(value, alpha=0.1)
         sparsity.zero_copy(ema)
+
+    fit(model, sparsity, torch.optim.Adam(model.parameters(), lr=1e-2), 40, anneal=False, after_step=update_ema)
     pruned = [lit.prune(m.eval(), x[:1], threshold=1e-9, round_to=1) for m in (model, ema)]
     assert pruned[1].macs_after == pruned[0].macs_after <= 0.5 * pruned[0].macs_before * 1.01
     assert pruned[1].max_output_change < 1e-5
@@ -159,19 +158,15 @@ def _train_to_the_end(name: str, shrink: bool):
     sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40,
                                    settle_threshold=None)
     optimizer = OPTIMIZERS[name](model.parameters())
-    generator = torch.Generator().manual_seed(1)
-    x = torch.randn(32, 3, 8, 8, generator=generator)
-    target = torch.tanh(x[:, :2] * 2.0)
-    model.train()
-    for _ in range(40):
-        F.mse_loss(model(x), target).backward()
-        optimizer.step()
-        optimizer.zero_grad()
-        sparsity.step()
+
+    def shrunk(model):
         if shrink and sparsity.removals_done and not sparsity.finished:
-            model = sparsity.shrink(optimizer)
-            assert model.training and all(a is b for a, b in zip(optimizer.param_groups[0]["params"], model.parameters()))
-    return model.eval(), sparsity
+            slim = sparsity.shrink(optimizer)
+            assert slim.training and all(a is b for a, b in zip(optimizer.param_groups[0]["params"], slim.parameters()))
+            return slim
+        return None
+
+    return fit(model, sparsity, optimizer, 40, seed=1, after_step=shrunk), sparsity
 
 
 @pytest.mark.parametrize("name", ["adam", "sgd-cosine"])
@@ -232,21 +227,17 @@ def test_the_optimizer_state_starts_afresh_when_the_removals_end(name):
     def step_counts(given: bool) -> list[int]:
         torch.manual_seed(0)
         model = ResNetLike()
-        x = torch.randn(32, 3, 8, 8)
-        target = torch.tanh(x[:, :2] * 2.0)
         optimizer = OPTIMIZERS[name](model.parameters())
-        sparsity = lit.ChannelSparsity(model, x[:1], target_macs=0.5, total_steps=40,
+        sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40,
                                        optimizer=optimizer if given else None)
         counts, key = [], "step" if name == "adam" else "momentum_buffer"
-        model.train()
-        for _ in range(40):
-            F.mse_loss(model(x), target).backward()
-            optimizer.step()
-            optimizer.zero_grad()
-            sparsity.step()
+
+        def count(model):
             state = optimizer.state.get(model.head.weight, {})
             counts.append(int(state["step"]) if key == "step" and state else int(key in state))
-        assert lit.prune(model.eval(), x[:1], threshold=1e-9, round_to=1).max_output_change < 1e-5
+
+        model = fit(model, sparsity, optimizer, 40, after_step=count)
+        assert lit.prune(model, torch.randn(1, 3, 8, 8), threshold=1e-9, round_to=1).max_output_change < 1e-5
         return counts, sparsity.schedule.last
 
     counts, last = step_counts(True)
