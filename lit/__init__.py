@@ -10,7 +10,7 @@ The public API (the CLI is a thin layer over it)::
     merged = lit.merge(result.model, example)            # MergeResult: BatchNorm folded
     lit.export_onnx(merged.model, example, "m.onnx")     # exporter folding off, dynamic batch
     rows = lit.check_onnx(result.model, "m.onnx")        # [OutputComparison], like `lit check`
-    sparsity = lit.ChannelSparsity(model, example, target_macs=0.3, total_steps=N)  # .step() after optimizer.step()
+    sparsity = lit.ChannelSparsity(model, example, target_macs=0.3, total_steps=N, optimizer=opt)  # .step() after opt.step()
     lit.register_rule(MyScale, lit.rules.per_channel_module)  # teach LIT a module of your own
     print(lit.explain(model, example))                   # each node's channel classes and why kept
 
