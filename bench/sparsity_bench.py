@@ -7,7 +7,7 @@ Per task (bench/sparsity_tasks.py), model, optimizer (Adam at a constant lr; SGD
 weight decay and a cosine schedule) and MACs budget, each trained for the task's steps from the
 same seed in the same loop:
 - no sparsity: the model as designed;
-- LIT: ``lit.ChannelSparsity(model, example, target_macs=budget, total_steps=steps)`` and
+- LIT: ``lit.ChannelSparsity(model, example, target_macs=budget, total_steps=steps, optimizer=opt)`` and
   ``sparsity.step()`` after each optimizer step, then ``lit.prune(threshold=1e-9, round_to=1)``, no
   fine-tune; its MACs left and its output change (of the largest output) are printed;
 - LIT slim: the same, and once the removals end ``sparsity.shrink(optimizer)``: the recovery trains

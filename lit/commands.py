@@ -299,7 +299,7 @@ def run_view(args) -> int:
         from lit.architecture import attach_architecture
 
         # fail here, with exit 2, before any server starts
-        attach_architecture(load(args.model, args.trust_pickle), args.arch, args.arch_kwargs, arch["plan"])
+        attach_architecture(load(args.model, args.trust_pickle), arch["spec"], arch["kwargs"], arch["plan"])
     for path in (args.model, args.compare):
         if path is not None:
             load(path, args.trust_pickle)  # fail here, with exit 2, before any server starts

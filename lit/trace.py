@@ -118,8 +118,6 @@ def batch_norm_owner(gm: fx.GraphModule, node: fx.Node) -> str | None:
     return None
 
 
-
-
 def layer_owner(gm: fx.GraphModule, node: fx.Node) -> str | None:
     """The conv/linear module a node applies: a call of it, or F.conv*/F.linear on its own weight and bias."""
     from lit.layers import module_layout

@@ -71,7 +71,7 @@ def _design_layers() -> list[list[str]]:
         cells = row.split("|")
         if len(cells) < 4 or not cells[2].strip().startswith("`"):
             continue
-        names = [n for n in re.findall(r"`([\w/]+(?:\.py|/))`", cells[2])]
+        names = re.findall(r"`([\w/]+(?:\.py|/))`", cells[2])
         layers.append(["lit." + n.removesuffix(".py").removesuffix("/").replace("/", ".") for n in names])
     return layers
 

@@ -5,7 +5,7 @@ Which entries of each tensor a prune keeps is read off the prune itself: the pla
 the model whose every parameter holds its own flat indices (in float64, exact to 2**53), so the pruned
 copy holds, entry by entry, where each kept value came from. Any slicing a layer kind does (grouped
 convs, pieces, per-channel tensors) is followed without knowing it; a parameter whose pruned values are
-not indices (computed, not sliced) loses its optimizer state, and is named.
+not indices (computed, not sliced) starts its optimizer state afresh.
 """
 from __future__ import annotations
 
@@ -37,13 +37,13 @@ def kept_indices(model: nn.Module, the_plan: PrunePlan) -> dict[str, torch.Tenso
 
 
 def move_optimizer(optimizer: torch.optim.Optimizer, model: nn.Module, slim: nn.Module,
-                   indices: dict[str, torch.Tensor | None]) -> list[str]:
+                   indices: dict[str, torch.Tensor | None]) -> None:
     """Point ``optimizer`` at ``slim``'s parameters in place of ``model``'s (same names), each state tensor
     shaped like its parameter sliced as the parameter was; other state (a step count) kept. Parameters the
-    optimizer holds that are not ``model``'s stay. Returns the names whose state had to start afresh."""
+    optimizer holds that are not ``model``'s stay; one whose indices are None starts afresh."""
     names = {id(p): name for name, p in model.named_parameters()}
     new_parameters = dict(slim.named_parameters())
-    state, fresh = defaultdict(dict), []
+    state = defaultdict(dict)
     for group in optimizer.param_groups:
         moved = []
         for parameter in group["params"]:
@@ -56,13 +56,10 @@ def move_optimizer(optimizer: torch.optim.Optimizer, model: nn.Module, slim: nn.
             target, where = new_parameters[name], indices.get(name)
             moved.append(target)
             old = optimizer.state.get(parameter, {})
-            if old and where is None:
-                fresh.append(name)
-                continue
-            state[target] = {key: _sliced(value, parameter, target, where) for key, value in old.items()}
+            if old and where is not None:
+                state[target] = {key: _sliced(value, parameter, target, where) for key, value in old.items()}
         group["params"] = moved
     optimizer.state = state
-    return fresh
 
 
 def _sliced(value, parameter: torch.Tensor, target: torch.Tensor, where: torch.Tensor):
