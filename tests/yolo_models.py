@@ -30,11 +30,13 @@ def input_shape(name: str, size: int = 320) -> tuple[int, int, int, int]:
     return (1, 3, 224, 224) if "-cls" in name else (1, 3, size, size)
 
 
-def build(name: str) -> nn.Module:
-    """The Ultralytics model object (DetectionModel, SegmentationModel, ...) of a yaml, in eval mode."""
+def build(name: str, seed: int = 0) -> nn.Module:
+    """The Ultralytics model object (DetectionModel, SegmentationModel, ...) of a yaml, in eval mode, its random
+    init drawn from ``seed`` (the caller's random state is left as it was), so every run plants alike."""
     from ultralytics import RTDETR, YOLO
 
-    with quiet():
+    with quiet(), torch.random.fork_rng():
+        torch.manual_seed(seed)
         return (RTDETR if name.startswith("rtdetr") else YOLO)(name).model.eval()
 
 
