@@ -75,7 +75,7 @@ def main() -> None:
 
     results = {r: prune(model, x, 0.05, round_to=r) for r in (1, 2, 4, 8, 16)}
     models = {"original": model, **{f"round-to {r}": res.model for r, res in results.items()}}
-    latency = ort_latencies(models, x, args.threads, args.repeats)
+    latency = ort_latencies(models, x, repeats=args.repeats, threads=args.threads)
     base_macs = results[1].macs_before
     print(f"\nONNX Runtime ({args.threads} threads, ORT_ENABLE_ALL), original {latency['original'] * 1e3:.1f} ms, "
           f"{base_macs / 1e9:.2f} GMAC, {results[1].params_before:,} params")
@@ -94,7 +94,7 @@ def main() -> None:
     tp_model, trials = torch_pruning_at_budget(model, x, lit_result.params_after)
     tp_seconds = time.perf_counter() - t0
     latency = ort_latencies({"original": model, "LIT": lit_result.model, "Torch-Pruning": tp_model}, x,
-                            args.threads, args.repeats)
+                            repeats=args.repeats, threads=args.threads)
     tp_macs = count_macs(trace(tp_model, x))
     print(f"\nSame parameter budget, both round-to 8 (latency: ONNX Runtime, {args.threads} threads):")
     print(f"{'':14} {'params':>10} {'GMAC':>6} {'output err':>11} {'ms':>7} {'speedup':>8}  tuning")

@@ -51,7 +51,8 @@ def train(model: nn.Module, *, steps: int | None = None, minutes: float | None =
                                        num_workers=1, persistent_workers=True, prefetch_factor=4)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     example = torch.zeros(1, model_inputs(model), size, size)
-    channels = ChannelSparsity(model, example, target_macs=target_macs, total_steps=steps) if target_macs else None
+    channels = (ChannelSparsity(model, example, target_macs=target_macs, total_steps=steps, optimizer=optimizer)
+                if target_macs else None)
     budget = minutes * 60 if minutes else None
     planned = steps or 10**9
     start, history, step = time.monotonic(), [], 0

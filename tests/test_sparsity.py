@@ -157,19 +157,18 @@ def test_ddp_ranks_stay_bit_identical(tmp_path):
 
 @pytest.mark.slow
 def test_budget_mode_hits_the_target_within_one_round_to_step():
-    """The bundled model was trained with lit.sparsity: its zero classes alone leave ~15% of the MACs, so a
-    looser budget is met by them, exactly; a tighter one is bisected to within one round-to step."""
+    """The bundled model was trained with lit.sparsity: its zero classes alone leave a share of the MACs (its
+    floor), so a looser budget is met by them, exactly; a tighter one is bisected to within one round-to step."""
     loaded = lit.load(lit.EXAMPLE_MODEL)
     example = torch.randn(loaded.input_shape)
     zeros_only = lit.prune(loaded.module, example, threshold=1e-9, round_to=8)
     floor = zeros_only.macs_after / zeros_only.macs_before
     loose = lit.prune(loaded.module, example, round_to=8, target_macs=0.5)
     assert loose.macs_after == zeros_only.macs_after and loose.max_output_change < 1e-5
-    for target in (0.12, 0.1):
-        assert target < floor
+    for target in (0.8 * floor, 0.65 * floor):
         result = lit.prune(loaded.module, example, round_to=8, target_macs=target)
         ratio = result.macs_after / result.macs_before
-        assert ratio <= target and ratio > target - 0.08, (target, ratio)
+        assert 0.5 * target < ratio <= target, (target, ratio)
         assert 0 < result.plan.threshold < 1
 
 

@@ -58,7 +58,7 @@ class OnnxOp(nn.Module):
     def _session(self, dtypes: tuple[np.dtype, ...]):
         from lit.onnx.runtime import ort_session
 
-        # one thread, no spinning: hundreds of these sessions run between torch's own ops
+        # one thread (no pool threads to spin): hundreds of these sessions run between torch's own ops
         return ort_session(self._model(dtypes).SerializeToString(), threads=1)
 
     def _reference(self, dtypes: tuple[np.dtype, ...]):

@@ -15,8 +15,10 @@ def ort_session(path, optimize: bool = False, threads: int | None = None):
     options.log_severity_level = 3
     if threads:
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
-        # idle pool threads of one session must not spin while another session runs (paired timing)
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        # pool threads spin between a run's ops (ORT's default, as deployed) but stop when the run returns,
+        # so that in paired timing they do not spin on against the next session (spinning off instead made
+        # the bundled example's pruned model 1.4x slower on 2 cores; left on, the original ran 1.9x slower)
+        options.add_session_config_entry("session.force_spinning_stop", "1")
     source = path if isinstance(path, bytes) else str(path)  # a file, or a serialized model
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 
