@@ -134,3 +134,19 @@ def test_prune_preview_shows_cost_before_and_after(monkeypatch, costnet_pickle):
     table = next(frame.value for frame in app.dataframe if "MACs before" in frame.value.columns)
     assert list(table["MACs after"]) == [5 * 10 * 10 * 27, 4 * 5 * 5 * 5, 600]
     assert list(table["MACs saved %"]) == [37.5, 37.5, 0.0]
+
+
+def test_timing_sessions_spin_as_deployed_and_stop_when_a_run_returns(tmp_path):
+    """Timing keeps ORT's default thread spinning (a deployment does not turn it off) and stops it after each
+    run, so that in paired timing one session's threads do not spin against the next (DEVELOPERS.md)."""
+    from lit.onnx.io import export_deployed
+    from lit.onnx.runtime import ort_session
+
+    x = torch.randn(1, 3, 8, 8)
+    path = tmp_path / "m.onnx"
+    export_deployed(nn.Sequential(nn.Conv2d(3, 4, 3), nn.ReLU()).eval(), x, path)
+    options = ort_session(path, optimize=True, threads=2).get_session_options()
+    assert options.intra_op_num_threads == 2
+    assert options.get_session_config_entry("session.force_spinning_stop") == "1"
+    with pytest.raises(RuntimeError, match="allow_spinning"):  # not set: ORT's default, spinning on
+        options.get_session_config_entry("session.intra_op.allow_spinning")
