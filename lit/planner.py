@@ -22,7 +22,7 @@ from lit.rules import RuleTable
 from lit.significance import check_threshold
 from lit.trace import source_module
 
-DEFAULT_ROUND_TO = 8  # measured, bench/prune_bench.py: multiples of 8 turn 87% of the MAC saving into speed
+DEFAULT_ROUND_TO = 8  # measured, bench/prune_bench.py: multiples of 8 turn 83% of the MAC saving into speed
 
 
 def _groups(graph: ChannelGraph) -> list[list[str]]:
