@@ -63,7 +63,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         unmerged_onnx, merged_onnx = Path(tmp) / "u.onnx", Path(tmp) / "m.onnx"
-        export(model, x, unmerged_onnx)
+        export(model, x, unmerged_onnx, tidy=True)  # a standard file: BatchNormalization nodes, no scaffolding
         export(merged, x, merged_onnx)
         feed = {"input": x.numpy()}
         sessions = {
