@@ -136,12 +136,13 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
     "extended" (fusions, node names kept) or "all" (plus the NCHWc layout pass: deployment)."""
     import onnxruntime as ort
 
+    from lit.onnx.runtime import set_timing_threads
+
     levels = {"extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
               "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}
     options = ort.SessionOptions()
     options.graph_optimization_level = levels[optimize]
-    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
-    options.add_session_config_entry("session.force_spinning_stop", "1")  # as lit.onnx.runtime.ort_session
+    set_timing_threads(options, threads)
     options.enable_profiling, options.profile_file_prefix = True, str(Path(path).with_suffix("")) + "_profile"
     options.log_severity_level = 3
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])

@@ -4,6 +4,15 @@ from __future__ import annotations
 import numpy as np
 
 
+def set_timing_threads(options, threads: int) -> None:
+    """``threads`` intra-op threads on ``options``, as every timing runs them: the pool threads spin between a
+    run's ops (ORT's default, as deployed) but stop when the run returns, so that in paired timing they do not
+    spin on against the next session (spinning off instead made the bundled example's pruned model 1.4x
+    slower on 2 cores; left on, the original ran 1.9x slower)."""
+    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    options.add_session_config_entry("session.force_spinning_stop", "1")
+
+
 def ort_session(path, optimize: bool = False, threads: int | None = None):
     """ONNX Runtime on the CPU. By default every graph optimization is off: the parity check must not
     let ORT repair what we exported. ``optimize=True`` is the deployment setting, for timing."""
@@ -14,11 +23,7 @@ def ort_session(path, optimize: bool = False, threads: int | None = None):
                                         else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
     options.log_severity_level = 3
     if threads:
-        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
-        # pool threads spin between a run's ops (ORT's default, as deployed) but stop when the run returns,
-        # so that in paired timing they do not spin on against the next session (spinning off instead made
-        # the bundled example's pruned model 1.4x slower on 2 cores; left on, the original ran 1.9x slower)
-        options.add_session_config_entry("session.force_spinning_stop", "1")
+        set_timing_threads(options, threads)
     source = path if isinstance(path, bytes) else str(path)  # a file, or a serialized model
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 

@@ -12,8 +12,9 @@
 
 Modules: ``base`` (what both methods share), ``training`` (``ChannelSparsity``: the schedule),
 ``schedule`` (when classes go), ``budget`` (what a prune would leave), ``classes`` (the tensor entries
-of each channel class), ``shrink`` (the slim network and the optimizer moved onto it), ``proximal`` (``ChannelPenalty``: the fixed-strength expert mode), ``trainers``
-(callbacks for the trainers people use: Ultralytics, Lightning).
+of each channel class), ``shrink`` (the slim network and the optimizer moved onto it), ``proximal``
+(``ChannelPenalty``: the fixed-strength expert mode), ``trainers`` (callbacks for the trainers people
+use: Ultralytics, Lightning).
 """
 from lit.sparsity.base import SparsitySummary
 from lit.sparsity.proximal import ChannelPenalty
