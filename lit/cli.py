@@ -92,7 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH", help="write the report as JSON (- for stdout)")
     p.add_argument("--layer", metavar="NAME", help="only this layer")
     p.add_argument("--time", action="store_true",
-                   help="also measure each layer's ONNX Runtime time (exports the model; takes seconds)")
+                   help="also measure each layer's ONNX Runtime time, and the narrowing ceiling: how fast the "
+                        "model runs with every prunable channel removed (exports the model; takes seconds, a "
+                        "minute for large models)")
     p.add_argument("--force", action="store_true", help="replace an existing --json file")
     p.set_defaults(run=commands.run_inspect)
 

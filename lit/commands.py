@@ -360,6 +360,12 @@ def run_inspect(args) -> int:
               f"per run at input {list(cost.input_shape)} with graph optimizations up to 'extended' (per-layer "
               f"times), {cost.time.deployed_ms:.2f} ms with all of them; "
               f"{cost.time.threads} thread(s), {cost.time.machine}")
+    if cost is not None and cost.ceiling is not None:
+        ceiling = cost.ceiling
+        print(f"Narrowing ceiling: with every prunable channel removed (widths rounded up to {ceiling.round_to}, "
+              f"{ceiling.macs_share:.1%} of the MACs) it runs {ceiling.narrowest_ms:.2f} ms against "
+              f"{ceiling.model_ms:.2f} ms, {ceiling.speedup:.1f}x (paired): about as fast as narrowing its widths can make "
+              "it on this machine; past that, only removing operators helps")
     if json_path:
         atomic_write_text(json_path, json.dumps(document, indent=1))
         print(f"wrote {json_path}")
@@ -369,7 +375,7 @@ def run_inspect(args) -> int:
 def _model_cost(args, model):
     """Per-layer MACs, activations (and with --time ONNX Runtime time) where the model has an architecture
     and an input shape; None otherwise (weights-only files), or with a note when it cannot be traced."""
-    from lit.cost import measure_time, model_costs
+    from lit.cost import measure_time, model_costs, narrowing_ceiling
     from lit.report import ModelCost
     from lit.trace import example_input
 
@@ -385,5 +391,7 @@ def _model_cost(args, model):
     except LitError as exc:
         print(f"(no per-layer cost: {exc})", file=sys.stderr)
         return None
-    time = measure_time(model.module, example) if args.time else None
-    return ModelCost(costs, params, tuple(shape), time)
+    if not args.time:
+        return ModelCost(costs, params, tuple(shape))
+    return ModelCost(costs, params, tuple(shape), measure_time(model.module, example),
+                     narrowing_ceiling(model.module, example))

@@ -162,16 +162,15 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
 
 
 def wall_ms(path: Path, feed: dict, threads: int, runs: int, warmup: int = 5) -> float:
-    """Wall time per run at ORT's full optimization (the NCHWc layout pass included), profiler off."""
+    """Median wall time of a run at ORT's full optimization (the NCHWc layout pass included), profiler off
+    (the median: on a shared machine a mean is the few runs another process interrupted)."""
     from lit.onnx.runtime import ort_session
+    from lit.timing import paired
 
     session = ort_session(path, optimize=True, threads=threads)
     for _ in range(warmup):
         session.run(None, feed)
-    start = time.perf_counter()
-    for _ in range(runs):
-        session.run(None, feed)
-    return (time.perf_counter() - start) / runs * 1e3
+    return paired({"run": lambda: session.run(None, feed)}, runs)["run"] * 1e3
 
 
 def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = None, runs: int = 30,
@@ -205,3 +204,61 @@ def model_costs(model: nn.Module, example: torch.Tensor) -> tuple[list[LayerCost
     """``layer_costs`` and the model's parameter count, with the model left as it was."""
     with evaluating(model):
         return layer_costs(model, example), count_params(model)
+
+
+CEILING_ROUNDINGS = (1, 8, 16)  # LIT's own and ORT's CPU blocking (NCHWc 8 on AVX2, 16 on AVX-512)
+
+
+@dataclass(frozen=True)
+class NarrowingCeiling:
+    """How fast the narrowest network a prune of this model can leave runs, timed paired with the model."""
+
+    model_ms: float
+    narrowest_ms: float
+    round_to: int  # the rounding whose narrowest network ran fastest
+    macs_share: float  # its MACs, a share of the model's
+
+    @property
+    def speedup(self) -> float:
+        return self.model_ms / self.narrowest_ms
+
+
+def narrowest(model: nn.Module, example: torch.Tensor, round_to: int = 1) -> nn.Module:
+    """A copy of ``model`` with every prunable channel class removed, widths rounded up to ``round_to``: the
+    narrowest network a prune can leave (same operators, meaningless weights: for timing only)."""
+    from lit.graph import trace_for_channels
+    from lit.planner import Planner
+    from lit.surgery import apply
+
+    with evaluating(model):
+        planner = Planner(trace_for_channels(model, example))
+        the_plan = planner.plan_removing(set(planner.graph.prunable_classes()), {}, round_to)
+        return apply(model, the_plan).eval()
+
+
+def narrowing_ceiling(model: nn.Module, example: torch.Tensor, threads: int | None = None,
+                      repeats: int = 100) -> NarrowingCeiling | None:
+    """The model and its narrowest networks (``CEILING_ROUNDINGS``) deployed and timed paired in ONNX Runtime:
+    narrowing the widths cannot make the model much faster than the fastest of them, which keeps every
+    operator; past it, only removing operators can. None when no narrowest network can be exported."""
+    from lit.errors import LitBug, LitError
+    from lit.macs import count_macs
+    from lit.timing import file_latencies
+
+    threads = threads or min(4, os.cpu_count() or 1)
+    with evaluating(model), tempfile.TemporaryDirectory() as tmp:
+        paths, thin = {"model": Path(tmp) / "model.onnx"}, {}
+        export_deployed(model, example, paths["model"])
+        for round_to in CEILING_ROUNDINGS:
+            candidate = narrowest(model, example, round_to)
+            try:  # a network a few channels wide, its weights meaningless, can fail the merge's own check
+                export_deployed(candidate, example, Path(tmp) / f"{round_to}.onnx")
+            except (LitError, LitBug):
+                continue
+            paths[round_to], thin[round_to] = Path(tmp) / f"{round_to}.onnx", candidate
+        if not thin:
+            return None
+        times = file_latencies(paths, example, repeats, threads)
+        best = min(thin, key=times.get)
+        share = count_macs(trace(thin[best], example)) / max(1, count_macs(trace(model, example)))
+    return NarrowingCeiling(times["model"] * 1e3, times[best] * 1e3, best, share)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lit.cost import LayerCost, TimeProfile, cost_rows, with_times
+from lit.cost import LayerCost, NarrowingCeiling, TimeProfile, cost_rows, with_times
 from lit.errors import LitError
 from lit.layers import Layer
 from lit.significance import DEFAULT_THRESHOLD, Significance, check_threshold, significance
@@ -58,6 +58,7 @@ class ModelCost:
     params: int  # the whole model's
     input_shape: tuple[int, ...]
     time: TimeProfile | None = None
+    ceiling: NarrowingCeiling | None = None  # with the time: how fast the narrowest prune of it runs
 
     def rows(self) -> dict[str, dict]:
         layers = with_times(self.layers, self.time) if self.time else self.layers
@@ -67,8 +68,11 @@ class ModelCost:
         time = None if self.time is None else {
             "run_ms": round(self.time.total_ms, 4), "deployed_run_ms": round(self.time.deployed_ms, 4),
             "level": "extended", "threads": self.time.threads, "runs": self.time.runs, "machine": self.time.machine}
+        ceiling = None if self.ceiling is None else {
+            "model_ms": round(self.ceiling.model_ms, 4), "narrowest_ms": round(self.ceiling.narrowest_ms, 4),
+            "round_to": self.ceiling.round_to, "macs_share": round(self.ceiling.macs_share, 4)}
         return {"input_shape": list(self.input_shape), "macs": sum(c.macs for c in self.layers),
-                "params": self.params, "ort": time}
+                "params": self.params, "ort": time, "narrowing_ceiling": ceiling}
 
 
 def to_json(model_name: str, reports: list[LayerReport], threshold: float, cost: ModelCost | None = None) -> dict:

@@ -25,13 +25,20 @@ def ort_latencies(models: dict, example, repeats: int, threads: int = 2) -> dict
     import tempfile
     from pathlib import Path
 
-    from lit.onnx.io import export_deployed, ort_session
+    from lit.onnx.io import export_deployed
 
     with tempfile.TemporaryDirectory() as tmp:
-        sessions = {}
+        paths = {}
         for index, (name, model) in enumerate(models.items()):
-            path = Path(tmp) / f"{index}.onnx"
-            export_deployed(model, example, path)
-            sessions[name] = ort_session(path, optimize=True, threads=threads)
-        feed = {"input": example.numpy()}
-        return paired({name: (lambda s=s: s.run(None, feed)) for name, s in sessions.items()}, repeats)
+            paths[name] = Path(tmp) / f"{index}.onnx"
+            export_deployed(model, example, paths[name])
+        return file_latencies(paths, example, repeats, threads)
+
+
+def file_latencies(paths: dict, example, repeats: int, threads: int = 2) -> dict[str, float]:
+    """Median seconds of one ONNX Runtime run of each ONNX file (every optimization on), paired."""
+    from lit.onnx.io import ort_session
+
+    sessions = {name: ort_session(path, optimize=True, threads=threads) for name, path in paths.items()}
+    feed = {"input": example.numpy()}
+    return paired({name: (lambda s=s: s.run(None, feed)) for name, s in sessions.items()}, repeats)

@@ -9,7 +9,15 @@ from streamlit.testing.v1 import AppTest
 from torch import nn
 
 from lit.cli import main
-from lit.cost import cost_rows, layer_costs, measure_time, planned_costs
+from lit.cost import (
+    CEILING_ROUNDINGS,
+    cost_rows,
+    layer_costs,
+    measure_time,
+    narrowest,
+    narrowing_ceiling,
+    planned_costs,
+)
 from lit.graph import trace_for_channels
 from lit.macs import plan_macs
 from lit.planner import Planner
@@ -65,6 +73,22 @@ def test_time_is_attributed_to_every_layer():
     assert profile.threads == 1 and "onnxruntime" in profile.machine and profile.deployed_ms > 0
 
 
+
+def test_the_narrowest_network_keeps_every_operator_at_the_rounded_width():
+    model, x = CostNet().eval(), torch.randn(SHAPE)
+    thin = narrowest(model, x, round_to=1)
+    assert (thin.a.out_channels, thin.b.in_channels) == (1, 1) and thin(x).shape == model(x).shape
+    assert thin.fc.out_features == 6  # the output is frozen
+    assert model.a.out_channels == 8  # the caller's model is as it was
+    assert narrowest(model, x, round_to=8).a.out_channels == 8  # rounded up: nothing of a to take
+
+
+def test_the_narrowing_ceiling_times_the_model_against_its_narrowest_networks():
+    ceiling = narrowing_ceiling(CostNet().eval(), torch.randn(SHAPE), threads=1, repeats=5)
+    assert ceiling.model_ms > 0 and ceiling.narrowest_ms > 0 and ceiling.round_to in CEILING_ROUNDINGS
+    assert 0 < ceiling.macs_share <= 1 and ceiling.speedup == ceiling.model_ms / ceiling.narrowest_ms
+
+
 @pytest.fixture()
 def costnet_pickle(tmp_path) -> Path:
     path = tmp_path / "costnet.pt"
@@ -82,6 +106,8 @@ def test_inspect_json_carries_the_costs(costnet_pickle, capsys):
         assert by_name[name]["ort_ms"] > 0 and 0 < by_name[name]["ort_share"] < 100
     assert doc["cost"]["macs"] == sum(v[0] for v in HAND.values()) and doc["cost"]["ort"]["threads"] >= 1
     assert doc["cost"]["ort"]["level"] == "extended" and doc["cost"]["ort"]["deployed_run_ms"] > 0
+    ceiling = doc["cost"]["narrowing_ceiling"]
+    assert ceiling["narrowest_ms"] > 0 and ceiling["round_to"] in CEILING_ROUNDINGS and 0 < ceiling["macs_share"] <= 1
     assert main(["inspect", str(costnet_pickle), "--trust-pickle"]) == 0  # no input shape: no cost, no error
     assert "MACs" not in capsys.readouterr().out
 
