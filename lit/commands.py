@@ -361,11 +361,7 @@ def run_inspect(args) -> int:
               f"times), {cost.time.deployed_ms:.2f} ms with all of them; "
               f"{cost.time.threads} thread(s), {cost.time.machine}")
     if cost is not None and cost.ceiling is not None:
-        ceiling = cost.ceiling
-        print(f"Narrowing ceiling: with every prunable channel removed (widths rounded up to {ceiling.round_to}, "
-              f"{ceiling.macs_share:.1%} of the MACs) it runs {ceiling.narrowest_ms:.2f} ms against "
-              f"{ceiling.model_ms:.2f} ms, {ceiling.speedup:.1f}x (paired): about as fast as narrowing its widths can make "
-              "it on this machine; past that, only removing operators helps")
+        print(cost.ceiling.sentence())
     if json_path:
         atomic_write_text(json_path, json.dumps(document, indent=1))
         print(f"wrote {json_path}")

@@ -222,6 +222,12 @@ class NarrowingCeiling:
     def speedup(self) -> float:
         return self.model_ms / self.narrowest_ms
 
+    def sentence(self) -> str:
+        return (f"Narrowing ceiling: with every prunable channel removed (widths rounded up to {self.round_to}, "
+                f"{self.macs_share:.1%} of the MACs) it runs {self.narrowest_ms:.2f} ms against {self.model_ms:.2f} ms, "
+                f"{self.speedup:.1f}x (paired): about as fast as narrowing its widths can make it on this machine; "
+                "past that, only removing operators helps")
+
 
 def narrowest(model: nn.Module, example: torch.Tensor, round_to: int = 1) -> nn.Module:
     """A copy of ``model`` with every prunable channel class removed, widths rounded up to ``round_to``: the
