@@ -7,7 +7,7 @@ import threading
 
 import streamlit as st
 
-from lit.cost import LayerCost, NarrowingCeiling, TimeProfile, layer_costs, measure_time, narrowing_ceiling
+from lit.cost import LayerCost, TimeProfile, layer_costs, measure_time
 from lit.explain import ChannelGroup, channel_groups
 from lit.macs import count_params
 from lit.prune import CurvePoint, pruning_curve
@@ -109,12 +109,6 @@ def cached_costs(model_key: str, _opened: data.OpenedModel) -> tuple[list[LayerC
 def cached_time(model_key: str, _module, _example) -> TimeProfile:
     """ONNX Runtime's per-layer time of one model (the original or a pruned preview, by ``model_key``)."""
     return measure_time(_module, _example)
-
-
-@st.cache_resource(max_entries=6, show_spinner="Timing the narrowest networks a prune can leave…")
-def cached_ceiling(model_key: str, _module, _example) -> NarrowingCeiling | None:
-    """How fast the model runs with every prunable channel removed (``lit.cost.narrowing_ceiling``)."""
-    return narrowing_ceiling(_module, _example)
 
 
 @st.cache_data(max_entries=8, show_spinner="Computing the pruning curve…")

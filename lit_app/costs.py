@@ -69,9 +69,6 @@ def overview_section(opened: data.OpenedModel, rows: list[dict], profile: TimePr
     st.download_button("cost chart PNG", chart, "cost_per_layer.png", "image/png", on_click="ignore")
     if profile:
         _time_caption(profile, "this model")
-        ceiling = cache.cached_ceiling(opened.key, opened.loaded.module, cache.cached_model_graph(opened.key, opened).example)
-        if ceiling is not None:
-            st.caption(ceiling.sentence())
     else:
         _ask_for_time("Measure ONNX Runtime time per layer")
 

@@ -141,7 +141,6 @@ def test_overview_shows_each_layers_cost_and_time_on_demand(monkeypatch, costnet
     table = app.dataframe[0].value
     assert (table["ORT ms"] > 0).all() and table["ORT %"].sum() < 100
     assert any("ONNX Runtime time of this model" in c.value and "thread" in c.value for c in app.caption)
-    assert any(c.value.startswith("Narrowing ceiling: with every prunable channel removed") for c in app.caption)
     app.session_state["view"] = "Report"
     app.run()
     page = app.get("html")[0].proto.body
