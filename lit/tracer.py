@@ -22,6 +22,7 @@ from __future__ import annotations
 import functools
 import inspect
 import operator
+import threading
 
 import torch
 from torch import fx, nn
@@ -40,15 +41,22 @@ class ExampleTracer(fx.Tracer):
         self.culprit: str | None = None
         self._values: dict[fx.Node, object] = {}
         self._running = False
+        self._thread = threading.get_ident()
+
+    def _passing_through(self) -> bool:
+        """Whether a module call or attribute read is not the trace's: while it computes a value on the example,
+        or from another thread (fx patches ``nn.Module.__call__`` and ``__getattr__`` for the whole process, so
+        a forward another thread runs meanwhile, a viewer page's, would otherwise land in this graph)."""
+        return self._running or threading.get_ident() != self._thread
 
     def getattr(self, attr, attr_val, parameter_proxy_cache):
-        return attr_val if self._running else super().getattr(attr, attr_val, parameter_proxy_cache)
+        return attr_val if self._passing_through() else super().getattr(attr, attr_val, parameter_proxy_cache)
 
     def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
         return qualname in self.leaves or type(m) in self.leaf_types or super().is_leaf_module(m, qualname)
 
     def call_module(self, m, forward, args, kwargs):
-        if self._running:  # computing a value on the example: run the module, record nothing
+        if self._passing_through():  # run the module, record nothing
             return forward(*args, **kwargs)
         qualname = self.path_of_module(m)
         try:
