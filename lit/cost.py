@@ -173,6 +173,11 @@ def wall_ms(path: Path, feed: dict, threads: int, runs: int, warmup: int = 5) ->
     return paired({"run": lambda: session.run(None, feed)}, runs)["run"] * 1e3
 
 
+def _timing_threads(threads: int | None) -> int:
+    """The threads a timing runs on: those asked for, else this machine's cores up to 4."""
+    return threads or min(4, os.cpu_count() or 1)
+
+
 def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = None, runs: int = 30,
                  warmup: int = 5) -> TimeProfile:
     """Export ``model`` as ``lit export`` does (BatchNorm merged, folding on: what is deployed), run it
@@ -181,7 +186,7 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
     import onnx
     import onnxruntime as ort
 
-    threads = threads or min(4, os.cpu_count() or 1)
+    threads = _timing_threads(threads)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.onnx"
         export_deployed(model, example, path)
@@ -229,17 +234,25 @@ class NarrowingCeiling:
                 "past that, only removing operators helps")
 
 
+def _narrowest_plans(model: nn.Module, example: torch.Tensor,
+                     roundings: tuple[int, ...]) -> tuple[fx.GraphModule, dict[int, PrunePlan]]:
+    """One trace of ``model`` and, per rounding, the plan that removes every prunable channel class."""
+    from lit.graph import trace_for_channels
+    from lit.planner import Planner
+
+    planner = Planner(trace_for_channels(model, example))
+    every_class = set(planner.graph.prunable_classes())
+    return planner.gm, {r: planner.plan_removing(every_class, {}, r) for r in roundings}
+
+
 def narrowest(model: nn.Module, example: torch.Tensor, round_to: int = 1) -> nn.Module:
     """A copy of ``model`` with every prunable channel class removed, widths rounded up to ``round_to``: the
     narrowest network a prune can leave (same operators, meaningless weights: for timing only)."""
-    from lit.graph import trace_for_channels
-    from lit.planner import Planner
     from lit.surgery import apply
 
     with evaluating(model):
-        planner = Planner(trace_for_channels(model, example))
-        the_plan = planner.plan_removing(set(planner.graph.prunable_classes()), {}, round_to)
-        return apply(model, the_plan).eval()
+        _, plans = _narrowest_plans(model, example, (round_to,))
+        return apply(model, plans[round_to]).eval()
 
 
 def narrowing_ceiling(model: nn.Module, example: torch.Tensor, threads: int | None = None,
@@ -248,23 +261,25 @@ def narrowing_ceiling(model: nn.Module, example: torch.Tensor, threads: int | No
     narrowing the widths cannot make the model much faster than the fastest of them, which keeps every
     operator; past it, only removing operators can. None when no narrowest network can be exported."""
     from lit.errors import LitBug, LitError
-    from lit.macs import count_macs
+    from lit.macs import count_macs, plan_macs
+    from lit.surgery import apply
     from lit.timing import file_latencies
 
-    threads = threads or min(4, os.cpu_count() or 1)
+    threads = _timing_threads(threads)
     with evaluating(model), tempfile.TemporaryDirectory() as tmp:
-        paths, thin = {"model": Path(tmp) / "model.onnx"}, {}
+        gm, plans = _narrowest_plans(model, example, CEILING_ROUNDINGS)
+        paths = {"model": Path(tmp) / "model.onnx"}
         export_deployed(model, example, paths["model"])
-        for round_to in CEILING_ROUNDINGS:
-            candidate = narrowest(model, example, round_to)
+        for round_to, the_plan in plans.items():
+            path = Path(tmp) / f"{round_to}.onnx"
             try:  # a network a few channels wide, its weights meaningless, can fail the merge's own check
-                export_deployed(candidate, example, Path(tmp) / f"{round_to}.onnx")
+                export_deployed(apply(model, the_plan).eval(), example, path)
             except (LitError, LitBug):
                 continue
-            paths[round_to], thin[round_to] = Path(tmp) / f"{round_to}.onnx", candidate
-        if not thin:
+            paths[round_to] = path
+        if len(paths) == 1:
             return None
         times = file_latencies(paths, example, repeats, threads)
-        best = min(thin, key=times.get)
-        share = count_macs(trace(thin[best], example)) / max(1, count_macs(trace(model, example)))
+    best = min((r for r in paths if r != "model"), key=times.get)
+    share = plan_macs(gm, plans[best]) / max(1, count_macs(gm))
     return NarrowingCeiling(times["model"] * 1e3, times[best] * 1e3, best, share)

@@ -73,7 +73,6 @@ def test_time_is_attributed_to_every_layer():
     assert profile.threads == 1 and "onnxruntime" in profile.machine and profile.deployed_ms > 0
 
 
-
 def test_the_narrowest_network_keeps_every_operator_at_the_rounded_width():
     model, x = CostNet().eval(), torch.randn(SHAPE)
     thin = narrowest(model, x, round_to=1)
