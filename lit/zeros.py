@@ -7,6 +7,10 @@ every operand is, a concatenation or chunk moves the zeros with their channels. 
 such a channel multiply zero: the criterion (``lit.backtrace.Usage``) counts them as zero, so the
 channel is unused under the default criterion too. Anything not in these tables proves nothing: no
 channel is called zero that is not zero for every input.
+
+A module of any other class may say so itself: a method ``maps_zero_to_zero(shape) -> bool`` that is True
+only when, for inputs of ``shape``, every channel that is zero everywhere comes out zero everywhere (the
+ONNX importer's per-element and spatial ops answer it by running ONNX Runtime on zeros).
 """
 from __future__ import annotations
 
@@ -87,6 +91,8 @@ def _mask(gm: fx.GraphModule, node: fx.Node, zeros: dict, width: int) -> np.ndar
         if type(module) in _ZERO_TO_ZERO_MODULES and (not isinstance(module, nn.Hardtanh)
                                                       or module.min_val <= 0 <= module.max_val):
             return _input_mask(zeros, x, width)
+        if _declares_zero_to_zero(module, x):
+            return _input_mask(zeros, x, width)
         return None
     if node.op == "call_method" and node.target in _ZERO_TO_ZERO_METHODS:
         return _input_mask(zeros, x, width)
@@ -108,6 +114,18 @@ def _mask(gm: fx.GraphModule, node: fx.Node, zeros: dict, width: int) -> np.ndar
             return None
         return np.concatenate([_input_mask(zeros, t, w) for t, w in zip(tensors, widths)])
     return None
+
+
+def _declares_zero_to_zero(module: nn.Module, x) -> bool:
+    """The module's own ``maps_zero_to_zero(shape)`` (see the module docstring), for its one input."""
+    probe = getattr(module, "maps_zero_to_zero", None)
+    shape = output_shape(x) if isinstance(x, fx.Node) else None
+    if not callable(probe) or shape is None:
+        return False
+    try:
+        return bool(probe(tuple(shape)))
+    except Exception:  # a user's method that fails proves nothing
+        return False
 
 
 def _flattens_from_channels(gm: fx.GraphModule, node: fx.Node) -> bool:

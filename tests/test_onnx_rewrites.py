@@ -12,11 +12,16 @@ from lit.onnx.graph import OnnxGraph, constant_array
 from lit.onnx.prune import prune_onnx
 from lit.onnx.rewrites import (
     flatten_computed_reshapes,
+    float32_twin,
     fold_constants,
+    low_precision,
     normalize,
+    plain_fused_ops,
     remove_unused,
     sequence_splits,
+    share_equal_copies,
     static_shapes,
+    unshare_constants,
 )
 from lit.onnx.runtime import run_values
 
@@ -132,6 +137,82 @@ def test_remove_unused_drops_dead_nodes_and_initializers():
     text = f'{HEADER} g (float[N] x) => (float[N] y) {{ dead = Neg(x) dead2 = Add(dead, c) y = Relu(x) }}'
     cleaned = remove_unused(parse(text, c=np.ones(1, np.float32)))
     assert ops(cleaned) == ["Relu"] and not cleaned.graph.initializer
+
+
+def test_unshare_gives_every_reader_of_a_directly_shared_weight_its_own_copy_and_share_undoes_it():
+    """onnxslim / onnx-simplifier / ORT deduplicate equal tensors: two Convs read one weight directly."""
+    text = f'''{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 4, 6, 6] y) {{ h = Conv(x, w) y = Conv(h, w) }}'''
+    model = parse(text, w=rng.standard_normal((4, 4, 1, 1)).astype(np.float32))
+    unshared = unshare_constants(model)
+    readers = [n.input[1] for n in unshared.graph.node]
+    assert readers[0] == "w" and readers[1] != "w" and OnnxGraph(unshared).uses[readers[1]] == 1
+    assert np.array_equal(outputs(model, X)[0], outputs(unshared, X)[0])
+    assert [n.input[1] for n in model.graph.node] == ["w", "w"]  # the input proto is not changed
+    shared = share_equal_copies(unshared)  # nothing sliced them apart: one tensor again
+    assert [n.input[1] for n in shared.graph.node] == ["w", "w"] and len(shared.graph.initializer) == 1
+
+
+def test_a_shared_weight_is_pruned_for_one_reader_without_changing_the_other():
+    text = f'''{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 4, 6, 6] y) {{
+        a = Conv(x, w) b = Conv(x, w) h = Add(a, b) r = Relu(h) y = Conv(r, w) }}'''
+    w = rng.standard_normal((4, 4, 1, 1)).astype(np.float32)
+    w[1] = 0  # the stream's channel 1 is made zero by both a and b; the last conv reads it with w[:, 1] live
+    model = parse(text, w=w)
+    result = prune_onnx(model, (1, 4, 6, 6), threshold=1e-6)
+    kept = OnnxGraph(result.proto).constants
+    last = kept[result.proto.graph.node[-1].input[1]]
+    assert last.shape == (4, 3, 1, 1)  # channel 1 is dead at its producers: removed from the reader's copy
+    assert np.allclose(outputs(model, X)[0], outputs(result.proto, X)[0], atol=1e-5)
+
+
+def test_fused_conv_and_gemm_of_onnx_runtime_become_standard_ops():
+    text = '''<ir_version: 8, opset_import: ["" : 17, "com.microsoft" : 1]> g (float[N, 4, 6, 6] x, float[N, 4, 6, 6] z)
+        => (float[N, 4, 6, 6] y, float[N, 4, 6, 6] c, float[N, 3] g) {
+        y = com.microsoft.FusedConv <activation = "Relu", pads = [1, 1, 1, 1]> (x, w, b, z)
+        c = com.microsoft.FusedConv <activation = "Clip", activation_params = [0.0, 6.0], pads = [1, 1, 1, 1]> (x, w, b)
+        f = Flatten(c) p = ReduceMean <axes = [1], keepdims = 0> (c)
+        g = com.microsoft.FusedGemm <activation = "LeakyRelu", activation_alpha = 0.1, transB = 1> (f, m, mb) }'''
+    model = onnx.parser.parse_model(text)
+    model.graph.initializer.extend(numpy_helper.from_array(v, k) for k, v in {
+        "w": rng.standard_normal((4, 4, 3, 3)).astype(np.float32), "b": np.ones(4, np.float32),
+        "m": rng.standard_normal((3, 144)).astype(np.float32), "mb": np.ones(3, np.float32)}.items())
+    plain = plain_fused_ops(model)
+    assert all(n.domain in ("", "ai.onnx") for n in plain.graph.node)
+    assert {"Conv", "Gemm", "Add", "Relu", "Clip", "LeakyRelu"} <= set(ops(plain))
+    feeds = [X, rng.standard_normal(X.shape).astype(np.float32)]
+    import onnxruntime
+
+    def run(m):
+        session = onnxruntime.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+        return session.run(None, {"x": feeds[0], "z": feeds[1]})
+    for a, b in zip(run(model), run(plain)):
+        assert np.allclose(a, b, atol=1e-5)
+
+
+def test_a_float16_file_is_planned_in_float32_and_pruned_in_float16():
+    from onnxconverter_common import float16
+
+    model = _pieces_file("a, b = Split <axis = 1> (h, sizes)")
+    half = float16.convert_float_to_float16(model, keep_io_types=True)
+    assert low_precision(half) == "float16" and low_precision(model) is None
+    twin = float32_twin(half)
+    assert low_precision(twin) is None and len(twin.graph.node) == len(half.graph.node)
+    assert np.allclose(outputs(twin, X)[0], outputs(half, X)[0], rtol=1e-2, atol=1e-2)
+    result = prune_onnx(half, (1, 4, 6, 6), threshold=1e-6)
+    pruned = OnnxGraph(result.proto).constants
+    assert pruned["w0"].shape[0] == 5 and pruned["w0"].dtype == np.float16  # pruned, still float16
+    assert "float16" in result.result.proved_in
+    assert np.allclose(outputs(half, X)[0], outputs(result.proto, X)[0], atol=1e-2)
+
+
+def test_nothing_to_remove_writes_the_file_as_given():
+    model = _pieces_file("a, b = Split <axis = 1> (h, sizes)")
+    for tensor in model.graph.initializer:  # revive the planted zeros
+        if tensor.name in ("wa", "wb"):
+            tensor.CopyFrom(numpy_helper.from_array(np.ones(numpy_helper.to_array(tensor).shape, np.float32), tensor.name))
+    result = prune_onnx(model, (1, 4, 6, 6), threshold=1e-6)
+    assert not result.result.plan.removes_anything
+    assert result.proto.SerializeToString() == model.SerializeToString()
 
 
 def _pieces_file(split_text: str) -> onnx.ModelProto:

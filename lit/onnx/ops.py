@@ -81,11 +81,23 @@ class OnnxOp(nn.Module):
         return results[0] if self.outputs == 1 else tuple(results)
 
 
-class OnnxPointwise(OnnxOp):
+class _ChannelWise(OnnxOp):
+    """An ONNX node that computes each channel from that channel alone."""
+
+    def maps_zero_to_zero(self, shape: tuple[int, ...]) -> bool:
+        """Whether a channel that is zero everywhere stays zero (lit.zeros): each channel is computed from
+        itself alone, so running the node on an all-zero input of ``shape`` answers it for every channel."""
+        if len(self.variable) != 1 or self.outputs != 1:
+            return False
+        result = self(torch.zeros(shape))
+        return isinstance(result, torch.Tensor) and result.shape[:2] == shape[:2] and not bool(result.any())
+
+
+class OnnxPointwise(_ChannelWise):
     """An ONNX node that maps every element on its own (an activation, arithmetic with a scalar)."""
 
 
-class OnnxSpatial(OnnxOp):
+class OnnxSpatial(_ChannelWise):
     """An ONNX node over the dims after the channels (a pool, Resize, Pad of the spatial dims)."""
 
 

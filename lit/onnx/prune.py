@@ -20,12 +20,15 @@ from lit.errors import LitBug, LitError, first_line
 from lit.onnx.graph import OnnxGraph
 from lit.onnx.importer import ImportedOnnx, import_onnx
 from lit.onnx.ops import ChannelPieces, onnx_rules
-from lit.onnx.rewrites import normalize, remove_unused
+from lit.onnx.rewrites import float32_twin, low_precision, normalize, remove_unused, share_equal_copies
 from lit.onnx.runtime import run_values
 from lit.prune import PruneResult, prune
 from lit.self_check import SELF_CHECK_TOLERANCE, masked_original
 
 IMPORT_TOLERANCE = 1e-4  # the imported torch graph against ONNX Runtime, of the largest output
+# the proof's tolerance (pruned file vs masked original, of the largest value) by the file's float type: removing
+# zero channels changes the order of a sum, which float16 rounds to ~1e-3
+PROOF_TOLERANCE = {None: SELF_CHECK_TOLERANCE, "float16": 1e-2}
 
 
 @dataclass
@@ -61,14 +64,20 @@ def weight_count(proto) -> int:
 
 
 def set_constant(proto, name: str, array: np.ndarray) -> None:
+    """Replace constant ``name``'s value, kept in the element type the file stores it in (float16 stays
+    float16 when the values come from a float32 plan)."""
     from onnx import helper, numpy_helper
 
     for k, init in enumerate(proto.graph.initializer):
         if init.name == name:
+            array = array.astype(helper.tensor_dtype_to_np_dtype(init.data_type), copy=False)
             proto.graph.initializer[k].CopyFrom(numpy_helper.from_array(array, name))
             return
     for node in proto.graph.node:
         if node.op_type == "Constant" and node.output and node.output[0] == name:
+            stored = next((a.t.data_type for a in node.attribute if a.name == "value"), None)
+            if stored is not None:
+                array = array.astype(helper.tensor_dtype_to_np_dtype(stored), copy=False)
             del node.attribute[:]
             node.attribute.add().CopyFrom(helper.make_attribute("value", numpy_helper.from_array(array)))
             return
@@ -175,7 +184,7 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
         first, second = (int(v) for v in view.constants[shape_name])
         set_constant(out, shape_name, np.array([first, -1 if second == -1 else sizes[value]], dtype=np.int64))
     del out.graph.value_info[:]  # intermediate shapes changed; ORT infers them again
-    return remove_unused(out)
+    return share_equal_copies(remove_unused(out))
 
 
 def proof_values(proto, layer_tensors: set[str]) -> list[str]:
@@ -262,20 +271,27 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     except Exception as exc:  # onnxruntime raises its own untyped errors (Fail, InvalidArgument, ...)
         raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)} ({first_line(exc)})") from exc
     work = normalize(proto, shape)  # constants folded, computed flattens as Flatten (lit.onnx.rewrites)
-    layer_tensors = _layer_tensors(work, import_onnx(work, shape))
-    values = proof_values(work, layer_tensors)
-    imported = import_onnx(work, shape, values)  # its outputs: what the proofs compare
+    precision = low_precision(work)
+    planned = float32_twin(work) if precision else work  # what LIT plans on: the file's graph in float32
+    layer_tensors = _layer_tensors(planned, import_onnx(planned, shape))
+    values = proof_values(planned, layer_tensors)
+    imported = import_onnx(planned, shape, values)  # its outputs: what the proofs compare
     original = run_values(proto, inputs, values)
+    planned_inputs = [x.astype(np.float32) if x.dtype == np.float16 else x for x in inputs]  # the twin's input type
+    reference = run_values(planned, planned_inputs[:1], values) if precision else original[:1]
     try:
-        mine = _run_imported(imported, inputs[0], values)
+        mine = _run_imported(imported, planned_inputs[0], values)
     except Exception as exc:  # the imported graph runs ops of every kind: any failure means the import is wrong
         raise LitError(f"LIT's ONNX import cannot run this file ({first_line(exc)})") from exc
-    if worst_change(original[:1], [mine]) > IMPORT_TOLERANCE:
-        raise LitError(f"LIT's ONNX import does not reproduce this file (off by {worst_change(original[:1], [mine]):.1e} of "
+    if worst_change(reference, [mine]) > IMPORT_TOLERANCE:
+        raise LitError(f"LIT's ONNX import does not reproduce this file (off by {worst_change(reference, [mine]):.1e} of "
                        "the largest value); not pruned")
-    example = torch.from_numpy(inputs[0])
+    example = torch.from_numpy(planned_inputs[0])
     result = prune(imported.module, example, threshold, round_to, target_macs, target_params, criterion,
                    rules=onnx_rules())
+    if not result.plan.removes_anything:  # the file as given, byte for byte: nothing to write back or prove
+        result = replace(result, max_output_change=0.0, self_check_error=0.0, proved_in="ONNX Runtime (file unchanged)")
+        return OnnxPruneResult(proto, result, weight_count(proto), weight_count(proto))
     pruned = write_back(work, imported, result.model, example)
     masked = write_back(work, imported, masked_original(imported.module, result.plan), example)
     try:
@@ -283,12 +299,15 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     except Exception as exc:  # onnxruntime's untyped errors: a pruned file it cannot run is LIT's bug
         raise LitBug(f"ONNX Runtime cannot run the pruned file ({first_line(exc)}); nothing written") from exc
     error = worst_change(run_values(masked, inputs, values), got)
-    if not error <= SELF_CHECK_TOLERANCE:
+    tolerance = PROOF_TOLERANCE[precision]
+    if not error <= tolerance:
         raise LitBug(f"self-check failed: the pruned ONNX file differs from the masked original by {error:.2e} of "
-                     "the largest value in ONNX Runtime; nothing written")
+                     f"the largest value in ONNX Runtime (allowed {tolerance:.0e} in {precision or 'float32'}); "
+                     "nothing written")
     change = worst_change(original, got)
     shapes_kept = [a.shape for a in run_values(proto, inputs, outputs)[1]] == [a.shape for a in run_values(pruned, inputs, outputs)[1]]
     if not shapes_kept:
         raise LitBug("the pruned ONNX file's outputs changed shape; nothing written")
-    result = replace(result, max_output_change=change, self_check_error=error, proved_in="ONNX Runtime")
+    where = f"ONNX Runtime, {precision} (to {tolerance:.0e})" if precision else "ONNX Runtime"
+    result = replace(result, max_output_change=change, self_check_error=error, proved_in=where)
     return OnnxPruneResult(pruned, result, weight_count(proto), weight_count(pruned))
