@@ -9,8 +9,8 @@ that makes the rewrite exact, the rewrite (tests/test_onnx_rewrites.py has a tes
 proof compares against the file as given.
 
 - ``plain_fused_ops``: ONNX Runtime's offline-optimized files hold ``com.microsoft.FusedConv`` and
-  ``FusedGemm``, a Conv or Gemm with an activation (and FusedConv's optional sum) in one node; each is
-  written back as the standard ops it stands for;
+  ``FusedGemm``, a Conv or Gemm with an activation (and FusedConv's optional sum) in one node, and
+  ``QuickGelu``; each is written back as the standard ops it stands for;
 - ``static_shapes``: ``Shape(x)`` (or one element of it, ``Gather(Shape(x), k)``) over dims that
   shape inference gives as numbers in the file as written (the batch stays symbolic where it is)
   becomes a Constant: the file computes that number already (a chunk's split point from the channel
@@ -131,19 +131,35 @@ def _activation_nodes(node, x: str, y: str, opset: int) -> list | None:
     return None
 
 
+def _quick_gelu_nodes(node) -> list:
+    """com.microsoft.QuickGelu(x) = x * Sigmoid(alpha * x) (alpha 1.702 unless given), in standard ops."""
+    from onnx import helper, numpy_helper
+
+    alpha = next((a.f for a in node.attribute if a.name == "alpha"), 1.702)
+    x, y = node.input[0], node.output[0]
+    scale = helper.make_node("Constant", [], [f"{y}.lit_alpha"], value=numpy_helper.from_array(np.array(alpha, np.float32)))
+    return [scale, helper.make_node("Mul", [x, scale.output[0]], [f"{y}.lit_scaled"]),
+            helper.make_node("Sigmoid", [f"{y}.lit_scaled"], [f"{y}.lit_gate"]),
+            helper.make_node("Mul", [x, f"{y}.lit_gate"], [y], name=node.name)]
+
+
 def plain_fused_ops(proto):
-    """Pattern: ``com.microsoft.FusedConv`` (y = act(Conv(x, w, b) + z)) or ``FusedGemm`` (y = act(Gemm(a, b,
-    c))). Check: the activation is one of ONNX's own (Relu, Tanh, Sigmoid, LeakyRelu, HardSigmoid, Clip) or
+    """Pattern: ``com.microsoft.FusedConv`` (y = act(Conv(x, w, b) + z)), ``FusedGemm`` (y = act(Gemm(a, b,
+    c))) or ``QuickGelu`` (y = x * Sigmoid(alpha * x)). Check: the activation is one of ONNX's own (Relu, Tanh, Sigmoid, LeakyRelu, HardSigmoid, Clip) or
     none. Rewrite: the standard Conv or Gemm with the node's other attributes, an Add of z, the activation."""
     from onnx import helper
 
-    fused = [k for k, n in enumerate(proto.graph.node) if n.domain == "com.microsoft" and n.op_type in FUSED_OPS]
+    fused = [k for k, n in enumerate(proto.graph.node)
+             if n.domain == "com.microsoft" and (n.op_type in FUSED_OPS or n.op_type == "QuickGelu")]
     if not fused:
         return proto
     opset = OnnxGraph(proto).opset
     out, rewritten = _copy(proto), {}
     for k in fused:
         node = out.graph.node[k]
+        if node.op_type == "QuickGelu":
+            rewritten[k] = _quick_gelu_nodes(node)
+            continue
         y, inner = node.output[0], f"{node.output[0]}.lit_linear"
         inputs = list(node.input)
         extra = inputs[3] if node.op_type == "FusedConv" and len(inputs) > 3 and inputs[3] else None

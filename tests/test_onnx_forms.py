@@ -1,0 +1,96 @@
+"""Issue 36: one model, one answer, whichever ONNX form it comes in. Random networks (tests/random_nets.py)
+are exported, then rewritten the ways users' files are: onnxslim (what Ultralytics' export(simplify=True)
+runs), onnx-simplifier, ONNX Runtime's offline optimization at BASIC and EXTENDED, and float16
+(onnxconverter-common, keep_io_types). Each form prunes exactly (ONNX Runtime proof) and removes what the
+plain export removes, or is refused as bad input; never an internal error."""
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from lit.errors import LitBug, LitError
+from lit.onnx.prune import prune_onnx
+from lit.onnx.runtime import run_values
+
+import random_nets
+
+onnxslim = pytest.importorskip("onnxslim")
+onnxsim = pytest.importorskip("onnxsim")
+float16 = pytest.importorskip("onnxconverter_common.float16")
+
+
+def _slim(proto, path):
+    return onnxslim.slim(proto)
+
+
+def _simplify(proto, path):
+    simplified, ok = onnxsim.simplify(proto)
+    assert ok
+    return simplified
+
+
+def _ort(level):
+    def optimize(proto, path):
+        import onnxruntime
+
+        options = onnxruntime.SessionOptions()
+        options.graph_optimization_level = level
+        options.optimized_model_filepath = str(path)
+        onnxruntime.InferenceSession(proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
+        return onnx.load(str(path))
+    return optimize
+
+
+def _half(proto, path):
+    return float16.convert_float_to_float16(proto, keep_io_types=True)
+
+
+def _forms():
+    import onnxruntime
+
+    levels = onnxruntime.GraphOptimizationLevel
+    return {"onnxslim": _slim, "onnxsim": _simplify, "ort-basic": _ort(levels.ORT_ENABLE_BASIC),
+            "ort-extended": _ort(levels.ORT_ENABLE_EXTENDED), "float16": _half}
+
+
+def _plain(seed: int, path):
+    model = random_nets.build(seed, 8)
+    x = random_nets.example(seed)[:1]
+    torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17, input_names=["input"],
+                      dynamic_axes={"input": {0: "batch"}})
+    return onnx.load(str(path))
+
+
+def _removed(result) -> float:
+    return 1 - result.weights_after / result.weights_before
+
+
+def _outcome(proto):
+    try:
+        return prune_onnx(proto, None, threshold=1e-6)
+    except LitBug as exc:  # an internal error: the test's failure
+        pytest.fail(f"internal error: {exc}")
+    except LitError:  # refused as bad input, with its reason: allowed
+        return None
+
+
+@pytest.mark.parametrize("seed", [1, 3, 5])  # seeds whose plain export loses 6-50% of its weights
+def test_every_form_of_a_random_network_prunes_like_the_plain_export(tmp_path, seed):
+    plain = _plain(seed, tmp_path / "plain.onnx")
+    reference = _outcome(plain)
+    assert reference is not None and _removed(reference) > 0.05
+    sample = np.random.default_rng(seed).standard_normal((2, 3, random_nets.SIZE, random_nets.SIZE)).astype(np.float32)
+    pruned_forms = 0
+    for name, rewrite in _forms().items():
+        form = rewrite(plain, tmp_path / f"{name}.onnx")
+        result = _outcome(form)
+        if result is None:  # refused with a reason (onnxconverter-common writes some files ORT cannot load)
+            continue
+        pruned_forms += 1
+        tolerance = 2e-2 if name == "float16" else 1e-4
+        before, after = (run_values(p, [sample], [o.name for o in p.graph.output])[0][0] for p in (form, result.proto))
+        assert np.abs(before - after).max() <= tolerance * max(1.0, np.abs(before).max()), name
+        assert abs(_removed(result) - _removed(reference)) <= 0.02, (name, _removed(result), _removed(reference))
+    assert pruned_forms >= 4
