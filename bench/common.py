@@ -1,5 +1,5 @@
 """Shared by the benchmarks: the default SHG with trained-looking statistics, planted dead channels.
-Paired timing is lit.timing.paired; timing sessions are lit.onnx.io.ort_session(..., optimize, threads)."""
+Paired timing is lit.cost.timing.paired; timing sessions are lit.onnx.io.ort_session(..., optimize, threads)."""
 from __future__ import annotations
 
 import torch

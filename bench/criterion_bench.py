@@ -1,4 +1,4 @@
-"""A.4 against bn-scale (lit.criteria): PCKh@0.5 right after pruning to the same MACs, no fine-tuning.
+"""A.4 against bn-scale (lit.plan.criteria): PCKh@0.5 right after pruning to the same MACs, no fine-tuning.
 
     python bench/criterion_bench.py [MODEL ...] [--budgets 0.5,0.3] [--samples 400]
 
@@ -18,7 +18,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from lit import EXAMPLE_MODEL, load, prune  # noqa: E402
-from lit.criteria import CRITERIA  # noqa: E402
+from lit.plan.criteria import CRITERIA  # noqa: E402
 
 from examples.evaluate import VALIDATION_SEED, evaluate  # noqa: E402
 from examples.synthetic_pose import batch  # noqa: E402

@@ -14,10 +14,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from lit.checkpoint import save_model_checkpoint
-from lit.load import load
+from lit.cost.inspection import analyze
+from lit.formats.checkpoint import save_model_checkpoint
+from lit.formats.load import load
 from lit.models.hourglass import StackedHourglass
-from lit.report import analyze
 
 
 def rss_peak_reset() -> int:

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import torch
 
-from lit.merge import merge_batchnorm
+from lit.apply.batchnorm_merge import merge_batchnorm
+from lit.cost.timing import paired
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE
 from lit.onnx.io import export, ort_session, parity_check
-from lit.timing import paired
 
 from common import randomized_shg
 

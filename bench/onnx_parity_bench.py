@@ -27,7 +27,7 @@ import yolo_models  # noqa: E402
 
 import lit  # noqa: E402
 from lit.errors import LitBug, LitError  # noqa: E402
-from lit.onnx.prune import prune_onnx  # noqa: E402
+from lit.onnx.prune_file import prune_onnx  # noqa: E402
 
 from model_zoo import ZOO, import_vision, plant_dead_channels, randomize_norms  # noqa: E402
 

@@ -33,16 +33,16 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from lit.cost.timing import paired  # noqa: E402
 from lit.onnx.io import ort_session  # noqa: E402
-from lit.onnx.prune import onnx_input_shape, prune_onnx, weight_count  # noqa: E402
-from lit.timing import paired  # noqa: E402
+from lit.onnx.prune_file import onnx_input_shape, prune_onnx, weight_count  # noqa: E402
 
 import model_zoo  # noqa: E402
 
 
 def channels(proto) -> int:
     """Output channels of every Conv, ConvTranspose and Gemm/MatMul by a constant."""
-    from lit.onnx.graph import OnnxGraph
+    from lit.onnx.access import OnnxGraph
 
     constants = OnnxGraph(proto).constants
     total = 0

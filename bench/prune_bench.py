@@ -14,11 +14,11 @@ import time
 
 import torch
 
-from lit.macs import count_macs, count_params
+from lit.apply.pruning import prune
+from lit.cost.timing import ort_latencies
+from lit.graph.tracing import trace
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE
-from lit.prune import prune
-from lit.timing import ort_latencies
-from lit.trace import trace
+from lit.plan.macs import count_macs, count_params
 
 from common import plant_dead_channels, randomized_shg
 

@@ -35,8 +35,8 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import lit  # noqa: E402
 from bench.sparsity_tasks import Task, digits_task, learning_rate, make_optimizer, pose_task, seeded  # noqa: E402
-from lit.graph import trace_for_channels  # noqa: E402
-from lit.macs import count_macs  # noqa: E402
+from lit.graph.channel_graph import trace_for_channels  # noqa: E402
+from lit.plan.macs import count_macs  # noqa: E402
 
 TP_SHARE = 0.6  # Torch-Pruning: the share of the steps under its regularization before the prune
 

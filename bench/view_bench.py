@@ -26,7 +26,7 @@ import torch
 from playwright.sync_api import sync_playwright
 
 from lit import EXAMPLE_MODEL
-from lit.checkpoint import save_model_checkpoint
+from lit.formats.checkpoint import save_model_checkpoint
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
 
 SETTLED = """() => document.querySelectorAll('[data-stale="true"]').length === 0

@@ -29,12 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 import yolo_models  # noqa: E402
 
 import lit  # noqa: E402
+from lit.apply.pruning import prune_planned  # noqa: E402
 from lit.errors import LitBug, LitError  # noqa: E402
-from lit.graph import trace_for_channels  # noqa: E402
+from lit.graph.channel_graph import trace_for_channels  # noqa: E402
 from lit.modes import evaluating  # noqa: E402
 from lit.onnx.io import export_deployed  # noqa: E402
-from lit.planner import Planner  # noqa: E402
-from lit.prune import prune_planned  # noqa: E402
+from lit.plan.planner import Planner  # noqa: E402
 
 ATTENTION = ("Attn", "Attention", "PSA", "AIFI", "Transformer", "Decoder", "A2C2f")
 
@@ -89,7 +89,7 @@ def tied_to_live(planner: Planner, planted: dict[str, list[int]], keep: dict[str
 
 
 def float64_change(model, pruned, x) -> float:
-    from lit.outputs import max_relative_change
+    from lit.apply.outputs import max_relative_change
 
     with torch.no_grad():
         return max_relative_change(copy.deepcopy(model).double()(x.double()), copy.deepcopy(pruned).double()(x.double()))
@@ -97,8 +97,8 @@ def float64_change(model, pruned, x) -> float:
 
 def latency(name: str) -> str:
     """Paired ORT latency of the planted and pruned model, both exported as ``lit export`` writes them."""
+    from lit.cost.timing import paired
     from lit.onnx.runtime import ort_session
-    from lit.timing import paired
 
     model = yolo_models.build(name)
     shape = (1, 3, 640, 640)

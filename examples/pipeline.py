@@ -24,15 +24,15 @@ import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from lit.load import load  # noqa: E402
-from lit.macs import count_macs, count_params  # noqa: E402
-from lit.merge import merge_batchnorm  # noqa: E402
+from lit.apply.batchnorm_merge import merge_batchnorm  # noqa: E402
+from lit.apply.pruning import prune  # noqa: E402
+from lit.cost.inspection import analyze  # noqa: E402
+from lit.cost.timing import ort_latencies  # noqa: E402
+from lit.formats.load import load  # noqa: E402
+from lit.graph.tracing import trace  # noqa: E402
 from lit.onnx.io import export, parity_check  # noqa: E402
+from lit.plan.macs import count_macs, count_params  # noqa: E402
 from lit.presentation import summary_lines  # noqa: E402
-from lit.prune import prune  # noqa: E402
-from lit.report import analyze  # noqa: E402
-from lit.timing import ort_latencies  # noqa: E402
-from lit.trace import trace  # noqa: E402
 
 from examples.evaluate import VALIDATION_SEED, evaluate, plot_curves  # noqa: E402
 from examples.synthetic_pose import batch  # noqa: E402

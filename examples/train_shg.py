@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from lit.checkpoint import save_model_checkpoint  # noqa: E402
+from lit.formats.checkpoint import save_model_checkpoint  # noqa: E402
 from lit.models.hourglass import StackedHourglass  # noqa: E402
 from lit.sparsity import ChannelSparsity  # noqa: E402
 

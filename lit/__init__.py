@@ -14,34 +14,33 @@ The public API (the CLI is a thin layer over it)::
     lit.register_rule(MyScale, lit.rules.per_channel_module)  # teach LIT a module of your own
     print(lit.explain(model, example))                   # each node's channel classes and why kept
 
-`lit.prune`, `lit.merge`, `lit.load` and `lit.explain` are the functions; their modules are still
-importable (`from lit.prune import prune_planned`), but `import lit.prune as m` binds the function.
+`lit.prune`, `lit.merge`, `lit.load` and `lit.explain` are the functions; the code lives in stage packages
+(docs/design.md, "Layers of the code"): lit.formats, lit.graph, lit.rules, lit.plan, lit.apply, lit.cost,
+lit.onnx, lit.sparsity.
 Every call leaves the caller's model as it was: weights, buffers, hooks and mode.
 """
 
 __version__ = "0.1.0"
 
-# The functions named like their modules (lit.load, lit.prune, lit.merge) are bound after the modules
-# are imported, so `lit.prune` is always the function; the modules stay importable as lit.prune etc.
 from lit.api import EXAMPLE_MODEL, analyze, check_onnx  # noqa: E402
-from lit.architecture import build_architecture, with_architecture  # noqa: E402
-from lit.checkpoint import save_model_checkpoint as save_checkpoint  # noqa: E402
+from lit.apply.batchnorm_merge import MergeResult  # noqa: E402
+from lit.apply.batchnorm_merge import merge_batchnorm as merge
+from lit.apply.pruning import PruneResult, prune  # noqa: E402
+from lit.apply.self_check import SelfCheck  # noqa: E402
+from lit.apply.surgery import apply_plan  # noqa: E402
+from lit.cost.inspection import LayerReport  # noqa: E402
 from lit.errors import CheckFailed, LitBug, LitError  # noqa: E402
-from lit.explain import Explanation, explain  # noqa: E402
-from lit.load import LoadedModel, load  # noqa: E402
-from lit.macs import count_params  # noqa: E402
-from lit.merge import MergeResult  # noqa: E402
-from lit.merge import merge_batchnorm as merge
+from lit.formats.checkpoint import save_model_checkpoint as save_checkpoint  # noqa: E402
+from lit.formats.load import LoadedModel, load  # noqa: E402
+from lit.formats.user_code import build_architecture, with_architecture  # noqa: E402
 from lit.onnx.io import OutputComparison  # noqa: E402
 from lit.onnx.io import export as export_onnx
-from lit.plan import PrunePlan  # noqa: E402
-from lit.prune import PruneResult, prune  # noqa: E402
-from lit.report import LayerReport  # noqa: E402
+from lit.plan.explain import Explanation, explain  # noqa: E402
+from lit.plan.macs import count_params  # noqa: E402
+from lit.plan.prune_plan import PrunePlan  # noqa: E402
 from lit.rules import register_rule  # noqa: E402
-from lit.self_check import SelfCheck  # noqa: E402
 from lit.significance import Significance, significance  # noqa: E402
 from lit.sparsity import ChannelSparsity, SparsitySummary  # noqa: E402
-from lit.surgery import apply_plan  # noqa: E402
 
 __all__ = [
     "__version__", "EXAMPLE_MODEL",

@@ -7,11 +7,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from lit.layers import layers_of_module
-from lit.load import LoadedModel, load
+from lit.cost.inspection import LayerReport, require_layers
+from lit.cost.inspection import analyze as analyze_layers
+from lit.formats.load import LoadedModel, load
+from lit.formats.weighted_layers import layers_of_module
 from lit.onnx.io import OutputComparison, parity_check
-from lit.report import LayerReport, require_layers
-from lit.report import analyze as analyze_layers
 from lit.significance import DEFAULT_THRESHOLD
 
 EXAMPLE_MODEL = Path(__file__).resolve().parent / "data" / "example_shg.pt"  # the bundled trained SHG

@@ -11,9 +11,9 @@ import traceback
 from pathlib import Path
 
 from lit import __version__, commands
-from lit.criteria import CRITERIA
 from lit.errors import CheckFailed, LitBug, LitError, first_line
-from lit.planner import DEFAULT_ROUND_TO
+from lit.plan.criteria import CRITERIA
+from lit.plan.planner import DEFAULT_ROUND_TO
 from lit.significance import DEFAULT_THRESHOLD
 
 VERSION_LINE = f"lit {__version__} (layer-inspection-tool: the Layer Inspection Tool for CNNs, not LLVM's lit)"
@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the same for the parameter count")
     p.add_argument("--criterion", choices=CRITERIA, default="a4",
                    help="channel importance: a4 (the reader's weights, default) or bn-scale (times the BatchNorm "
-                        "scale of what flows in, network slimming); see lit/criteria.py")
+                        "scale of what flows in, network slimming); see lit/plan/criteria.py")
     _json_flag(p)
     p.set_defaults(run=commands.run_prune)
 

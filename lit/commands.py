@@ -15,11 +15,11 @@ from lit.errors import CheckFailed, LitError, first_line
 
 def _load(args):
     """Load MODEL; with --arch, the user's code builds the model and the file fills it."""
-    from lit.load import load
+    from lit.formats.load import load
 
     loaded = load(args.model, args.trust_pickle)
     if getattr(args, "arch", None):
-        from lit.architecture import attach_architecture
+        from lit.formats.user_code import attach_architecture
 
         return attach_architecture(loaded, args.arch, args.arch_kwargs, args.arch_plan)
     if getattr(args, "arch_plan", None) or getattr(args, "arch_kwargs", None):
@@ -29,8 +29,8 @@ def _load(args):
 
 def _open_module(args, command: str, need_example: bool = True):
     """Load MODEL, insist on an architecture, refuse NaN/Inf weights, and make the example input."""
-    from lit.load import refuse_nonfinite, require_module
-    from lit.trace import example_input
+    from lit.formats.load import refuse_nonfinite, require_module
+    from lit.graph.tracing import example_input
 
     loaded = _load(args)
     module = require_module(loaded, command)
@@ -48,7 +48,7 @@ def _reporter(args):
 
 
 def _write_json(args, document: dict) -> None:
-    from lit.fileio import atomic_write_text, check_output
+    from lit.formats.atomic import atomic_write_text, check_output
 
     if args.json == "-":
         print(json.dumps(document))
@@ -68,8 +68,8 @@ class _Pruned:
 
 
 def run_prune(args) -> int:
-    from lit.fileio import atomic_write_text, check_output, derived_path
-    from lit.planner import check_round_to
+    from lit.formats.atomic import atomic_write_text, check_output, derived_path
+    from lit.plan.planner import check_round_to
     from lit.presentation import summary_lines, to_json
     from lit.significance import check_threshold
 
@@ -103,7 +103,7 @@ def run_prune(args) -> int:
 
 
 def _prune_torch_file(args, out, say) -> _Pruned:
-    from lit.prune import prune
+    from lit.apply.pruning import prune
 
     loaded, module, example, shape = _open_module(args, "prune")
     result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params, args.criterion)
@@ -122,7 +122,7 @@ def _prune_torch_file(args, out, say) -> _Pruned:
 
 def _pruned_companions(loaded, the_plan, example, say) -> dict:
     """The container's other copies of the model (an EMA), pruned with the same plan."""
-    from lit.prune import prune_alike
+    from lit.apply.pruning import prune_alike
 
     found = {}
     for key, companion in loaded.companions().items():
@@ -133,8 +133,8 @@ def _pruned_companions(loaded, the_plan, example, say) -> dict:
 
 def _save_like_source(loaded, model, out, shape, meta, companions, say) -> None:
     """Write ``model`` as the same kind of file as the source (its container, dtype and other copies too)."""
-    from lit.checkpoint import save, save_like
-    from lit.load import is_optimizer_state
+    from lit.formats.checkpoint import save, save_like
+    from lit.formats.load import is_optimizer_state
 
     if loaded.container is None and loaded.dtype is None:
         save_like(loaded.kind, model, out, shape, meta)
@@ -152,8 +152,8 @@ def _require_onnx_output(out) -> None:
 
 def _prune_onnx_file(args, out, say) -> _Pruned:
     """`lit prune MODEL.onnx`: the same report, a pruned ONNX file proved in ONNX Runtime."""
-    from lit.fileio import atomic_write
-    from lit.onnx.prune import prune_onnx
+    from lit.formats.atomic import atomic_write
+    from lit.onnx.prune_file import prune_onnx
 
     _require_onnx_output(out)
     loaded = _load(args)  # external data beside the file is read in (and checked); the output is one file
@@ -165,8 +165,8 @@ def _prune_onnx_file(args, out, say) -> _Pruned:
 
 
 def run_merge(args) -> int:
-    from lit.fileio import check_output, derived_path
-    from lit.merge import merge_batchnorm
+    from lit.apply.batchnorm_merge import merge_batchnorm
+    from lit.formats.atomic import check_output, derived_path
 
     say = _reporter(args)
     out = args.output or derived_path(args.model, "merged")
@@ -192,8 +192,8 @@ def run_merge(args) -> int:
 
 def _merge_onnx_file(args, out, say) -> int:
     """`lit merge MODEL.onnx`: BatchNormalization folded into the Conv before it, in the file."""
-    from lit.fileio import atomic_write
-    from lit.onnx.merge import merge_onnx
+    from lit.formats.atomic import atomic_write
+    from lit.onnx.merge_file import merge_onnx
 
     _require_onnx_output(out)
     result = merge_onnx(_load(args).onnx_model, args.input_shape)
@@ -217,7 +217,7 @@ def _print_merge(result, say=print) -> None:
 
 
 def run_export(args) -> int:
-    from lit.fileio import check_output, derived_path
+    from lit.formats.atomic import check_output, derived_path
     from lit.onnx.io import export, export_deployed
 
     out = args.output or derived_path(args.model, "merged" if not args.no_merge else "unmerged", ".onnx")
@@ -238,8 +238,8 @@ def run_export(args) -> int:
 
 
 def run_check(args) -> int:
+    from lit.graph.tracing import require_shape
     from lit.onnx.io import parity_check
-    from lit.trace import require_shape
 
     if args.samples < 1:
         raise LitError("--samples must be at least 1")
@@ -248,7 +248,7 @@ def run_check(args) -> int:
     if not args.onnx.exists():
         raise LitError(f"{args.onnx}: no such file")
     if args.model.suffix.lower() == ".onnx":  # two ONNX files: the first is the reference
-        from lit.onnx.prune import onnx_input_shape
+        from lit.onnx.prune_file import onnx_input_shape
 
         reference = _load(args).onnx_model
         module, shape = reference, args.input_shape or onnx_input_shape(reference, None)
@@ -280,7 +280,7 @@ def run_check(args) -> int:
 
 
 def run_view(args) -> int:
-    from lit.load import load
+    from lit.formats.load import load
 
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         print(f"warning: binding {args.host}: anyone who can reach this address can open the viewer "
@@ -296,7 +296,7 @@ def run_view(args) -> int:
         arch = {"spec": args.arch, "kwargs": args.arch_kwargs,
                 "plan": str(args.arch_plan.resolve()) if args.arch_plan else None,
                 "input_shape": list(args.input_shape) if args.input_shape else None}
-        from lit.architecture import attach_architecture
+        from lit.formats.user_code import attach_architecture
 
         # fail here, with exit 2, before any server starts
         attach_architecture(load(args.model, args.trust_pickle), arch["spec"], arch["kwargs"], arch["plan"])
@@ -331,8 +331,8 @@ def _read_inputs(path: Path):
 
 
 def run_inspect(args) -> int:
-    from lit.fileio import atomic_write_text, check_output
-    from lit.report import analyze, format_table, require_layers, to_json
+    from lit.cost.inspection import analyze, format_table, require_layers, to_json
+    from lit.formats.atomic import atomic_write_text, check_output
     from lit.significance import check_threshold
 
     check_threshold(args.thresh)
@@ -371,9 +371,9 @@ def run_inspect(args) -> int:
 def _model_cost(args, model):
     """Per-layer MACs, activations (and with --time ONNX Runtime time) where the model has an architecture
     and an input shape; None otherwise (weights-only files), or with a note when it cannot be traced."""
-    from lit.cost import measure_time, model_costs, narrowing_ceiling
-    from lit.report import ModelCost
-    from lit.trace import example_input
+    from lit.cost.inspection import ModelCost
+    from lit.cost.layer_cost import measure_time, model_costs, narrowing_ceiling
+    from lit.graph.tracing import example_input
 
     shape = args.input_shape or model.input_shape
     if not model.prunable or shape is None:

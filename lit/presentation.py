@@ -2,7 +2,7 @@
 ONNX file, for the CLI, the viewer and the examples (``lit.prune`` computes, this module only formats)."""
 from __future__ import annotations
 
-from lit.prune import PruneResult
+from lit.apply.pruning import PruneResult
 
 
 def members_text(members: list[str], limit: int = 3) -> str:

@@ -7,7 +7,7 @@ import sys
 import streamlit as st
 
 from lit.errors import LitError
-from lit.planner import DEFAULT_ROUND_TO
+from lit.plan.planner import DEFAULT_ROUND_TO
 from lit.significance import DEFAULT_THRESHOLD
 from lit_app import cache, data
 from lit_app.startup import app_args, open_from_args

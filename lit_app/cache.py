@@ -7,11 +7,11 @@ import threading
 
 import streamlit as st
 
-from lit.cost import LayerCost, TimeProfile, layer_costs, measure_time
-from lit.explain import ChannelGroup, channel_groups
-from lit.macs import count_params
-from lit.prune import CurvePoint, pruning_curve
-from lit.report import LayerReport
+from lit.apply.pruning import CurvePoint, pruning_curve
+from lit.cost.inspection import LayerReport
+from lit.cost.layer_cost import LayerCost, TimeProfile, layer_costs, measure_time
+from lit.plan.explain import ChannelGroup, channel_groups
+from lit.plan.macs import count_params
 from lit.significance import Significance, check_threshold, significance
 from lit_app import data, figures
 

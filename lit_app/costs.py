@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import streamlit as st
 
-from lit.cost import TimeProfile, cost_rows, planned_costs, with_times
+from lit.cost.layer_cost import TimeProfile, cost_rows, planned_costs, with_times
 from lit.errors import LitError
 from lit_app import cache, data, figures
 

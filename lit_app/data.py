@@ -11,17 +11,17 @@ from pathlib import Path
 
 import torch
 
+from lit.apply.pruning import CurvePoint, prune_planned
+from lit.cost.inspection import LayerReport, to_json
 from lit.errors import LitError
-from lit.graph import trace_for_channels
-from lit.load import LoadedModel, is_torchscript, load
+from lit.formats.load import LoadedModel, is_torchscript, load
+from lit.graph.channel_graph import trace_for_channels
+from lit.graph.tracing import example_input
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
 from lit.modes import evaluating
-from lit.planner import Planner
+from lit.plan.planner import Planner
 from lit.presentation import members_text
 from lit.presentation import to_json as plan_json
-from lit.prune import CurvePoint, prune_planned
-from lit.report import LayerReport, to_json
-from lit.trace import example_input
 
 SAFE_UPLOAD_SUFFIXES = (".pt", ".pth", ".ckpt", ".safetensors", ".onnx")
 BUNDLED_EXAMPLE = Path(__file__).resolve().parent.parent / "lit" / "data" / "example_shg.pt"
@@ -44,7 +44,7 @@ def open_path(path: str | Path, trust_pickle: bool = False, arch: dict | None = 
     if input_shape:
         loaded = replace(loaded, input_shape=tuple(input_shape))
     if arch:
-        from lit.architecture import attach_architecture
+        from lit.formats.user_code import attach_architecture
 
         loaded = attach_architecture(loaded, arch["spec"], arch.get("kwargs"), arch.get("plan"))
         if arch.get("input_shape"):

@@ -21,8 +21,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import StepPatch
 from matplotlib.ticker import MaxNLocator
 
-from lit.layers import Layer
-from lit.prune import CurvePoint
+from lit.apply.pruning import CurvePoint
+from lit.formats.weighted_layers import Layer
 from lit.significance import Significance, all_finite, filter_major
 
 # odd N: the middle entry, where 0 lands with symmetric limits, is exactly white

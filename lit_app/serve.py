@@ -17,7 +17,7 @@ def prepare_imports() -> None:
     the font cache of the first figure): a tiny model is traced and a tiny figure drawn."""
     import torch
 
-    from lit.graph import build_channel_graph, trace_for_channels
+    from lit.graph.channel_graph import build_channel_graph, trace_for_channels
     from lit_app import data, figures  # noqa: F401
 
     tiny = torch.nn.Sequential(torch.nn.Conv2d(2, 4, 3), torch.nn.BatchNorm2d(4), torch.nn.ReLU(), torch.nn.Conv2d(4, 2, 1))

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lit.checkpoint import save_model_checkpoint
+from lit.formats.checkpoint import save_model_checkpoint
 from lit.models.hourglass import StackedHourglass
 
 from helpers import GRADED_LAYER, SMALL_SHAPE, SMALL_SHG

@@ -114,7 +114,7 @@ def plant_dead_channels(model: nn.Module, example: torch.Tensor, fraction: float
     """Zero, in every dense reader, the input columns of a random ``fraction`` of each prunable channel
     class of LIT's channel graph: those channels become exactly unused. Returns how many classes died.
     (The graph only chooses *what* to plant; the zoo asserts exactness on the outputs.)"""
-    from lit.graph import build_channel_graph, trace_for_channels
+    from lit.graph.channel_graph import build_channel_graph, trace_for_channels
 
     graph = build_channel_graph(trace_for_channels(model, example))
     classes = graph.prunable_classes()
@@ -150,10 +150,10 @@ def evaluate(name: str, with_export: bool = False, seed: int = 0) -> ZooRow:
     merge, export and `lit check` the ONNX file."""
     from collections import Counter
 
-    from lit.graph import build_channel_graph, trace_for_channels
-    from lit.macs import count_params
-    from lit.outputs import max_relative_change
-    from lit.prune import prune
+    from lit.apply.outputs import max_relative_change
+    from lit.apply.pruning import prune
+    from lit.graph.channel_graph import build_channel_graph, trace_for_channels
+    from lit.plan.macs import count_params
 
     builder, shape = ZOO[name]
     torch.manual_seed(seed)
@@ -181,7 +181,7 @@ def _merge_and_check(model: nn.Module, example: torch.Tensor) -> tuple[int, int,
 
     import numpy as np
 
-    from lit.merge import merge_batchnorm
+    from lit.apply.batchnorm_merge import merge_batchnorm
     from lit.onnx.io import export, parity_check
 
     merged = merge_batchnorm(model, example)

@@ -8,8 +8,8 @@ from streamlit.testing.v1 import AppTest
 
 import lit
 from lit.errors import LitError
-from lit.load import load
-from lit.trace import example_input
+from lit.formats.load import load
+from lit.graph.tracing import example_input
 from lit_app import data
 
 from helpers import GRADED_LAYER, Marker
@@ -78,8 +78,8 @@ def test_overview_and_prune_preview(monkeypatch, graded_ckpt):
 
 
 def test_pruning_curve_is_monotone_and_exact_where_nothing_goes(small_ckpt):
-    from lit.load import load
-    from lit.prune import pruning_curve
+    from lit.apply.pruning import pruning_curve
+    from lit.formats.load import load
     from lit_app import data
 
     loaded = load(small_ckpt)
@@ -157,9 +157,9 @@ def test_upload_of_a_checkpoint_opens(graded_ckpt):
 
 @pytest.mark.slow
 def test_onnx_model_and_compare_view(monkeypatch, graded_ckpt, tmp_path):
-    from lit.checkpoint import save_model_checkpoint
+    from lit.apply.pruning import prune
     from lit.cli import main
-    from lit.prune import prune
+    from lit.formats.checkpoint import save_model_checkpoint
 
     from helpers import SMALL_SHAPE
 
@@ -203,8 +203,8 @@ def test_report_view_is_a_document_with_html_and_json_downloads(monkeypatch, gra
 def test_report_json_keeps_the_inspect_schema(graded_ckpt):
     import json
 
-    from lit.load import load
-    from lit.report import analyze
+    from lit.cost.inspection import analyze
+    from lit.formats.load import load
     from lit_app import data
 
     loaded = load(graded_ckpt)
@@ -213,9 +213,9 @@ def test_report_json_keeps_the_inspect_schema(graded_ckpt):
 
 
 def test_report_html_totals_come_from_the_reports_and_the_label_is_escaped(graded_ckpt):
-    from lit.load import load
-    from lit.report import analyze
-    from lit_app.report import report_html
+    from lit.cost.inspection import analyze
+    from lit.formats.load import load
+    from lit_app.report_html import report_html
 
     reports = analyze(load(graded_ckpt).layers(), 0.3)
     unused, total = sum(len(r.unused_channels) for r in reports), sum(r.layer.channels for r in reports)
@@ -251,8 +251,8 @@ def test_state_dict_with_arch_gets_a_prune_preview(monkeypatch, tmp_path):
 @pytest.mark.slow
 def test_channel_group_of_a_residual_stream_and_navigation(monkeypatch, small_ckpt):
     """A layer reading the SHG's residual stream: its producers and other readers, clickable."""
-    from lit.explain import channel_groups
-    from lit.load import load
+    from lit.formats.load import load
+    from lit.plan.explain import channel_groups
     from lit_app import data
 
     groups = channel_groups(data.model_graph(load(small_ckpt)).planner.graph)

@@ -1,4 +1,4 @@
-"""Issue 22: the cost of each layer (lit.cost), in the viewer's Overview, `lit inspect` and the report."""
+"""Issue 22: the cost of each layer (lit.cost.layer_cost), in the viewer's Overview, `lit inspect` and the report."""
 import json
 import sys
 from pathlib import Path
@@ -9,7 +9,7 @@ from streamlit.testing.v1 import AppTest
 from torch import nn
 
 from lit.cli import main
-from lit.cost import (
+from lit.cost.layer_cost import (
     CEILING_ROUNDINGS,
     cost_rows,
     layer_costs,
@@ -18,9 +18,9 @@ from lit.cost import (
     narrowing_ceiling,
     planned_costs,
 )
-from lit.graph import trace_for_channels
-from lit.macs import plan_macs
-from lit.planner import Planner
+from lit.graph.channel_graph import trace_for_channels
+from lit.plan.macs import plan_macs
+from lit.plan.planner import Planner
 
 APP = str(Path(__file__).resolve().parent.parent / "lit_app" / "app.py")
 SHAPE = (1, 3, 10, 10)

@@ -1,4 +1,4 @@
-"""Issue 11, part 3: the bn-scale criterion (lit.criteria) beside A.4."""
+"""Issue 11, part 3: the bn-scale criterion (lit.plan.criteria) beside A.4."""
 import json
 
 import pytest
@@ -6,8 +6,8 @@ import torch
 from torch import nn
 
 import lit
-from lit.graph import trace_for_channels
-from lit.planner import Planner
+from lit.graph.channel_graph import trace_for_channels
+from lit.plan.planner import Planner
 
 from helpers import run_lit
 
@@ -81,7 +81,7 @@ def test_a_criterion_of_your_own_is_an_object_the_planner_takes():
     """issue 28: criteria are values; a user's (here: every column equally important) plans like a built-in."""
     import numpy as np
 
-    from lit.criteria import Criterion
+    from lit.plan.criteria import Criterion
 
     class Flat(Criterion):
         name = "flat"

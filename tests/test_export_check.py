@@ -7,9 +7,9 @@ from onnx import numpy_helper
 from test_merge import randomize_bn
 from torch import nn
 
-from lit.checkpoint import save_model_checkpoint
 from lit.cli import main
-from lit.load import load
+from lit.formats.checkpoint import save_model_checkpoint
+from lit.formats.load import load
 from lit.models.hourglass import StackedHourglass
 from lit.onnx.runtime import ort_session
 

@@ -7,7 +7,7 @@ import torch
 from matplotlib.patches import StepPatch
 from torch import nn
 
-from lit.layers import layers_of_module
+from lit.formats.weighted_layers import layers_of_module
 from lit.significance import significance
 from lit_app import figures
 

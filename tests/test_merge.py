@@ -4,7 +4,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lit.merge import merge_batchnorm
+from lit.apply.batchnorm_merge import merge_batchnorm
 
 
 def randomize_bn(model: nn.Module, seed: int = 0) -> nn.Module:

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from lit.errors import LitBug, LitError
-from lit.onnx.prune import prune_onnx
+from lit.onnx.prune_file import prune_onnx
 from lit.onnx.runtime import run_values
 
 import random_nets

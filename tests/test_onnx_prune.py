@@ -37,7 +37,7 @@ def signature(path) -> list:
 
 
 def weights(path) -> int:
-    from lit.onnx.prune import weight_count
+    from lit.onnx.prune_file import weight_count
     return weight_count(onnx.load(str(path)))
 
 

@@ -8,22 +8,24 @@ import torch
 from onnx import helper, numpy_helper
 from torch import nn
 
-from lit.onnx.graph import OnnxGraph, constant_array
-from lit.onnx.prune import prune_onnx
+from lit.onnx.access import OnnxGraph, constant_array
+from lit.onnx.normal_form import normalize
+from lit.onnx.prune_file import prune_onnx
 from lit.onnx.rewrites import (
     flatten_computed_reshapes,
-    float32_twin,
     fold_constants,
-    low_precision,
-    normalize,
-    plain_fused_ops,
     remove_unused,
     sequence_splits,
-    share_equal_copies,
     static_shapes,
-    unshare_constants,
 )
 from lit.onnx.runtime import run_values
+from lit.onnx.tool_rewrites import (
+    float32_twin,
+    low_precision,
+    plain_fused_ops,
+    share_equal_copies,
+    unshare_constants,
+)
 
 
 def parse(text: str, **initializers: np.ndarray):

@@ -6,11 +6,11 @@ import pytest
 import torch
 from torch import nn
 
-from lit.checkpoint import save_model_checkpoint
+from lit.apply.pruning import prune
 from lit.cli import main
-from lit.load import load
+from lit.formats.checkpoint import save_model_checkpoint
+from lit.formats.load import load
 from lit.models.hourglass import Residual, StackedHourglass
-from lit.prune import prune
 
 import zoo
 from helpers import SMALL_SHAPE, SMALL_SHG, run_lit

@@ -11,9 +11,9 @@ from hypothesis import strategies as st
 from safetensors.torch import save
 from torch import nn
 
-import lit.checkpoint
-from lit.checkpoint import save_model_checkpoint
+import lit.formats.checkpoint
 from lit.cli import main
+from lit.formats.checkpoint import save_model_checkpoint
 from lit.models.hourglass import StackedHourglass
 
 from helpers import SMALL_SHAPE, SMALL_SHG, Marker, run_lit
@@ -28,7 +28,7 @@ def valid_files() -> dict[str, bytes]:
     net = tiny_net()
     buffers = {}
     pt = io.BytesIO()
-    torch.save(lit.checkpoint.make_checkpoint(StackedHourglass(**{**SMALL_SHG, "depth": 1}), "StackedHourglass",
+    torch.save(lit.formats.checkpoint.make_checkpoint(StackedHourglass(**{**SMALL_SHG, "depth": 1}), "StackedHourglass",
                                               {**SMALL_SHG, "depth": 1}, SMALL_SHAPE), pt)
     buffers[".pt"] = pt.getvalue()
     buffers[".safetensors"] = save(net.state_dict())
@@ -133,7 +133,7 @@ def test_failed_write_leaves_previous_file_intact(tmp_path, small_ckpt, monkeypa
             handle.write(b"half a checkpoint")
         raise OSError("disk full (simulated)")
 
-    monkeypatch.setattr(lit.checkpoint.torch, "save", crash_midway)
+    monkeypatch.setattr(lit.formats.checkpoint.torch, "save", crash_midway)
     assert main(["merge", str(small_ckpt), "-o", str(out), "--force"]) == 2
     assert "disk full" in capsys.readouterr().err
     assert out.read_bytes() == b"previous result"

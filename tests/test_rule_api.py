@@ -8,7 +8,7 @@ from torch import nn
 
 import lit
 from lit import rules
-from lit.kinds import KINDS, PER_CHANNEL
+from lit.graph.kinds import KINDS, PER_CHANNEL
 from lit.rules import RULES
 
 
@@ -203,7 +203,7 @@ def test_every_kind_is_named_in_plans_and_found_again():
 
 
 def test_pieces_kind_recomputes_each_piece_from_the_channels_it_keeps():
-    from lit.kinds import PIECES
+    from lit.graph.kinds import PIECES
     from lit.onnx.ops import ChannelPieces
 
     split = ChannelPieces(8, [(0, 3), (3, 8)], single=False)

@@ -7,9 +7,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from lit import rules
+from lit.apply.pruning import prune
+from lit.apply.self_check import masked_original, self_check
 from lit.errors import LitBug
-from lit.prune import prune
-from lit.self_check import masked_original, self_check
 
 import random_nets
 from helpers import TESTS, run_lit

@@ -59,7 +59,7 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_no_import_cycle_between_lit_modules():
     graph = _graph()
-    assert "lit.graph" in graph["lit.explain"] and "lit.rules" in graph["lit.graph"]  # the scan sees imports
+    assert "lit.graph.channel_graph" in graph["lit.plan.explain"] and "lit.rules" in graph["lit.graph.channel_graph"]
     assert _cycle(graph) is None, " -> ".join(_cycle(graph))
 
 
@@ -86,7 +86,7 @@ def _layer_of(module: str, layers: list[list[str]]) -> int | None:
 
 def test_imports_follow_the_layers_of_design_md():
     layers, graph = _design_layers(), _graph()
-    assert len(layers) == 5 and "lit.graph" in layers[3]  # the table was found and read
+    assert len(layers) == 7 and "lit.graph" in layers[4]  # the table was found and read
     unlisted = sorted(m for m in graph if _layer_of(m, layers) is None)
     assert not unlisted, f"modules docs/design.md does not place: {unlisted}"
     upward = sorted(f"{m} -> {d}" for m, deps in graph.items() for d in deps
@@ -105,15 +105,15 @@ def test_the_library_never_imports_the_viewer_and_the_viewer_not_the_cli():
 
 def test_loading_does_not_depend_on_pruning():
     graph = _graph()
-    assert not graph["lit.load"] & {"lit.prune", "lit.planner", "lit.surgery", "lit.plan", "lit.onnx.prune",
-                                    "lit.onnx.importer", "lit.onnx.rewrites"}
+    assert not {name for name in graph["lit.formats.load"] if name.startswith(("lit.plan", "lit.apply", "lit.graph"))}
+    assert not graph["lit.formats.load"] & {"lit.onnx.prune_file", "lit.onnx.importer"}
 
 
 def test_the_onnx_graph_layer_is_below_everything_else_onnx():
-    """lit.onnx.graph reads files and imports no other LIT ONNX module; rewrites use only it (and ONNX Runtime through lit.onnx.runtime)."""
+    """lit.onnx.access reads files and imports no other LIT ONNX module; rewrites use only it (and ONNX Runtime through lit.onnx.runtime)."""
     graph = _graph()
-    assert not {name for name in graph["lit.onnx.graph"] if name.startswith("lit.onnx")}
-    assert {name for name in graph["lit.onnx.rewrites"] if name.startswith("lit.onnx")} <= {"lit.onnx.graph",
+    assert not {name for name in graph["lit.onnx.access"] if name.startswith("lit.onnx")}
+    assert {name for name in graph["lit.onnx.rewrites"] if name.startswith("lit.onnx")} <= {"lit.onnx.access",
                                                                                             "lit.onnx.runtime"}
 
 
@@ -144,7 +144,7 @@ def test_no_module_changes_the_default_rule_table_at_import():
     import sys
 
     code = ("from lit.rules import RULES; before = (set(RULES.modules), set(RULES.functions), set(RULES.methods)); "
-            "import lit, lit.onnx.prune, lit.onnx.merge, lit.sparsity, lit.explain; "
+            "import lit, lit.onnx.prune_file, lit.onnx.merge_file, lit.sparsity, lit.plan.explain; "
             "assert before == (set(RULES.modules), set(RULES.functions), set(RULES.methods))")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 

@@ -6,7 +6,7 @@ import threading
 import torch
 from torch import nn
 
-from lit.trace import trace
+from lit.graph.tracing import trace
 
 X = torch.randn(1, 3, 8, 8, generator=torch.Generator().manual_seed(0))
 

@@ -10,8 +10,8 @@ from pattern_models import ConvBN, SplitBlock, WrittenLikeYolo, kill_at_producer
 from torch import fx, nn
 
 import lit
-from lit.trace import trace, untraced_submodules
-from lit.zeros import zero_channels
+from lit.graph.tracing import trace, untraced_submodules
+from lit.graph.zeros import zero_channels
 
 from helpers import run_lit
 

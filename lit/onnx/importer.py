@@ -27,7 +27,7 @@ from torch import fx, nn
 
 from lit.errors import LitError
 from lit.families import CONVS, TRANSPOSED_CONVS
-from lit.onnx.graph import STANDARD_DOMAINS, OnnxGraph, attributes, outer_scope, value_shapes
+from lit.onnx.access import STANDARD_DOMAINS, OnnxGraph, attributes, outer_scope, value_shapes
 from lit.onnx.ops import BINARY, ChannelConstant, ChannelPieces, OnnxOp, OnnxPointwise, OnnxSpatial
 
 POINTWISE = {"Relu", "Sigmoid", "Tanh", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",

@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lit.apply.outputs import leaves, named_leaves
 from lit.errors import CheckFailed, LitError, first_line
-from lit.fileio import atomic_write
+from lit.formats.atomic import atomic_write
 from lit.modes import evaluating
-from lit.onnx.graph import attributes
+from lit.onnx.access import attributes
 from lit.onnx.runtime import ort_session
-from lit.outputs import leaves, named_leaves
 
 # --- export ------------------------------------------------------------------------------
 
@@ -97,7 +97,7 @@ def export(model, example: torch.Tensor, path, opset: int | None = None, exporte
 def export_deployed(model, example: torch.Tensor, path, opset: int | None = None, exporter: str = "dynamo"):
     """What ``lit export`` writes, as a model is deployed: BatchNorm merged by LIT (``lit.merge``), then
     exported with the exporter's folding on. Returns (the merge's result, the export's)."""
-    from lit.merge import merge_batchnorm
+    from lit.apply.batchnorm_merge import merge_batchnorm
 
     merged = merge_batchnorm(model, example)
     return merged, export(merged.model, example, path, opset, exporter, fold=True)

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from lit.onnx.graph import outer_scope
+from lit.onnx.access import outer_scope
 from lit.rules import RULES, RuleTable, keep, per_channel_module, pointwise_module, spatial_module
 from lit.rules.shapes import pieces_module
 
@@ -85,7 +85,7 @@ class _ChannelWise(OnnxOp):
     """An ONNX node that computes each channel from that channel alone."""
 
     def maps_zero_to_zero(self, shape: tuple[int, ...]) -> bool:
-        """Whether a channel that is zero everywhere stays zero (lit.zeros): each channel is computed from
+        """Whether a channel that is zero everywhere stays zero (lit.graph.zeros): each channel is computed from
         itself alone, so running the node on an all-zero input of ``shape`` answers it for every channel."""
         if len(self.variable) != 1 or self.outputs != 1:
             return False

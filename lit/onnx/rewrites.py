@@ -5,12 +5,10 @@ behind Identity nodes, the torch.export-based one computes a bias-less Conv's ze
 weight's Shape and writes ``Constant(value_ints=...)``, a flatten becomes a Reshape to a shape
 computed from ``Shape(x)``. Each rule below is one of those patterns: what it matches, the check
 that makes the rewrite exact, the rewrite (tests/test_onnx_rewrites.py has a test beside each).
-``normalize`` applies them all; every command on an ONNX file starts from its result, and every
-proof compares against the file as given.
+``lit.onnx.normal_form.normalize`` applies them and the rules for other tools' files
+(``lit.onnx.tool_rewrites``); every command on an ONNX file starts from its result, and every proof
+compares against the file as given.
 
-- ``plain_fused_ops``: ONNX Runtime's offline-optimized files hold ``com.microsoft.FusedConv`` and
-  ``FusedGemm``, a Conv or Gemm with an activation (and FusedConv's optional sum) in one node, and
-  ``QuickGelu``; each is written back as the standard ops it stands for;
 - ``static_shapes``: ``Shape(x)`` (or one element of it, ``Gather(Shape(x), k)``) over dims that
   shape inference gives as numbers in the file as written (the batch stays symbolic where it is)
   becomes a Constant: the file computes that number already (a chunk's split point from the channel
@@ -18,18 +16,11 @@ proof compares against the file as given.
 - ``fold_constants``: a node whose inputs are all constants is computed once (by ONNX Runtime) and
   its value becomes an initializer where a non-constant node reads it; each reader of a value shared
   through Identity nodes gets its own copy, so slicing one reader's tensor changes no other.
-- ``unshare_constants``: a float constant read by several nodes (onnxslim, onnx-simplifier and ONNX
-  Runtime deduplicate equal tensors, so one initializer can be the weight of several Convs) gets one copy
-  per reader, so each reader's tensor can be sliced on its own; ``share_equal_copies`` undoes it for
-  the copies that come out of a prune unchanged;
 - ``sequence_splits``: ``SplitToSequence`` read only by ``SequenceAt`` at constant positions (the
   torch.export-based exporter's ``x.chunk(2, 1)``) is a plain ``Split`` with those outputs;
 - ``flatten_computed_reshapes``: ``Reshape(x, s)`` whose output is (N, everything else) at two batch
   sizes is ``Flatten(x, 1)``, which stays right when the channels of x change.
 - ``remove_unused``: nodes and initializers nothing reads any more.
-
-``float32_twin`` is not part of the normal form: it is the same graph computed in float32 (a float16
-file's tensors and casts widened), which LIT plans on; the pruned tensors go back in the file's dtype.
 """
 from __future__ import annotations
 
@@ -37,13 +28,11 @@ import math
 
 import numpy as np
 
-from lit.onnx.graph import (
+from lit.onnx.access import (
     STANDARD_DOMAINS,
     OnnxGraph,
-    outer_scope,
     reads,
     subgraphs,
-    tensor_array,
     value_shapes,
     value_types,
 )
@@ -53,7 +42,7 @@ NOT_FOLDED = {"RandomNormal", "RandomUniform", "RandomNormalLike", "RandomUnifor
               "QuantizeLinear", "DequantizeLinear", "DynamicQuantizeLinear"}
 
 
-def _copy(proto):
+def copy_model(proto):
     import onnx
 
     out = onnx.ModelProto()
@@ -103,94 +92,6 @@ def _declared_shapes(proto) -> dict[str, tuple[int | None, ...]]:
         return {}
 
 
-FUSED_OPS = {"FusedConv": "Conv", "FusedGemm": "Gemm"}
-_FUSED_ACTIVATION_ATTRIBUTES = {"activation", "activation_params", "activation_alpha", "activation_beta",
-                                "activation_gamma"}
-
-
-def _activation_nodes(node, x: str, y: str, opset: int) -> list | None:
-    """The standard node(s) computing ``y`` = the fused node's activation of ``x``; None for one not known."""
-    from onnx import helper, numpy_helper
-
-    attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
-    kind = attrs.get("activation", b"").decode()
-    params = list(attrs.get("activation_params", []))
-    if not params and "activation_alpha" in attrs:
-        params = [attrs["activation_alpha"], attrs.get("activation_beta", 0.0), attrs.get("activation_gamma", 0.0)]
-    if kind in ("Relu", "Tanh", "Sigmoid"):
-        return [helper.make_node(kind, [x], [y])]
-    if kind == "LeakyRelu":
-        return [helper.make_node(kind, [x], [y], alpha=params[0] if params else 0.01)]
-    if kind == "HardSigmoid":
-        alpha, beta = (params + [0.2, 0.5][len(params):])[:2]
-        return [helper.make_node(kind, [x], [y], alpha=alpha, beta=beta)]
-    if kind == "Clip" and len(params) >= 2 and opset >= 11:
-        low, high = (helper.make_node("Constant", [], [f"{y}.lit_{n}"], value=numpy_helper.from_array(
-            np.array(v, np.float32))) for n, v in (("min", params[0]), ("max", params[1])))
-        return [low, high, helper.make_node("Clip", [x, low.output[0], high.output[0]], [y])]
-    return None
-
-
-def _quick_gelu_nodes(node) -> list:
-    """com.microsoft.QuickGelu(x) = x * Sigmoid(alpha * x) (alpha 1.702 unless given), in standard ops."""
-    from onnx import helper, numpy_helper
-
-    alpha = next((a.f for a in node.attribute if a.name == "alpha"), 1.702)
-    x, y = node.input[0], node.output[0]
-    scale = helper.make_node("Constant", [], [f"{y}.lit_alpha"], value=numpy_helper.from_array(np.array(alpha, np.float32)))
-    return [scale, helper.make_node("Mul", [x, scale.output[0]], [f"{y}.lit_scaled"]),
-            helper.make_node("Sigmoid", [f"{y}.lit_scaled"], [f"{y}.lit_gate"]),
-            helper.make_node("Mul", [x, f"{y}.lit_gate"], [y], name=node.name)]
-
-
-def plain_fused_ops(proto):
-    """Pattern: ``com.microsoft.FusedConv`` (y = act(Conv(x, w, b) + z)), ``FusedGemm`` (y = act(Gemm(a, b,
-    c))) or ``QuickGelu`` (y = x * Sigmoid(alpha * x)). Check: the activation is one of ONNX's own (Relu, Tanh, Sigmoid, LeakyRelu, HardSigmoid, Clip) or
-    none. Rewrite: the standard Conv or Gemm with the node's other attributes, an Add of z, the activation."""
-    from onnx import helper
-
-    fused = [k for k, n in enumerate(proto.graph.node)
-             if n.domain == "com.microsoft" and (n.op_type in FUSED_OPS or n.op_type == "QuickGelu")]
-    if not fused:
-        return proto
-    opset = OnnxGraph(proto).opset
-    out, rewritten = _copy(proto), {}
-    for k in fused:
-        node = out.graph.node[k]
-        if node.op_type == "QuickGelu":
-            rewritten[k] = _quick_gelu_nodes(node)
-            continue
-        y, inner = node.output[0], f"{node.output[0]}.lit_linear"
-        inputs = list(node.input)
-        extra = inputs[3] if node.op_type == "FusedConv" and len(inputs) > 3 and inputs[3] else None
-        attrs = [a for a in node.attribute if a.name not in _FUSED_ACTIVATION_ATTRIBUTES]
-        has_activation = any(a.name == "activation" for a in node.attribute)
-        summed = f"{y}.lit_sum" if extra and has_activation else y
-        linear_out = inner if extra or has_activation else y
-        linear = helper.make_node(FUSED_OPS[node.op_type], inputs[:3], [linear_out], name=node.name)
-        linear.attribute.extend(attrs)
-        linear.metadata_props.extend(node.metadata_props)
-        nodes = [linear]
-        if extra:
-            nodes.append(helper.make_node("Add", [linear_out, extra], [summed]))
-        if has_activation:
-            activation = _activation_nodes(node, summed if extra else linear_out, y, opset)
-            if activation is None:
-                continue
-            nodes += activation
-        rewritten[k] = nodes
-    if not rewritten:
-        return proto
-    nodes = [n for k, node in enumerate(out.graph.node) for n in rewritten.get(k, [node])]
-    del out.graph.node[:]
-    out.graph.node.extend(nodes)
-    if not any(n.domain == "com.microsoft" for n in nodes):
-        kept = [o for o in out.opset_import if o.domain != "com.microsoft"]
-        del out.opset_import[:]
-        out.opset_import.extend(kept)
-    return out
-
-
 def static_shapes(proto):
     """Pattern: ``Shape(x)`` with ``start``/``end``, or ``Gather(Shape(x), k)`` with constant k. Check: those
     dims of x are numbers in the file's own shape inference. Rewrite: a Constant of them."""
@@ -224,7 +125,7 @@ def static_shapes(proto):
                 replaced[j] = values if index.ndim else values[0]
     if not replaced:
         return proto
-    out = _copy(proto)
+    out = copy_model(proto)
     for k, values in replaced.items():
         node = out.graph.node[k]
         constant = helper.make_node("Constant", [], [node.output[0]], name=node.name,
@@ -255,70 +156,10 @@ def fold_constants(proto):
     values = _evaluate(folded, proto, frontier, types) if frontier else {}
     if values is None:
         return proto
-    out = _copy(proto)
+    out = copy_model(proto)
     del out.graph.node[:]
     out.graph.node.extend(kept)
     out.graph.initializer.extend(numpy_helper.from_array(np.asarray(values[n]), n) for n in frontier)
-    return remove_unused(out)
-
-
-COPY_MARK = ".lit_copy"  # name of a constant's copy for one of its readers: "<name>.lit_copy<k>"
-
-
-def unshare_constants(proto):
-    """Pattern: a floating-point initializer or Constant read by more than one node input of the main graph.
-    Check: no subgraph reads it and it is not a graph output (those reads could not be renamed). Rewrite:
-    the first reader keeps it; every further read gets its own initializer ``<name>.lit_copy<k>``, equal in
-    value, so that slicing one reader's tensor changes no other."""
-    from onnx import numpy_helper
-
-    graph = OnnxGraph(proto)
-    inner = {n for node in proto.graph.node for n in outer_scope(node)} | set(graph.outputs)
-    slots: dict[str, list[tuple[int, int]]] = {}
-    for k, node in enumerate(proto.graph.node):
-        for j, name in enumerate(node.input):
-            if name in graph.constants and name not in inner and graph.constants[name].dtype.kind == "f":
-                slots.setdefault(name, []).append((k, j))
-    shared = {name: places for name, places in slots.items() if len(places) > 1}
-    if not shared:
-        return proto
-    out = _copy(proto)
-    for name, places in shared.items():
-        value = graph.constants[name]
-        for copy, (k, j) in enumerate(places[1:], start=1):
-            copy_name = f"{name}{COPY_MARK}{copy}"
-            out.graph.initializer.append(numpy_helper.from_array(value, copy_name))
-            out.graph.node[k].input[j] = copy_name
-    return out
-
-
-def share_equal_copies(proto):
-    """Pattern: initializers ``<name>.lit_copy<k>`` that ``unshare_constants`` made. Check: equal in type,
-    shape and bytes to ``<name>`` or to an earlier copy of it (a prune left both alike). Rewrite: their
-    readers read that one again, and the copy goes."""
-    groups: dict[str, list] = {}
-    for tensor in proto.graph.initializer:
-        groups.setdefault(tensor.name.split(COPY_MARK)[0], []).append(tensor)
-    renames: dict[str, str] = {}
-    for tensors in groups.values():
-        if len(tensors) < 2:
-            continue
-        kept: list = []
-        for tensor in sorted(tensors, key=lambda t: (COPY_MARK in t.name, t.name)):
-            value = tensor_array(tensor)
-            key = (tensor.data_type, value.shape, value.tobytes())
-            same = next((k for k in kept if k[0] == key), None)
-            if same is not None and COPY_MARK in tensor.name:
-                renames[tensor.name] = same[1]
-            else:
-                kept.append((key, tensor.name))
-    if not renames:
-        return proto
-    out = _copy(proto)
-    for node in out.graph.node:
-        for j, name in enumerate(node.input):
-            if name in renames:
-                node.input[j] = renames[name]
     return remove_unused(out)
 
 
@@ -333,7 +174,7 @@ def sequence_splits(proto):
              and n.input[1] in graph.constants]
     if not found or graph.opset < 13:  # Split takes its sizes as an input from opset 13
         return proto
-    dims, out, removed = _declared_shapes(proto), _copy(proto), set()
+    dims, out, removed = _declared_shapes(proto), copy_model(proto), set()
     for k in found:
         node = out.graph.node[k]
         axis = next((a.i for a in node.attribute if a.name == "axis"), 0)
@@ -398,7 +239,7 @@ def flatten_computed_reshapes(proto, input_shape: tuple[int, ...]):
                  if all(_is_flatten(run[2 * j].shape, run[2 * j + 1].shape, x.shape[0]) for x, run in zip(inputs, runs))]
     if not flattened:
         return proto
-    out = _copy(proto)
+    out = copy_model(proto)
     for k in flattened:
         node = out.graph.node[k]
         flatten = helper.make_node("Flatten", [node.input[0]], list(node.output), name=node.name, axis=1)
@@ -414,7 +255,7 @@ def _is_flatten(before: tuple, after: tuple, batch: int) -> bool:
 def remove_unused(proto):
     """Pattern: nodes none of whose outputs is read, initializers nobody reads. Rewrite: gone (ONNX's
     standard ops have no side effects)."""
-    out = _copy(proto)
+    out = copy_model(proto)
     while True:
         graph = OnnxGraph(out)
         dead = [k for k, node in enumerate(out.graph.node)
@@ -429,44 +270,3 @@ def remove_unused(proto):
         del out.graph.initializer[:]
         out.graph.initializer.extend(kept)
     return out
-
-
-LOW_PRECISION = {10: "float16"}  # TensorProto.FLOAT16; bfloat16 has too few ONNX Runtime CPU kernels to prove with
-
-
-def low_precision(proto) -> str | None:
-    """The file's low-precision float type when any of its constants is stored in it ("float16"), else None."""
-    types = {t.data_type for t in proto.graph.initializer}
-    types |= {a.t.data_type for n in proto.graph.node if n.op_type == "Constant" for a in n.attribute if a.name == "value"}
-    return next((name for code, name in LOW_PRECISION.items() if code in types), None)
-
-
-def float32_twin(proto):
-    """Pattern: a graph with float16 tensors (onnxconverter-common's ``convert_float_to_float16``). Rewrite:
-    the same nodes in the same order, every float16 initializer, Constant, Cast target and declared value
-    type widened to float32: the computation the file describes, without its rounding. Node indices and
-    value names are the file's, so a plan made on the twin writes back into the file."""
-    import onnx
-    from onnx import numpy_helper
-
-    half, full = onnx.TensorProto.FLOAT16, onnx.TensorProto.FLOAT
-    out = _copy(proto)
-    for k, tensor in enumerate(out.graph.initializer):
-        if tensor.data_type == half:
-            out.graph.initializer[k].CopyFrom(numpy_helper.from_array(tensor_array(tensor).astype(np.float32), tensor.name))
-    for node in out.graph.node:
-        for attr in node.attribute:
-            if attr.type == onnx.AttributeProto.TENSOR and attr.t.data_type == half:
-                attr.t.CopyFrom(numpy_helper.from_array(tensor_array(attr.t).astype(np.float32), attr.t.name))
-            if node.op_type == "Cast" and attr.name == "to" and attr.i == half:
-                attr.i = full
-    for info in [*out.graph.input, *out.graph.output, *out.graph.value_info]:
-        if info.type.tensor_type.elem_type == half:
-            info.type.tensor_type.elem_type = full
-    return out
-
-
-def normalize(proto, input_shape: tuple[int, ...]):
-    """The file in LIT's normal form (see the module's docstring); the input proto is not changed."""
-    plain = plain_fused_ops(proto)
-    return unshare_constants(flatten_computed_reshapes(sequence_splits(fold_constants(static_shapes(plain))), input_shape))

@@ -1,7 +1,7 @@
 """The op rules of the channel graph: what each op does to channel ids (docs/design.md, "Rules").
 
 ``RULES`` is the default table: every built-in rule, and whatever ``register_rule`` adds. The
-walk (``lit.graph``) asks it about each node; anything it has no rule for keeps its channels.
+walk (``lit.graph.channel_graph``) asks it about each node; anything it has no rule for keeps its channels.
 ``python -m lit.rules`` prints the table (docs/supported_ops.md is that output).
 
 Teaching LIT an op of your own is one call, before you prune::

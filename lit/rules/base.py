@@ -6,10 +6,10 @@ from typing import TYPE_CHECKING
 
 from torch import fx
 
-from lit.channels import Channels
+from lit.graph.channels import Channels
 
 if TYPE_CHECKING:
-    from lit.graph import Builder
+    from lit.graph.channel_graph import Builder
 
 # A rule takes the walk's builder and an fx node and returns the Channels of the node's output (None: the
 # output has no channels, e.g. x.shape). It accounts for *every* tensor operand: one it does not tie or map

@@ -6,12 +6,12 @@ from typing import TYPE_CHECKING
 
 from torch import fx
 
-from lit.channels import Channels
+from lit.graph.channels import Channels
+from lit.graph.tracing import node_arg
 from lit.rules.base import along_channels, one_tensor_call
-from lit.trace import node_arg
 
 if TYPE_CHECKING:
-    from lit.graph import Builder
+    from lit.graph.channel_graph import Builder
 
 
 def metadata(b: Builder, node: fx.Node) -> Channels | None:

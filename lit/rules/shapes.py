@@ -7,13 +7,13 @@ from typing import TYPE_CHECKING
 
 from torch import fx
 
-from lit.channels import Channels
-from lit.kinds import PIECES
+from lit.graph.channels import Channels
+from lit.graph.kinds import PIECES
+from lit.graph.tracing import node_arg
 from lit.rules.base import norm_dim, one_tensor_call
-from lit.trace import node_arg
 
 if TYPE_CHECKING:
-    from lit.graph import Builder
+    from lit.graph.channel_graph import Builder
 
 
 def _moved(b: Builder, node: fx.Node, what: str, make_order) -> Channels | None:

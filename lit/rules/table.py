@@ -11,7 +11,7 @@ from torch import fx, nn
 from lit.rules.base import Rule
 
 if TYPE_CHECKING:
-    from lit.graph import Builder
+    from lit.graph.channel_graph import Builder
 
 
 class RuleTable:

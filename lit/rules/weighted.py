@@ -1,6 +1,6 @@
 """Rules for the modules the pruner slices: conv, transposed conv and linear layers (readers and makers
 of channels) and per-channel modules (BatchNorm, InstanceNorm, PReLU), as modules or as F.conv*/F.linear/
-F.batch_norm on a module's own tensors. Each records its module with a layer kind (``lit.kinds``)."""
+F.batch_norm on a module's own tensors. Each records its module with a layer kind (``lit.graph.kinds``)."""
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
@@ -8,14 +8,14 @@ from typing import TYPE_CHECKING
 import torch.nn.functional as F
 from torch import fx, nn
 
-from lit.channels import Channels
-from lit.kinds import DENSE, DEPTHWISE, GROUPED, PER_CHANNEL
-from lit.layers import module_layout
+from lit.formats.weighted_layers import module_layout
+from lit.graph.channels import Channels
+from lit.graph.kinds import DENSE, DEPTHWISE, GROUPED, PER_CHANNEL
+from lit.graph.tracing import batch_norm_owner, layer_owner, node_arg
 from lit.rules.base import one_tensor_call
-from lit.trace import batch_norm_owner, layer_owner, node_arg
 
 if TYPE_CHECKING:
-    from lit.graph import Builder
+    from lit.graph.channel_graph import Builder
 
 
 def _per_channel(b: Builder, node: fx.Node, owner: str, x: fx.Node) -> Channels | None:

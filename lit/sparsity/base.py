@@ -8,11 +8,11 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from lit.backtrace import Usage, backtrace
-from lit.graph import build_channel_graph, trace_for_channels
-from lit.macs import count_macs, plan_macs
+from lit.graph.channel_graph import build_channel_graph, trace_for_channels
 from lit.modes import evaluating
-from lit.planner import Planner
+from lit.plan.backtrace import Usage, backtrace
+from lit.plan.macs import count_macs, plan_macs
+from lit.plan.planner import Planner
 from lit.rules import RuleTable
 from lit.significance import DEFAULT_THRESHOLD
 from lit.sparsity.classes import ClassParts

@@ -12,10 +12,10 @@ from collections import Counter
 import torch
 from torch import fx
 
-from lit.channels import ChannelGraph
-from lit.macs import count_params, layer_macs, layer_params
-from lit.planner import Planner
-from lit.trace import source_model
+from lit.graph.channels import ChannelGraph
+from lit.graph.tracing import source_model
+from lit.plan.macs import count_params, layer_macs, layer_params
+from lit.plan.planner import Planner
 
 
 class ClassCosts:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import torch
 from torch import fx, nn
 
-from lit.channels import ChannelGraph
-from lit.trace import source_module
+from lit.graph.channels import ChannelGraph
+from lit.graph.tracing import source_module
 
 
 class ClassSlice:

@@ -15,8 +15,8 @@ from collections import defaultdict
 import torch
 from torch import nn
 
-from lit.plan import PrunePlan
-from lit.surgery import apply
+from lit.apply.surgery import apply
+from lit.plan.prune_plan import PrunePlan
 
 
 def kept_indices(model: nn.Module, the_plan: PrunePlan) -> dict[str, torch.Tensor | None]:

@@ -23,8 +23,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from lit.apply.pruning import prune
 from lit.errors import LitError
-from lit.prune import prune
 from lit.rules import RuleTable
 from lit.significance import DEFAULT_THRESHOLD
 from lit.sparsity.base import ChannelTraining, SparsitySummary

@@ -5,7 +5,7 @@ import streamlit as st
 
 from lit.errors import LitBug, LitError
 from lit_app import cache, costs, data, figures
-from lit_app.report import report_html
+from lit_app.report_html import report_html
 from lit_app.views import Page
 
 TITLE = "Report"

@@ -17,11 +17,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import fx, nn
 
+from lit.apply.outputs import max_relative_change
 from lit.errors import LitBug
-from lit.layers import module_layout
-from lit.modes import evaluating
-from lit.outputs import max_relative_change
-from lit.trace import (
+from lit.formats.weighted_layers import module_layout
+from lit.graph.tracing import (
     batch_norm_owner,
     compute_nodes,
     layer_owner,
@@ -30,6 +29,7 @@ from lit.trace import (
     trace,
     untraced_submodules,
 )
+from lit.modes import evaluating
 
 MERGE_TOLERANCE = 1e-4  # of the largest output; folding in float64 stays orders of magnitude below
 

@@ -20,11 +20,11 @@ from pathlib import Path
 import torch
 from torch import fx, nn
 
-from lit.macs import count_params, node_macs, own_params
+from lit.graph.tracing import layer_owner, source_module, trace
 from lit.modes import evaluating
 from lit.onnx.io import export_deployed
-from lit.plan import PrunePlan
-from lit.trace import layer_owner, source_module, trace
+from lit.plan.macs import count_params, node_macs, own_params
+from lit.plan.prune_plan import PrunePlan
 
 _LAYER_OPS = {"Conv", "ConvTranspose", "Gemm", "MatMul"}
 
@@ -164,8 +164,8 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
 def wall_ms(path: Path, feed: dict, threads: int, runs: int, warmup: int = 5) -> float:
     """Median wall time of a run at ORT's full optimization (the NCHWc layout pass included), profiler off
     (the median: on a shared machine a mean is the few runs another process interrupted)."""
+    from lit.cost.timing import paired
     from lit.onnx.runtime import ort_session
-    from lit.timing import paired
 
     session = ort_session(path, optimize=True, threads=threads)
     for _ in range(warmup):
@@ -237,8 +237,8 @@ class NarrowingCeiling:
 def _narrowest_plans(model: nn.Module, example: torch.Tensor,
                      roundings: tuple[int, ...]) -> tuple[fx.GraphModule, dict[int, PrunePlan]]:
     """One trace of ``model`` and, per rounding, the plan that removes every prunable channel class."""
-    from lit.graph import trace_for_channels
-    from lit.planner import Planner
+    from lit.graph.channel_graph import trace_for_channels
+    from lit.plan.planner import Planner
 
     planner = Planner(trace_for_channels(model, example))
     every_class = set(planner.graph.prunable_classes())
@@ -248,7 +248,7 @@ def _narrowest_plans(model: nn.Module, example: torch.Tensor,
 def narrowest(model: nn.Module, example: torch.Tensor, round_to: int = 1) -> nn.Module:
     """A copy of ``model`` with every prunable channel class removed, widths rounded up to ``round_to``: the
     narrowest network a prune can leave (same operators, meaningless weights: for timing only)."""
-    from lit.surgery import apply
+    from lit.apply.surgery import apply
 
     with evaluating(model):
         _, plans = _narrowest_plans(model, example, (round_to,))
@@ -260,10 +260,10 @@ def narrowing_ceiling(model: nn.Module, example: torch.Tensor, threads: int | No
     """The model and its narrowest networks (``CEILING_ROUNDINGS``) deployed and timed paired in ONNX Runtime:
     narrowing the widths cannot make the model much faster than the fastest of them, which keeps every
     operator; past it, only removing operators can. None when no narrowest network can be exported."""
+    from lit.apply.surgery import apply
+    from lit.cost.timing import file_latencies
     from lit.errors import LitBug, LitError
-    from lit.macs import count_macs, plan_macs
-    from lit.surgery import apply
-    from lit.timing import file_latencies
+    from lit.plan.macs import count_macs, plan_macs
 
     threads = _timing_threads(threads)
     with evaluating(model), tempfile.TemporaryDirectory() as tmp:

@@ -1,9 +1,9 @@
 """``lit.prune``: plan, apply and prove (docs/design.md, "Pruning"; thesis §7.3.3).
 
-The pieces live one concept to a module: the channel graph (``lit.graph``, ``lit.rules``,
-``lit.kinds``), the backtrace (``lit.backtrace``), plans and budgets (``lit.planner``,
-``lit.plan``), counting (``lit.macs``), slicing (``lit.surgery``) and the proof
-(``lit.self_check``). This module puts them together; ``lit.presentation`` formats the result.
+The pieces live one concept to a module: the channel graph (``lit.graph.channel_graph``, ``lit.rules``,
+``lit.graph.kinds``), the backtrace (``lit.plan.backtrace``), plans and budgets (``lit.plan.planner``,
+``lit.plan.prune_plan``), counting (``lit.plan.macs``), slicing (``lit.apply.surgery``) and the proof
+(``lit.apply.self_check``). This module puts them together; ``lit.presentation`` formats the result.
 """
 from __future__ import annotations
 
@@ -12,18 +12,18 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from lit.criteria import Criterion
+from lit.apply.outputs import max_relative_change, same_structure
+from lit.apply.self_check import second_input, self_check
+from lit.apply.surgery import apply
 from lit.errors import LitBug, LitError, first_line
-from lit.graph import trace_for_channels
-from lit.macs import count_macs, count_params, plan_macs, plan_params
+from lit.graph.channel_graph import trace_for_channels
 from lit.modes import evaluating
-from lit.outputs import max_relative_change, same_structure
-from lit.plan import PrunePlan
-from lit.planner import Planner
+from lit.plan.criteria import Criterion
+from lit.plan.macs import count_macs, count_params, plan_macs, plan_params
+from lit.plan.planner import Planner
+from lit.plan.prune_plan import PrunePlan
 from lit.rules import RuleTable, registered_rules_hint
-from lit.self_check import second_input, self_check
 from lit.significance import DEFAULT_THRESHOLD
-from lit.surgery import apply
 
 
 @dataclass
@@ -45,7 +45,7 @@ def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_TH
     """Plan, apply and prove: the pruned model must compute what the masked original computes, on
     ``example`` and on a second seeded input (``SelfCheck``); otherwise LitBug is raised and nothing
     is returned. ``max_output_change`` is what the threshold cost (pruned vs the original).
-    ``criterion`` picks the importance (lit.criteria: "a4", the default, "bn-scale", or a Criterion object of
+    ``criterion`` picks the importance (lit.plan.criteria: "a4", the default, "bn-scale", or a Criterion object of
     your own); ``rules`` the op rule table (default: ``lit.rules.RULES``).
 
     With ``target_macs`` (or ``target_params``), a fraction of the original's, the threshold is the

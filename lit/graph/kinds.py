@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from lit.layers import module_layout
+from lit.formats.weighted_layers import module_layout
 from lit.significance import patch_activation
 
 Side = Literal["in", "out"]

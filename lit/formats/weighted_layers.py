@@ -107,7 +107,7 @@ _ONNX_LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
 def layers_of_onnx(model) -> list[Layer]:
     """The conv/linear layers of an ONNX file (constant subgraphs folded first, so a weight shared or cast
     on its way to the node is still read), named by module path where the file records one."""
-    from lit.onnx.graph import OnnxGraph, attributes
+    from lit.onnx.access import OnnxGraph, attributes
     from lit.onnx.rewrites import fold_constants
 
     graph = OnnxGraph(fold_constants(model))

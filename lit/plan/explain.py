@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from lit.channels import ChannelGraph
-from lit.graph import Builder, NodeRecord, trace_for_channels
+from lit.graph.channel_graph import Builder, NodeRecord, trace_for_channels
+from lit.graph.channels import ChannelGraph
 from lit.modes import evaluating
 from lit.rules import RULES, RuleTable
 

@@ -8,9 +8,9 @@ import torch
 import torch.nn.functional as F
 from torch import fx, nn
 
-from lit.layers import module_layout
-from lit.plan import PrunePlan
-from lit.trace import layer_owner, output_shape, source_model
+from lit.formats.weighted_layers import module_layout
+from lit.graph.tracing import layer_owner, output_shape, source_model
+from lit.plan.prune_plan import PrunePlan
 
 _FUNCTIONAL_LAYOUTS = {F.linear: "linear", F.conv1d: "conv", F.conv2d: "conv", F.conv3d: "conv",
                        F.conv_transpose1d: "transposed", F.conv_transpose2d: "transposed",

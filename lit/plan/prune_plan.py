@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from lit.channels import LayerUse
 from lit.errors import LitError
-from lit.kinds import kind_named
+from lit.graph.channels import LayerUse
+from lit.graph.kinds import kind_named
 
 
 @dataclass
@@ -32,7 +32,7 @@ class PrunePlan:
     layers: dict[str, LayerUse] = field(repr=False, default_factory=dict)  # the modules to slice
     keep: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept input positions
     keep_out: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept output positions
-    criterion: str = "a4"  # what the threshold was compared with (lit.criteria)
+    criterion: str = "a4"  # what the threshold was compared with (lit.plan.criteria)
     attributes: dict[str, dict[str, int]] = field(default_factory=dict)  # module -> int attributes to set (part widths)
 
     @property

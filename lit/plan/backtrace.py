@@ -1,7 +1,7 @@
 """The usage backtrace (thesis §7.3.3): which channel classes no reader finds significant.
 
 Importance is seen from the readers: a class is used when any layer reading it through a weight
-column gives it significance >= threshold (A.4, or another criterion of ``lit.criteria``),
+column gives it significance >= threshold (A.4, or another criterion of ``lit.plan.criteria``),
 computed over the filters that layer still keeps. Removing filters lowers what the layers before
 see, so the removal is iterated to a fixed point: from the output back to the input.
 """
@@ -10,16 +10,16 @@ from __future__ import annotations
 import numpy as np
 from torch import fx
 
-from lit.channels import ChannelGraph
-from lit.criteria import Criterion, criterion_named
+from lit.graph.channels import ChannelGraph
+from lit.graph.tracing import source_module
+from lit.graph.zeros import zero_reader_inputs
+from lit.plan.criteria import Criterion, criterion_named
 from lit.significance import significance_from_patches
-from lit.trace import source_module
-from lit.zeros import zero_reader_inputs
 
 
 class Usage:
     """Per reader: its importance matrix (F, C/groups), computed once. Columns of input channels that are
-    zero for every input (``lit.zeros``: dead at their producer) count as zero: they multiply nothing."""
+    zero for every input (``lit.graph.zeros``: dead at their producer) count as zero: they multiply nothing."""
 
     def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, criterion: str | Criterion = "a4"):
         self.graph = graph

@@ -17,8 +17,14 @@ from torch import nn
 
 from lit import checkpoint, models
 from lit.errors import LitError, first_line
-from lit.layers import Layer, layers_of_module, layers_of_onnx, layers_of_scripted, layers_of_state_dict
-from lit.security import untrusted_files_refused_reason
+from lit.formats.security import untrusted_files_refused_reason
+from lit.formats.weighted_layers import (
+    Layer,
+    layers_of_module,
+    layers_of_onnx,
+    layers_of_scripted,
+    layers_of_state_dict,
+)
 from lit.significance import all_finite
 
 TORCH_SUFFIXES = {".pt", ".pth", ".pkl", ".ckpt", ".bin", ".tar", ".ts", ".jit"}

@@ -1,6 +1,6 @@
 """The walk: a traced model -> its channel graph (docs/design.md, "The channel graph").
 
-Every channel of every tensor gets an id (``lit.channels``); a tensor's ids sit on one of its
+Every channel of every tensor gets an id (``lit.graph.channels``); a tensor's ids sit on one of its
 dimensions (1 for NCHW, moved by permute/transpose/reshape). A convolution or linear layer
 creates fresh ids for its filters (a *space*); per-channel ops pass ids through; elementwise
 ops between tensors *tie* ids position by position, so a residual add makes one class of every
@@ -10,7 +10,7 @@ every submodule torch.fx could not trace: unknown means keep, never a guess.
 
 What each op does is a rule in a ``lit.rules.RuleTable``, handed to the walk (the default
 table, ``lit.rules.RULES``, holds the built-in rules and whatever ``lit.register_rule`` added).
-The pruner's self-check (``lit.self_check``) proves on every prune that the rules held.
+The pruner's self-check (``lit.apply.self_check``) proves on every prune that the rules held.
 """
 from __future__ import annotations
 
@@ -19,10 +19,10 @@ from dataclasses import dataclass
 import torch
 from torch import fx, nn
 
-from lit.channels import ChannelGraph, Channels, LayerUse
-from lit.kinds import LayerKind
+from lit.graph.channels import ChannelGraph, Channels, LayerUse
+from lit.graph.kinds import LayerKind
+from lit.graph.tracing import output_shape, source_module, trace, untraced_submodules
 from lit.rules import RULES, RuleTable
-from lit.trace import output_shape, source_module, trace, untraced_submodules
 
 
 @dataclass
@@ -168,6 +168,6 @@ def build_channel_graph(gm: fx.GraphModule, rules: RuleTable | None = None) -> C
 
 
 def trace_for_channels(model: nn.Module, example: torch.Tensor, rules: RuleTable | None = None) -> fx.GraphModule:
-    """``lit.trace.trace`` with every module class the rule table has a rule for kept whole (its rule
+    """``lit.graph.tracing.trace`` with every module class the rule table has a rule for kept whole (its rule
     says what it does), as the channel graph needs it."""
     return trace(model, example, leaf_types=(rules or RULES).module_types())

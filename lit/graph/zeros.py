@@ -4,7 +4,7 @@ A conv or linear filter whose weights and bias are all zero, or a BatchNorm whos
 zero (what network slimming leaves), makes its channel exactly zero whatever the input; ops with
 f(0) = 0 per channel (ReLU, SiLU, GELU, pooling, upsampling, ...) keep it zero, a sum is zero where
 every operand is, a concatenation or chunk moves the zeros with their channels. A reader's weights on
-such a channel multiply zero: the criterion (``lit.backtrace.Usage``) counts them as zero, so the
+such a channel multiply zero: the criterion (``lit.plan.backtrace.Usage``) counts them as zero, so the
 channel is unused under the default criterion too. Anything not in these tables proves nothing: no
 channel is called zero that is not zero for every input.
 
@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import fx, nn
 
 from lit.families import BATCH_NORMS, CONVS
-from lit.trace import layer_owner, node_arg, output_shape, source_module
+from lit.graph.tracing import layer_owner, node_arg, output_shape, source_module
 
 _ZERO_TO_ZERO_MODULES = (
     nn.ReLU, nn.ReLU6, nn.LeakyReLU, nn.ELU, nn.SELU, nn.CELU, nn.GELU, nn.SiLU, nn.Mish, nn.Tanh, nn.Hardswish,

@@ -6,7 +6,7 @@ import html
 from pathlib import Path
 from string import Template
 
-from lit.report import LayerReport
+from lit.cost.inspection import LayerReport
 from lit_app.data import PrunePreview
 
 TEMPLATE = Template((Path(__file__).parent / "templates" / "report.html").read_text())

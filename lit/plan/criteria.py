@@ -18,10 +18,10 @@ from __future__ import annotations
 import numpy as np
 from torch import fx, nn
 
-from lit.channels import ChannelGraph, LayerUse
 from lit.errors import LitError
-from lit.kinds import PER_CHANNEL
-from lit.trace import source_module
+from lit.graph.channels import ChannelGraph, LayerUse
+from lit.graph.kinds import PER_CHANNEL
+from lit.graph.tracing import source_module
 
 
 class Criterion:

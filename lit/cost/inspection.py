@@ -3,9 +3,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lit.cost import LayerCost, NarrowingCeiling, TimeProfile, cost_rows, with_times
+from lit.cost.layer_cost import LayerCost, NarrowingCeiling, TimeProfile, cost_rows, with_times
 from lit.errors import LitError
-from lit.layers import Layer
+from lit.formats.weighted_layers import Layer
 from lit.significance import DEFAULT_THRESHOLD, Significance, check_threshold, significance
 
 
@@ -52,7 +52,7 @@ COST_KEYS = {"macs": "MACs", "macs_share": "MACs %", "params_share": "params %",
 
 @dataclass
 class ModelCost:
-    """The per-layer cost of a model (lit.cost), for the report: None entries where a figure is unknown."""
+    """The per-layer cost of a model (lit.cost.layer_cost), for the report: None entries where a figure is unknown."""
 
     layers: list[LayerCost]
     params: int  # the whole model's

@@ -1,14 +1,14 @@
 """The channel graph's data model: channel ids, the classes that tie them, the layers that hold them.
 
 A leaf module (docs/design.md, "The channel graph"): the walk that fills a ``ChannelGraph``
-(``lit.graph``), the op rules (``lit.rules``), the pruner and sparsity training all read these
+(``lit.graph.channel_graph``), the op rules (``lit.rules``), the pruner and sparsity training all read these
 types; nothing here knows about torch.fx or about any op.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from lit.kinds import LayerKind
+from lit.graph.kinds import LayerKind
 
 
 @dataclass

@@ -9,9 +9,9 @@ from pathlib import Path
 
 from torch import nn
 
+from lit.apply.surgery import apply_plan
 from lit.errors import LitError, first_line
-from lit.load import LoadedModel
-from lit.surgery import apply_plan
+from lit.formats.load import LoadedModel
 
 
 def build_architecture(spec: str, kwargs: dict | None = None) -> nn.Module:

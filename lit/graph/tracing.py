@@ -8,8 +8,8 @@ from torch.fx.passes.shape_prop import ShapeProp
 
 from lit.errors import LitError, first_line
 from lit.families import LAYER_FUNCTIONS
+from lit.graph.example_tracer import ExampleTracer
 from lit.modes import attributes_restored
-from lit.tracer import ExampleTracer
 
 
 def require_shape(shape: tuple[int, ...] | None, source: str) -> tuple[int, ...]:
@@ -120,7 +120,7 @@ def batch_norm_owner(gm: fx.GraphModule, node: fx.Node) -> str | None:
 
 def layer_owner(gm: fx.GraphModule, node: fx.Node) -> str | None:
     """The conv/linear module a node applies: a call of it, or F.conv*/F.linear on its own weight and bias."""
-    from lit.layers import module_layout
+    from lit.formats.weighted_layers import module_layout
 
     if node.op == "call_module":
         return node.target if module_layout(gm.get_submodule(node.target)) is not None else None

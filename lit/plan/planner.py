@@ -11,16 +11,16 @@ from functools import cached_property
 
 from torch import fx
 
-from lit.backtrace import Usage, backtrace
-from lit.channels import ChannelGraph, UnionFind
-from lit.criteria import Criterion, criterion_named
 from lit.errors import LitError
-from lit.graph import build_channel_graph
-from lit.macs import plan_macs, plan_params
-from lit.plan import Group, PrunePlan
+from lit.graph.channel_graph import build_channel_graph
+from lit.graph.channels import ChannelGraph, UnionFind
+from lit.graph.tracing import source_module
+from lit.plan.backtrace import Usage, backtrace
+from lit.plan.criteria import Criterion, criterion_named
+from lit.plan.macs import plan_macs, plan_params
+from lit.plan.prune_plan import Group, PrunePlan
 from lit.rules import RuleTable
 from lit.significance import check_threshold
-from lit.trace import source_module
 
 DEFAULT_ROUND_TO = 8  # measured, bench/prune_bench.py: multiples of 8 turn 83% of the MAC saving into speed
 

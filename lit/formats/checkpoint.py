@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from lit.fileio import atomic_write
+from lit.formats.atomic import atomic_write
 
 FORMAT_TAG = "lit-checkpoint"
 VERSION = 1

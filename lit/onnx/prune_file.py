@@ -16,14 +16,16 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from lit.apply.pruning import PruneResult, prune
+from lit.apply.self_check import SELF_CHECK_TOLERANCE, masked_original
 from lit.errors import LitBug, LitError, first_line
-from lit.onnx.graph import OnnxGraph
+from lit.onnx.access import OnnxGraph
 from lit.onnx.importer import ImportedOnnx, import_onnx
+from lit.onnx.normal_form import normalize
 from lit.onnx.ops import ChannelPieces, onnx_rules
-from lit.onnx.rewrites import float32_twin, low_precision, normalize, remove_unused, share_equal_copies
+from lit.onnx.rewrites import remove_unused
 from lit.onnx.runtime import run_values
-from lit.prune import PruneResult, prune
-from lit.self_check import SELF_CHECK_TOLERANCE, masked_original
+from lit.onnx.tool_rewrites import float32_twin, low_precision, share_equal_copies
 
 IMPORT_TOLERANCE = 1e-4  # the imported torch graph against ONNX Runtime, of the largest output
 # the proof's tolerance (pruned file vs masked original, of the largest value) by the file's float type: removing

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from lit.outputs import max_relative_change
-from lit.plan import PrunePlan
+from lit.apply.outputs import max_relative_change
+from lit.plan.prune_plan import PrunePlan
 
 SELF_CHECK_TOLERANCE = 1e-5  # of the largest output; float32 rounding of a sound prune stays far below
 _DOUBLE_TOLERANCE = 1e-9  # the same comparison in float64, to tell rounding from a wrong graph

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from lit.errors import LitBug
-from lit.onnx.graph import OnnxGraph, attributes
-from lit.onnx.prune import onnx_input_shape, proof_inputs, proof_values, set_constant, worst_change
+from lit.onnx.access import OnnxGraph, attributes
+from lit.onnx.prune_file import onnx_input_shape, proof_inputs, proof_values, set_constant, worst_change
 from lit.onnx.rewrites import fold_constants
 from lit.onnx.runtime import run_values
 

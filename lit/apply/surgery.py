@@ -6,7 +6,7 @@ import copy
 from torch import nn
 
 from lit.errors import LitError
-from lit.plan import PrunePlan
+from lit.plan.prune_plan import PrunePlan
 
 
 def apply(model: nn.Module, the_plan: PrunePlan) -> nn.Module:

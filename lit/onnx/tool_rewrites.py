@@ -1,0 +1,202 @@
+"""Rewrite rules for what other tools do to an exporter's file (issue 36): simplifiers and ONNX Runtime share
+equal tensors and fuse ops, converters store float16. Each is a pattern, a check and a rewrite, like
+``lit.onnx.rewrites`` (tests beside each in tests/test_onnx_rewrites.py).
+
+- ``plain_fused_ops``: ONNX Runtime's offline-optimized files hold ``com.microsoft.FusedConv`` and
+  ``FusedGemm``, a Conv or Gemm with an activation (and FusedConv's optional sum) in one node, and
+  ``QuickGelu``; each is written back as the standard ops it stands for;
+- ``unshare_constants``: a float constant read by several nodes (onnxslim, onnx-simplifier and ONNX
+  Runtime deduplicate equal tensors, so one initializer can be the weight of several Convs) gets one copy
+  per reader, so each reader's tensor can be sliced on its own; ``share_equal_copies`` undoes it for
+  the copies that come out of a prune unchanged;
+- ``float32_twin`` (not part of the normal form): the same graph computed in float32 (a float16 file's
+  tensors and casts widened), which LIT plans on; the pruned tensors go back in the file's dtype.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from lit.onnx.access import OnnxGraph, outer_scope, tensor_array
+from lit.onnx.rewrites import copy_model, remove_unused
+
+FUSED_OPS = {"FusedConv": "Conv", "FusedGemm": "Gemm"}
+_FUSED_ACTIVATION_ATTRIBUTES = {"activation", "activation_params", "activation_alpha", "activation_beta",
+                                "activation_gamma"}
+
+
+def _activation_nodes(node, x: str, y: str, opset: int) -> list | None:
+    """The standard node(s) computing ``y`` = the fused node's activation of ``x``; None for one not known."""
+    from onnx import helper, numpy_helper
+
+    attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+    kind = attrs.get("activation", b"").decode()
+    params = list(attrs.get("activation_params", []))
+    if not params and "activation_alpha" in attrs:
+        params = [attrs["activation_alpha"], attrs.get("activation_beta", 0.0), attrs.get("activation_gamma", 0.0)]
+    if kind in ("Relu", "Tanh", "Sigmoid"):
+        return [helper.make_node(kind, [x], [y])]
+    if kind == "LeakyRelu":
+        return [helper.make_node(kind, [x], [y], alpha=params[0] if params else 0.01)]
+    if kind == "HardSigmoid":
+        alpha, beta = (params + [0.2, 0.5][len(params):])[:2]
+        return [helper.make_node(kind, [x], [y], alpha=alpha, beta=beta)]
+    if kind == "Clip" and len(params) >= 2 and opset >= 11:
+        low, high = (helper.make_node("Constant", [], [f"{y}.lit_{n}"], value=numpy_helper.from_array(
+            np.array(v, np.float32))) for n, v in (("min", params[0]), ("max", params[1])))
+        return [low, high, helper.make_node("Clip", [x, low.output[0], high.output[0]], [y])]
+    return None
+
+
+def _quick_gelu_nodes(node) -> list:
+    """com.microsoft.QuickGelu(x) = x * Sigmoid(alpha * x) (alpha 1.702 unless given), in standard ops."""
+    from onnx import helper, numpy_helper
+
+    alpha = next((a.f for a in node.attribute if a.name == "alpha"), 1.702)
+    x, y = node.input[0], node.output[0]
+    scale = helper.make_node("Constant", [], [f"{y}.lit_alpha"], value=numpy_helper.from_array(np.array(alpha, np.float32)))
+    return [scale, helper.make_node("Mul", [x, scale.output[0]], [f"{y}.lit_scaled"]),
+            helper.make_node("Sigmoid", [f"{y}.lit_scaled"], [f"{y}.lit_gate"]),
+            helper.make_node("Mul", [x, f"{y}.lit_gate"], [y], name=node.name)]
+
+
+def plain_fused_ops(proto):
+    """Pattern: ``com.microsoft.FusedConv`` (y = act(Conv(x, w, b) + z)), ``FusedGemm`` (y = act(Gemm(a, b,
+    c))) or ``QuickGelu`` (y = x * Sigmoid(alpha * x)). Check: the activation is one of ONNX's own (Relu, Tanh, Sigmoid, LeakyRelu, HardSigmoid, Clip) or
+    none. Rewrite: the standard Conv or Gemm with the node's other attributes, an Add of z, the activation."""
+    from onnx import helper
+
+    fused = [k for k, n in enumerate(proto.graph.node)
+             if n.domain == "com.microsoft" and (n.op_type in FUSED_OPS or n.op_type == "QuickGelu")]
+    if not fused:
+        return proto
+    opset = OnnxGraph(proto).opset
+    out, rewritten = copy_model(proto), {}
+    for k in fused:
+        node = out.graph.node[k]
+        if node.op_type == "QuickGelu":
+            rewritten[k] = _quick_gelu_nodes(node)
+            continue
+        y, inner = node.output[0], f"{node.output[0]}.lit_linear"
+        inputs = list(node.input)
+        extra = inputs[3] if node.op_type == "FusedConv" and len(inputs) > 3 and inputs[3] else None
+        attrs = [a for a in node.attribute if a.name not in _FUSED_ACTIVATION_ATTRIBUTES]
+        has_activation = any(a.name == "activation" for a in node.attribute)
+        summed = f"{y}.lit_sum" if extra and has_activation else y
+        linear_out = inner if extra or has_activation else y
+        linear = helper.make_node(FUSED_OPS[node.op_type], inputs[:3], [linear_out], name=node.name)
+        linear.attribute.extend(attrs)
+        linear.metadata_props.extend(node.metadata_props)
+        nodes = [linear]
+        if extra:
+            nodes.append(helper.make_node("Add", [linear_out, extra], [summed]))
+        if has_activation:
+            activation = _activation_nodes(node, summed if extra else linear_out, y, opset)
+            if activation is None:
+                continue
+            nodes += activation
+        rewritten[k] = nodes
+    if not rewritten:
+        return proto
+    nodes = [n for k, node in enumerate(out.graph.node) for n in rewritten.get(k, [node])]
+    del out.graph.node[:]
+    out.graph.node.extend(nodes)
+    if not any(n.domain == "com.microsoft" for n in nodes):
+        kept = [o for o in out.opset_import if o.domain != "com.microsoft"]
+        del out.opset_import[:]
+        out.opset_import.extend(kept)
+    return out
+
+
+COPY_MARK = ".lit_copy"  # name of a constant's copy for one of its readers: "<name>.lit_copy<k>"
+
+
+def unshare_constants(proto):
+    """Pattern: a floating-point initializer or Constant read by more than one node input of the main graph.
+    Check: no subgraph reads it and it is not a graph output (those reads could not be renamed). Rewrite:
+    the first reader keeps it; every further read gets its own initializer ``<name>.lit_copy<k>``, equal in
+    value, so that slicing one reader's tensor changes no other."""
+    from onnx import numpy_helper
+
+    graph = OnnxGraph(proto)
+    inner = {n for node in proto.graph.node for n in outer_scope(node)} | set(graph.outputs)
+    slots: dict[str, list[tuple[int, int]]] = {}
+    for k, node in enumerate(proto.graph.node):
+        for j, name in enumerate(node.input):
+            if name in graph.constants and name not in inner and graph.constants[name].dtype.kind == "f":
+                slots.setdefault(name, []).append((k, j))
+    shared = {name: places for name, places in slots.items() if len(places) > 1}
+    if not shared:
+        return proto
+    out = copy_model(proto)
+    for name, places in shared.items():
+        value = graph.constants[name]
+        for copy, (k, j) in enumerate(places[1:], start=1):
+            copy_name = f"{name}{COPY_MARK}{copy}"
+            out.graph.initializer.append(numpy_helper.from_array(value, copy_name))
+            out.graph.node[k].input[j] = copy_name
+    return out
+
+
+def share_equal_copies(proto):
+    """Pattern: initializers ``<name>.lit_copy<k>`` that ``unshare_constants`` made. Check: equal in type,
+    shape and bytes to ``<name>`` or to an earlier copy of it (a prune left both alike). Rewrite: their
+    readers read that one again, and the copy goes."""
+    groups: dict[str, list] = {}
+    for tensor in proto.graph.initializer:
+        groups.setdefault(tensor.name.split(COPY_MARK)[0], []).append(tensor)
+    renames: dict[str, str] = {}
+    for tensors in groups.values():
+        if len(tensors) < 2:
+            continue
+        kept: list = []
+        for tensor in sorted(tensors, key=lambda t: (COPY_MARK in t.name, t.name)):
+            value = tensor_array(tensor)
+            key = (tensor.data_type, value.shape, value.tobytes())
+            same = next((k for k in kept if k[0] == key), None)
+            if same is not None and COPY_MARK in tensor.name:
+                renames[tensor.name] = same[1]
+            else:
+                kept.append((key, tensor.name))
+    if not renames:
+        return proto
+    out = copy_model(proto)
+    for node in out.graph.node:
+        for j, name in enumerate(node.input):
+            if name in renames:
+                node.input[j] = renames[name]
+    return remove_unused(out)
+
+
+LOW_PRECISION = {10: "float16"}  # TensorProto.FLOAT16; bfloat16 has too few ONNX Runtime CPU kernels to prove with
+
+
+def low_precision(proto) -> str | None:
+    """The file's low-precision float type when any of its constants is stored in it ("float16"), else None."""
+    types = {t.data_type for t in proto.graph.initializer}
+    types |= {a.t.data_type for n in proto.graph.node if n.op_type == "Constant" for a in n.attribute if a.name == "value"}
+    return next((name for code, name in LOW_PRECISION.items() if code in types), None)
+
+
+def float32_twin(proto):
+    """Pattern: a graph with float16 tensors (onnxconverter-common's ``convert_float_to_float16``). Rewrite:
+    the same nodes in the same order, every float16 initializer, Constant, Cast target and declared value
+    type widened to float32: the computation the file describes, without its rounding. Node indices and
+    value names are the file's, so a plan made on the twin writes back into the file."""
+    import onnx
+    from onnx import numpy_helper
+
+    half, full = onnx.TensorProto.FLOAT16, onnx.TensorProto.FLOAT
+    out = copy_model(proto)
+    for k, tensor in enumerate(out.graph.initializer):
+        if tensor.data_type == half:
+            out.graph.initializer[k].CopyFrom(numpy_helper.from_array(tensor_array(tensor).astype(np.float32), tensor.name))
+    for node in out.graph.node:
+        for attr in node.attribute:
+            if attr.type == onnx.AttributeProto.TENSOR and attr.t.data_type == half:
+                attr.t.CopyFrom(numpy_helper.from_array(tensor_array(attr.t).astype(np.float32), attr.t.name))
+            if node.op_type == "Cast" and attr.name == "to" and attr.i == half:
+                attr.i = full
+    for info in [*out.graph.input, *out.graph.output, *out.graph.value_info]:
+        if info.type.tensor_type.elem_type == half:
+            info.type.tensor_type.elem_type = full
+    return out
