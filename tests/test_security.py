@@ -9,9 +9,9 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 from onnx.external_data_helper import set_external_data
 
-from lit import security
 from lit.cli import main
 from lit.errors import LitError
+from lit.formats import security
 from lit.formats.load import load
 from lit_app import data
 

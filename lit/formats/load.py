@@ -15,8 +15,9 @@ from typing import Literal
 import torch
 from torch import nn
 
-from lit import checkpoint, models
+from lit import models
 from lit.errors import LitError, first_line
+from lit.formats import checkpoint
 from lit.formats.security import untrusted_files_refused_reason
 from lit.formats.weighted_layers import (
     Layer,
