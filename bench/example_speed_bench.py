@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 from lit.apply.batchnorm_merge import merge_batchnorm  # noqa: E402
 from lit.apply.pruning import prune  # noqa: E402
 from lit.cost.timing import ort_latencies  # noqa: E402
-from lit.formats.load import load  # noqa: E402
+from lit.formats.registry import load  # noqa: E402
 
 from examples.synthetic_pose import batch  # noqa: E402
 

@@ -16,7 +16,7 @@ from torch import nn
 
 from lit.cost.inspection import analyze
 from lit.formats.checkpoint import save_model_checkpoint
-from lit.formats.load import load
+from lit.formats.registry import load
 from lit.models.hourglass import StackedHourglass
 
 

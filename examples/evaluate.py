@@ -107,7 +107,7 @@ def print_table(result: dict) -> None:
 
 
 def main() -> None:
-    from lit.formats.load import load
+    from lit.formats.registry import load
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("model", type=Path)

@@ -28,7 +28,7 @@ from lit.apply.batchnorm_merge import merge_batchnorm  # noqa: E402
 from lit.apply.pruning import prune  # noqa: E402
 from lit.cost.inspection import analyze  # noqa: E402
 from lit.cost.timing import ort_latencies  # noqa: E402
-from lit.formats.load import load  # noqa: E402
+from lit.formats.registry import load  # noqa: E402
 from lit.graph.tracing import trace  # noqa: E402
 from lit.onnx.io import export, parity_check  # noqa: E402
 from lit.plan.macs import count_macs, count_params  # noqa: E402

@@ -31,7 +31,8 @@ from lit.apply.surgery import apply_plan  # noqa: E402
 from lit.cost.inspection import LayerReport  # noqa: E402
 from lit.errors import CheckFailed, LitBug, LitError  # noqa: E402
 from lit.formats.checkpoint import save_model_checkpoint as save_checkpoint  # noqa: E402
-from lit.formats.load import LoadedModel, load  # noqa: E402
+from lit.formats.loaded import LoadedModel  # noqa: E402
+from lit.formats.registry import load  # noqa: E402
 from lit.formats.user_code import build_architecture, with_architecture  # noqa: E402
 from lit.onnx.io import OutputComparison  # noqa: E402
 from lit.onnx.io import export as export_onnx

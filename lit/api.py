@@ -9,7 +9,8 @@ from torch import nn
 
 from lit.cost.inspection import LayerReport, require_layers
 from lit.cost.inspection import analyze as analyze_layers
-from lit.formats.load import LoadedModel, load
+from lit.formats.loaded import LoadedModel
+from lit.formats.registry import load
 from lit.formats.weighted_layers import layers_of_module
 from lit.onnx.io import OutputComparison, parity_check
 from lit.significance import DEFAULT_THRESHOLD

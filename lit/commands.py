@@ -15,7 +15,7 @@ from lit.errors import CheckFailed, LitError, first_line
 
 def _load(args):
     """Load MODEL; with --arch, the user's code builds the model and the file fills it."""
-    from lit.formats.load import load
+    from lit.formats.registry import load
 
     loaded = load(args.model, args.trust_pickle)
     if getattr(args, "arch", None):
@@ -27,12 +27,12 @@ def _load(args):
     return loaded
 
 
-def _open_module(args, command: str, need_example: bool = True):
-    """Load MODEL, insist on an architecture, refuse NaN/Inf weights, and make the example input."""
-    from lit.formats.load import refuse_nonfinite, require_module
+def _open_module(args, command: str, loaded=None, need_example: bool = True):
+    """Load MODEL (unless ``loaded``), insist on an architecture, refuse NaN/Inf weights, make the example input."""
+    from lit.formats.loaded import refuse_nonfinite, require_module
     from lit.graph.tracing import example_input
 
-    loaded = _load(args)
+    loaded = loaded or _load(args)
     module = require_module(loaded, command)
     if not getattr(args, "allow_nonfinite", False):
         refuse_nonfinite(module, args.model)
@@ -57,32 +57,41 @@ def _write_json(args, document: dict) -> None:
         atomic_write_text(Path(args.json), json.dumps(document, indent=1))
 
 
+def _format_of(args):
+    """MODEL's format (lit.formats.registry), read from the file before anything is loaded."""
+    from lit.formats.registry import format_of, require_file
+
+    return format_of(require_file(args.model))
+
+
 @dataclass
 class _Pruned:
-    """One format's prune (a torch model, an ONNX file), for the one report ``run_prune`` prints."""
+    """A prune of what the file holds (a torch model, an ONNX graph), for the one report ``run_prune`` prints."""
 
-    result: object  # lit.prune.PruneResult
-    lines: list[str]  # summary lines of this format, after the common ones
-    document: dict  # JSON fields of this format
+    result: object  # lit.apply.pruning.PruneResult
+    lines: list[str]  # summary lines of this kind of model, after the common ones
+    document: dict  # JSON fields of this kind of model
     write: Callable[[], None]  # writes the output (not called on --dry-run)
 
 
 def run_prune(args) -> int:
     from lit.formats.atomic import atomic_write_text, check_output, derived_path
     from lit.plan.planner import check_round_to
-    from lit.presentation import summary_lines, to_json
+    from lit.presentation import kept_lines, summary_lines, to_json
     from lit.significance import check_threshold
 
     say = _reporter(args)
     check_threshold(args.thresh)  # before loading anything: bad arguments fail fast
     check_round_to(args.round_to)
-    out = args.output or derived_path(args.model, "pruned")
+    fmt = _format_of(args)
+    out = fmt.output_path(args.output or derived_path(args.model, "pruned"))
     plan_path = args.plan or (out.with_name(out.name + ".plan.json") if args.arch and not args.dry_run else None)
     if not args.dry_run:
         check_output(out, [args.model], args.force)
     if plan_path:
         check_output(plan_path, [args.model, out], args.force)
-    pruned = (_prune_onnx_file if args.model.suffix.lower() == ".onnx" else _prune_torch_file)(args, out, say)
+    loaded = _load(args)  # ONNX external data beside the file is read in (and checked); the output is one file
+    pruned = (_prune_onnx_graph if loaded.onnx_model is not None else _prune_torch_model)(args, loaded, fmt, out, say)
     result = pruned.result
     if args.target_macs is not None or args.target_params is not None:
         which = "MACs" if args.target_macs is not None else "parameters"
@@ -92,31 +101,35 @@ def run_prune(args) -> int:
     if plan_path:
         atomic_write_text(plan_path, json.dumps(document, indent=1))
         say(f"wrote {plan_path}")
+    if not result.plan.removes_anything:
+        say("\n".join(kept_lines(result.plan, args.thresh)))
     if args.dry_run:
         say("dry run: nothing written")
     else:
         pruned.write()
-        say(f"wrote {out}" if result.plan.removes_anything else f"nothing unused at threshold {args.thresh}: wrote {out} unchanged")
+        say(f"wrote {out}" if result.plan.removes_anything else f"wrote {out}: the input, unchanged")
     document["output"] = None if args.dry_run else str(out)
     _write_json(args, document)
     return 0
 
 
-def _prune_torch_file(args, out, say) -> _Pruned:
+def _prune_torch_model(args, loaded, fmt, out, say) -> _Pruned:
     from lit.apply.pruning import prune
+    from lit.formats.registry import Written
 
-    loaded, module, example, shape = _open_module(args, "prune")
+    loaded, module, example, shape = _open_module(args, "prune", loaded)
     result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params, args.criterion)
     lines = []
-    if loaded.kind == "checkpoint" and result.plan.removes_anything:  # LIT's own architecture: it has current_config
+    current_config = getattr(result.model, "current_config", None)  # LIT's own architectures rebuild from it
+    if callable(current_config) and result.plan.removes_anything:
         lines.append("slim architecture (module: out, bottleneck widths), stored in the checkpoint config:")
-        lines += [f"  {name}: {'/'.join(map(str, widths))}" for name, widths in result.model.current_config()["widths"].items()]
+        lines += [f"  {name}: {'/'.join(map(str, widths))}" for name, widths in current_config()["widths"].items()]
 
     def write() -> None:
         meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": result.plan.threshold,
                 "round_to": args.round_to}
         companions = _pruned_companions(loaded, result.plan, example, say)
-        _save_like_source(loaded, result.model, out, shape, meta, companions, say)
+        fmt.write(loaded, result.model, out, Written(example, shape, meta, companions), say)
     return _Pruned(result, lines, {}, write)
 
 
@@ -131,56 +144,38 @@ def _pruned_companions(loaded, the_plan, example, say) -> dict:
     return found
 
 
-def _save_like_source(loaded, model, out, shape, meta, companions, say) -> None:
-    """Write ``model`` as the same kind of file as the source (its container, dtype and other copies too)."""
-    from lit.formats.checkpoint import save, save_like
-    from lit.formats.load import is_optimizer_state
-
-    if loaded.container is None and loaded.dtype is None:
-        save_like(loaded.kind, model, out, shape, meta)
-        return
-    save(loaded.saved_like(model, shape, meta, companions), out)
-    dropped = [key for key, value in (loaded.container or {}).items() if is_optimizer_state(value)]
-    if dropped:
-        say(f"dropped {', '.join(map(repr, dropped))} from the file: an optimizer state for the old shapes")
-
-
-def _require_onnx_output(out) -> None:
-    if out.suffix.lower() != ".onnx":
-        raise LitError(f"output {out} must end in .onnx: the input is an ONNX file and so is the output")
-
-
-def _prune_onnx_file(args, out, say) -> _Pruned:
+def _prune_onnx_graph(args, loaded, fmt, out, say) -> _Pruned:
     """`lit prune MODEL.onnx`: the same report, a pruned ONNX file proved in ONNX Runtime."""
-    from lit.formats.atomic import atomic_write
+    from lit.formats.registry import Written
     from lit.onnx.prune_file import prune_onnx
 
-    _require_onnx_output(out)
-    loaded = _load(args)  # external data beside the file is read in (and checked); the output is one file
     done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, args.target_macs,
                       args.target_params, args.criterion)
     return _Pruned(done.result, [f"weights in the file {done.weights_before:,} -> {done.weights_after:,}"],
                    {"weights_before": done.weights_before, "weights_after": done.weights_after},
-                   lambda: atomic_write(out, lambda tmp: tmp.write_bytes(done.proto.SerializeToString())))
+                   lambda: fmt.write(loaded, done.proto, out, Written(), say))
 
 
 def run_merge(args) -> int:
     from lit.apply.batchnorm_merge import merge_batchnorm
     from lit.formats.atomic import check_output, derived_path
+    from lit.formats.registry import Written
 
     say = _reporter(args)
-    out = args.output or derived_path(args.model, "merged")
+    fmt = _format_of(args)
+    out = fmt.output_path(args.output or derived_path(args.model, "merged"))
     check_output(out, [args.model], args.force)
-    if args.model.suffix.lower() == ".onnx":
-        return _merge_onnx_file(args, out, say)
-    loaded, module, example, shape = _open_module(args, "merge")
+    loaded = _load(args)
+    if loaded.onnx_model is not None:
+        return _merge_onnx_graph(args, loaded, fmt, out, say)
+    loaded, module, example, shape = _open_module(args, "merge", loaded)
     if loaded.was_training:
         say("note: the model was saved in train mode; merged from its running statistics (eval mode)")
     result = merge_batchnorm(module, example)
     _print_merge(result, say)
     companions = {key: merge_batchnorm(other, example).model for key, other in loaded.companions().items()}
-    _save_like_source(loaded, result.model, out, shape, {**loaded.meta, "merged_from": str(args.model)}, companions,
-                      say)
+    fmt.write(loaded, result.model, out, Written(example, shape, {**loaded.meta, "merged_from": str(args.model)},
+                                                  companions), say)
     say(f"wrote {out}")
     _write_json(args, {"model": str(args.model), "output": str(out),
                        "folded": [{"layer": layer, "batchnorm": b} for layer, b in result.folded],
@@ -190,18 +185,17 @@ def run_merge(args) -> int:
     return 0
 
 
-def _merge_onnx_file(args, out, say) -> int:
+def _merge_onnx_graph(args, loaded, fmt, out, say) -> int:
     """`lit merge MODEL.onnx`: BatchNormalization folded into the Conv before it, in the file."""
-    from lit.formats.atomic import atomic_write
+    from lit.formats.registry import Written
     from lit.onnx.merge_file import merge_onnx
 
-    _require_onnx_output(out)
-    result = merge_onnx(_load(args).onnx_model, args.input_shape)
+    result = merge_onnx(loaded.onnx_model, args.input_shape)
     say(f"folded {len(result.folded)} BatchNormalization nodes into the Conv before them")
     for bn, why in result.kept:
         say(f"  kept {bn}: {why}")
     say(f"output change in ONNX Runtime: {result.max_output_change:.2e} of the largest value")
-    atomic_write(out, lambda tmp: tmp.write_bytes(result.proto.SerializeToString()))
+    fmt.write(loaded, result.proto, out, Written(), say)
     say(f"wrote {out}")
     _write_json(args, {"model": str(args.model), "output": str(out),
                        "folded": [{"layer": conv, "batchnorm": bn} for conv, bn in result.folded],
@@ -218,11 +212,11 @@ def _print_merge(result, say=print) -> None:
 
 def run_export(args) -> int:
     from lit.formats.atomic import check_output, derived_path
+    from lit.formats.registry import OnnxFile
     from lit.onnx.io import export, export_deployed
 
-    out = args.output or derived_path(args.model, "merged" if not args.no_merge else "unmerged", ".onnx")
-    if out.suffix.lower() != ".onnx":
-        raise LitError(f"output {out} must end in .onnx")
+    out = OnnxFile().output_path(args.output or derived_path(args.model, "merged" if not args.no_merge else "unmerged",
+                                                             OnnxFile.suffixes[0]))
     check_output(out, [args.model], args.force)
     loaded, module, example, _ = _open_module(args, "export")
     if args.no_merge:
@@ -247,13 +241,13 @@ def run_check(args) -> int:
         raise LitError("--rtol and --atol-scale must not be negative")
     if not args.onnx.exists():
         raise LitError(f"{args.onnx}: no such file")
-    if args.model.suffix.lower() == ".onnx":  # two ONNX files: the first is the reference
+    loaded = _load(args)
+    if loaded.onnx_model is not None:  # two ONNX files: the first is the reference
         from lit.onnx.prune_file import onnx_input_shape
 
-        reference = _load(args).onnx_model
-        module, shape = reference, args.input_shape or onnx_input_shape(reference, None)
+        module, shape = loaded.onnx_model, args.input_shape or onnx_input_shape(loaded.onnx_model, None)
     else:
-        _, module, _, shape = _open_module(args, "check", need_example=False)
+        _, module, _, shape = _open_module(args, "check", loaded, need_example=False)
     if args.inputs is not None:
         inputs = _read_inputs(args.inputs)
     else:
@@ -280,7 +274,7 @@ def run_check(args) -> int:
 
 
 def run_view(args) -> int:
-    from lit.formats.load import load
+    from lit.formats.registry import load
 
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         print(f"warning: binding {args.host}: anyone who can reach this address can open the viewer "

@@ -32,6 +32,25 @@ def summary_lines(result: PruneResult) -> list[str]:
     return lines
 
 
+def kept_lines(plan, threshold: float, limit: int = 5) -> list[str]:
+    """Why nothing was removed, group by group: the reasons groups were kept whole (with how many and one
+    member each), and how many groups simply have every channel in use at ``threshold``."""
+    frozen: dict[str, list[str]] = {}
+    used = 0
+    for group in plan.groups:
+        if group.frozen:
+            frozen.setdefault(group.frozen, []).append(members_text(group.members, 1))
+        else:
+            used += 1
+    lines = [f"nothing removed: {used} of {len(plan.groups)} channel groups have every channel in use at threshold "
+             f"{threshold:g} (or rounded back to a multiple of {plan.round_to})"]
+    for reason, members in sorted(frozen.items(), key=lambda item: -len(item[1]))[:limit]:
+        lines.append(f"  kept whole ({len(members)} group{'s' if len(members) > 1 else ''}, e.g. {members[0]}): {reason}")
+    if len(frozen) > limit:
+        lines.append(f"  ... and {len(frozen) - limit} other reasons (--json lists every group's)")
+    return lines
+
+
 def to_json(result: PruneResult, model_name: str) -> dict:
     """What ``lit prune --json`` and ``--plan`` write: totals, the proof and the plan."""
     plan = result.plan.to_json()

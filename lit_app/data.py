@@ -14,7 +14,8 @@ import torch
 from lit.apply.pruning import CurvePoint, prune_planned
 from lit.cost.inspection import LayerReport, to_json
 from lit.errors import LitError
-from lit.formats.load import LoadedModel, is_torchscript, load
+from lit.formats.loaded import LoadedModel
+from lit.formats.registry import load, upload_suffixes
 from lit.graph.channel_graph import trace_for_channels
 from lit.graph.tracing import example_input
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
@@ -23,7 +24,6 @@ from lit.plan.planner import Planner
 from lit.presentation import members_text
 from lit.presentation import to_json as plan_json
 
-SAFE_UPLOAD_SUFFIXES = (".pt", ".pth", ".ckpt", ".safetensors", ".onnx")
 BUNDLED_EXAMPLE = Path(__file__).resolve().parent.parent / "lit" / "data" / "example_shg.pt"
 
 
@@ -69,15 +69,13 @@ def open_default() -> OpenedModel:
 
 def open_upload(name: str, data: bytes) -> OpenedModel:
     """Open uploaded bytes without ever unpickling: `trust_pickle` is always False here."""
-    suffix = Path(name).suffix.lower()
-    if suffix not in SAFE_UPLOAD_SUFFIXES:
-        raise LitError(f"{name}: uploads must be one of {', '.join(SAFE_UPLOAD_SUFFIXES)}")
+    suffix = Path(name).suffix.lower()  # the temporary file keeps it: the registry sniffs content first, suffix second
+    if suffix not in upload_suffixes():
+        raise LitError(f"{name}: uploads must be one of {', '.join(upload_suffixes())}")
     digest = hashlib.sha256(data).hexdigest()[:16]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"upload{suffix}"
         path.write_bytes(data)
-        if is_torchscript(path):
-            raise LitError(f"{name}: TorchScript is not accepted as an upload; run `lit view {name}` instead")
         loaded = load(path, trust_pickle=False, upload=True)  # everything is read into memory here
     return OpenedModel(replace(loaded, path=Path(name)), f"upload: {name}", f"upload:{digest}")
 

@@ -8,7 +8,7 @@ from streamlit.testing.v1 import AppTest
 
 import lit
 from lit.errors import LitError
-from lit.formats.load import load
+from lit.formats.registry import load
 from lit.graph.tracing import example_input
 from lit_app import data
 
@@ -79,7 +79,7 @@ def test_overview_and_prune_preview(monkeypatch, graded_ckpt):
 
 def test_pruning_curve_is_monotone_and_exact_where_nothing_goes(small_ckpt):
     from lit.apply.pruning import pruning_curve
-    from lit.formats.load import load
+    from lit.formats.registry import load
     from lit_app import data
 
     loaded = load(small_ckpt)
@@ -204,7 +204,7 @@ def test_report_json_keeps_the_inspect_schema(graded_ckpt):
     import json
 
     from lit.cost.inspection import analyze
-    from lit.formats.load import load
+    from lit.formats.registry import load
     from lit_app import data
 
     loaded = load(graded_ckpt)
@@ -214,7 +214,7 @@ def test_report_json_keeps_the_inspect_schema(graded_ckpt):
 
 def test_report_html_totals_come_from_the_reports_and_the_label_is_escaped(graded_ckpt):
     from lit.cost.inspection import analyze
-    from lit.formats.load import load
+    from lit.formats.registry import load
     from lit_app.report_html import report_html
 
     reports = analyze(load(graded_ckpt).layers(), 0.3)
@@ -251,7 +251,7 @@ def test_state_dict_with_arch_gets_a_prune_preview(monkeypatch, tmp_path):
 @pytest.mark.slow
 def test_channel_group_of_a_residual_stream_and_navigation(monkeypatch, small_ckpt):
     """A layer reading the SHG's residual stream: its producers and other readers, clickable."""
-    from lit.formats.load import load
+    from lit.formats.registry import load
     from lit.plan.explain import channel_groups
     from lit_app import data
 

@@ -9,7 +9,7 @@ from torch import nn
 
 from lit.cli import main
 from lit.formats.checkpoint import save_model_checkpoint
-from lit.formats.load import load
+from lit.formats.registry import load
 from lit.models.hourglass import StackedHourglass
 from lit.onnx.runtime import ort_session
 

@@ -10,7 +10,7 @@ from safetensors.torch import save_file
 from torch import nn
 
 from lit.cli import main
-from lit.formats.load import load
+from lit.formats.registry import load
 
 from helpers import Marker, run_lit
 

@@ -12,7 +12,7 @@ from onnx.external_data_helper import set_external_data
 from lit.cli import main
 from lit.errors import LitError
 from lit.formats import security
-from lit.formats.load import load
+from lit.formats.registry import load
 from lit_app import data
 
 ROOT = Path(__file__).resolve().parent.parent

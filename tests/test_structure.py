@@ -105,8 +105,8 @@ def test_the_library_never_imports_the_viewer_and_the_viewer_not_the_cli():
 
 def test_loading_does_not_depend_on_pruning():
     graph = _graph()
-    assert not {name for name in graph["lit.formats.load"] if name.startswith(("lit.plan", "lit.apply", "lit.graph"))}
-    assert not graph["lit.formats.load"] & {"lit.onnx.prune_file", "lit.onnx.importer"}
+    for module in ("lit.formats.registry", "lit.formats.loaded", "lit.formats.torch_files", "lit.formats.onnx_files"):
+        assert not {name for name in graph[module] if name.startswith(("lit.plan", "lit.apply", "lit.graph", "lit.onnx"))}
 
 
 def test_the_onnx_graph_layer_is_below_everything_else_onnx():

@@ -11,7 +11,7 @@ from torch import nn
 
 from lit.apply.surgery import apply_plan
 from lit.errors import LitError, first_line
-from lit.formats.load import LoadedModel
+from lit.formats.loaded import LoadedModel
 
 
 def build_architecture(spec: str, kwargs: dict | None = None) -> nn.Module:

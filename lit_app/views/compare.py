@@ -15,7 +15,7 @@ TITLE = "Compare"
 def render(page: Page) -> None:
     opened, args, threshold, round_to = page.opened, page.args, page.threshold, page.round_to
     other = None
-    upload = st.file_uploader("Model B (safe formats only)", type=[s.lstrip(".") for s in data.SAFE_UPLOAD_SUFFIXES],
+    upload = st.file_uploader("Model B (safe formats only)", type=[s.lstrip(".") for s in data.upload_suffixes()],
                               key="compare_upload", max_upload_size=args.max_upload_mb)
     try:
         if upload is not None:
