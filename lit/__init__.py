@@ -11,8 +11,8 @@ The public API (the CLI is a thin layer over it)::
     lit.export_onnx(merged.model, example, "m.onnx")     # exporter folding off, dynamic batch
     rows = lit.check_onnx(result.model, "m.onnx")        # [OutputComparison], like `lit check`
     sparsity = lit.ChannelSparsity(model, example, target_macs=0.3, total_steps=N, optimizer=opt)  # .step() after opt.step()
-    lit.register_rule(MyScale, lit.rules.per_channel_module)  # teach LIT a module of your own
-    print(lit.explain(model, example))                   # each node's channel classes and why kept
+    rules = lit.register_rule(MyScale, lit.rules.per_channel_module)  # a new rule table: pass it as rules=
+    print(lit.explain(model, example, rules=rules))      # each node's channel classes and why kept
 
 `lit.prune`, `lit.merge`, `lit.load` and `lit.explain` are the functions; the code lives in stage packages
 (docs/design.md, "Layers of the code"): lit.formats, lit.graph, lit.rules, lit.plan, lit.apply, lit.cost,

@@ -78,15 +78,7 @@ class ScaledNet(nn.Module):
         return self.b(self.act(self.scale(self.a(x))))
 
 
-@pytest.fixture()
-def isolated_rules(monkeypatch):
-    """register_rule writes the default table: each test gets it back as it was."""
-    monkeypatch.setattr(RULES, "modules", dict(RULES.modules))
-    monkeypatch.setattr(RULES, "functions", dict(RULES.functions))
-    monkeypatch.setattr(rules, "REGISTERED", [])
-
-
-def test_a_registered_per_channel_module_is_sliced_and_the_prune_is_exact(isolated_rules):
+def test_a_registered_per_channel_module_is_sliced_and_the_prune_is_exact():
     torch.manual_seed(0)
     model = ScaledNet().eval()
     _zero_columns(model.b, [2, 3, 7])
@@ -94,12 +86,13 @@ def test_a_registered_per_channel_module_is_sliced_and_the_prune_is_exact(isolat
     before = lit.explain(model, x[:1])  # traced through: gamma is a constant tensor, the channels are kept
     assert before.kept("scale_gamma") and lit.prune(model, x[:1], 1e-6, 1).model.a.out_channels == 12
 
-    lit.register_rule(LayerScale, lit.rules.per_channel_module)
-    lit.register_rule(Swish2, lit.rules.pointwise_module)
-    after = lit.explain(model, x[:1])
+    table = lit.register_rule(LayerScale, lit.rules.per_channel_module)
+    table = lit.register_rule(Swish2, lit.rules.pointwise_module, table)
+    after = lit.explain(model, x[:1], rules=table)
     assert after.rule("scale") == "per_channel_module" and after.rule("act") == "pointwise_module"
     assert after.classes("scale") == after.classes("a") == after.classes("act") and not after.kept("scale")
-    result = lit.prune(model, x[:1], 1e-6, 1)
+    assert lit.explain(model, x[:1]).kept("scale_gamma")  # the default table did not change
+    result = lit.prune(model, x[:1], 1e-6, 1, rules=table)
     assert result.model.a.out_channels == 9 and tuple(result.model.scale.gamma.shape) == (9, 1, 1)
     with torch.no_grad():
         assert float((result.model(x) - model(x)).abs().max() / model(x).abs().max()) < 1e-5
@@ -121,16 +114,24 @@ def test_a_rule_table_as_a_value_reaches_explain_prune_and_sparsity_and_leaves_t
         lit.ChannelSparsity(model, x[:1], target_macs=0.5, total_steps=10)
 
 
-def test_a_wrong_registered_rule_is_caught_by_the_self_check_and_named(isolated_rules):
+def test_the_default_rule_table_is_read_only():
+    with pytest.raises(TypeError, match="read-only"):
+        RULES.register(LayerScale, lit.rules.per_channel_module)
+    with pytest.raises(TypeError):
+        RULES.modules[LayerScale] = lit.rules.per_channel_module
+    assert LayerScale not in RULES.modules
+
+
+def test_a_wrong_registered_rule_is_caught_by_the_self_check_and_named():
     def forgets_the_scale(b, node):  # claims the module passes channels but never slices gamma
         return b.chans[node.args[0]]
 
     torch.manual_seed(0)
     model = ScaledNet().eval()
     _zero_columns(model.b, [2, 3, 7])
-    lit.register_rule(LayerScale, forgets_the_scale)
+    table = lit.register_rule(LayerScale, forgets_the_scale)
     with pytest.raises(lit.LitBug, match="lit.register_rule may be wrong: LayerScale"):
-        lit.prune(model, torch.randn(1, 3, 8, 8), 1e-6, 1)
+        lit.prune(model, torch.randn(1, 3, 8, 8), 1e-6, 1, rules=table)
 
 
 def test_register_rule_refuses_what_is_not_an_op():
@@ -231,7 +232,7 @@ class GatedNet(nn.Module):
         return self.d(self.gate(self.a(x), self.g(x)))
 
 
-def test_an_operand_a_registered_rule_forgets_is_kept_not_pruned(isolated_rules):
+def test_an_operand_a_registered_rule_forgets_is_kept_not_pruned():
     """issue 28: the builder checks the rule contract (every tensor operand accounted for) for rules that
     are not LIT's own; what a rule leaves alone is kept, so the prune stays exact instead of failing."""
     def passes_the_first(b, node):  # forgets that g's channels all feed the gate
@@ -240,10 +241,10 @@ def test_an_operand_a_registered_rule_forgets_is_kept_not_pruned(isolated_rules)
     torch.manual_seed(0)
     model = GatedNet().eval()
     _zero_columns(model.d, [1, 2])
-    lit.register_rule(Gate, passes_the_first)
+    table = lit.register_rule(Gate, passes_the_first)
     x = torch.randn(1, 3, 8, 8)
-    explained = lit.explain(model, x)
+    explained = lit.explain(model, x, rules=table)
     assert any("did not account for operand" in why for why in explained.kept("g").values())
-    result = lit.prune(model, x, 1e-6, 1)
+    result = lit.prune(model, x, 1e-6, 1, rules=table)
     assert result.model.a.out_channels == 4 and result.model.g.out_channels == 6
     assert result.max_output_change < 1e-5

@@ -58,28 +58,28 @@ def _old_pass_through(b, node):
 _old_pass_through.__module__ = "lit.rules.broken_on_purpose"
 
 
-def test_positive_control_broken_rule_is_caught(monkeypatch, tmp_path):
-    monkeypatch.setitem(rules.RULES.functions, torch.clamp, _old_pass_through)
+def test_positive_control_broken_rule_is_caught():
+    broken = rules.register_rule(torch.clamp, _old_pass_through)  # the default table itself is read-only
     torch.manual_seed(0)
     model = ClampNet().eval()
     with pytest.raises(LitBug, match="self-check failed.*first at layer"):
-        prune(model, torch.randn(1, 3, 16, 16), 0.05, round_to=1)
+        prune(model, torch.randn(1, 3, 16, 16), 0.05, round_to=1, rules=broken)
 
 
 @pytest.mark.slow
-def test_positive_control_broken_tie_is_caught_on_random_nets(monkeypatch):
+def test_positive_control_broken_tie_is_caught_on_random_nets():
     """Break the residual tie (an add passes its first operand only) and the proof must fail somewhere."""
     def untied_add(b, node):
         return _old_pass_through(b, node)
 
     untied_add.__module__ = _old_pass_through.__module__
     import operator
-    monkeypatch.setitem(rules.RULES.functions, operator.add, untied_add)
+    broken = rules.register_rule(operator.add, untied_add)
     caught = 0
     for seed in range(200):
         model = random_nets.build(seed, 8)
         try:
-            prune(model, random_nets.example(seed)[:1], 0.05, 1)
+            prune(model, random_nets.example(seed)[:1], 0.05, 1, rules=broken)
         except LitBug:
             caught += 1
     assert caught > 0
@@ -96,7 +96,8 @@ def test_cli_exit_3_when_the_self_check_fails(tmp_path):
         "import torch\nimport lit\n"
         "def broken(b, node):\n    x = node.args[0]\n    return b.chans[x]\n"
         "broken.__module__ = 'lit.rules.broken_on_purpose'\n"
-        "lit.register_rule(torch.clamp, broken)\n")
+        "import lit.graph.channel_graph as walk\n"
+        "walk.RULES = lit.register_rule(torch.clamp, broken)  # a bug in LIT's own default table, planted\n")
     import os
     import subprocess
     import sys

@@ -77,7 +77,7 @@ def prune_planned(planner: Planner, model: nn.Module, example: torch.Tensor, thr
                 got = pruned(example)
             except Exception as exc:  # any failure of the sliced model is a wrong rule: reported as a bug
                 raise LitBug(f"the pruned model does not run ({first_line(exc, 160)}): an op rule of the channel "
-                             f"graph is wrong for this model{registered_rules_hint()}; nothing written") from exc
+                             f"graph is wrong for this model{registered_rules_hint(planner.rules)}; nothing written") from exc
         if not same_structure(reference, got):
             raise LitBug("the pruned model's outputs differ in structure or shape from the original's; "
                          "nothing written")
@@ -85,7 +85,7 @@ def prune_planned(planner: Planner, model: nn.Module, example: torch.Tensor, thr
     if not proof.passed:
         where = f", first at layer {proof.first_divergence}" if proof.first_divergence else ""
         raise LitBug(f"self-check failed: the pruned model differs from the masked original by "
-                     f"{proof.max_error:.2e} of its largest output{where}{registered_rules_hint()}; nothing written")
+                     f"{proof.max_error:.2e} of its largest output{where}{registered_rules_hint(planner.rules)}; nothing written")
     gm = planner.gm
     return PruneResult(pruned, the_plan, count_params(model), count_params(pruned), count_macs(gm),
                        plan_macs(gm, the_plan), max_relative_change(reference, got), proof.max_error)

@@ -9,7 +9,7 @@ understood *keeps* (freezes) the ids it touches, and so do the model's inputs an
 every submodule torch.fx could not trace: unknown means keep, never a guess.
 
 What each op does is a rule in a ``lit.rules.RuleTable``, handed to the walk (the default
-table, ``lit.rules.RULES``, holds the built-in rules and whatever ``lit.register_rule`` added).
+table, ``lit.rules.RULES``, holds the built-in rules; ``lit.register_rule`` returns a new table with more).
 The pruner's self-check (``lit.apply.self_check``) proves on every prune that the rules held.
 """
 from __future__ import annotations

@@ -1,6 +1,8 @@
 """torch.fx tracing with shapes: the one graph the merger and the pruner both read."""
 from __future__ import annotations
 
+import threading
+
 import torch
 import torch.nn.functional as F
 from torch import fx, nn
@@ -23,6 +25,13 @@ def example_input(shape: tuple[int, ...] | None, source: str, seed: int = 0) -> 
     return torch.randn(*require_shape(shape, source), generator=generator)
 
 
+# torch.fx's symbolic trace patches nn.Module.__call__ and __getattr__ for the whole process and keeps the
+# patcher in a module global (torch.fx._symbolic_trace's CURRENT_PATCHER): two traces in two threads undo each
+# other's patches ("CURRENT_PATCHER is None"). One trace at a time, then; other threads' forwards meanwhile pass
+# through the tracer (ExampleTracer._passing_through).
+_ONE_TRACE_AT_A_TIME = threading.RLock()
+
+
 def _trace_graph(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...],
                  max_leaves: int = 200) -> tuple[fx.GraphModule, dict[str, str]]:
     """Trace; a submodule that cannot be traced becomes a leaf (kept whole), and tracing starts over.
@@ -30,7 +39,7 @@ def _trace_graph(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type
     untraced: dict[str, str] = {}
     for _ in range(max_leaves):
         tracer = ExampleTracer(example, set(untraced), leaf_types)
-        with attributes_restored(model):
+        with attributes_restored(model), _ONE_TRACE_AT_A_TIME:
             try:
                 return fx.GraphModule(model, tracer.trace(model)), untraced
             except Exception as exc:  # whatever a forward() raises under tracing

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from lit.onnx.access import outer_scope
+from lit.onnx.runtime import BoundedCache
 from lit.rules import RULES, RuleTable, keep, per_channel_module, pointwise_module, spatial_module
 from lit.rules.shapes import pieces_module
 
@@ -20,7 +21,9 @@ BINARY = {"Add": torch.add, "Sub": torch.sub, "Mul": torch.mul, "Div": torch.div
           "Min": torch.minimum}
 
 
-_SESSIONS: dict = {}  # (node and constants digest, opset, input dtypes) -> an ONNX Runtime session
+# (node and constants digest, opset, input dtypes) -> an ONNX Runtime session, shared by copies of a module (the
+# self-check copies the model); bounded: a large model's few hundred nodes fit, a long-running viewer does not grow
+SESSIONS = BoundedCache(2048)
 
 
 class OnnxOp(nn.Module):
@@ -67,16 +70,17 @@ class OnnxOp(nn.Module):
 
         return ReferenceEvaluator(onnx.ModelProto.FromString(self._model(dtypes).SerializeToString()))
 
+    def _make(self, dtypes: tuple[np.dtype, ...]):
+        try:
+            return self._session(dtypes)
+        except Exception:  # no ONNX Runtime kernel for these dtypes (float64, in the self-check's retry)
+            return self._reference(dtypes)
+
     def forward(self, *inputs: torch.Tensor):
         feeds = [x.detach().cpu().numpy() for x in inputs]
         dtypes = tuple(f.dtype for f in feeds)
-        key = (self.key, self.opset, dtypes)
-        if key not in _SESSIONS:  # shared by copies of the module: the self-check copies the model
-            try:
-                _SESSIONS[key] = self._session(dtypes)
-            except Exception:  # no ONNX Runtime kernel for these dtypes (float64, in the self-check's retry)
-                _SESSIONS[key] = self._reference(dtypes)
-        results = _SESSIONS[key].run(None, dict(zip(self.variable, feeds)))
+        session = SESSIONS.get((self.key, self.opset, dtypes), lambda: self._make(dtypes))
+        results = session.run(None, dict(zip(self.variable, feeds)))
         results = [torch.from_numpy(np.array(r)) for r in results]
         return results[0] if self.outputs == 1 else tuple(results)
 

@@ -1,7 +1,35 @@
 """ONNX Runtime for every proof, fold and timing: one place for its session options."""
 from __future__ import annotations
 
+from collections import OrderedDict
+from collections.abc import Callable
+from threading import Lock
+
 import numpy as np
+
+
+class BoundedCache:
+    """A least-recently-used map of at most ``size`` entries, safe to share between threads (the viewer runs a
+    page per thread): what a process keeps of the sessions it made never grows without bound."""
+
+    def __init__(self, size: int):
+        self.size, self._entries, self._lock = size, OrderedDict(), Lock()
+
+    def get(self, key, make: Callable[[], object]):
+        with self._lock:
+            if key in self._entries:
+                self._entries.move_to_end(key)
+                return self._entries[key]
+        value = make()  # outside the lock: making a session takes long, and a second make is only wasted work
+        with self._lock:
+            self._entries[key] = value
+            self._entries.move_to_end(key)
+            while len(self._entries) > self.size:
+                self._entries.popitem(last=False)
+        return value
+
+    def __len__(self) -> int:
+        return len(self._entries)
 
 
 def set_timing_threads(options, threads: int) -> None:

@@ -84,7 +84,7 @@ class Planner:
 
     def __init__(self, gm: fx.GraphModule, criterion: str | Criterion = "a4", graph: ChannelGraph | None = None,
                  rules: RuleTable | None = None):
-        self.gm = gm
+        self.gm, self.rules = gm, rules
         self.graph = graph or build_channel_graph(gm, rules)  # a graph of the same gm may be passed in: it is reused
         self.criterion = criterion_named(criterion)
         self.member_sets = _groups(self.graph)

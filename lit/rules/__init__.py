@@ -1,14 +1,14 @@
 """The op rules of the channel graph: what each op does to channel ids (docs/design.md, "Rules").
 
-``RULES`` is the default table: every built-in rule, and whatever ``register_rule`` adds. The
-walk (``lit.graph.channel_graph``) asks it about each node; anything it has no rule for keeps its channels.
-``python -m lit.rules`` prints the table (docs/supported_ops.md is that output).
+``RULES`` is the default table, every built-in rule, and read-only: no call anywhere changes it. The
+walk (``lit.graph.channel_graph``) asks a table about each node; anything it has no rule for keeps its
+channels. ``python -m lit.rules`` prints the default table (docs/supported_ops.md is that output).
 
-Teaching LIT an op of your own is one call, before you prune::
+Teaching LIT an op of your own gives you a table of your own, which you pass where you prune::
 
-    lit.register_rule(MyLayerScale, lit.rules.per_channel_module)   # one entry per channel, sliced
-    lit.register_rule(MyActivation, lit.rules.pointwise_module)     # each channel stays where it is
-    lit.register_rule(my_fused_op, my_rule)                         # a rule function of your own
+    rules = lit.register_rule(MyLayerScale, lit.rules.per_channel_module)   # one entry per channel, sliced
+    rules = lit.register_rule(MyActivation, lit.rules.pointwise_module, rules)  # each channel stays where it is
+    result = lit.prune(model, example, rules=rules)       # also lit.explain(..., rules=), ChannelSparsity(rules=)
 
 Every prune is still proved by its self-check, so a wrong rule ends in an error, never in a
 wrong model; ``lit.explain`` shows what the rules made of a model.
@@ -116,23 +116,25 @@ def _builtin_table() -> RuleTable:
     return table
 
 
-RULES = _builtin_table()
-REGISTERED: list[str] = []  # the ops register_rule added, named in a failed self-check's message
+RULES = _builtin_table().freeze()
 
 
-def register_rule(op, rule: Rule) -> None:
-    """Teach LIT an op, in the default table every command uses: ``op`` is an ``nn.Module`` subclass
-    (kept whole by the tracer), a function, a qualified function name, or ``".method"``; ``rule`` is one
-    of ``lit.rules``' rules or a function ``(builder, node) -> Channels | None`` (see docs/design.md)."""
-    RULES.register(op, rule)
-    REGISTERED.append(getattr(op, "__qualname__", str(op)))
+def register_rule(op, rule: Rule, table: RuleTable | None = None) -> RuleTable:
+    """A new rule table: ``table`` (default ``RULES``) with ``op`` handled by ``rule``; neither table given nor
+    the default changes. ``op`` is an ``nn.Module`` subclass (kept whole by the tracer), a function, a
+    qualified function name, or ``".method"``; ``rule`` is one of ``lit.rules``' rules or a function
+    ``(builder, node) -> Channels | None`` (see docs/design.md). Pass the table as ``rules=``."""
+    extended = (table or RULES).copy()
+    extended.register(op, rule)
+    extended.user_ops = (*extended.user_ops, getattr(op, "__qualname__", str(op)))
+    return extended
 
 
-def registered_rules_hint() -> str:
-    """What a failed proof should say when user rules took part."""
-    if not REGISTERED:
+def registered_rules_hint(table: RuleTable | None) -> str:
+    """What a failed proof should say when the user's rules took part."""
+    if table is None or not table.user_ops:
         return ""
-    return f" (rules added with lit.register_rule may be wrong: {', '.join(REGISTERED[:3])})"
+    return f" (rules added with lit.register_rule may be wrong: {', '.join(table.user_ops[:3])})"
 
 
 def keep(b, node):

@@ -15,18 +15,26 @@ if TYPE_CHECKING:
 
 
 class RuleTable:
-    """Op -> rule. ``register`` adds or replaces one entry; ``copy`` gives an independent table."""
+    """Op -> rule. ``register`` adds or replaces one entry; ``copy`` gives an independent table; ``freeze``
+    makes a table read-only (the shared default, ``lit.rules.RULES``, is frozen: nothing a caller does changes
+    what another caller's prune sees). ``user_ops`` names the ops the user's code added
+    (``lit.register_rule``), for a failed self-check's message."""
 
     def __init__(self) -> None:
         self.modules: dict[type, Rule] = {}
         self.functions: dict[Callable, Rule] = {}
         self.named_functions: dict[str, Rule] = {}  # "package.module.function"
         self.methods: dict[str, Rule] = {}  # "relu" for x.relu()
+        self.user_ops: tuple[str, ...] = ()
+        self.frozen = False
 
     def register(self, op: type | Callable | str, rule: Rule) -> None:
         """``op``: an ``nn.Module`` subclass (its exact type is then traced as a leaf and handled by
         ``rule``), a function (``torch.clamp``, your own ``torch.fx.wrap``-ped function), a qualified
         function name (``"mypkg.ops.fused_act"``), or a tensor method name with a dot (``".relu"``)."""
+        if self.frozen:
+            raise TypeError("this rule table is shared and read-only: lit.register_rule(op, rule) returns a new table "
+                            "with the rule (pass it as rules=), or register into table.copy()")
         if not callable(rule):
             raise TypeError(f"a rule is a function (builder, node) -> Channels | None, got {rule!r}")
         if isinstance(op, type):
@@ -43,10 +51,21 @@ class RuleTable:
             raise TypeError(f"cannot register a rule for {op!r}: give a module class, a function or '.method'")
 
     def copy(self) -> RuleTable:
+        """An independent, writable table with the same rules."""
         table = RuleTable()
         table.modules, table.functions = dict(self.modules), dict(self.functions)
         table.named_functions, table.methods = dict(self.named_functions), dict(self.methods)
+        table.user_ops = self.user_ops
         return table
+
+    def freeze(self) -> RuleTable:
+        """This table, read-only from now on (its entries as read-only mappings); returned for chaining."""
+        from types import MappingProxyType
+
+        self.modules, self.functions = MappingProxyType(dict(self.modules)), MappingProxyType(dict(self.functions))
+        self.named_functions, self.methods = MappingProxyType(dict(self.named_functions)), MappingProxyType(dict(self.methods))
+        self.frozen = True
+        return self
 
     def module_types(self) -> tuple[type, ...]:
         return tuple(self.modules)
