@@ -36,6 +36,7 @@ from lit.formats.registry import load  # noqa: E402
 from lit.formats.user_code import build_architecture, with_architecture  # noqa: E402
 from lit.onnx.io import OutputComparison  # noqa: E402
 from lit.onnx.io import export as export_onnx
+from lit.plan.budget import Budget  # noqa: E402
 from lit.plan.explain import Explanation, explain  # noqa: E402
 from lit.plan.macs import count_params  # noqa: E402
 from lit.plan.prune_plan import PrunePlan  # noqa: E402
@@ -47,7 +48,7 @@ __all__ = [
     "__version__", "EXAMPLE_MODEL",
     "load", "LoadedModel", "build_architecture", "with_architecture", "save_checkpoint",
     "analyze", "LayerReport", "significance", "Significance",
-    "prune", "apply_plan", "PruneResult", "PrunePlan", "SelfCheck", "count_params",
+    "prune", "apply_plan", "PruneResult", "PrunePlan", "Budget", "SelfCheck", "count_params",
     "merge", "MergeResult", "export_onnx", "check_onnx", "OutputComparison",
     "ChannelSparsity", "SparsitySummary",
     "register_rule", "explain", "Explanation",

@@ -76,6 +76,7 @@ class _Pruned:
 
 def run_prune(args) -> int:
     from lit.formats.atomic import atomic_write_text, check_output, derived_path
+    from lit.plan.budget import Budget
     from lit.plan.planner import check_round_to
     from lit.presentation import kept_lines, summary_lines, to_json
     from lit.significance import check_threshold
@@ -83,6 +84,7 @@ def run_prune(args) -> int:
     say = _reporter(args)
     check_threshold(args.thresh)  # before loading anything: bad arguments fail fast
     check_round_to(args.round_to)
+    args.budget = Budget.from_shares(args.target_macs, args.target_params, ("--target-macs", "--target-params"))
     fmt = _format_of(args)
     out = fmt.output_path(args.output or derived_path(args.model, "pruned"))
     plan_path = args.plan or (out.with_name(out.name + ".plan.json") if args.arch and not args.dry_run else None)
@@ -93,9 +95,8 @@ def run_prune(args) -> int:
     loaded = _load(args)  # ONNX external data beside the file is read in (and checked); the output is one file
     pruned = (_prune_onnx_graph if loaded.onnx_model is not None else _prune_torch_model)(args, loaded, fmt, out, say)
     result = pruned.result
-    if args.target_macs is not None or args.target_params is not None:
-        which = "MACs" if args.target_macs is not None else "parameters"
-        say(f"budget {args.target_macs or args.target_params:.0%} of the {which}: threshold {result.plan.threshold:.4g}")
+    if args.budget is not None:
+        say(f"budget {args.budget}: threshold {result.plan.threshold:.4g}")
     say("\n".join([*summary_lines(result), *pruned.lines]))
     document = {**to_json(result, str(args.model)), **pruned.document}
     if plan_path:
@@ -118,7 +119,7 @@ def _prune_torch_model(args, loaded, fmt, out, say) -> _Pruned:
     from lit.formats.registry import Written
 
     loaded, module, example, shape = _open_module(args, "prune", loaded)
-    result = prune(module, example, args.thresh, args.round_to, args.target_macs, args.target_params, args.criterion)
+    result = prune(module, example, args.thresh, args.round_to, criterion=args.criterion, budget=args.budget)
     lines = []
     current_config = getattr(result.model, "current_config", None)  # LIT's own architectures rebuild from it
     if callable(current_config) and result.plan.removes_anything:
@@ -149,8 +150,8 @@ def _prune_onnx_graph(args, loaded, fmt, out, say) -> _Pruned:
     from lit.formats.registry import Written
     from lit.onnx.prune_file import prune_onnx
 
-    done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, args.target_macs,
-                      args.target_params, args.criterion)
+    done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, criterion=args.criterion,
+                      budget=args.budget)
     return _Pruned(done.result, [f"weights in the file {done.weights_before:,} -> {done.weights_after:,}"],
                    {"weights_before": done.weights_before, "weights_after": done.weights_after},
                    lambda: fmt.write(loaded, done.proto, out, Written(), say))

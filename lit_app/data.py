@@ -20,6 +20,7 @@ from lit.graph.channel_graph import trace_for_channels
 from lit.graph.tracing import example_input
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
 from lit.modes import evaluating
+from lit.plan.budget import Budget
 from lit.plan.planner import Planner
 from lit.presentation import members_text
 from lit.presentation import to_json as plan_json
@@ -159,7 +160,8 @@ def model_graph(loaded: LoadedModel) -> ModelGraph:
 
 def prune_preview(loaded: LoadedModel, graph: ModelGraph, threshold: float, round_to: int,
                   target_macs: float | None = None) -> PrunePreview:
-    result = prune_planned(graph.planner, loaded.module, graph.example, threshold, round_to, target_macs=target_macs)
+    budget = Budget.macs(target_macs) if target_macs is not None else None
+    result = prune_planned(graph.planner, loaded.module, graph.example, threshold, round_to, budget)
     buffer = io.BytesIO()
     # the file's own layout and dtype (a training checkpoint's other copies of the model are left out: the
     # preview prunes one model; `lit prune` prunes them alike)

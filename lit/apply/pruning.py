@@ -15,9 +15,10 @@ from torch import nn
 from lit.apply.outputs import max_relative_change, same_structure
 from lit.apply.self_check import second_input, self_check
 from lit.apply.surgery import apply
-from lit.errors import LitBug, LitError, first_line
+from lit.errors import LitBug, first_line
 from lit.graph.channel_graph import trace_for_channels
 from lit.modes import evaluating
+from lit.plan.budget import Budget, budget_of
 from lit.plan.criteria import Criterion
 from lit.plan.macs import count_macs, count_params, plan_macs, plan_params
 from lit.plan.planner import Planner
@@ -41,33 +42,29 @@ class PruneResult:
 
 def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
           target_macs: float | None = None, target_params: float | None = None, criterion: str | Criterion = "a4",
-          rules: RuleTable | None = None) -> PruneResult:
+          rules: RuleTable | None = None, budget: Budget | None = None) -> PruneResult:
     """Plan, apply and prove: the pruned model must compute what the masked original computes, on
     ``example`` and on a second seeded input (``SelfCheck``); otherwise LitBug is raised and nothing
     is returned. ``max_output_change`` is what the threshold cost (pruned vs the original).
     ``criterion`` picks the importance (lit.plan.criteria: "a4", the default, "bn-scale", or a Criterion object of
     your own); ``rules`` the op rule table (default: ``lit.rules.RULES``).
 
-    With ``target_macs`` (or ``target_params``), a fraction of the original's, the threshold is the
-    lowest that meets the budget (``result.plan.threshold``) and ``threshold`` is ignored. ``model``
+    With a ``budget`` (``lit.Budget.macs(0.3)``; ``target_macs=0.3`` / ``target_params=`` say the same), the
+    threshold is the lowest that meets it (``result.plan.threshold``) and ``threshold`` is ignored. ``model``
     is left as it was (its mode included); the pruned copy is in eval mode."""
-    if target_macs is not None and target_params is not None:
-        raise LitError("give one budget: --target-macs or --target-params")
+    budget = budget_of(budget, target_macs, target_params)
     with evaluating(model):
         planner = Planner(trace_for_channels(model, example, rules), criterion, rules=rules)
-        return prune_planned(planner, model, example, threshold, round_to, target_macs, target_params)
+        return prune_planned(planner, model, example, threshold, round_to, budget)
 
 
 def prune_planned(planner: Planner, model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD,
-                  round_to: int = 1, target_macs: float | None = None,
-                  target_params: float | None = None) -> PruneResult:
+                  round_to: int = 1, budget: Budget | None = None) -> PruneResult:
     """``prune`` with a planner of ``model`` traced on ``example`` already at hand (the viewer keeps one
     per model: one trace for its prune preview, pruning curve and channel groups)."""
     with evaluating(model):
-        if target_macs is not None or target_params is not None:
-            measure = "macs" if target_macs is not None else "params"
-            budget = target_macs if target_macs is not None else target_params
-            the_plan = planner.for_budget(budget, measure, round_to)
+        if budget is not None:
+            the_plan = planner.for_budget(budget, round_to)
         else:
             the_plan = planner.plan(threshold, round_to)
         pruned = apply(model, the_plan).eval()

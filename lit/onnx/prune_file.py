@@ -26,6 +26,7 @@ from lit.onnx.ops import ChannelPieces, onnx_rules
 from lit.onnx.rewrites import remove_unused
 from lit.onnx.runtime import run_values
 from lit.onnx.tool_rewrites import float32_twin, low_precision, share_equal_copies
+from lit.plan.budget import Budget
 
 IMPORT_TOLERANCE = 1e-4  # the imported torch graph against ONNX Runtime, of the largest output
 # the proof's tolerance (pruned file vs masked original, of the largest value) by the file's float type: removing
@@ -263,7 +264,7 @@ def _layer_tensors(proto, imported: ImportedOnnx) -> set[str]:
 
 def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, round_to: int = 1,
                target_macs: float | None = None, target_params: float | None = None,
-               criterion: str = "a4") -> OnnxPruneResult:
+               criterion: str = "a4", budget: Budget | None = None) -> OnnxPruneResult:
     """Prune an ONNX model; the result is proved in ONNX Runtime (LitBug, nothing returned, otherwise)."""
     shape = onnx_input_shape(proto, input_shape)
     inputs = proof_inputs(proto, shape)
@@ -290,7 +291,7 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
                        "the largest value); not pruned")
     example = torch.from_numpy(planned_inputs[0])
     result = prune(imported.module, example, threshold, round_to, target_macs, target_params, criterion,
-                   rules=onnx_rules())
+                   rules=onnx_rules(), budget=budget)
     if not result.plan.removes_anything:  # the file as given, byte for byte: nothing to write back or prove
         result = replace(result, max_output_change=0.0, self_check_error=0.0, proved_in="ONNX Runtime (file unchanged)")
         return OnnxPruneResult(proto, result, weight_count(proto), weight_count(proto))

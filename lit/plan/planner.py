@@ -16,6 +16,7 @@ from lit.graph.channel_graph import build_channel_graph
 from lit.graph.channels import ChannelGraph, UnionFind
 from lit.graph.tracing import source_module
 from lit.plan.backtrace import Usage, backtrace
+from lit.plan.budget import Budget
 from lit.plan.criteria import Criterion, criterion_named
 from lit.plan.macs import plan_macs, plan_params
 from lit.plan.prune_plan import Group, PrunePlan
@@ -137,17 +138,16 @@ class Planner:
                 found.setdefault(owner, {})[names[0]] = new
         return found
 
-    def for_budget(self, target: float, measure: str = "macs", round_to: int = 1) -> PrunePlan:
-        """The plan with the lowest threshold whose MACs (or parameters) are at most ``target`` of the
+    def for_budget(self, budget: Budget, round_to: int = 1) -> PrunePlan:
+        """The plan with the lowest threshold whose MACs (or parameters) are at most the budget's share of the
         original's: bisection over the threshold (plans are cheap), to the resolution one channel makes."""
-        if not 0 < target <= 1:
-            raise LitError(f"the budget must be a fraction in (0, 1], got {target}")
-        size = (lambda p: plan_macs(self.gm, p)) if measure == "macs" else (lambda p: plan_params(self.gm, p))
+        target = budget.share
+        size = (lambda p: plan_macs(self.gm, p)) if budget.measure == "macs" else (lambda p: plan_params(self.gm, p))
         full = size(self.plan(0.0, round_to))
         low, high = 0.0, 1.0
         best = self.plan(high, round_to)
         if size(best) > target * full:
-            raise LitError(f"no threshold reaches {target:.0%} of the {measure}: even threshold 1 leaves "
+            raise LitError(f"no threshold reaches {budget}: even threshold 1 leaves "
                            f"{size(best) / full:.0%} (the rest is kept: frozen channels, see the plan)")
         for _ in range(30):
             middle = (low + high) / 2

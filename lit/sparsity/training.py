@@ -11,7 +11,7 @@ Which classes go: those whose removal costs the least loss per unit of cost save
 estimated to first order from the gradients the training computes anyway (the square of a class's
 sum of gradient x weight, averaged between removals: Molchanov et al. 2019), the saving from the
 class's share of every layer that holds it. How many go: a closed loop on the measured share a
-prune would leave (``lit.sparsity.budget``), never an open-loop strength, so the learning rate,
+prune would leave (``lit.sparsity.class_costs``), never an open-loop strength, so the learning rate,
 the optimizer and its schedule play no part. A removed class fades out over the steps to the next
 removal instead of vanishing at once.
 
@@ -25,29 +25,24 @@ from torch import nn
 
 from lit.apply.pruning import prune
 from lit.errors import LitError
+from lit.plan.budget import Budget, budget_of
 from lit.rules import RuleTable
 from lit.significance import DEFAULT_THRESHOLD
 from lit.sparsity.base import ChannelTraining, SparsitySummary
-from lit.sparsity.budget import ClassCosts
+from lit.sparsity.class_costs import ClassCosts
 from lit.sparsity.schedule import Schedule
 from lit.sparsity.shrink import kept_indices, move_optimizer
 
 SHRINK_TOLERANCE = 1e-5  # of the largest output: only exact zeros go, so float rounding is all there is
 
 
-def _check_share(name: str, value: float) -> float:
-    if not isinstance(value, int | float) or not 0 < value <= 1:
-        raise LitError(f"{name} must be a share of the original in (0, 1], got {value!r}")
-    return float(value)
-
-
-def _check_budget(target_macs, target_params, total_steps) -> None:
-    if (target_macs is None) == (target_params is None):
-        raise LitError("give one budget, target_macs= or target_params= (a share in (0, 1]), with total_steps=")
-    _check_share("target_macs" if target_params is None else "target_params",
-                 target_params if target_macs is None else target_macs)
+def _check_budget(budget: Budget | None, total_steps) -> Budget:
+    if budget is None:
+        raise LitError("give one budget, target_macs= or target_params= (a share in (0, 1]) or budget=, "
+                       "with total_steps=")
     if isinstance(total_steps, bool) or not isinstance(total_steps, int) or total_steps < 1:
         raise LitError(f"total_steps must be the number of optimizer steps, an integer >= 1, got {total_steps!r}")
+    return budget
 
 
 class ChannelSparsity(ChannelTraining):
@@ -59,6 +54,7 @@ class ChannelSparsity(ChannelTraining):
         target_macs: the share of the MACs per sample a prune may leave at the end, in (0, 1].
         total_steps: how many optimizer steps the training will take (``step()`` calls that follow one).
         target_params: instead of ``target_macs``, the share of the parameters.
+        budget: instead of either, a ``lit.Budget`` (``Budget.macs(0.5)``).
         include_producers: also zero what makes a class (filters, biases, BatchNorm), not only its readers.
         settle_threshold: at the end of the removals and after the last step, classes that ``lit prune
             --thresh`` this would still remove are zeroed too, so that such a prune changes nothing
@@ -74,15 +70,15 @@ class ChannelSparsity(ChannelTraining):
     def __init__(self, model: nn.Module, example: torch.Tensor, target_macs: float | None = None,
                  total_steps: int | None = None, *, target_params: float | None = None, strength: float | None = None,
                  include_producers: bool = False, settle_threshold: float | None = DEFAULT_THRESHOLD,
-                 rules: RuleTable | None = None, optimizer: torch.optim.Optimizer | None = None):
+                 rules: RuleTable | None = None, optimizer: torch.optim.Optimizer | None = None,
+                 budget: Budget | None = None):
         if strength is not None:
             raise LitError("strength= is the fixed-strength expert mode, a class of its own: "
                            "lit.sparsity.ChannelPenalty(model, example, strength=S)")
-        _check_budget(target_macs, target_params, total_steps)
+        self.budget = _check_budget(budget_of(budget, target_macs, target_params), total_steps)
         self.settle_threshold = settle_threshold
         self.optimizer = optimizer
-        self.measure = "params" if target_params is not None else "macs"
-        self.target = target_params if target_params is not None else target_macs
+        self.measure, self.target = self.budget.measure, float(self.budget.share)
         self.schedule = Schedule(int(total_steps))
         super().__init__(model, example, include_producers, rules)
         count = len(self.roots)
@@ -92,7 +88,7 @@ class ChannelSparsity(ChannelTraining):
         self.costs = ClassCosts(self.gm, self.graph, self.roots, self.measure)
         floor = self.costs.share_left(set(self.roots))
         if floor > self.target:
-            raise LitError(f"target_{self.measure} {self.target:g} cannot be reached: with every prunable "
+            raise LitError(f"the budget, {self.budget}, cannot be reached: with every prunable "
                            f"channel class removed, {floor:.0%} of the {self.measure} are left (the rest is "
                            "frozen: inputs, outputs, ops LIT keeps whole; see lit.explain)")
 
