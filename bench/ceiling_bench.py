@@ -3,7 +3,7 @@ against itself, in ONNX Runtime on this machine — what pruning widths can reac
 
     python bench/ceiling_bench.py [--models example tv/resnet18 ... yolov8n.yaml] [--repeats 100]
 
-``lit.cost.layer_cost.narrowing_ceiling`` per model (what ``lit inspect --time`` prints): the model and its narrowest
+``lit.cost.ceiling.narrowing_ceiling`` per model (what ``lit inspect --time`` prints): the model and its narrowest
 networks (every prunable class removed, widths rounded up to 1, 8 and 16), each exported as ``lit export``
 writes it, all ORT optimizations, 2 threads, paired in one process; the fastest is the ceiling. Models:
 "example" is the bundled SHG (a real image at 128x128), zoo names are tests/model_zoo.py's (random init,
@@ -22,7 +22,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
-from lit.cost.layer_cost import narrowing_ceiling  # noqa: E402
+from lit.cost.ceiling import narrowing_ceiling  # noqa: E402
 
 DEFAULT = ["example", "tv/resnet18", "tv/googlenet", "tv/efficientnet_b0", "tv/densenet121", "tv/mobilenet_v2",
            "timm/res2net50_14w_8s", "timm/ghostnet_100", "timm/mobilevit_xxs", "yolov8n.yaml", "yolo11n.yaml"]

@@ -17,7 +17,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from lit import EXAMPLE_MODEL, load, prune  # noqa: E402
-from lit.cost.layer_cost import profile_onnx  # noqa: E402
+from lit.cost.ort_profile import profile_onnx  # noqa: E402
 from lit.onnx.io import export_deployed  # noqa: E402
 
 from examples.evaluate import VALIDATION_SEED  # noqa: E402

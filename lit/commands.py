@@ -366,8 +366,10 @@ def run_inspect(args) -> int:
 def _model_cost(args, model):
     """Per-layer MACs, activations (and with --time ONNX Runtime time) where the model has an architecture
     and an input shape; None otherwise (weights-only files), or with a note when it cannot be traced."""
+    from lit.cost.ceiling import narrowing_ceiling
+    from lit.cost.counting import model_costs
     from lit.cost.inspection import ModelCost
-    from lit.cost.layer_cost import measure_time, model_costs, narrowing_ceiling
+    from lit.cost.ort_profile import measure_time
     from lit.graph.tracing import example_input
 
     shape = args.input_shape or model.input_shape

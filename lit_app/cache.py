@@ -8,8 +8,9 @@ import threading
 import streamlit as st
 
 from lit.apply.pruning import CurvePoint, pruning_curve
+from lit.cost.counting import LayerCost, layer_costs
 from lit.cost.inspection import LayerReport
-from lit.cost.layer_cost import LayerCost, TimeProfile, layer_costs, measure_time
+from lit.cost.ort_profile import TimeProfile, measure_time
 from lit.plan.explain import ChannelGroup, channel_groups
 from lit.plan.macs import count_params
 from lit.significance import Significance, check_threshold, significance

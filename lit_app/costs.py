@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import streamlit as st
 
-from lit.cost.layer_cost import TimeProfile, cost_rows, planned_costs, with_times
+from lit.cost.counting import planned_costs
+from lit.cost.inspection import cost_rows
+from lit.cost.ort_profile import TimeProfile, with_times
 from lit.errors import LitError
 from lit_app import cache, data, figures
 

@@ -9,15 +9,10 @@ from streamlit.testing.v1 import AppTest
 from torch import nn
 
 from lit.cli import main
-from lit.cost.layer_cost import (
-    CEILING_ROUNDINGS,
-    cost_rows,
-    layer_costs,
-    measure_time,
-    narrowest,
-    narrowing_ceiling,
-    planned_costs,
-)
+from lit.cost.ceiling import CEILING_ROUNDINGS, narrowest, narrowing_ceiling
+from lit.cost.counting import layer_costs, planned_costs
+from lit.cost.inspection import cost_rows
+from lit.cost.ort_profile import measure_time
 from lit.graph.channel_graph import trace_for_channels
 from lit.plan.macs import plan_macs
 from lit.plan.planner import Planner

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lit.cost.layer_cost import LayerCost, NarrowingCeiling, TimeProfile, cost_rows, with_times
+from lit.cost.ceiling import NarrowingCeiling
+from lit.cost.counting import LayerCost
+from lit.cost.ort_profile import TimeProfile, with_times
 from lit.errors import LitError
 from lit.formats.weighted_layers import Layer
 from lit.significance import DEFAULT_THRESHOLD, Significance, check_threshold, significance
@@ -52,7 +54,7 @@ COST_KEYS = {"macs": "MACs", "macs_share": "MACs %", "params_share": "params %",
 
 @dataclass
 class ModelCost:
-    """The per-layer cost of a model (lit.cost.layer_cost), for the report: None entries where a figure is unknown."""
+    """The per-layer cost of a model (lit.cost.counting, lit.cost.ort_profile), for the report: None entries where a figure is unknown."""
 
     layers: list[LayerCost]
     params: int  # the whole model's
@@ -133,3 +135,23 @@ def require_layers(layers: list[Layer], source: str) -> list[Layer]:
     if not layers:
         raise LitError(f"{source}: no convolution or linear layers to inspect")
     return layers
+
+
+def cost_rows(costs: list[LayerCost], model_params: int, run_ms: float | None = None) -> list[dict]:
+    """Table rows with each figure's share of the model (MACs and activations: of the layers listed, which
+    hold every conv/linear MAC; parameters: of the whole model; time: of a whole run, ``run_ms``)."""
+    macs = sum(c.macs for c in costs) or 1
+    activations = sum(c.activation_bytes for c in costs) or 1
+    timed = [c.time_ms for c in costs if c.time_ms is not None]
+    total_time = run_ms or sum(timed) or 1.0
+    rows = []
+    for c in costs:
+        row = {"layer": c.name, "MACs": c.macs, "MACs %": round(100 * c.macs / macs, 2),
+               "params": c.params, "params %": round(100 * c.params / max(1, model_params), 2),
+               "activation KB": round(c.activation_bytes / 1024, 1),
+               "activation %": round(100 * c.activation_bytes / activations, 2)}
+        if timed:
+            row["ORT ms"] = None if c.time_ms is None else round(c.time_ms, 4)
+            row["ORT %"] = None if c.time_ms is None else round(100 * c.time_ms / total_time, 2)
+        rows.append(row)
+    return rows
