@@ -1,4 +1,4 @@
-"""Issue 22: the cost of each layer (lit.cost.layer_cost), in the viewer's Overview, `lit inspect` and the report."""
+"""Issue 22: the cost of each layer (lit.cost.counting, lit.cost.ort_profile), in the viewer's Overview, `lit inspect` and the report."""
 import json
 import sys
 from pathlib import Path
