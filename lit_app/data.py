@@ -15,7 +15,7 @@ from lit.apply.pruning import CurvePoint, prune_planned
 from lit.cost.inspection import LayerReport, to_json
 from lit.errors import LitError
 from lit.formats.loaded import LoadedModel
-from lit.formats.registry import load, upload_suffixes
+from lit.formats.registry import load, upload_suffix
 from lit.graph.channel_graph import trace_for_channels
 from lit.graph.tracing import example_input
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
@@ -70,9 +70,7 @@ def open_default() -> OpenedModel:
 
 def open_upload(name: str, data: bytes) -> OpenedModel:
     """Open uploaded bytes without ever unpickling: `trust_pickle` is always False here."""
-    suffix = Path(name).suffix.lower()  # the temporary file keeps it: the registry sniffs content first, suffix second
-    if suffix not in upload_suffixes():
-        raise LitError(f"{name}: uploads must be one of {', '.join(upload_suffixes())}")
+    suffix = upload_suffix(name)
     digest = hashlib.sha256(data).hexdigest()[:16]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"upload{suffix}"

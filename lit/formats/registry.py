@@ -203,6 +203,15 @@ def upload_suffixes() -> tuple[str, ...]:
     return tuple(s for f in FORMATS if f.upload_safe for s in (f.upload_suffixes or f.suffixes))
 
 
+def upload_suffix(name: str) -> str:
+    """The suffix of an uploaded file's ``name``, which the viewer's temporary copy keeps (bad input for a
+    name no upload may have: the registry sniffs content first, suffix second)."""
+    suffix = Path(name).suffix.lower()
+    if suffix not in upload_suffixes():
+        raise LitError(f"{name}: uploads must be one of {', '.join(upload_suffixes())}")
+    return suffix
+
+
 def require_file(path: str | Path) -> Path:
     path = Path(path)
     if not path.exists():
