@@ -7,6 +7,7 @@ import sys
 import streamlit as st
 
 from lit.errors import LitError
+from lit.formats.registry import upload_suffixes
 from lit.plan.planner import DEFAULT_ROUND_TO
 from lit.significance import DEFAULT_THRESHOLD
 from lit_app import cache, data
@@ -35,7 +36,7 @@ def sidebar(args) -> tuple[float, int]:
         threshold = st.slider("Unused below significance", 0.0, 1.0, DEFAULT_THRESHOLD, 0.01, key="threshold",
                               help="A.4: a channel or filter is unused when its significance is below this")
         round_to = st.number_input("Prune: round widths to a multiple of", 1, 256, DEFAULT_ROUND_TO, key="round_to")
-        st.file_uploader(f"Open another model (max {args.max_upload_mb} MB)", type=[s.lstrip(".") for s in data.upload_suffixes()],
+        st.file_uploader(f"Open another model (max {args.max_upload_mb} MB)", type=[s.lstrip(".") for s in upload_suffixes()],
                          key="upload", max_upload_size=args.max_upload_mb,
                          help="LIT checkpoints, state_dicts, .safetensors and .onnx; never unpickled")
         st.caption(f"Uploads: up to {args.max_upload_mb} MB, read without unpickling.")

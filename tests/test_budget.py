@@ -4,6 +4,7 @@ import torch
 
 import lit
 from lit.errors import LitError
+from lit.plan.budget import Budget
 
 from zoo import TinyUNet
 
@@ -11,7 +12,7 @@ from zoo import TinyUNet
 def test_a_budget_value_and_its_shorthand_make_the_same_plan():
     torch.manual_seed(0)
     model, x = TinyUNet().eval(), torch.randn(1, 3, 32, 32)
-    by_value = lit.prune(model, x, budget=lit.Budget.macs(0.5), round_to=1)
+    by_value = lit.prune(model, x, budget=Budget.macs(0.5), round_to=1)
     by_shorthand = lit.prune(model, x, target_macs=0.5, round_to=1)
     assert by_value.macs_after <= 0.5 * by_value.macs_before
     assert by_value.plan.threshold == by_shorthand.plan.threshold and by_value.macs_after == by_shorthand.macs_after

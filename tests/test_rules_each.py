@@ -157,3 +157,24 @@ def test_functional_conv_and_batch_norm_on_a_module_s_own_tensors_are_layers():
 def test_a_norm_across_channels_keeps_them():
     records, graph = walk(lambda m, a: m.gn(a))
     assert records["gn"].rule == "keep_norm" and frozen(graph, a_ids(graph))
+
+
+def test_the_default_table_maps_each_op_to_its_rule_module():
+    """The default table (lit.rules.table.RuleTable) hands ops to the rules of lit.rules.pointwise, .shapes and
+    .weighted; a class it does not know (a subclass) gets no rule, so its channels are kept."""
+    from lit.rules import RULES
+    from lit.rules.base import Rule
+    from lit.rules.pointwise import elementwise, pointwise_module
+    from lit.rules.shapes import concat, permute
+    from lit.rules.table import RuleTable
+    from lit.rules.weighted import dense_module
+
+    assert isinstance(RULES, RuleTable) and RULES.frozen
+    assert RULES.modules[nn.Conv2d] is dense_module and RULES.modules[nn.ReLU] is pointwise_module
+    assert RULES.functions[torch.cat] is concat and RULES.methods["permute"] is permute
+    assert RULES.methods["add"] is elementwise and callable(Rule)
+
+    class MyConv(nn.Conv2d):
+        pass
+
+    assert MyConv not in RULES.modules

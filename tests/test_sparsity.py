@@ -12,7 +12,8 @@ import torch.nn.functional as F
 from torch import nn
 
 import lit
-from lit.sparsity import ChannelPenalty
+from lit.sparsity.base import SparsitySummary
+from lit.sparsity.proximal import ChannelPenalty
 
 import zoo
 from helpers import TESTS, run_lit
@@ -59,6 +60,7 @@ def test_classes_reach_exact_zeros_and_prune_removes_them_exactly():
     example = torch.randn(1, 3, 8, 8)
     sparsity = ChannelPenalty(model, example, strength=50)
     before = sparsity.summary()
+    assert isinstance(before, SparsitySummary) and before.steps == 0
     assert before.zero_classes == 0 and before.classes == 16 + 32  # the stream class (16) and a's hidden 32
     train(model, sparsity)
     after = sparsity.summary()

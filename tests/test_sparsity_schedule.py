@@ -8,6 +8,7 @@ from torch import nn
 import lit
 from lit.errors import LitError
 from lit.sparsity.schedule import Schedule
+from lit.sparsity.training import ChannelSparsity
 
 OPTIMIZERS = {
     "adam": lambda params: torch.optim.Adam(params, lr=1e-2),
@@ -44,7 +45,7 @@ def test_the_schedule_reaches_the_target_and_the_prune_is_exact(name):
     torch.manual_seed(0)
     model = ResNetLike()
     example = torch.randn(1, 3, 8, 8)
-    sparsity = lit.ChannelSparsity(model, example, target_macs=0.3, total_steps=60)
+    sparsity = ChannelSparsity(model, example, target_macs=0.3, total_steps=60)
     fit(model, sparsity, OPTIMIZERS[name](model.parameters()), 60)
     summary = sparsity.summary()
     assert summary.steps == 60 and summary.macs_if_pruned <= (0.3 + 0.02) * summary.macs_before, summary
@@ -61,7 +62,7 @@ def test_a_parameter_budget_is_met_the_same_way():
     torch.manual_seed(0)
     model = ResNetLike()
     example = torch.randn(1, 3, 8, 8)
-    sparsity = lit.ChannelSparsity(model, example, target_params=0.4, total_steps=40)
+    sparsity = ChannelSparsity(model, example, target_params=0.4, total_steps=40)
     fit(model, sparsity, OPTIMIZERS["adam"](model.parameters()), 40)
     result = lit.prune(model, example, threshold=1e-9, round_to=1)
     assert result.params_after <= 0.42 * result.params_before and result.max_output_change < 1e-5
@@ -70,7 +71,7 @@ def test_a_parameter_budget_is_met_the_same_way():
 def test_gradient_accumulation_micro_steps_are_not_steps():
     torch.manual_seed(0)
     model = ResNetLike()
-    sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=30)
+    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=30)
     fit(model, sparsity, OPTIMIZERS["adam"](model.parameters()), 30, accumulate=4)
     summary = sparsity.summary()
     assert summary.steps == 30 and summary.macs_if_pruned <= 0.52 * summary.macs_before, summary
@@ -79,7 +80,7 @@ def test_gradient_accumulation_micro_steps_are_not_steps():
 def test_removal_follows_the_schedule_and_stops_for_the_recovery():
     torch.manual_seed(0)
     model = ResNetLike()
-    sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.3, total_steps=100)
+    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.3, total_steps=100)
     optimizer = OPTIMIZERS["adam"](model.parameters())
     fit(model, sparsity, optimizer, 9, anneal=False)  # before START: only learning
     assert sparsity.summary().zero_classes == 0
@@ -102,11 +103,11 @@ def test_the_schedule_is_shares_of_the_training():
 def test_an_unreachable_target_is_reported_not_looped_on():
     """Every class of this net is frozen (its only conv reads the input and writes the output)."""
     with pytest.raises(LitError, match="cannot be reached"):
-        lit.ChannelSparsity(nn.Conv2d(3, 4, 3), torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=10)
+        ChannelSparsity(nn.Conv2d(3, 4, 3), torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=10)
     model = ResNetLike()
     for p in model.parameters():
         p.requires_grad_(False)
-    sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=10)
+    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=10)
     sparsity.step()  # nothing trains: no step is counted, nothing is removed
     assert sparsity.summary().steps == 0 and sparsity.summary().zero_classes == 0
 
@@ -124,7 +125,7 @@ def test_an_unreachable_target_is_reported_not_looped_on():
 ])
 def test_bad_arguments_are_clear_errors(kwargs, message):
     with pytest.raises(LitError, match=message):
-        lit.ChannelSparsity(ResNetLike(), torch.randn(1, 3, 8, 8), **kwargs)
+        ChannelSparsity(ResNetLike(), torch.randn(1, 3, 8, 8), **kwargs)
 
 
 def test_an_ema_copy_gets_the_same_zeros_and_prunes_as_exactly():
@@ -135,7 +136,7 @@ def test_an_ema_copy_gets_the_same_zeros_and_prunes_as_exactly():
     model = ResNetLike()
     ema = copy.deepcopy(model).eval()
     x = torch.randn(1, 3, 8, 8)
-    sparsity = lit.ChannelSparsity(model, x, target_macs=0.5, total_steps=40)
+    sparsity = ChannelSparsity(model, x, target_macs=0.5, total_steps=40)
 
     def update_ema(live):
         with torch.no_grad():
@@ -155,7 +156,7 @@ def _train_to_the_end(name: str, shrink: bool):
     model = ResNetLike()
     # no settle: the masked run's at the last step would zero a few more classes, which the slim run has no use
     # for (it is pruned already); everything else must be the same
-    sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40,
+    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40,
                                    settle_threshold=None)
     optimizer = OPTIMIZERS[name](model.parameters())
 
@@ -192,7 +193,7 @@ def test_shrinking_once_the_removals_end_trains_the_slim_network_as_the_masked_o
 def test_shrink_is_refused_before_the_removals_end():
     torch.manual_seed(0)
     model = ResNetLike()
-    sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40)
+    sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40)
     with pytest.raises(LitError, match="once the removals end: after step 24 of 40, this is step 0"):
         sparsity.shrink()
 
@@ -228,7 +229,7 @@ def test_the_optimizer_state_starts_afresh_when_the_removals_end(name):
         torch.manual_seed(0)
         model = ResNetLike()
         optimizer = OPTIMIZERS[name](model.parameters())
-        sparsity = lit.ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40,
+        sparsity = ChannelSparsity(model, torch.randn(1, 3, 8, 8), target_macs=0.5, total_steps=40,
                                        optimizer=optimizer if given else None)
         counts, key = [], "step" if name == "adam" else "momentum_buffer"
 

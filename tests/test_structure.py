@@ -117,6 +117,31 @@ def test_the_onnx_graph_layer_is_below_everything_else_onnx():
                                                                                             "lit.onnx.runtime"}
 
 
+# modules a test drives through another door instead of importing them: the module, and the door
+EXERCISED_THROUGH = {"lit.commands": "lit.cli.main (tests/test_cli.py and every CLI test)",
+                     "lit.__main__": "python -m lit (tests/test_self_check.py, tests/test_cli.py)",
+                     "lit.rules.__main__": "python -m lit.rules (tests/test_self_check.py)"}
+
+
+def _tested_modules() -> set[str]:
+    found = set()
+    for path in (ROOT / "tests").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found |= {alias.name for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                found |= {node.module} | {f"{node.module}.{alias.name}" for alias in node.names}
+    return found
+
+
+def test_every_module_is_imported_by_a_test_of_its_own_behaviour():
+    """Issue 37: every module of lit/ is named by a test (a package's __init__ that only documents it aside)."""
+    modules = {name for name, path in {_module_name(p): p for p in LIT.rglob("*.py")}.items()
+               if not (path.name == "__init__.py" and len(ast.parse(path.read_text()).body) <= 1)}
+    untested = sorted(modules - _tested_modules() - set(EXERCISED_THROUGH) - {"lit"})
+    assert not untested, f"modules no test imports: {untested}"
+
+
 @pytest.mark.parametrize("path", sorted(LIT.rglob("*.py")), ids=lambda p: str(p.relative_to(LIT)))
 def test_no_module_over_450_lines(path):
     assert len(path.read_text().splitlines()) <= MAX_LINES

@@ -7,6 +7,7 @@ import torch.nn.functional as F
 from test_sparsity import ResNetLike
 
 import lit
+from lit.sparsity.trainers import lightning_callback
 
 from model_zoo import import_vision
 
@@ -40,7 +41,7 @@ def test_lightning_training_with_the_callback_leaves_a_checkpoint_that_prunes_ex
     data = torch.utils.data.TensorDataset(images, torch.tanh(images[:, :2] * 2.0))
     torch.manual_seed(0)
     module = Regressor()
-    callback = lit.sparsity.lightning_callback(images[:1], target_macs=0.5)
+    callback = lightning_callback(images[:1], target_macs=0.5)
     trainer = pl.Trainer(max_epochs=6, accumulate_grad_batches=2, callbacks=[callback], default_root_dir=tmp_path,
                          logger=False, enable_progress_bar=False, enable_model_summary=False, accelerator="cpu")
     trainer.fit(module, torch.utils.data.DataLoader(data, batch_size=8))

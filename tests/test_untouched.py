@@ -4,6 +4,7 @@ import torch
 from torch import nn
 
 import lit
+from lit.api import analyze, check_onnx
 
 
 class Net(nn.Module):
@@ -57,11 +58,11 @@ def test_every_api_call_leaves_the_model_as_it_was(model, tmp_path):
 
     lit.export_onnx(model, x, tmp_path / "m.onnx")
     _assert_untouched(model, state)
-    rows = lit.check_onnx(model, tmp_path / "m.onnx")
+    rows = check_onnx(model, tmp_path / "m.onnx")
     assert rows and all(r.passed for r in rows)
     _assert_untouched(model, state)
 
-    assert len(lit.analyze(model)) == 2 and lit.explain(model, x).rule("bn") == "per_channel_module"
+    assert len(analyze(model)) == 2 and lit.explain(model, x).rule("bn") == "per_channel_module"
     reshaped = lit.apply_plan(Net(), result.plan)
     assert reshaped.b.in_channels == 5
     _assert_untouched(model, state)

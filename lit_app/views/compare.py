@@ -6,6 +6,7 @@ import hashlib
 import streamlit as st
 
 from lit.errors import LitBug, LitError
+from lit.formats.registry import upload_suffixes
 from lit_app import cache, data
 from lit_app.views import Page
 
@@ -15,7 +16,7 @@ TITLE = "Compare"
 def render(page: Page) -> None:
     opened, args, threshold, round_to = page.opened, page.args, page.threshold, page.round_to
     other = None
-    upload = st.file_uploader("Model B (safe formats only)", type=[s.lstrip(".") for s in data.upload_suffixes()],
+    upload = st.file_uploader("Model B (safe formats only)", type=[s.lstrip(".") for s in upload_suffixes()],
                               key="compare_upload", max_upload_size=args.max_upload_mb)
     try:
         if upload is not None:
