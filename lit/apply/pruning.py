@@ -63,10 +63,7 @@ def prune_planned(planner: Planner, model: nn.Module, example: torch.Tensor, thr
     """``prune`` with a planner of ``model`` traced on ``example`` already at hand (the viewer keeps one
     per model: one trace for its prune preview, pruning curve and channel groups)."""
     with evaluating(model):
-        if budget is not None:
-            the_plan = planner.for_budget(budget, round_to)
-        else:
-            the_plan = planner.plan(threshold, round_to)
+        the_plan = plan_for(planner, threshold, round_to, budget)
         pruned = apply(model, the_plan).eval()
         with torch.no_grad():
             reference = model(example)
@@ -83,9 +80,20 @@ def prune_planned(planner: Planner, model: nn.Module, example: torch.Tensor, thr
         where = f", first at layer {proof.first_divergence}" if proof.first_divergence else ""
         raise LitBug(f"self-check failed: the pruned model differs from the masked original by "
                      f"{proof.max_error:.2e} of its largest output{where}{registered_rules_hint(planner.rules)}; nothing written")
+    return counted(planner, model, pruned, the_plan, max_relative_change(reference, got), proof.max_error)
+
+
+def plan_for(planner: Planner, threshold: float, round_to: int, budget: Budget | None) -> PrunePlan:
+    """The plan at ``threshold``, or the budget's (then the threshold is the lowest that meets it)."""
+    return planner.for_budget(budget, round_to) if budget is not None else planner.plan(threshold, round_to)
+
+
+def counted(planner: Planner, model: nn.Module, pruned: nn.Module, the_plan: PrunePlan, change: float, error: float,
+            proved_in: str = "PyTorch") -> PruneResult:
+    """A proved prune's result: the plan, the counts before and after, the output change and the proof."""
     gm = planner.gm
     return PruneResult(pruned, the_plan, count_params(model), count_params(pruned), count_macs(gm),
-                       plan_macs(gm, the_plan), max_relative_change(reference, got), proof.max_error)
+                       plan_macs(gm, the_plan), change, error, proved_in)
 
 
 def prune_alike(model: nn.Module, the_plan: PrunePlan, example: torch.Tensor) -> tuple[nn.Module, float]:

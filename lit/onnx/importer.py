@@ -377,6 +377,19 @@ LAYERS = {"Conv": _conv, "ConvTranspose": lambda *a: _conv(*a, transposed=True),
           **{op: _channel_constant for op in CHANNEL_CONSTANT}}
 
 
+def with_outputs(imported: ImportedOnnx, values: list[str]) -> ImportedOnnx:
+    """The imported graph with its outputs moved to the ONNX ``values`` (what the proofs compare): the ops after
+    them, which only those values feed, are dropped. Changes ``imported``'s graph in place and returns it."""
+    graph = imported.module.graph
+    nodes = {node.name: node for node in graph.nodes}
+    results = [nodes[imported.values[v]] for v in values]
+    output = next(node for node in graph.nodes if node.op == "output")
+    output.args = (results[0] if len(results) == 1 else tuple(results),)
+    graph.eliminate_dead_code()
+    imported.module.recompile()
+    return imported
+
+
 def import_onnx(proto, input_shape: tuple[int, ...], outputs: list[str] | None = None) -> ImportedOnnx:
     """The torch.fx graph of ``proto`` at ``input_shape``, with the ONNX origin of every layer's tensors;
     its outputs are the graph's, or the values named in ``outputs`` (the ops after them are left out)."""

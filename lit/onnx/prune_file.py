@@ -11,22 +11,26 @@ written when they differ.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from lit.apply.pruning import PruneResult, prune
+from lit.apply.pruning import PruneResult, counted, plan_for
 from lit.apply.self_check import SELF_CHECK_TOLERANCE, masked_original
+from lit.apply.surgery import apply
 from lit.errors import LitBug, LitError, first_line
+from lit.graph.channel_graph import trace_for_channels
+from lit.modes import evaluating
 from lit.onnx.access import OnnxGraph
-from lit.onnx.importer import ImportedOnnx, import_onnx
+from lit.onnx.importer import ImportedOnnx, import_onnx, with_outputs
 from lit.onnx.normal_form import normalize
 from lit.onnx.ops import ChannelPieces, onnx_rules
 from lit.onnx.rewrites import remove_unused
 from lit.onnx.runtime import run_values
 from lit.onnx.tool_rewrites import float32_twin, low_precision, share_equal_copies
-from lit.plan.budget import Budget
+from lit.plan.budget import Budget, budget_of
+from lit.plan.planner import Planner
 
 IMPORT_TOLERANCE = 1e-4  # the imported torch graph against ONNX Runtime, of the largest output
 # the proof's tolerance (pruned file vs masked original, of the largest value) by the file's float type: removing
@@ -270,15 +274,15 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     inputs = proof_inputs(proto, shape)
     outputs = [o.name for o in proto.graph.output]
     try:
-        run_values(proto, inputs[:1], outputs)
+        given_outputs = run_values(proto, inputs, outputs)
     except Exception as exc:  # onnxruntime raises its own untyped errors (Fail, InvalidArgument, ...)
         raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)} ({first_line(exc)})") from exc
     work = normalize(proto, shape)  # constants folded, computed flattens as Flatten (lit.onnx.rewrites)
     precision = low_precision(work)
     planned = float32_twin(work) if precision else work  # what LIT plans on: the file's graph in float32
-    layer_tensors = _layer_tensors(planned, import_onnx(planned, shape))
-    values = proof_values(planned, layer_tensors)
-    imported = import_onnx(planned, shape, values)  # its outputs: what the proofs compare
+    imported = import_onnx(planned, shape)
+    values = proof_values(planned, _layer_tensors(planned, imported))
+    imported = with_outputs(imported, values)  # its outputs: what the proofs compare
     original = run_values(proto, inputs, values)
     planned_inputs = [x.astype(np.float32) if x.dtype == np.float16 else x for x in inputs]  # the twin's input type
     reference = run_values(planned, planned_inputs[:1], values) if precision else original[:1]
@@ -290,17 +294,24 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
         raise LitError(f"LIT's ONNX import does not reproduce this file (off by {worst_change(reference, [mine]):.1e} of "
                        "the largest value); not pruned")
     example = torch.from_numpy(planned_inputs[0])
-    result = prune(imported.module, example, threshold, round_to, target_macs, target_params, criterion,
-                   rules=onnx_rules(), budget=budget)
-    if not result.plan.removes_anything:  # the file as given, byte for byte: nothing to write back or prove
-        result = replace(result, max_output_change=0.0, self_check_error=0.0, proved_in="ONNX Runtime (file unchanged)")
+    # planned and sliced as lit.prune does; the proof is the one below, in ONNX Runtime on the files themselves
+    # (a torch self-check of the imported graph first would prove the same plan again, at a third of the cost)
+    with evaluating(imported.module):
+        rules = onnx_rules()
+        planner = Planner(trace_for_channels(imported.module, example, rules), criterion, rules=rules)
+        the_plan = plan_for(planner, threshold, round_to, budget_of(budget, target_macs, target_params))
+        sliced = apply(imported.module, the_plan).eval()
+    if not the_plan.removes_anything:  # the file as given, byte for byte: nothing to write back or prove
+        result = counted(planner, imported.module, sliced, the_plan, 0.0, 0.0, "ONNX Runtime (file unchanged)")
         return OnnxPruneResult(proto, result, weight_count(proto), weight_count(proto))
-    pruned = write_back(work, imported, result.model, example)
-    masked = write_back(work, imported, masked_original(imported.module, result.plan), example)
+    pruned = write_back(work, imported, sliced, example)
+    masked = write_back(work, imported, masked_original(imported.module, the_plan), example)
     try:
-        got = run_values(pruned, inputs, values)
+        wanted = list(dict.fromkeys([*values, *outputs]))  # a compared value may be a graph output itself
+        runs = [dict(zip(wanted, run)) for run in run_values(pruned, inputs, wanted)]
     except Exception as exc:  # onnxruntime's untyped errors: a pruned file it cannot run is LIT's bug
         raise LitBug(f"ONNX Runtime cannot run the pruned file ({first_line(exc)}); nothing written") from exc
+    got, pruned_outputs = [[run[v] for v in values] for run in runs], [[run[o] for o in outputs] for run in runs]
     error = worst_change(run_values(masked, inputs, values), got)
     tolerance = PROOF_TOLERANCE[precision]
     if not error <= tolerance:
@@ -308,9 +319,8 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
                      f"the largest value in ONNX Runtime (allowed {tolerance:.0e} in {precision or 'float32'}); "
                      "nothing written")
     change = worst_change(original, got)
-    shapes_kept = [a.shape for a in run_values(proto, inputs, outputs)[1]] == [a.shape for a in run_values(pruned, inputs, outputs)[1]]
-    if not shapes_kept:
+    if [a.shape for a in given_outputs[1]] != [a.shape for a in pruned_outputs[1]]:
         raise LitBug("the pruned ONNX file's outputs changed shape; nothing written")
     where = f"ONNX Runtime, {precision} (to {tolerance:.0e})" if precision else "ONNX Runtime"
-    result = replace(result, max_output_change=change, self_check_error=error, proved_in=where)
+    result = counted(planner, imported.module, sliced, the_plan, change, error, where)
     return OnnxPruneResult(pruned, result, weight_count(proto), weight_count(pruned))
