@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -182,6 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("lit: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `lit inspect M | head`: the reader has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes
+        return 0
     except Exception as exc:  # LitBug, or anything we did not foresee: a bug in LIT, still one line
         if debug:
             traceback.print_exc()

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lit import units
 from lit.errors import CheckFailed, LitError, first_line
 
 
@@ -152,7 +153,7 @@ def _prune_onnx_graph(args, loaded, fmt, out, say) -> _Pruned:
 
     done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, criterion=args.criterion,
                       budget=args.budget)
-    return _Pruned(done.result, [f"weights in the file {done.weights_before:,} -> {done.weights_after:,}"],
+    return _Pruned(done.result, [f"weights in the file {units.change(done.weights_before, done.weights_after)}"],
                    {"weights_before": done.weights_before, "weights_after": done.weights_after},
                    lambda: fmt.write(loaded, done.proto, out, Written(), say))
 

@@ -2,6 +2,7 @@
 ONNX file, for the CLI, the viewer and the examples (``lit.prune`` computes, this module only formats)."""
 from __future__ import annotations
 
+from lit import units
 from lit.apply.pruning import PruneResult
 
 
@@ -10,22 +11,15 @@ def members_text(members: list[str], limit: int = 3) -> str:
     return ", ".join(members[:limit]) + more
 
 
-def _removed(before: int, after: int) -> float:
-    return 100.0 * (before - after) / before if before else 0.0
-
-
-def summary_lines(result: PruneResult) -> list[str]:
-    """The terminal summary: one row per group, then totals and the proof."""
-    groups = result.plan.groups
-    width = max([len(members_text(g.members)) for g in groups] + [6])
-    lines = [f"{'group (producer layers)':{width}}  {'width':>13}  note"]
-    for g in groups:
-        change = f"{g.width_before} -> {g.width_after}"
-        lines.append(f"{members_text(g.members):{width}}  {change:>13}  {'kept: ' + g.frozen if g.frozen else ''}")
-    lines.append(f"parameters {result.params_before:,} -> {result.params_after:,} "
-                 f"({_removed(result.params_before, result.params_after):.1f}% removed)")
-    lines.append(f"MACs/sample {result.macs_before:,} -> {result.macs_after:,} "
-                 f"({_removed(result.macs_before, result.macs_after):.1f}% removed)")
+def summary_lines(result: PruneResult, width: int | None = None) -> list[str]:
+    """The terminal summary: one row per group (fitting the terminal), then totals and the proof."""
+    width = units.terminal_width() if width is None else width
+    rows = [(members_text(g.members), f"{g.width_before} -> {g.width_after}",
+             units.shorten("kept: " + g.frozen, max(20, width // 2)) if g.frozen else "") for g in result.plan.groups]
+    lines = units.table(("group (producer layers)", "width", "note"), rows, width, left=1).splitlines()
+    lines = [line.rstrip() for line in lines]
+    lines.append(f"parameters {units.change(result.params_before, result.params_after)}")
+    lines.append(f"MACs per sample {units.change(result.macs_before, result.macs_after)}")
     lines.append(f"output change on the example input: {result.max_output_change:.2e} of its largest value")
     lines.append(f"self-check in {result.proved_in} (pruned vs masked original, 2 inputs): "
                  f"{result.self_check_error:.1e} - exact")

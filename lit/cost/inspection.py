@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from lit import units
 from lit.cost.ceiling import NarrowingCeiling
 from lit.cost.counting import LayerCost
 from lit.cost.ort_profile import TimeProfile, with_times
@@ -88,47 +89,42 @@ def to_json(model_name: str, reports: list[LayerReport], threshold: float, cost:
     return {"model": model_name, "threshold": threshold, "cost": cost.summary() if cost else None, "layers": layers}
 
 
-def format_table(reports: list[LayerReport], cost: ModelCost | None = None) -> str:
-    header = ("layer", "type", "channels", "filters", "kernel", "groups", "used ch", "used flt", "params")
+def format_table(reports: list[LayerReport], cost: ModelCost | None = None, width: int | None = None) -> str:
+    """The terminal table: one row per layer (its name shortened in the middle to fit ``width``, the terminal's
+    by default), counts in SI units; ``to_json`` keeps the raw numbers."""
+    header = ("layer", "type", "used in", "used out", "params")
     costs = cost.rows() if cost else {}
     timed = cost is not None and cost.time is not None
     if cost:
-        header += ("MACs", "MACs %", "act KB") + (("ORT ms", "ORT %") if timed else ())
+        header += ("MACs", "MACs %", "act") + (("ORT ms", "ORT %") if timed else ())
     rows = []
     for r in reports:
         layer = r.layer
         used_c = layer.channels - len(r.unused_channels)
         used_f = layer.filters - len(r.unused_filters)
-        note = f"  ({r.significance.nonfinite_weights} non-finite)" if r.significance.nonfinite_weights else ""
-        row = (layer.name + note, layer.type, str(layer.channels), str(layer.filters),
-               "x".join(map(str, layer.kernel)), str(layer.groups),
-               f"{used_c}/{layer.channels}", f"{used_f}/{layer.filters}", f"{layer.params:,}")
+        note = f" ({r.significance.nonfinite_weights} non-finite)" if r.significance.nonfinite_weights else ""
+        kind = f"{layer.type} {'x'.join(map(str, layer.kernel))}" + (f" g{layer.groups}" if layer.groups > 1 else "")
+        row = (layer.name + note, kind, f"{used_c}/{layer.channels}", f"{used_f}/{layer.filters}", units.count(layer.params))
         if cost:
             c = costs.get(layer.name, {})
-            row += tuple(_cell(c.get(k)) for k in ("MACs", "MACs %", "activation KB")) + \
-                (tuple(_cell(c.get(k)) for k in ("ORT ms", "ORT %")) if timed else ())
+            kb = c.get("activation KB")
+            row += (units.count(c.get("MACs")), _cell(c.get("MACs %")), units.size(None if kb is None else int(kb * 1024)))
+            row += (_cell(c.get("ORT ms")), _cell(c.get("ORT %"))) if timed else ()
         rows.append(row)
     total_c = sum(r.layer.channels for r in reports)
     total_f = sum(r.layer.filters for r in reports)
     used_c = total_c - sum(len(r.unused_channels) for r in reports)
     used_f = total_f - sum(len(r.unused_filters) for r in reports)
-    total = (f"total ({len(reports)} layers)", "", str(total_c), str(total_f), "", "",
-             f"{used_c}/{total_c}", f"{used_f}/{total_f}", f"{sum(r.layer.params for r in reports):,}")
+    total = (f"total ({len(reports)} layers)", "", f"{used_c}/{total_c}", f"{used_f}/{total_f}",
+             units.count(sum(r.layer.params for r in reports)))
     if cost:
-        total += (f"{sum(c.get('MACs') or 0 for c in costs.values()):,}", "", "") + \
-            ((f"{cost.time.total_ms:.2f}/run", "") if timed else ())
-    rows.append(total)
-    widths = [max(len(row[i]) for row in [header, *rows]) for i in range(len(header))]
-    align = lambda row: "  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
-    lines = [align(header), "  ".join("-" * w for w in widths)]
-    lines += [align(row) for row in rows[:-1]] + ["  ".join("-" * w for w in widths), align(rows[-1])]
-    return "\n".join(lines)
+        total += (units.count(sum(c.get("MACs") or 0 for c in costs.values())), "", "")
+        total += (f"{cost.time.total_ms:.2f}/run", "") if timed else ()
+    return units.table(header, rows, width, left=2, footer=total)
 
 
 def _cell(value) -> str:
-    if value is None:
-        return "-"
-    return f"{value:,}" if isinstance(value, int) else f"{value:g}"
+    return "-" if value is None else f"{value:g}"
 
 
 def require_layers(layers: list[Layer], source: str) -> list[Layer]:
