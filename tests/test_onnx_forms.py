@@ -94,3 +94,45 @@ def test_every_form_of_a_random_network_prunes_like_the_plain_export(tmp_path, s
         assert np.abs(before - after).max() <= tolerance * max(1.0, np.abs(before).max()), name
         assert abs(_removed(result) - _removed(reference)) <= 0.02, (name, _removed(result), _removed(reference))
     assert pruned_forms >= 4
+
+
+class ChannelsLastBlock(torch.nn.Module):
+    """ConvNeXt's block: depthwise conv, permute to channels-last, LayerNorm, Linear -> GELU -> Linear (MatMul +
+    Add in ONNX), permute back, a layer scale, the residual."""
+
+    def __init__(self, dim: int = 8, hidden: int = 32):
+        super().__init__()
+        self.stem = torch.nn.Conv2d(3, dim, 3, padding=1)
+        self.dw = torch.nn.Conv2d(dim, dim, 7, padding=3, groups=dim)
+        self.norm = torch.nn.LayerNorm(dim)
+        self.fc1, self.fc2 = torch.nn.Linear(dim, hidden), torch.nn.Linear(hidden, dim)
+        self.scale = torch.nn.Parameter(torch.rand(dim, 1, 1) + 0.5)
+        self.head = torch.nn.Conv2d(dim, 2, 1)
+
+    def forward(self, x):
+        x = self.stem(x)
+        h = self.norm(self.dw(x).permute(0, 2, 3, 1))
+        h = self.fc2(torch.nn.functional.gelu(self.fc1(h))).permute(0, 3, 1, 2)
+        return self.head(x + self.scale * h)
+
+
+@pytest.mark.parametrize("dynamo", [False, True])
+def test_a_channels_last_mlp_prunes_from_onnx_as_from_torch(tmp_path, dynamo):
+    import lit
+
+    torch.manual_seed(0)
+    model = ChannelsLastBlock().eval()
+    with torch.no_grad():
+        model.fc2.weight[:, ::3] = 0  # a third of the hidden units are read by nobody
+    x = torch.randn(1, 3, 8, 8)
+    from_torch = lit.prune(model, x, 1e-6, 1)
+    path = tmp_path / "block.onnx"
+    if dynamo:
+        lit.export_onnx(model, x, path)
+    else:
+        torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17, input_names=["input"])
+    from_onnx = prune_onnx(onnx.load(str(path)), None, threshold=1e-6)
+    assert from_torch.model.fc1.out_features == 21
+    hidden = [use for name, use in from_onnx.result.plan.layers.items() if len(use.outputs) == 32]
+    assert [len(from_onnx.result.plan.keep_out[use.name]) for use in hidden] == [21]
+    assert from_onnx.result.max_output_change < 1e-5

@@ -64,6 +64,7 @@ class _Importer:
         self.constants, self.uses, self.opset = self.onnx.constants, self.onnx.uses, self.onnx.opset
         self.graph, self.root, self.values = fx.Graph(), nn.Module(), {}
         self.sources: dict[str, Source] = {}
+        self.consumed: set[int] = set()  # nodes a layer took in (a MatMul's bias Add): their outputs are its
 
     def weight(self, name: str) -> np.ndarray | None:
         """A float32 constant only this node reads (so slicing it changes nothing else)."""
@@ -120,7 +121,7 @@ class _Importer:
         inputs = [self.onnx.input().name]
         self.values[inputs[0]] = self.graph.placeholder(re.sub(r"\W", "_", inputs[0]) or "input")
         for index, node in enumerate(self.proto.graph.node):
-            if node.op_type == "Constant" and node.output[0] in self.constants:
+            if node.op_type == "Constant" and node.output[0] in self.constants or index in self.consumed:
                 continue
             if node.domain not in STANDARD_DOMAINS:
                 raise LitError(f"node {node.name or index} is {node.domain}.{node.op_type}, an op outside the ONNX "
@@ -196,6 +197,8 @@ class _Importer:
         x, rank = self.values[variable[0]], self.ranks.get(variable[0])
         if op == "Flatten" and attrs.get("axis", 1) == 1:
             return self.graph.call_function(torch.flatten, (x, 1))
+        if op == "Transpose" and rank and "perm" in attrs:  # channels-last blocks (ConvNeXt, ViT MLPs)
+            return self.graph.call_method("permute", (x, *attrs["perm"]))
         if op == "Reshape" and self.flattens_to_rows(variable[0], node.input[1], attrs.get("allowzero", 0)):
             self.flattens[node.input[1]] = variable[0]
             return self.graph.call_function(torch.flatten, (x, 1))
@@ -305,6 +308,9 @@ def _linear(imp: _Importer, index, node, attrs):
     if not matmul and (attrs.get("transA", 0) or attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0):
         return None
     bias = imp.weight(node.input[2]) if not matmul and len(node.input) > 2 and node.input[2] else None
+    bias_add = _bias_add(imp, node, weight.shape[1]) if matmul else None
+    if bias_add is not None:
+        bias = imp.weight(bias_add[1])
     if not matmul and len(node.input) > 2 and node.input[2] and (bias is None or bias.size != (
             weight.shape[0] if attrs.get("transB", 0) else weight.shape[1]) or bias.ndim > 2):
         return None
@@ -314,9 +320,29 @@ def _linear(imp: _Importer, index, node, attrs):
         layer.weight.copy_(torch.from_numpy(np.ascontiguousarray(rows)))
         if bias is not None:
             layer.bias.copy_(torch.from_numpy(bias.reshape(-1)))
-    tensors = {"weight" if rows is weight else "weight.T": node.input[1],
-               **({"bias": node.input[2]} if bias is not None else {})}
-    return imp.add_layer(index, node, layer.eval(), tensors, [node.input[0]])
+    bias_name = bias_add[1] if bias_add is not None else (node.input[2] if bias is not None else None)
+    tensors = {"weight" if rows is weight else "weight.T": node.input[1], **({"bias": bias_name} if bias_name else {})}
+    made = imp.add_layer(index, node, layer.eval(), tensors, [node.input[0]])
+    if bias_add is not None:  # the Add's output is the layer's: later readers of it read the Linear
+        imp.consumed.add(bias_add[0])
+        imp.values[imp.proto.graph.node[bias_add[0]].output[0]] = made
+    return made
+
+
+def _bias_add(imp: _Importer, node, width: int) -> tuple[int, str] | None:
+    """(index, constant) of the Add of a per-output constant (shape (width,)) that alone reads a MatMul's
+    output: the exporters' Linear on channels-last tensors (ConvNeXt, ViT MLPs) is MatMul + Add."""
+    readers = imp.onnx.readers.get(node.output[0], [])
+    if len(readers) != 1 or imp.uses.get(node.output[0]) != 1 or node.output[0] in imp.outputs:
+        return None
+    add = imp.proto.graph.node[readers[0]]
+    if add.op_type != "Add" or len(add.input) != 2:
+        return None
+    constant = next((name for name in add.input if name != node.output[0]), None)
+    value = imp.weight(constant) if constant else None
+    if value is None or value.shape != (width,) or node.output[0] not in add.input:
+        return None
+    return readers[0], constant
 
 
 def _batchnorm(imp: _Importer, index, node, attrs):
