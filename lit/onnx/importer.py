@@ -25,7 +25,6 @@ import numpy as np
 import torch
 from torch import fx, nn
 
-from lit.errors import LitError
 from lit.families import CONVS, TRANSPOSED_CONVS
 from lit.onnx.access import STANDARD_DOMAINS, OnnxGraph, attributes, outer_scope, value_shapes
 from lit.onnx.ops import BINARY, ChannelConstant, ChannelPieces, OnnxOp, OnnxPointwise, OnnxSpatial
@@ -113,7 +112,8 @@ class _Importer:
     def opaque(self, index: int, node, kind: type[OnnxOp] = OnnxOp):
         name = self.name_for(index, node)
         needed = [*node.input, *outer_scope(node)]
-        module = kind(node, {n: self.constants[n] for n in needed if n in self.constants}, self.opset)
+        version = next((o.version for o in self.proto.opset_import if o.domain == node.domain), 1)
+        module = kind(node, {n: self.constants[n] for n in needed if n in self.constants}, self.opset, version)
         self._add(name, module)
         return self.graph.call_module(name, tuple(self.values[n] for n in module.variable))
 
@@ -123,10 +123,9 @@ class _Importer:
         for index, node in enumerate(self.proto.graph.node):
             if node.op_type == "Constant" and node.output[0] in self.constants or index in self.consumed:
                 continue
-            if node.domain not in STANDARD_DOMAINS:
-                raise LitError(f"node {node.name or index} is {node.domain}.{node.op_type}, an op outside the ONNX "
-                               "standard: ONNX Runtime extensions and custom ops are not supported")
-            result = self.convert(index, node)
+            # an op outside the ONNX standard (ONNX Runtime's com.microsoft ops): computed by ONNX Runtime, its
+            # channels kept; one ORT has no kernel for fails the import check, and the file is refused
+            result = self.convert(index, node) if node.domain in STANDARD_DOMAINS else self.opaque(index, node)
             module = self._module_of(result)
             pieces = isinstance(module, ChannelPieces) and not module.single
             if sum(1 for n in node.output if n) == 1 and node.output[0] and not pieces:

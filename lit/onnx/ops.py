@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from lit.onnx.access import outer_scope
+from lit.onnx.access import STANDARD_DOMAINS, outer_scope
 from lit.onnx.runtime import BoundedCache
 from lit.rules import RULES, RuleTable, keep, per_channel_module, pointwise_module, spatial_module
 from lit.rules.shapes import pieces_module
@@ -30,7 +30,7 @@ class OnnxOp(nn.Module):
     """One ONNX node, computed by ONNX Runtime on its own (a one-node model per input dtypes); LIT keeps
     its channels whole."""
 
-    def __init__(self, node, constants: dict[str, np.ndarray], opset: int):
+    def __init__(self, node, constants: dict[str, np.ndarray], opset: int, domain_version: int = 1):
         super().__init__()
         from onnx import numpy_helper
 
@@ -39,6 +39,7 @@ class OnnxOp(nn.Module):
         self.node_bytes = node.SerializeToString()
         self.constant_bytes = [numpy_helper.from_array(v, n).SerializeToString() for n, v in constants.items()]
         self.opset, self.outputs = opset, sum(1 for n in node.output if n)
+        self.domain, self.domain_version = node.domain, domain_version  # an op of ONNX Runtime's own (com.microsoft)
         self.key = hashlib.sha1(self.node_bytes + b"".join(self.constant_bytes)).hexdigest()
 
     def _model(self, dtypes: tuple[np.dtype, ...] | None):
@@ -56,7 +57,10 @@ class OnnxOp(nn.Module):
                          if c.data_type == onnx.TensorProto.FLOAT else c for c in constants]
         graph = helper.make_graph([node], "op", inputs, [onnx.ValueInfoProto(name=n) for n in node.output if n],
                                   constants)
-        return helper.make_model(graph, opset_imports=[helper.make_opsetid("", self.opset)])
+        opsets = [helper.make_opsetid("", self.opset)]
+        if self.domain not in STANDARD_DOMAINS:
+            opsets.append(helper.make_opsetid(self.domain, self.domain_version))
+        return helper.make_model(graph, opset_imports=opsets)
 
     def _session(self, dtypes: tuple[np.dtype, ...]):
         from lit.onnx.runtime import ort_session

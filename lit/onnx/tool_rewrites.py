@@ -4,7 +4,7 @@ equal tensors and fuse ops, converters store float16. Each is a pattern, a check
 
 - ``plain_fused_ops``: ONNX Runtime's offline-optimized files hold ``com.microsoft.FusedConv`` and
   ``FusedGemm``, a Conv or Gemm with an activation (and FusedConv's optional sum) in one node, and
-  ``QuickGelu``; each is written back as the standard ops it stands for;
+  ``QuickGelu`` and ``BiasGelu``; each is written back as the standard ops it stands for;
 - ``unshare_constants``: a float constant read by several nodes (onnxslim, onnx-simplifier and ONNX
   Runtime deduplicate equal tensors, so one initializer can be the weight of several Convs) gets one copy
   per reader, so each reader's tensor can be sliced on its own; ``share_equal_copies`` undoes it for
@@ -59,6 +59,25 @@ def _quick_gelu_nodes(node) -> list:
             helper.make_node("Mul", [x, f"{y}.lit_gate"], [y], name=node.name)]
 
 
+def _bias_gelu_nodes(node, opset: int) -> list:
+    """com.microsoft.BiasGelu(x, b) = Gelu(x + b), the exact (erf) Gelu: x * 0.5 * (1 + erf(x / sqrt(2)))."""
+    from onnx import helper, numpy_helper
+
+    y = node.output[0]
+    summed = f"{y}.lit_sum"
+    nodes = [helper.make_node("Add", list(node.input[:2]), [summed], name=node.name)]
+    if opset >= 20:
+        return nodes + [helper.make_node("Gelu", [summed], [y])]
+    constants = {"root2": np.sqrt(2.0), "one": 1.0, "half": 0.5}
+    made = [helper.make_node("Constant", [], [f"{y}.lit_{k}"], value=numpy_helper.from_array(np.array(v, np.float32)))
+            for k, v in constants.items()]
+    return nodes + made + [helper.make_node("Div", [summed, f"{y}.lit_root2"], [f"{y}.lit_scaled"]),
+                           helper.make_node("Erf", [f"{y}.lit_scaled"], [f"{y}.lit_erf"]),
+                           helper.make_node("Add", [f"{y}.lit_erf", f"{y}.lit_one"], [f"{y}.lit_gate"]),
+                           helper.make_node("Mul", [summed, f"{y}.lit_gate"], [f"{y}.lit_product"]),
+                           helper.make_node("Mul", [f"{y}.lit_product", f"{y}.lit_half"], [y])]
+
+
 def plain_fused_ops(proto):
     """Pattern: ``com.microsoft.FusedConv`` (y = act(Conv(x, w, b) + z)), ``FusedGemm`` (y = act(Gemm(a, b,
     c))) or ``QuickGelu`` (y = x * Sigmoid(alpha * x)). Check: the activation is one of ONNX's own (Relu, Tanh, Sigmoid, LeakyRelu, HardSigmoid, Clip) or
@@ -66,15 +85,15 @@ def plain_fused_ops(proto):
     from onnx import helper
 
     fused = [k for k, n in enumerate(proto.graph.node)
-             if n.domain == "com.microsoft" and (n.op_type in FUSED_OPS or n.op_type == "QuickGelu")]
+             if n.domain == "com.microsoft" and (n.op_type in FUSED_OPS or n.op_type in ("QuickGelu", "BiasGelu"))]
     if not fused:
         return proto
     opset = OnnxGraph(proto).opset
     out, rewritten = copy_model(proto), {}
     for k in fused:
         node = out.graph.node[k]
-        if node.op_type == "QuickGelu":
-            rewritten[k] = _quick_gelu_nodes(node)
+        if node.op_type in ("QuickGelu", "BiasGelu"):
+            rewritten[k] = _quick_gelu_nodes(node) if node.op_type == "QuickGelu" else _bias_gelu_nodes(node, opset)
             continue
         y, inner = node.output[0], f"{node.output[0]}.lit_linear"
         inputs = list(node.input)
