@@ -136,3 +136,40 @@ def test_a_channels_last_mlp_prunes_from_onnx_as_from_torch(tmp_path, dynamo):
     hidden = [use for name, use in from_onnx.result.plan.layers.items() if len(use.outputs) == 32]
     assert [len(from_onnx.result.plan.keep_out[use.name]) for use in hidden] == [21]
     assert from_onnx.result.max_output_change < 1e-5
+
+
+class ProducerDead(torch.nn.Module):
+    """BatchNorm weight and bias zero on some channels (network slimming's result), then ops that keep a zero
+    channel zero: SiLU written as x * sigmoid(x), a squeeze-excitation gate, a global mean, a Linear."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv, self.bn = torch.nn.Conv2d(3, 16, 3, padding=1), torch.nn.BatchNorm2d(16)
+        self.se = torch.nn.Conv2d(16, 16, 1)
+        self.head = torch.nn.Linear(16, 4)
+
+    def forward(self, x):
+        h = self.bn(self.conv(x))
+        h = h * torch.sigmoid(h)
+        h = h * torch.sigmoid(self.se(h.mean((2, 3), keepdim=True)))
+        return self.head(h.mean((2, 3)))
+
+
+@pytest.mark.parametrize("door", ["torch", "onnx"])
+def test_channels_dead_at_their_producer_are_removed_whichever_door(tmp_path, door):
+    import lit
+
+    torch.manual_seed(0)
+    model = ProducerDead().eval()
+    with torch.no_grad():
+        model.bn.weight[:6], model.bn.bias[:6] = 0.0, 0.0  # the readers' weights on them stay
+        model.bn.running_mean.uniform_(-1, 1)
+    x = torch.randn(1, 3, 8, 8)
+    if door == "torch":
+        result = lit.prune(model, x, 1e-6, 1)
+        assert result.model.conv.out_channels == 10 and result.model.head.in_features == 10
+    else:
+        torch.onnx.export(model, (x,), str(tmp_path / "m.onnx"), dynamo=False, opset_version=17, input_names=["input"])
+        result = prune_onnx(onnx.load(str(tmp_path / "m.onnx")), None, threshold=1e-6).result
+        assert max(len(k) for k in result.plan.keep_out.values()) == 10
+    assert result.max_output_change < 1e-5

@@ -44,6 +44,7 @@ _ZERO_TO_ZERO_METHODS = ("relu", "relu_", "tanh", "abs", "neg", "contiguous", "c
                          "type_as")
 _SPLIT_METHODS = ("split", "chunk", "tensor_split")
 _SPLIT_FUNCTIONS = (torch.split, torch.chunk, torch.tensor_split)
+_PRODUCTS = (operator.mul, operator.imul, torch.mul)  # of two tensors: zero where either factor is
 _SUMS = (operator.add, operator.sub, operator.iadd, operator.isub, torch.add, torch.sub)
 _SCALINGS = (operator.mul, operator.imul, operator.truediv, torch.mul, torch.div)
 
@@ -94,7 +95,7 @@ def _mask(gm: fx.GraphModule, node: fx.Node, zeros: dict, width: int) -> np.ndar
         if _declares_zero_to_zero(module, x):
             return _input_mask(zeros, x, width)
         return None
-    if node.op == "call_method" and node.target in _ZERO_TO_ZERO_METHODS:
+    if node.op == "call_method" and node.target in _ZERO_TO_ZERO_METHODS or _reduces_within_channels(node):
         return _input_mask(zeros, x, width)
     if node.op != "call_function":
         return None
@@ -107,6 +108,8 @@ def _mask(gm: fx.GraphModule, node: fx.Node, zeros: dict, width: int) -> np.ndar
         return None
     if node.target in _SCALINGS and isinstance(x, fx.Node) and isinstance(node.args[1], (int, float)):
         return _input_mask(zeros, x, width)
+    if node.target in _PRODUCTS and all(isinstance(a, fx.Node) for a in node.args[:2]):
+        return _product_zeros(node, zeros, width)
     if node.target in (torch.cat, torch.concat) and node_arg(node, 1, "dim", 0) in (1, -len(output_shape(node)) + 1):
         tensors = node_arg(node, 0, "tensors")
         widths = [output_shape(t)[1] if isinstance(t, fx.Node) and output_shape(t) else None for t in tensors]
@@ -114,6 +117,36 @@ def _mask(gm: fx.GraphModule, node: fx.Node, zeros: dict, width: int) -> np.ndar
             return None
         return np.concatenate([_input_mask(zeros, t, w) for t, w in zip(tensors, widths)])
     return None
+
+
+_REDUCTIONS = (torch.mean, torch.sum, torch.amax, torch.amin)
+
+
+def _product_zeros(node: fx.Node, zeros: dict, width: int) -> np.ndarray | None:
+    """x * y (SiLU's x * sigmoid(x), a squeeze-excitation gate of shape (N, C, 1, 1)): a channel is zero where
+    either factor's is, each factor having the output's channels (or broadcasting one value over them). The
+    factors are finite, as the model's own outputs must be: 0 * inf is the one case this does not cover."""
+    masks = []
+    for factor in node.args[:2]:
+        shape = output_shape(factor)
+        if shape is None or len(shape) != len(output_shape(node)) or shape[1] not in (width, 1):
+            return None
+        masks.append(_input_mask(zeros, factor, width) if shape[1] == width else np.zeros(width, dtype=bool))
+    return np.logical_or(*masks)
+
+
+def _reduces_within_channels(node: fx.Node) -> bool:
+    """``x.mean((2, 3))``, ``torch.amax(x, -1, keepdim=True)``: a mean, sum, max or min over dims after the
+    channels keeps each channel to itself, and a zero channel's reduction is zero."""
+    is_reduction = (node.op == "call_method" and node.target in ("mean", "sum", "amax", "amin")) or \
+        (node.op == "call_function" and node.target in _REDUCTIONS)
+    x = node.args[0] if node.args else None
+    shape = output_shape(x) if is_reduction and isinstance(x, fx.Node) else None
+    dims = node_arg(node, 1, "dim", None)
+    if shape is None or dims is None:
+        return False
+    dims = (dims,) if isinstance(dims, int) else tuple(dims)
+    return bool(dims) and all(isinstance(d, int) and d % len(shape) >= 2 for d in dims)
 
 
 def _declares_zero_to_zero(module: nn.Module, x) -> bool:

@@ -171,8 +171,20 @@ class OnnxGraph:
         if weight.endswith(".weight") and weight in self.constants:
             return weight.removesuffix(".weight")
         if node.name.startswith("/") and node.name.count("/") > 1:  # TorchScript's /model.0/conv/Conv
-            return node.name.strip("/").rsplit("/", 1)[0].replace("/", ".")
+            return _scope_path(node.name.strip("/").split("/")[:-1])
         return node.name or weight or f"{node.op_type.lower()}_{index}"
+
+
+def _scope_path(scopes: list[str]) -> str:
+    """The module path TorchScript's scopes name. A scope is a child's name (``/model.0/conv/Conv``: model.0.conv),
+    or extends the scope before it, both relative to the same parent (``/features/features.1/conv/conv.0/Conv``:
+    features.1.conv.0)."""
+    path = parent = previous = ""
+    for scope in scopes:
+        if not (previous and scope.startswith(previous + ".")):
+            parent = path
+        path, previous = f"{parent}.{scope}" if parent else scope, scope
+    return path
 
 
 def value_shapes(proto, input_shape: tuple[int, ...] | None = None) -> dict[str, tuple[int | None, ...]]:
