@@ -15,5 +15,9 @@ class LitBug(Exception):
 
 def first_line(exc: BaseException, limit: int = 200) -> str:
     """An exception as one bounded line, for one-line error messages."""
-    text = str(exc).strip()
-    return (text.splitlines()[0] if text else type(exc).__name__)[:limit]
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__[:limit]
+    if lines[0].endswith(":") and len(lines) > 1:  # "Error(s) in loading state_dict for Net:" + the error itself
+        return f"{lines[0]} {lines[1]}"[:limit]
+    return lines[0][:limit]

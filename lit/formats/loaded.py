@@ -119,6 +119,14 @@ def require_module(model: LoadedModel, command: str) -> nn.Module:
     return model.module
 
 
+def refuse_non_float_weights(module: nn.Module, source: Path) -> None:
+    """A layer's weights are floating point; an integer or bool parameter is a damaged or foreign file."""
+    for name, tensor in module.named_parameters():
+        if not tensor.is_floating_point():
+            raise LitError(f"{source}: {name} is stored as {str(tensor.dtype).removeprefix('torch.')}; weights must "
+                           "be floating point")
+
+
 def refuse_nonfinite(module: nn.Module, source: Path) -> None:
     """Pruning, merging or exporting NaN/Inf weights would only spread them; say where they are."""
     for name, tensor in [*module.named_parameters(), *module.named_buffers()]:

@@ -16,7 +16,7 @@ from torch import nn
 from lit import models
 from lit.errors import LitError, first_line
 from lit.formats import checkpoint
-from lit.formats.loaded import LoadedModel
+from lit.formats.loaded import LoadedModel, refuse_non_float_weights
 
 TRUST_HINT = "pass --trust-pickle only if you trust the file (unpickling runs code from it)"
 
@@ -79,6 +79,7 @@ def _interpret(path: Path, obj: object) -> LoadedModel:
         was_training = obj.training
         dtype = _low_precision_dtype(obj)
         module = obj.float() if dtype is not None else obj
+        refuse_non_float_weights(module, path)
         return LoadedModel(path, "pickle", module=module.eval(), input_shape=_recorded_shape(obj),
                            was_training=was_training, dtype=dtype)
     if checkpoint.is_checkpoint(obj):
@@ -125,9 +126,15 @@ def _from_checkpoint(path: Path, ckpt: dict) -> LoadedModel:
         raise LitError(f"{path}: incomplete LIT checkpoint (missing or bad {exc})") from exc
     with torch.device("meta"):  # no random init, no second copy: the file's tensors are assigned
         module = models.build(architecture, config)
+    parameters = dict(module.named_parameters())
+    for key, value in (state.items() if isinstance(state, dict) else ()):
+        if key in parameters and isinstance(value, torch.Tensor) and not value.is_floating_point():
+            raise LitError(f"{path}: {key} is stored as {str(value.dtype).removeprefix('torch.')}; weights must be "
+                           "floating point")
     try:
         module.load_state_dict(state, strict=True, assign=True)
     except (RuntimeError, TypeError) as exc:
         raise LitError(f"{path}: checkpoint weights do not fit its config ({first_line(exc)})") from exc
+    refuse_non_float_weights(module, path)
     return LoadedModel(path, "checkpoint", module=module.eval(), architecture=architecture, config=config,
                        input_shape=shape, meta=dict(ckpt.get("meta") or {}))

@@ -1,6 +1,8 @@
 """torch.fx tracing with shapes: the one graph the merger and the pruner both read."""
 from __future__ import annotations
 
+import contextlib
+import io
 import threading
 
 import torch
@@ -9,15 +11,26 @@ from torch import fx, nn
 from torch.fx.passes.shape_prop import ShapeProp
 
 from lit.errors import LitError, first_line
-from lit.families import LAYER_FUNCTIONS
+from lit.families import CONVS, LAYER_FUNCTIONS
 from lit.graph.example_tracer import ExampleTracer
 from lit.modes import attributes_restored
 
+MAX_INPUT_ELEMENTS = 1 << 28  # 1 GiB of float32: past that an example input is a mistake, not a model
+
 
 def require_shape(shape: tuple[int, ...] | None, source: str) -> tuple[int, ...]:
+    """The example input's shape, checked before anything is allocated: positive whole sizes, a sane total."""
     if shape is None:
         raise LitError(f"{source} records no input shape; pass --input-shape, e.g. --input-shape 1,3,224,224")
-    return shape
+    if not shape or any(isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in shape):
+        raise LitError(f"input shape {list(shape)} of {source} must be positive whole sizes, e.g. 1,3,224,224")
+    elements = 1
+    for d in shape:
+        elements *= d
+    if elements > MAX_INPUT_ELEMENTS:
+        raise LitError(f"input shape {list(shape)} of {source} is {elements:.2e} values ({elements * 4 / 2**30:.0f} GiB "
+                       f"as float32); LIT takes at most {MAX_INPUT_ELEMENTS:.2e}: pass a smaller --input-shape")
+    return tuple(shape)
 
 
 def example_input(shape: tuple[int, ...] | None, source: str, seed: int = 0) -> torch.Tensor:
@@ -63,12 +76,40 @@ def trace(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...] 
     module.meta[_SOURCE] = model
     module.meta[_UNTRACED] = untraced
     try:
-        with torch.no_grad():
+        with torch.no_grad(), contextlib.redirect_stderr(io.StringIO()):  # ShapeProp prints a traceback itself
             ShapeProp(module).propagate(example)
     except Exception as exc:  # the user's forward() may raise anything
-        raise LitError(f"the model does not run on an input of shape {tuple(example.shape)} "
-                       f"({first_line(exc)}); pass the right --input-shape") from exc
+        raise LitError(input_mismatch(module, example) or
+                       f"the model does not run on an input of shape {tuple(example.shape)} "
+                       f"({first_line(_root_cause(exc))}); pass the right --input-shape") from exc
     return module
+
+
+def _root_cause(exc: BaseException) -> BaseException:
+    """ShapeProp wraps the forward's error in its own, whose text is a node dump: the forward's is the one to say."""
+    while exc.__cause__ is not None:
+        exc = exc.__cause__
+    return exc
+
+
+def input_mismatch(gm: fx.GraphModule, example: torch.Tensor) -> str | None:
+    """What the model's first layer expects and the example does not give, in one line (None if it fits):
+    "the model's first Conv2d (stem.conv) expects 2 input channels; the input shape (1, 3, 64, 64) gives 3"."""
+    first = next((n for n in gm.graph.nodes if n.op == "call_module"
+                  and isinstance(gm.get_submodule(n.target), (*CONVS, nn.Linear))), None)
+    if first is None or not first.args or getattr(first.args[0], "op", None) != "placeholder":
+        return None
+    layer = gm.get_submodule(first.target)
+    shape, kind = tuple(example.shape), f"the model's first {type(layer).__name__} ({first.target})"
+    if isinstance(layer, nn.Linear):
+        return None if shape[-1] == layer.in_features else (
+            f"{kind} expects {layer.in_features} input features in the last dim; the input shape {shape} gives {shape[-1]}")
+    dims = layer.weight.dim()  # (N, C, *spatial) for a conv of dims - 2 spatial dims
+    if len(shape) != dims:
+        return f"{kind} expects inputs of {dims} dims (N, C, {', '.join('HWD'[:dims - 2])}); the input shape {shape} has {len(shape)}"
+    if shape[1] != layer.in_channels:
+        return f"{kind} expects {layer.in_channels} input channels; the input shape {shape} gives {shape[1]}"
+    return None
 
 
 def source_model(gm: fx.GraphModule) -> nn.Module:

@@ -21,6 +21,7 @@ from lit.apply.self_check import SELF_CHECK_TOLERANCE, masked_original
 from lit.apply.surgery import apply
 from lit.errors import LitBug, LitError, first_line
 from lit.graph.channel_graph import trace_for_channels
+from lit.graph.tracing import require_shape
 from lit.modes import evaluating
 from lit.onnx.access import OnnxGraph
 from lit.onnx.importer import ImportedOnnx, import_onnx, with_outputs
@@ -55,7 +56,7 @@ def onnx_input_shape(proto, given: tuple[int, ...] | None) -> tuple[int, ...]:
     if given is not None:
         if len(given) != len(dims):
             raise LitError(f"input {graph_input.name!r} has {len(dims)} dims; --input-shape gives {len(given)}")
-        return tuple(given)
+        return require_shape(tuple(given), f"ONNX input {graph_input.name!r}")
     shape = [d.dim_value if d.HasField("dim_value") and d.dim_value > 0 else None for d in dims]
     if shape and shape[0] is None:
         shape[0] = 1
@@ -63,7 +64,7 @@ def onnx_input_shape(proto, given: tuple[int, ...] | None) -> tuple[int, ...]:
         named = ["?" if s is None else str(s) for s in shape]
         raise LitError(f"input {graph_input.name!r} has dynamic dims ({'x'.join(named)}); pass --input-shape, "
                        f"e.g. --input-shape {','.join('64' if s is None else str(s) for s in shape)}")
-    return tuple(shape)
+    return require_shape(tuple(shape), f"ONNX input {graph_input.name!r}")
 
 
 def weight_count(proto) -> int:
