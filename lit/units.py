@@ -3,7 +3,9 @@ the middle, tables that fit the terminal. The CLI and the viewer format through 
 viewer's sort keys keep the raw numbers."""
 from __future__ import annotations
 
+import os
 import shutil
+import sys
 
 _SI = ((1e12, "T"), (1e9, "G"), (1e6, "M"), (1e3, "K"))
 _BINARY = ((1 << 30, "GiB"), (1 << 20, "MiB"), (1 << 10, "KiB"))
@@ -60,9 +62,12 @@ def shorten(text: str, width: int) -> str:
     return f"{text[:head]}...{text[len(text) - (width - 3 - head):]}"  # ASCII: every terminal has it
 
 
-def terminal_width(default: int = 120) -> int:
-    """The terminal's columns (``COLUMNS`` first, as shutil reads it)."""
-    return shutil.get_terminal_size((default, 24)).columns
+def terminal_width(unlimited: int = 10_000) -> int:
+    """The columns to fit: ``COLUMNS`` when set, else the terminal's; output to a pipe or a file is not cut (a
+    shortened layer name would not grep)."""
+    if os.environ.get("COLUMNS", "").isdigit() or sys.stdout.isatty():
+        return shutil.get_terminal_size((unlimited, 24)).columns
+    return unlimited
 
 
 def table(header: tuple[str, ...], rows: list[tuple[str, ...]], width: int | None = None, left: int = 1,

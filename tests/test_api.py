@@ -114,3 +114,33 @@ def test_torchvision_state_dict_with_arch(tmp_path):
                             capture_output=True, text=True, env=env, timeout=300)
     assert result.returncode == 0, result.stderr
     assert "self-check" in result.stdout
+
+
+def test_arch_imports_from_the_current_folder_and_from_a_file_path(tmp_path):
+    """issue 38: `--arch mynets:build` run where mynets.py is, and `--arch path/to/mynets.py:build`, as uvicorn does."""
+    (tmp_path / "nets").mkdir()
+    (tmp_path / "nets" / "mynets.py").write_text(
+        "from torch import nn\ndef build():\n    return nn.Sequential(nn.Conv2d(3, 8, 3), nn.ReLU(), nn.Conv2d(8, 4, 1))\n")
+    torch.manual_seed(0)
+    torch.save(nn_build(tmp_path / "nets" / "mynets.py").state_dict(), tmp_path / "nets" / "w.pt")
+    script = Path(sys.executable).parent / "lit"  # the console script: `python -m` would put the folder on the path itself
+    if not script.exists():
+        pytest.skip("lit's console script is not installed beside this interpreter")
+    here = subprocess.run([str(script), "inspect", "w.pt", "--arch", "mynets:build", "--input-shape", "1,3,16,16"],
+                          capture_output=True, text=True, cwd=tmp_path / "nets", timeout=300,
+                          env={k: v for k, v in os.environ.items() if k != "COLUMNS"})
+    assert here.returncode == 0 and "total (2 layers)" in here.stdout, here.stderr
+    by_path = run_lit("inspect", "nets/w.pt", "--arch", "nets/mynets.py:build", "--input-shape", "1,3,16,16",
+                      cwd=tmp_path)
+    assert by_path.returncode == 0, by_path.stderr
+    missing = run_lit("inspect", "nets/w.pt", "--arch", "nomodule:build", cwd=tmp_path)
+    assert missing.returncode == 2 and "searched the current folder" in missing.stderr
+
+
+def nn_build(path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("mynets_for_the_test", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.build()

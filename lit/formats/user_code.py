@@ -3,7 +3,9 @@ first, where the weights are a pruned model's). Nothing from the file runs."""
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import json
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,14 +18,13 @@ from lit.formats.loaded import LoadedModel
 
 def build_architecture(spec: str, kwargs: dict | None = None) -> nn.Module:
     """``package.module:callable`` (e.g. ``torchvision.models:resnet18``, ``timm:create_model`` with
-    ``{"model_name": ...}``, ``mypkg.nets:MyNet``), imported and called with ``kwargs``."""
-    module_name, _, attribute = spec.partition(":")
+    ``{"model_name": ...}``, ``mypkg.nets:MyNet``) or ``path/to/file.py:callable``, imported and called with
+    ``kwargs``. The current folder is searched first, as uvicorn and gunicorn do."""
+    module_name, _, attribute = spec.rpartition(":") if spec.count(":") > 1 else spec.partition(":")
     if not module_name or not attribute:
-        raise LitError(f"--arch must be MODULE:CALLABLE, e.g. torchvision.models:resnet18, got {spec!r}")
-    try:
-        target = importlib.import_module(module_name)
-    except Exception as exc:  # the user's module: importing it may raise anything
-        raise LitError(f"--arch: cannot import {module_name} ({first_line(exc)})") from exc
+        raise LitError(f"--arch must be MODULE:CALLABLE or FILE.py:CALLABLE, e.g. torchvision.models:resnet18, "
+                       f"got {spec!r}")
+    target = _import_user_module(module_name)
     try:
         for part in attribute.split("."):
             target = getattr(target, part)
@@ -33,6 +34,36 @@ def build_architecture(spec: str, kwargs: dict | None = None) -> nn.Module:
     if not isinstance(model, nn.Module):
         raise LitError(f"--arch: {spec} returned a {type(model).__name__}, not an nn.Module")
     return model
+
+
+def _import_user_module(name: str):
+    """``name`` as a file path (``nets/mine.py``) or a module name, with the current folder first on the path."""
+    if name.endswith(".py"):
+        path = Path(name).resolve()
+        if not path.is_file():
+            raise LitError(f"--arch: no file {name} (from {Path.cwd()})")
+        spec = importlib.util.spec_from_file_location(path.stem, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules.setdefault(path.stem, module)  # classes defined there pickle and repr by that name
+        try:
+            spec.loader.exec_module(module)
+        except Exception as exc:  # the user's file: running it may raise anything
+            raise LitError(f"--arch: {name} fails to import ({first_line(exc)})") from exc
+        return module
+    cwd = str(Path.cwd())
+    added = cwd not in sys.path
+    if added:
+        sys.path.insert(0, cwd)
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        raise LitError(f"--arch: no module named {exc.name or name} (searched the current folder {cwd} and "
+                       "Python's path; a file can be given as path/to/file.py:CALLABLE)") from exc
+    except Exception as exc:  # the user's module: importing it may raise anything
+        raise LitError(f"--arch: cannot import {name} ({first_line(exc)})") from exc
+    finally:
+        if added:
+            sys.path.remove(cwd)
 
 
 def attach_architecture(loaded: LoadedModel, spec: str, kwargs: dict | None = None,
