@@ -82,12 +82,17 @@ def parse_shape(text: str) -> tuple[int, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="lit", description="LIT, the Layer Inspection Tool: inspect, prune and merge CNNs.")
+    parser = _Parser(prog="lit", description="LIT, the Layer Inspection Tool: inspect, prune and merge CNNs.",
+                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                     epilog="examples:\n  lit prune lit/data/example_shg.pt -o slim.pt   # the main job, on the bundled model\n"
+                            "  lit view                                       # the viewer, on the bundled model\n"
+                            "lit COMMAND --help shows each command's options and examples; docs/cli.md has them all")
     parser.add_argument("--version", action=_PrintVersion, nargs=0, help="show which lit this is")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("inspect", help="channel and filter significance of every conv/linear layer, and its cost")
+    p = sub.add_parser("inspect", formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog="examples:\n  lit inspect lit/data/example_shg.pt\n  lit inspect model.onnx --json report.json\n  lit inspect weights.pt --arch torchvision.models:resnet18 --input-shape 1,3,224,224 --time", help="channel and filter significance of every conv/linear layer, and its cost")
     _common(p, shape=True)
     _threshold(p)
     p.add_argument("--json", metavar="PATH", help="write the report as JSON (- for stdout)")
@@ -99,7 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing --json file")
     p.set_defaults(run=commands.run_inspect)
 
-    p = sub.add_parser("prune", help="remove unused channels (usage backtrace) and write a slimmer model")
+    p = sub.add_parser("prune", formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog="examples:\n  lit prune lit/data/example_shg.pt -o slim.pt\n  lit prune model.onnx --target-macs 0.5 -o slim.onnx\n  lit prune best.pt --trust-pickle --input-shape 1,3,640,640 --dry-run", help="remove unused channels (usage backtrace) and write a slimmer model")
     _common(p, shape=True)
     _output(p, "default: MODEL.pruned.pt beside the input")
     _threshold(p)
@@ -120,13 +126,15 @@ def build_parser() -> argparse.ArgumentParser:
     _json_flag(p)
     p.set_defaults(run=commands.run_prune)
 
-    p = sub.add_parser("merge", help="fold BatchNorm into the preceding conv/linear layers")
+    p = sub.add_parser("merge", formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog="examples:\n  lit merge slim.pt -o deploy.pt\n  lit merge model.onnx -o merged.onnx", help="fold BatchNorm into the preceding conv/linear layers")
     _common(p, shape=True)
     _output(p, "default: MODEL.merged.pt beside the input")
     _json_flag(p)
     p.set_defaults(run=commands.run_merge)
 
-    p = sub.add_parser("export", help="merge BatchNorm (unless --no-merge) and export to ONNX")
+    p = sub.add_parser("export", formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog="examples:\n  lit export slim.pt -o slim.onnx\n  lit export slim.pt --no-merge --opset 17", help="merge BatchNorm (unless --no-merge) and export to ONNX")
     _common(p, shape=True)
     _output(p, "default: MODEL.onnx beside the input")
     p.add_argument("--no-merge", action="store_true", help="export unmerged, every BatchNormalization kept")
@@ -135,7 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch's torch.export-based exporter (default; the TorchScript one where it refuses a model)")
     p.set_defaults(run=commands.run_export)
 
-    p = sub.add_parser("view", help="open the viewer in the browser (Streamlit)")
+    p = sub.add_parser("view", formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog="examples:\n  lit view\n  lit view slim.pt --compare lit/data/example_shg.pt", help="open the viewer in the browser (Streamlit)")
     p.add_argument("model", type=Path, nargs="?", default=None, help="model file (default: the bundled example)")
     p.add_argument("--trust-pickle", action="store_true", help="allow unpickling a full nn.Module")
     p.add_argument("--compare", type=Path, default=None, help="a second model to compare with")
@@ -146,7 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--input-shape", type=parse_shape, default=None, help="example input shape (prune preview, costs), for a model that records none")
     p.set_defaults(run=commands.run_view)
 
-    p = sub.add_parser("check", help="compare a PyTorch model with an ONNX file in ONNX Runtime (CI gate)")
+    p = sub.add_parser("check", formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog="examples:\n  lit check slim.pt slim.onnx\n  lit check model.onnx pruned.onnx --samples 8", help="compare a PyTorch model with an ONNX file in ONNX Runtime (CI gate)")
     _common(p, shape=True)
     p.add_argument("onnx", type=Path, help="the exported .onnx file")
     p.add_argument("--samples", type=int, default=8, help="batch size of the seeded random inputs (default 8)")

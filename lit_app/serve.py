@@ -2,6 +2,8 @@
 is printed, and signals reach the server directly, so stopping `lit view` leaves no orphan."""
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import threading
 import time
@@ -29,10 +31,11 @@ def serve(app_args: list[str], host: str, port: int, max_upload_mb: int) -> None
     """Import, compute the first page into the page's caches, start Streamlit's server, and print the URL
     once it answers; then serve until stopped. (The work is done before the browser can ask: on 2 cores,
     anything done while the browser loads the page slows that load, measured by bench/view_bench.py.)"""
-    prepare_imports()
-    from lit_app.startup import warm_first_page
+    with _quiet_warm_up():
+        prepare_imports()
+        from lit_app.startup import warm_first_page
 
-    warm_first_page(app_args)
+        warm_first_page(app_args)
     from streamlit import config
     from streamlit.web import bootstrap
 
@@ -48,6 +51,30 @@ def serve(app_args: list[str], host: str, port: int, max_upload_mb: int) -> None
                                 daemon=True, name="lit-announce")
     announce.start()
     bootstrap.run(str(APP), False, app_args, flags)
+
+
+# What LIT's own warm-up makes Streamlit say: its caches and session code run before the server exists, on
+# purpose (the first page is ready when the URL is printed). Only these loggers, only then: nothing of the
+# user's is hidden.
+_WARM_UP_LOGGERS = ("streamlit.runtime.caching.cache_data_api", "streamlit.runtime.scriptrunner_utils.script_run_context",
+                    "streamlit.runtime.caching.cache_resource_api", "streamlit.runtime.state.session_state_proxy")
+
+
+@contextlib.contextmanager
+def _quiet_warm_up():
+    import importlib
+
+    for name in _WARM_UP_LOGGERS:  # Streamlit sets each logger's level when its module makes it: make them first
+        importlib.import_module(name)
+    loggers = [logging.getLogger(name) for name in _WARM_UP_LOGGERS]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels):
+            logger.setLevel(level)
 
 
 def _probe_url(host: str, port: int) -> str:
