@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from lit import units
 from lit.apply.pruning import PruneResult
+from lit.formats.provenance import produced_by
 
 
 def members_text(members: list[str], limit: int = 3) -> str:
@@ -53,8 +54,10 @@ def to_json(result: PruneResult, model_name: str) -> dict:
         "params_before": result.params_before, "params_after": result.params_after,
         "macs_before": result.macs_before, "macs_after": result.macs_after,
         "max_output_change": result.max_output_change,
-        "self_check_error": result.self_check_error,
+        "self_check_error": result.self_check_error, "proved_in": result.proved_in,
         **plan,
+        "produced_by": produced_by({"threshold": result.plan.threshold, "round_to": result.plan.round_to,
+                                    "criterion": result.plan.criterion}),
     }
     current_config = getattr(result.model, "current_config", None)  # LIT's own architectures rebuild from it
     if callable(current_config):

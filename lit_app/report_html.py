@@ -6,7 +6,9 @@ import html
 from pathlib import Path
 from string import Template
 
+from lit import units
 from lit.cost.inspection import LayerReport
+from lit.formats.provenance import produced_by
 from lit_app.data import PrunePreview
 
 TEMPLATE = Template((Path(__file__).parent / "templates" / "report.html").read_text())
@@ -16,8 +18,13 @@ def report_html(label: str, reports: list[LayerReport], rows: list[dict], thresh
                 pictures: dict[str, bytes], preview: PrunePreview | None) -> str:
     """Totals (from ``reports``), the per-layer table (``rows``, as the overview shows them), and, where the
     model can be pruned, the prune figures and the kept-because list."""
+    made = produced_by({"threshold": threshold})
+    provenance = (f"LIT {made['lit']} (torch {made['torch']}, ONNX Runtime {made['onnxruntime']}, Python "
+                  f"{made['python']}) on {made['machine']}, {made['date']}; threshold {threshold:.3g}"
+                  + (f", round-to {preview.round_to}" if preview is not None else ""))
     return TEMPLATE.substitute(
-        label=html.escape(label), layers=len(reports), params=f"{sum(r.layer.params for r in reports):,}",
+        provenance=html.escape(provenance),
+        label=html.escape(label), layers=len(reports), params=units.count(sum(r.layer.params for r in reports)),
         channels=sum(r.layer.channels for r in reports), unused_channels=sum(len(r.unused_channels) for r in reports),
         threshold=f"{threshold:.3g}", prune=_prune_section(preview, pictures) if preview is not None else "",
         unused_picture=_picture(pictures, "unused", "unused fraction per layer"), table=_table(rows))
@@ -32,8 +39,8 @@ def _picture(pictures: dict[str, bytes], key: str, caption: str) -> str:
 
 def _prune_section(preview: PrunePreview, pictures: dict[str, bytes]) -> str:
     (p0, p1), (m0, m1) = preview.params, preview.macs
-    parts = [f"<h2>Prune at threshold {preview.threshold:.3g}</h2><p>parameters {p0:,} &rarr; {p1:,}, "
-             f"MACs {m0:,} &rarr; {m1:,}; output change {preview.output_change:.1e}; self-check "
+    parts = [f"<h2>Prune at threshold {preview.threshold:.3g}</h2><p>parameters {units.change(p0, p1)}, "
+             f"MACs {units.change(m0, m1)}; output change {preview.output_change:.1e}; self-check "
              f"{preview.self_check_error:.0e} (the pruned model computes the masked original)</p>",
              _picture(pictures, "curve", "pruning curve"), _picture(pictures, "profile", "width profile")]
     kept = [g for g in preview.groups if g["kept because"]]

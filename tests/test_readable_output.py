@@ -51,3 +51,13 @@ def test_a_closed_pipe_is_not_an_error():
     reader.stdout.readline()
     reader.stdout.close()  # what `| head -1` does
     assert reader.wait(timeout=300) == 0 and b"internal error" not in reader.stderr.read()
+
+
+def test_every_json_document_says_what_produced_it(tmp_path):
+    inspected = json.loads(_run("inspect", str(lit.EXAMPLE_MODEL), "--json", "-").stdout)
+    pruned = json.loads(_run("prune", str(lit.EXAMPLE_MODEL), "--dry-run", "--json", "-").stdout)
+    for document in (inspected, pruned):
+        made = document["produced_by"]
+        assert made["lit"] == lit.__version__ and made["torch"] and made["onnxruntime"] and "cores" in made["machine"]
+        assert made["date"].startswith("20") and "threshold" in made["settings"]
+    assert pruned["produced_by"]["settings"]["round_to"] == 8

@@ -8,6 +8,7 @@ from lit.cost.ceiling import NarrowingCeiling
 from lit.cost.counting import LayerCost
 from lit.cost.ort_profile import TimeProfile, with_times
 from lit.errors import LitError
+from lit.formats.provenance import produced_by
 from lit.formats.weighted_layers import Layer
 from lit.significance import DEFAULT_THRESHOLD, Significance, check_threshold, significance
 
@@ -86,7 +87,8 @@ def to_json(model_name: str, reports: list[LayerReport], threshold: float, cost:
     for r in reports:
         row = rows.get(r.layer.name, {})
         layers.append({**r.to_json(), **{key: row.get(column) for key, column in COST_KEYS.items()}})
-    return {"model": model_name, "threshold": threshold, "cost": cost.summary() if cost else None, "layers": layers}
+    return {"model": model_name, "threshold": threshold, "cost": cost.summary() if cost else None, "layers": layers,
+            "produced_by": produced_by({"threshold": threshold})}
 
 
 def format_table(reports: list[LayerReport], cost: ModelCost | None = None, width: int | None = None) -> str:
