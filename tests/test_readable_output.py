@@ -10,6 +10,7 @@ import pytest
 
 import lit
 from lit import units
+from lit.formats.provenance import produced_by
 
 
 @pytest.mark.parametrize("value, text", [(987, "987"), (1_000, "1.00 K"), (12_845_056, "12.8 M"),
@@ -61,3 +62,4 @@ def test_every_json_document_says_what_produced_it(tmp_path):
         assert made["lit"] == lit.__version__ and made["torch"] and made["onnxruntime"] and "cores" in made["machine"]
         assert made["date"].startswith("20") and "threshold" in made["settings"]
     assert pruned["produced_by"]["settings"]["round_to"] == 8
+    assert produced_by({"budget": "50% of the MACs"})["settings"] == {"budget": "50% of the MACs"}
