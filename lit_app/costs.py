@@ -9,6 +9,7 @@ from lit.cost.inspection import cost_rows
 from lit.cost.ort_profile import TimeProfile, with_times
 from lit.errors import LitError
 from lit_app import cache, data, figures
+from lit_app.views import table
 
 TIME_KEY = "measure_time"  # session flag: the user asked for ONNX Runtime time (then it is measured once, cached)
 
@@ -116,7 +117,7 @@ def prune_section(opened: data.OpenedModel, preview: data.PrunePreview) -> None:
             row["ORT ms after"] = _rounded(after_time.per_layer.get(b.name))
         rows.append(row)
     st.markdown("**Cost per layer, before and after** (sort by *MACs saved %*)")
-    st.dataframe(rows, hide_index=True, key="prune_costs")
+    table(rows, key="prune_costs")
     if before_time and after_time:
         st.caption(f"whole run, every ORT optimization on: {before_time.deployed_ms:.2f} ms before, "
                    f"{after_time.deployed_ms:.2f} ms after ({before_time.deployed_ms / after_time.deployed_ms:.2f}x); "

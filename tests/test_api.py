@@ -22,12 +22,13 @@ def python_blocks(markdown: str) -> list[str]:
     return re.findall(r"```python\n(.*?)```", markdown, flags=re.S)
 
 
-def test_readme_python_blocks_run(tmp_path, monkeypatch):
-    blocks = python_blocks((ROOT / "README.md").read_text())
-    assert blocks, "README has a From Python section"
+@pytest.mark.parametrize("page", ["README.md", "docs/python-api.md", "docs/sparsity.md"])
+def test_the_python_blocks_of_the_docs_run(tmp_path, monkeypatch, page):
+    blocks = python_blocks((ROOT / page).read_text())
+    assert blocks, f"{page} has Python blocks"
     monkeypatch.chdir(tmp_path)
     for block in blocks:  # each on its own: a reader copies one block, not the page
-        exec(compile(block, "README.md", "exec"), {})
+        exec(compile(block, page, "exec"), {})
 
 
 def test_public_api_is_one_import_away():
@@ -90,7 +91,7 @@ def test_arch_state_dict_through_prune_merge_export_check(tmp_path):
 @pytest.mark.slow
 def test_arch_errors_are_one_line(tmp_path):
     torch.save(zoo.TinyUNet().state_dict(), tmp_path / "unet.pt")
-    for arch, message in (("zoo:TinyMobileNetV2", "missing keys"), ("nosuchmodule:Net", "cannot import"),
+    for arch, message in (("zoo:TinyMobileNetV2", "missing keys"), ("nosuchmodule:Net", "no module named nosuchmodule (searched the current folder"),
                           ("zoo", "MODULE:CALLABLE")):
         result = run_lit("prune", tmp_path / "unet.pt", "--arch", arch, "--input-shape", "1,3,16,16")
         assert result.returncode == 2 and message in result.stderr, result.stderr

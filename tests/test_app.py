@@ -7,6 +7,7 @@ import torch
 from streamlit.testing.v1 import AppTest
 
 import lit
+from lit import units
 from lit.errors import LitError
 from lit.formats.registry import load
 from lit.graph.tracing import example_input
@@ -72,7 +73,7 @@ def test_overview_and_prune_preview(monkeypatch, graded_ckpt):
     loaded = load(graded_ckpt)
     expected = lit.prune(loaded.module, example_input(loaded.input_shape, "x"), 0.7, round_to=1)
     assert expected.params_after < expected.params_before
-    assert app.metric[0].value == f"{expected.params_after:,}"
+    assert app.metric[0].value == units.count(expected.params_after)  # readable, as the CLI prints it
     assert len(app.get("image")) == 2  # the pruning curve and the width profile
     assert [b.label for b in app.get("download_button")][:2] == ["curve PNG", "curve CSV"]
 

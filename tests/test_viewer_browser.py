@@ -190,10 +190,18 @@ def has_columns(page, names: list[str]) -> None:
 
 
 def test_each_view_in_the_browser(browser, graded_ckpt):
-    """Overview chart, prune preview's pruning curve and width profile, compare with the preview, report."""
+    """Overview chart, prune preview's pruning curve and width profile, compare with the preview, report; a
+    screenshot of each tab goes to tests/artifacts/ (docs/viewer.md shows them)."""
     viewer = Viewer(graded_ckpt)
+    ARTIFACTS.mkdir(exist_ok=True)
+
+    def shot(name: str) -> None:
+        settle(page)
+        page.screenshot(path=str(ARTIFACTS / f"viewer_{name}.png"))
+
     try:
         page = opened(browser.new_page(viewport={"width": 1400, "height": 1400}), viewer)
+        shot("layer")
         view_tab(page, "Overview").click()
         expect(page.get_by_text("unused fraction per layer")).to_be_visible(timeout=60_000)
         expect(page.get_by_text("where the MACs go, per layer")).to_be_visible(timeout=60_000)
@@ -202,17 +210,21 @@ def test_each_view_in_the_browser(browser, graded_ckpt):
         expect(page.get_by_text("ONNX Runtime time of this model")).to_be_visible(timeout=90_000)
         expect(page.get_by_text("where the MACs and the time go, per layer")).to_be_visible(timeout=60_000)
         has_columns(page, ["ORT ms", "ORT %"])
+        shot("overview")
         view_tab(page, "Prune preview").click()
         expect(page.get_by_text("pruning curve:")).to_be_visible(timeout=90_000)
         expect(page.get_by_text("width profile:")).to_be_visible(timeout=60_000)
         settle(page)
         assert page.locator("img").count() >= 2
+        shot("prune")
         view_tab(page, "Compare").click()
         page.get_by_role("button", name="Compare with the pruned preview").click()
         expect(page.get_by_text("pruned preview of")).to_be_visible(timeout=90_000)
+        shot("compare")
         view_tab(page, "Report").click()
         expect(page.get_by_role("heading", name="Kept because")).to_be_visible(timeout=90_000)
         settle(page)
         assert page.locator("figure img").count() == 3  # the report's own pictures, inlined
+        shot("report")
     finally:
         viewer.close()

@@ -17,6 +17,18 @@ class Page:
     round_to: int
 
 
+_COUNT_WORDS = ("params", "MACs")  # columns of counts: shown as 1.6M, sorted as numbers
+
+
+def table(rows: list[dict], **options) -> object:
+    """``st.dataframe`` with counts shown in SI units (``1.6M``) and sorted as numbers (issue 38)."""
+    import streamlit as st
+
+    columns = {key: st.column_config.NumberColumn(format="compact") for key in (rows[0] if rows else {})
+               if any(key == word or key.startswith(word + " ") for word in _COUNT_WORDS)}
+    return st.dataframe(rows, column_config=columns, hide_index=True, **options)
+
+
 def views() -> list:
     from lit_app.views import compare, layer, overview, prune, report
 

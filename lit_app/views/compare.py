@@ -8,7 +8,7 @@ import streamlit as st
 from lit.errors import LitBug, LitError
 from lit.formats.registry import upload_suffixes
 from lit_app import cache, data
-from lit_app.views import Page
+from lit_app.views import Page, table
 
 TITLE = "Compare"
 
@@ -41,4 +41,4 @@ def render(page: Page) -> None:
         return
     st.markdown(f"A: **{opened.label}** · B: **{other.label}**")
     rows = data.compare_rows(cache.layer_reports(opened.key, threshold, opened), cache.layer_reports(other.key, threshold, other))
-    st.dataframe(rows, hide_index=True)
+    table(rows)

@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import streamlit as st
 
+from lit import units
 from lit_app import cache, costs, data, figures
-from lit_app.views import Page, layer
+from lit_app.views import Page, layer, table
 
 TITLE = "Overview"
 
@@ -24,11 +25,11 @@ def render(page: Page) -> None:
     st.session_state["overview_names"] = [r["layer"] for r in rows]
     total_c = sum(r["channels"] for r in rows)
     unused_c = total_c - sum(r["used channels"] for r in rows)
-    st.markdown(f"**{len(rows)} layers**, {sum(r['params'] for r in rows):,} parameters, "
+    st.markdown(f"**{len(rows)} layers**, {units.count(sum(r['params'] for r in rows))} parameters in their conv/linear "
+                "weights, "
                 f"{unused_c} of {total_c} input channels unused at threshold {threshold:.2f}. "
                 "Click a column to sort, a row to open that layer.")
-    st.dataframe(rows, key="overview_table", on_select=open_selected_row, selection_mode="single-row",
-                 hide_index=True)
+    table(rows, key="overview_table", on_select=open_selected_row, selection_mode="single-row")
     costs.overview_section(opened, rows, profile)
     chart = figures.unused_chart(rows)
     st.image(chart, caption="unused fraction per layer")

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import streamlit as st
 
+from lit import units
 from lit.errors import LitBug, LitError
 from lit_app import cache, costs, data, figures
-from lit_app.views import Page
+from lit_app.views import Page, table
 
 TITLE = "Prune preview"
 
@@ -27,8 +28,10 @@ def render(page: Page) -> None:
         return
     (p0, p1), (m0, m1) = preview.params, preview.macs
     a, b, c, d = st.columns(4)
-    a.metric("parameters", f"{p1:,}", f"{100 * (p1 - p0) / p0:.1f}% of {p0:,}")
-    b.metric("MACs / sample", f"{m1 / 1e9:.2f} G", f"{100 * (m1 - m0) / m0:.1f}% of {m0 / 1e9:.2f} G")
+    # fewer parameters and MACs are better: a reduction shows in the colour of "better" (delta_color inverse)
+    a.metric("parameters", units.count(p1), f"{100 * (p1 - p0) / p0:.1f}% of {units.count(p0)} (whole model)",
+             delta_color="inverse")
+    b.metric("MACs / sample", units.count(m1), f"{100 * (m1 - m0) / m0:.1f}% of {units.count(m0)}", delta_color="inverse")
     c.metric("output change", f"{preview.output_change:.1e}", help="max |pruned − original| / max |original|")
     d.metric("self-check", f"{preview.self_check_error:.0e}",
              help="max |pruned − masked original|: the proof that the pruned model computes the same function "
@@ -44,7 +47,7 @@ def render(page: Page) -> None:
     st.download_button("curve CSV", data.curve_csv(curve), "pruning_curve.csv", "text/csv", on_click="ignore")
     profile_png = figures.to_png(figures.width_profile(preview.groups))
     st.image(profile_png, caption="width profile: each channel group before and after (the slim architecture)")
-    st.dataframe(preview.groups, hide_index=True)
+    table(preview.groups)
     costs.prune_section(opened, preview)
     stem = opened.loaded.path.stem
     if preview.model_bytes:
