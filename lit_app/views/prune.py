@@ -30,8 +30,9 @@ def render(page: Page) -> None:
     a, b, c, d = st.columns(4)
     # fewer parameters and MACs are better: a reduction shows in the colour of "better" (delta_color inverse)
     a.metric("parameters", units.count(p1), f"{100 * (p1 - p0) / p0:.1f}% of {units.count(p0)} (whole model)",
-             delta_color="inverse")
-    b.metric("MACs / sample", units.count(m1), f"{100 * (m1 - m0) / m0:.1f}% of {units.count(m0)}", delta_color="inverse")
+             delta_color="inverse" if p1 != p0 else "off")
+    b.metric("MACs / sample", units.count(m1), f"{100 * (m1 - m0) / m0:.1f}% of {units.count(m0)}",
+             delta_color="inverse" if m1 != m0 else "off")
     c.metric("output change", f"{preview.output_change:.1e}", help="max |pruned − original| / max |original|")
     d.metric("self-check", f"{preview.self_check_error:.0e}",
              help="max |pruned − masked original|: the proof that the pruned model computes the same function "
