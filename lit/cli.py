@@ -101,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also measure each layer's ONNX Runtime time, and the narrowing ceiling: how fast the "
                         "model runs with every prunable channel removed (exports the model; takes seconds, a "
                         "minute for large models)")
+    p.add_argument("--round-to", type=int, default=DEFAULT_ROUND_TO,
+                   help=f"the round-to of the prune whose kept channels the 'prune keeps' column shows (default "
+                        f"{DEFAULT_ROUND_TO}, as lit prune)")
     p.add_argument("--force", action="store_true", help="replace an existing --json file")
     p.set_defaults(run=commands.run_inspect)
 

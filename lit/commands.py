@@ -327,8 +327,9 @@ def _read_inputs(path: Path):
 
 
 def run_inspect(args) -> int:
-    from lit.cost.inspection import analyze, format_table, require_layers, to_json
+    from lit.cost.inspection import analyze, format_table, prune_view_line, require_layers, to_json
     from lit.formats.atomic import atomic_write_text, check_output
+    from lit.plan.planner import check_round_to
     from lit.significance import check_threshold
 
     check_threshold(args.thresh)
@@ -344,13 +345,17 @@ def run_inspect(args) -> int:
             hint = f"; similar: {', '.join(near)}" if near else ""
             raise LitError(f"no layer named {args.layer!r} in {args.model}{hint}")
         layers = chosen
+    check_round_to(args.round_to)
     cost = _model_cost(args, model)
     reports = analyze(layers, args.thresh)
-    document = to_json(str(args.model), reports, args.thresh, cost)
+    removable, plan = _prune_view(args, model)
+    document = to_json(str(args.model), reports, args.thresh, cost, removable)
     if args.json == "-":
         print(json.dumps(document))
         return 0
-    print(format_table(reports, cost))
+    print(format_table(reports, cost, removable=removable))
+    if plan is not None:
+        print(prune_view_line(plan, args.thresh))
     if cost is not None and cost.time is not None:
         print(f"ONNX Runtime, the model as `lit export` deploys it (BatchNorm merged): {cost.time.total_ms:.2f} ms "
               f"per run at input {list(cost.input_shape)} with graph optimizations up to 'extended' (per-layer "
@@ -362,6 +367,24 @@ def run_inspect(args) -> int:
         atomic_write_text(json_path, json.dumps(document, indent=1))
         print(f"wrote {json_path}")
     return 0
+
+
+def _prune_view(args, model):
+    """What `lit prune` at these settings would keep, per layer (lit.cost.removable: the prune's own plan), and
+    the plan; ({}, None) with a note where the model cannot be planned (no architecture or shape, a refusal)."""
+    from lit.cost.removable import removable_in_module, removable_in_onnx
+    from lit.graph.tracing import example_input
+
+    try:
+        if model.onnx_model is not None:
+            return removable_in_onnx(model.onnx_model, args.input_shape, args.thresh, args.round_to)
+        shape = args.input_shape or model.input_shape
+        if not model.prunable or shape is None:
+            return {}, None
+        return removable_in_module(model.module, example_input(shape, str(args.model)), args.thresh, args.round_to)
+    except LitError as exc:
+        print(f"(no 'prune keeps' column: {exc})", file=sys.stderr)
+        return {}, None
 
 
 def _model_cost(args, model):

@@ -16,7 +16,8 @@ from helpers import Marker, run_lit
 
 LAYER_KEYS = {"name", "type", "channels", "filters", "kernel", "groups", "params", "channel_significance",
               "filter_significance", "unused_channels", "unused_filters",
-              "macs", "macs_share", "params_share", "activation_kb", "activation_share", "ort_ms", "ort_share"}
+              "macs", "macs_share", "params_share", "activation_kb", "activation_share", "ort_ms", "ort_share",
+              "prune_kept_inputs", "prune_kept_outputs", "prune_kept_why"}
 
 
 class Net(nn.Module):
@@ -41,7 +42,7 @@ def inspect_json(path, *extra, capsys):
 
 
 def assert_schema(doc):
-    assert set(doc) == {"model", "threshold", "cost", "layers"}
+    assert set(doc) == {"model", "threshold", "cost", "layers", "produced_by"}
     for layer in doc["layers"]:
         assert set(layer) == LAYER_KEYS
         assert len(layer["channel_significance"]) == layer["channels"]

@@ -173,3 +173,40 @@ def test_channels_dead_at_their_producer_are_removed_whichever_door(tmp_path, do
         result = prune_onnx(onnx.load(str(tmp_path / "m.onnx")), None, threshold=1e-6).result
         assert max(len(k) for k in result.plan.keep_out.values()) == 10
     assert result.max_output_change < 1e-5
+
+
+@pytest.mark.parametrize("door", ["checkpoint", "onnx"])
+def test_inspect_shows_what_prune_keeps_whichever_door(tmp_path, capsys, door):
+    """issue 36: `lit inspect`'s 'prune keeps' per layer is the plan `lit prune` writes, from the checkpoint and
+    from its ONNX export alike."""
+    import json
+
+    import lit
+    from lit.cli import main
+
+    torch.manual_seed(0)
+    model = ChannelsLastBlock().eval()
+    with torch.no_grad():
+        model.fc2.weight[:, ::3] = 0
+        model.head.weight[:, 5:] = 0
+    x = torch.randn(1, 3, 8, 8)
+    path = tmp_path / "m.onnx"
+    if door == "onnx":
+        torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17, input_names=["input"])
+    else:
+        path = tmp_path / "m.pt"
+        torch.save(model, path)
+    shape = ["--input-shape", "1,3,8,8"] + (["--trust-pickle"] if door == "checkpoint" else [])
+    assert main(["inspect", str(path), "--json", "-", "--round-to", "1", "--thresh", "1e-6", *shape]) == 0
+    inspected = json.loads(capsys.readouterr().out)
+    assert main(["prune", str(path), "--dry-run", "--json", "-", "--round-to", "1", "--thresh", "1e-6", *shape]) == 0
+    pruned = json.loads(capsys.readouterr().out)
+    kept_by_prune = sorted(len(entry["keep_out"]) for entry in pruned["layers"].values()
+                           if entry["role"] in ("dense", "grouped", "depthwise"))
+    kept_by_inspect = sorted(layer["prune_kept_outputs"] for layer in inspected["layers"])
+    assert None not in kept_by_inspect and kept_by_inspect == kept_by_prune
+    assert 21 in kept_by_inspect and lit.prune(model, x, 1e-6, 1).model.fc1.out_features == 21
+    from lit.cost.removable import removable_in_module
+
+    per_layer, _ = removable_in_module(model, x, 1e-6, 1)
+    assert per_layer["fc1"].kept_outputs == 21 and per_layer["head"].why_kept == "model output"

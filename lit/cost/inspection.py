@@ -79,22 +79,28 @@ class ModelCost:
                 "params": self.params, "ort": time, "narrowing_ceiling": ceiling}
 
 
-def to_json(model_name: str, reports: list[LayerReport], threshold: float, cost: ModelCost | None = None) -> dict:
+def to_json(model_name: str, reports: list[LayerReport], threshold: float, cost: ModelCost | None = None,
+            removable: dict | None = None) -> dict:
     """The report document; every layer carries the cost fields, null where the model has no architecture
     and input shape to count them from (and ``ort_*`` null unless time was measured)."""
     rows = cost.rows() if cost else {}
     layers = []
     for r in reports:
         row = rows.get(r.layer.name, {})
-        layers.append({**r.to_json(), **{key: row.get(column) for key, column in COST_KEYS.items()}})
+        kept = (removable or {}).get(r.layer.name)
+        layers.append({**r.to_json(), **{key: row.get(column) for key, column in COST_KEYS.items()},
+                       "prune_kept_inputs": kept.kept_inputs if kept else None,
+                       "prune_kept_outputs": kept.kept_outputs if kept else None,
+                       "prune_kept_why": kept.why_kept if kept else None})
     return {"model": model_name, "threshold": threshold, "cost": cost.summary() if cost else None, "layers": layers,
             "produced_by": produced_by({"threshold": threshold})}
 
 
-def format_table(reports: list[LayerReport], cost: ModelCost | None = None, width: int | None = None) -> str:
+def format_table(reports: list[LayerReport], cost: ModelCost | None = None, width: int | None = None,
+                 removable: dict | None = None) -> str:
     """The terminal table: one row per layer (its name shortened in the middle to fit ``width``, the terminal's
     by default), counts in SI units; ``to_json`` keeps the raw numbers."""
-    header = ("layer", "type", "used in", "used out", "params")
+    header = ("layer", "type", "used in", "used out") + (("prune keeps",) if removable else ()) + ("params",)
     costs = cost.rows() if cost else {}
     timed = cost is not None and cost.time is not None
     if cost:
@@ -106,7 +112,11 @@ def format_table(reports: list[LayerReport], cost: ModelCost | None = None, widt
         used_f = layer.filters - len(r.unused_filters)
         note = f" ({r.significance.nonfinite_weights} non-finite)" if r.significance.nonfinite_weights else ""
         kind = f"{layer.type} {'x'.join(map(str, layer.kernel))}" + (f" g{layer.groups}" if layer.groups > 1 else "")
-        row = (layer.name + note, kind, f"{used_c}/{layer.channels}", f"{used_f}/{layer.filters}", units.count(layer.params))
+        row = (layer.name + note, kind, f"{used_c}/{layer.channels}", f"{used_f}/{layer.filters}")
+        if removable:
+            kept = removable.get(layer.name)
+            row += (f"{kept.kept_outputs}/{kept.outputs}" + ("*" if kept.why_kept else "") if kept else "-",)
+        row += (units.count(layer.params),)
         if cost:
             c = costs.get(layer.name, {})
             kb = c.get("activation KB")
@@ -117,12 +127,29 @@ def format_table(reports: list[LayerReport], cost: ModelCost | None = None, widt
     total_f = sum(r.layer.filters for r in reports)
     used_c = total_c - sum(len(r.unused_channels) for r in reports)
     used_f = total_f - sum(len(r.unused_filters) for r in reports)
-    total = (f"total ({len(reports)} layers)", "", f"{used_c}/{total_c}", f"{used_f}/{total_f}",
-             units.count(sum(r.layer.params for r in reports)))
+    total = (f"total ({len(reports)} layers)", "", f"{used_c}/{total_c}", f"{used_f}/{total_f}")
+    if removable:
+        kept = [removable[r.layer.name] for r in reports if r.layer.name in removable]
+        total += (f"{sum(k.kept_outputs for k in kept)}/{sum(k.outputs for k in kept)}",)
+    total += (units.count(sum(r.layer.params for r in reports)),)
     if cost:
         total += (units.count(sum(c.get("MACs") or 0 for c in costs.values())), "", "")
         total += (f"{cost.time.total_ms:.2f}/run", "") if timed else ()
     return units.table(header, rows, width, left=2, footer=total)
+
+
+def prune_view_line(plan, threshold: float) -> str:
+    """What the 'prune keeps' column is, and why prune keeps what it keeps (the most common frozen reasons)."""
+    from collections import Counter
+
+    reasons = Counter(g.frozen.split(": ", 1)[-1] for g in plan.groups if g.frozen)
+    why = "; ".join(f"{reason} ({n})" for reason, n in reasons.most_common(3))
+    import textwrap
+
+    text = (f"prune keeps: the outputs `lit prune --thresh {threshold:g} --round-to {plan.round_to}` keeps (it removes "
+            f"what nothing reads; A.4's used in/out score the layer's own weights). * kept whole"
+            + (f": {units.shorten(why, 160)}" if why else ""))
+    return textwrap.fill(text, min(units.terminal_width(), 100))
 
 
 def _cell(value) -> str:
