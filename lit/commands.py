@@ -120,7 +120,8 @@ def _prune_torch_model(args, loaded, fmt, out, say) -> _Pruned:
     from lit.formats.registry import Written
 
     loaded, module, example, shape = _open_module(args, "prune", loaded)
-    result = prune(module, example, args.thresh, args.round_to, criterion=args.criterion, budget=args.budget)
+    with units.working("pruning: tracing, planning, the self-check"):
+        result = prune(module, example, args.thresh, args.round_to, criterion=args.criterion, budget=args.budget)
     lines = []
     current_config = getattr(result.model, "current_config", None)  # LIT's own architectures rebuild from it
     if callable(current_config) and result.plan.removes_anything:
@@ -151,8 +152,9 @@ def _prune_onnx_graph(args, loaded, fmt, out, say) -> _Pruned:
     from lit.formats.registry import Written
     from lit.onnx.prune_file import prune_onnx
 
-    done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, criterion=args.criterion,
-                      budget=args.budget)
+    with units.working("pruning the ONNX file: normal form, import, plan, proof in ONNX Runtime"):
+        done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, criterion=args.criterion,
+                          budget=args.budget)
     return _Pruned(done.result, [f"weights in the file {units.change(done.weights_before, done.weights_after)}"],
                    {"weights_before": done.weights_before, "weights_after": done.weights_after},
                    lambda: fmt.write(loaded, done.proto, out, Written(), say))
@@ -376,12 +378,14 @@ def _prune_view(args, model):
     from lit.graph.tracing import example_input
 
     try:
-        if model.onnx_model is not None:
-            return removable_in_onnx(model.onnx_model, args.input_shape, args.thresh, args.round_to)
-        shape = args.input_shape or model.input_shape
-        if not model.prunable or shape is None:
-            return {}, None
-        return removable_in_module(model.module, example_input(shape, str(args.model)), args.thresh, args.round_to)
+        with units.working("planning the prune this table compares with"):
+            if model.onnx_model is not None:
+                return removable_in_onnx(model.onnx_model, args.input_shape, args.thresh, args.round_to)
+            shape = args.input_shape or model.input_shape
+            if not model.prunable or shape is None:
+                return {}, None
+            return removable_in_module(model.module, example_input(shape, str(args.model)), args.thresh,
+                                       args.round_to)
     except LitError as exc:
         print(f"(no 'prune keeps' column: {exc})", file=sys.stderr)
         return {}, None
@@ -410,5 +414,6 @@ def _model_cost(args, model):
         return None
     if not args.time:
         return ModelCost(costs, params, tuple(shape))
-    return ModelCost(costs, params, tuple(shape), measure_time(model.module, example),
-                     narrowing_ceiling(model.module, example))
+    with units.working("timing in ONNX Runtime: the model and its narrowest prunes"):
+        return ModelCost(costs, params, tuple(shape), measure_time(model.module, example),
+                         narrowing_ceiling(model.module, example))

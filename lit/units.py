@@ -90,3 +90,41 @@ def table(header: tuple[str, ...], rows: list[tuple[str, ...]], width: int | Non
     if footer:
         lines += [rule, line(footer)]
     return "\n".join(lines)
+
+
+class working:  # noqa: N801 - used as a context manager, named like the action it shows
+    """``with working("pruning (trace, plan, self-check)"):`` shows a spinner and the seconds so far on stderr while
+    the block runs, only when stderr is a terminal (so logs and pipes stay clean), and clears its line after."""
+
+    FRAMES = "|/-\\"
+
+    def __init__(self, what: str, stream=None):
+        self.what, self.stream = what, stream or sys.stderr
+        self.active = hasattr(self.stream, "isatty") and self.stream.isatty()
+
+    def __enter__(self):
+        if self.active:
+            import threading
+            import time
+
+            self._stop, self._start = threading.Event(), time.monotonic()
+
+            def spin():
+                frame = 0
+                while not self._stop.wait(0.2):
+                    self.stream.write(f"\r{self.FRAMES[frame % 4]} {self.what} "
+                                      f"{time.monotonic() - self._start:.0f} s")
+                    self.stream.flush()
+                    frame += 1
+
+            self._thread = threading.Thread(target=spin, daemon=True, name="lit-progress")
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self.active:
+            self._stop.set()
+            self._thread.join()
+            self.stream.write("\r" + " " * (len(self.what) + 12) + "\r")
+            self.stream.flush()
+        return False

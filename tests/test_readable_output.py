@@ -63,3 +63,19 @@ def test_every_json_document_says_what_produced_it(tmp_path):
         assert made["date"].startswith("20") and "threshold" in made["settings"]
     assert pruned["produced_by"]["settings"]["round_to"] == 8
     assert produced_by({"budget": "50% of the MACs"})["settings"] == {"budget": "50% of the MACs"}
+
+
+def test_long_work_shows_a_spinner_on_a_terminal_only():
+    import io
+    import time
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    shown, piped = Terminal(), io.StringIO()
+    with units.working("tracing", stream=shown):
+        time.sleep(0.5)
+    with units.working("tracing", stream=piped):
+        time.sleep(0.3)
+    assert "tracing" in shown.getvalue() and shown.getvalue().endswith("\r") and piped.getvalue() == ""
