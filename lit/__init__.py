@@ -22,10 +22,15 @@ Every call leaves the caller's model as it was: weights, buffers, hooks and mode
 
 __version__ = "0.1.0"
 
-from lit.api import EXAMPLE_MODEL, analyze, check_onnx  # noqa: E402
+from lit.api import (  # noqa: E402
+    EXAMPLE_MODEL,
+    analyze,
+    check_onnx,
+    prune,  # noqa: E402  (every door: module, ModelProto, path)
+)
 from lit.apply.batchnorm_merge import MergeResult  # noqa: E402
 from lit.apply.batchnorm_merge import merge_batchnorm as merge
-from lit.apply.pruning import PruneResult, prune  # noqa: E402
+from lit.apply.pruning import PruneResult  # noqa: E402
 from lit.apply.self_check import SelfCheck  # noqa: E402
 from lit.apply.surgery import apply_plan  # noqa: E402
 from lit.cost.inspection import LayerReport  # noqa: E402

@@ -44,3 +44,36 @@ def check_onnx(model: nn.Module, onnx_path: str | Path, inputs: np.ndarray | tor
     if isinstance(inputs, torch.Tensor):
         inputs = inputs.detach().cpu().numpy()
     return parity_check(model, onnx_path, np.ascontiguousarray(inputs, dtype=np.float32), rtol, atol_scale)
+
+
+def prune(model, example: torch.Tensor | None = None, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
+          target_macs: float | None = None, target_params: float | None = None, criterion="a4", rules=None,
+          budget=None, trust_pickle: bool = False):
+    """Plan, apply and prove, whichever door the model comes through (issue 36): an ``nn.Module`` (with its
+    ``example`` input), an ``onnx.ModelProto``, or a path of any format LIT reads (``lit.formats.registry``:
+    the example then defaults to the shape the file records). Always a ``PruneResult``; its ``model`` is of
+    the kind given (a pruned ``ModelProto`` for an ONNX model, proved in ONNX Runtime). See
+    ``lit.apply.pruning.prune`` for the rest; the caller's model is left as it was."""
+    from dataclasses import replace
+
+    from lit.apply import pruning
+    from lit.graph.tracing import example_input
+
+    if isinstance(model, (str, Path)):
+        loaded = load(model, trust_pickle)
+        model = loaded.onnx_model if loaded.onnx_model is not None else loaded.module
+        if example is None and loaded.onnx_model is None:
+            example = example_input(loaded.input_shape, str(loaded.path))
+    import onnx
+
+    if isinstance(model, onnx.ModelProto):
+        from lit.onnx.prune_file import prune_onnx
+
+        shape = tuple(example.shape) if example is not None else None
+        done = prune_onnx(model, shape, threshold, round_to, target_macs, target_params, criterion, budget)
+        return replace(done.result, model=done.proto)
+    if example is None:
+        from lit.errors import LitError
+
+        raise LitError("lit.prune(module, example): a torch module needs an example input")
+    return pruning.prune(model, example, threshold, round_to, target_macs, target_params, criterion, rules, budget)

@@ -210,3 +210,25 @@ def test_inspect_shows_what_prune_keeps_whichever_door(tmp_path, capsys, door):
 
     per_layer, _ = removable_in_module(model, x, 1e-6, 1)
     assert per_layer["fc1"].kept_outputs == 21 and per_layer["head"].why_kept == "model output"
+
+
+def test_one_call_whichever_door(tmp_path):
+    """issue 36: lit.prune takes a module, a ModelProto or a path of any format and gives a PruneResult each."""
+    import lit
+    from lit.apply.pruning import PruneResult
+
+    torch.manual_seed(0)
+    model = ChannelsLastBlock().eval()
+    with torch.no_grad():
+        model.fc2.weight[:, ::3] = 0
+    x = torch.randn(1, 3, 8, 8)
+    torch.onnx.export(model, (x,), str(tmp_path / "m.onnx"), dynamo=False, opset_version=17, input_names=["input"])
+    torch.save(model, tmp_path / "m.pt")
+    doors = {"module": lit.prune(model, x, 1e-6, 1), "proto": lit.prune(onnx.load(str(tmp_path / "m.onnx")), x, 1e-6, 1),
+             "onnx path": lit.prune(tmp_path / "m.onnx", threshold=1e-6), "pickle path":
+             lit.prune(tmp_path / "m.pt", x, 1e-6, 1, trust_pickle=True)}
+    assert all(isinstance(r, PruneResult) for r in doors.values())
+    hidden = {door: sorted(len(k) for k in r.plan.keep_out.values()) for door, r in doors.items()}
+    assert 21 in hidden["module"] and hidden["module"] == hidden["pickle path"]
+    assert 21 in hidden["proto"] and hidden["proto"] == hidden["onnx path"]
+    assert isinstance(doors["proto"].model, onnx.ModelProto) and isinstance(doors["module"].model, torch.nn.Module)
