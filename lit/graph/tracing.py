@@ -65,7 +65,7 @@ def _trace_graph(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type
 
 # What a trace knows beside its graph, kept in the GraphModule's meta (fx's own place for it, which fx
 # passes and copies carry along) and read only through source_model() and untraced_submodules().
-_SOURCE, _UNTRACED = "lit.source", "lit.untraced"
+_SOURCE, _UNTRACED, _OUTPUT = "lit.source", "lit.untraced", "lit.example_output"
 
 
 def trace(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...] = ()) -> fx.GraphModule:
@@ -77,7 +77,7 @@ def trace(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...] 
     module.meta[_UNTRACED] = untraced
     try:
         with torch.no_grad(), contextlib.redirect_stderr(io.StringIO()):  # ShapeProp prints a traceback itself
-            ShapeProp(module).propagate(example)
+            module.meta[_OUTPUT] = ShapeProp(module).propagate(example)
     except Exception as exc:  # the user's forward() may raise anything
         raise LitError(input_mismatch(module, example) or
                        f"the model does not run on an input of shape {tuple(example.shape)} "
@@ -110,6 +110,12 @@ def input_mismatch(gm: fx.GraphModule, example: torch.Tensor) -> str | None:
     if shape[1] != layer.in_channels:
         return f"{kind} expects {layer.in_channels} input channels; the input shape {shape} gives {shape[1]}"
     return None
+
+
+def example_output(gm: fx.GraphModule):
+    """What the traced model computed on the example while its shapes were recorded (None for a graph LIT did
+    not trace): a check of the trace against a reference needs no second run."""
+    return gm.meta.get(_OUTPUT)
 
 
 def source_model(gm: fx.GraphModule) -> nn.Module:

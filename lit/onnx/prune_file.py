@@ -21,7 +21,7 @@ from lit.apply.self_check import SELF_CHECK_TOLERANCE, masked_original
 from lit.apply.surgery import apply
 from lit.errors import LitBug, LitError, first_line
 from lit.graph.channel_graph import trace_for_channels
-from lit.graph.tracing import require_shape
+from lit.graph.tracing import example_output, require_shape
 from lit.modes import evaluating
 from lit.onnx.access import OnnxGraph
 from lit.onnx.importer import ImportedOnnx, import_onnx, with_outputs
@@ -218,19 +218,10 @@ def proof_values(proto, layer_tensors: set[str]) -> list[str]:
     return found
 
 
-def _run_imported(imported: ImportedOnnx, x: np.ndarray, values: list[str]) -> list[np.ndarray]:
-    from torch import fx
-
-    seen: dict[str, object] = {}
-
-    class Recorder(fx.Interpreter):
-        def run_node(self, node):
-            seen[node.name] = result = super().run_node(node)
-            return result
-
-    with torch.no_grad():
-        Recorder(imported.module).run(torch.from_numpy(x))
-    return [np.asarray(seen[imported.values[v]].detach()) if v in imported.values else x for v in values]
+def _arrays(output, count: int) -> list[np.ndarray]:
+    """The imported graph's output (one tensor, or a tuple of ``count``) as arrays."""
+    results = [output] if count == 1 else list(output)
+    return [np.asarray(r.detach()) for r in results]
 
 
 def worst_change(references: list[list[np.ndarray]], candidates: list[list[np.ndarray]]) -> float:
@@ -288,19 +279,20 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     original = run_values(proto, inputs, values)
     planned_inputs = [x.astype(np.float32) if x.dtype == np.float16 else x for x in inputs]  # the twin's input type
     reference = run_values(planned, planned_inputs[:1], values) if precision else original[:1]
-    try:
-        mine = _run_imported(imported, planned_inputs[0], values)
-    except Exception as exc:  # the imported graph runs ops of every kind: any failure means the import is wrong
-        raise LitError(f"LIT's ONNX import cannot run this file ({first_line(exc)})") from exc
-    if worst_change(reference, [mine]) > IMPORT_TOLERANCE:
-        raise LitError(f"LIT's ONNX import does not reproduce this file (off by {worst_change(reference, [mine]):.1e} of "
-                       "the largest value); not pruned")
     example = torch.from_numpy(planned_inputs[0])
     # planned and sliced as lit.prune does; the proof is the one below, in ONNX Runtime on the files themselves
     # (a torch self-check of the imported graph first would prove the same plan again, at a third of the cost)
     with evaluating(imported.module):
         rules = onnx_rules()
-        planner = Planner(trace_for_channels(imported.module, example, rules), criterion, rules=rules)
+        try:
+            gm = trace_for_channels(imported.module, example, rules)
+        except LitError as exc:  # the imported graph runs ops of every kind: any failure means the import is wrong
+            raise LitError(f"LIT's ONNX import cannot run this file ({exc})") from exc
+        mine = _arrays(example_output(gm), len(values))  # the trace's own run on the example: no second run
+        if worst_change(reference, [mine]) > IMPORT_TOLERANCE:
+            raise LitError(f"LIT's ONNX import does not reproduce this file (off by {worst_change(reference, [mine]):.1e} "
+                           "of the largest value); not pruned")
+        planner = Planner(gm, criterion, rules=rules)
         the_plan = plan_for(planner, threshold, round_to, budget_of(budget, target_macs, target_params))
         sliced = apply(imported.module, the_plan).eval()
     if not the_plan.removes_anything:  # the file as given, byte for byte: nothing to write back or prove
