@@ -235,7 +235,8 @@ def test_cli_dry_run_nothing_unused_and_bad_arguments(tmp_path, small_ckpt):
     assert main(["prune", str(small_ckpt), "--dry-run"]) == 0
     assert not (tmp_path / "shg.pruned.pt").exists()
     result = run_lit("prune", small_ckpt)  # nothing to remove: the output is still written, unchanged
-    assert result.returncode == 0 and "nothing unused" in result.stdout and "unchanged" in result.stdout
+    assert result.returncode == 0 and "nothing removed: " in result.stdout and "the input, unchanged" in result.stdout
+    assert "kept whole" in result.stdout  # and why: the groups kept whole, with their reasons
     assert load(tmp_path / "shg.pruned.pt").kind == "checkpoint"
     for bad in (["--thresh", "-0.1"], ["--round-to", "0"], ["--input-shape", "1,2,x"], ["-o", str(small_ckpt)]):
         assert main(["prune", str(small_ckpt), *bad]) == 2, bad
