@@ -57,6 +57,20 @@ def test_previous_next_navigation(monkeypatch, graded_ckpt):
     assert app.selectbox(key="layer").value == names[-1]  # wraps around
 
 
+def test_the_layer_chosen_is_still_open_after_another_tab(monkeypatch, graded_ckpt):
+    """issue 38: Streamlit drops a widget's key while its tab is not drawn; the chosen layer must survive that."""
+    app = start(monkeypatch, graded_ckpt)
+    names = app.selectbox(key="layer").options
+    next(b for b in app.button if "next" in b.label).click().run()
+    next(b for b in app.button if "next" in b.label).click().run()
+    assert app.selectbox(key="layer").value == names[2]
+    app.session_state["view"] = "Overview"
+    app.run()
+    app.session_state["view"] = "Layer"
+    app.run()
+    assert not app.exception and app.selectbox(key="layer").value == names[2]
+
+
 @pytest.mark.slow
 def test_overview_and_prune_preview(monkeypatch, graded_ckpt):
     app = start(monkeypatch, graded_ckpt)

@@ -11,8 +11,13 @@ from lit_app.views import Page
 TITLE = "Layer"
 
 
+# "layer" is the selectbox's key, which Streamlit drops while another tab shows (the widget is not drawn);
+# "chosen_layer" keeps the choice across tabs, so the Layer tab reopens on the layer last chosen (issue 38)
+CHOSEN = "chosen_layer"
+
+
 def go_to_layer(name: str) -> None:
-    st.session_state["layer"] = name
+    st.session_state["layer"] = st.session_state[CHOSEN] = name
 
 
 def channel_group_panel(opened: data.OpenedModel, name: str) -> None:
@@ -46,7 +51,7 @@ def channel_group_panel(opened: data.OpenedModel, name: str) -> None:
 def step_layer(names: list[str], delta: int) -> None:
     current = st.session_state.get("layer", names[0])
     index = names.index(current) if current in names else 0
-    st.session_state["layer"] = names[(index + delta) % len(names)]
+    go_to_layer(names[(index + delta) % len(names)])
 
 
 def render(page: Page) -> None:
@@ -54,12 +59,13 @@ def render(page: Page) -> None:
     layers = opened.loaded.layers()
     names = [layer.name for layer in layers]
     if st.session_state.get("layer") not in names:
-        st.session_state["layer"] = names[0]
+        chosen = st.session_state.get(CHOSEN)
+        st.session_state["layer"] = chosen if chosen in names else names[0]
     left, prev, nxt = st.columns([6, 1, 1], vertical_alignment="bottom")
     left.selectbox("Layer (type to search)", names, key="layer")
     prev.button("◀ previous", on_click=step_layer, args=(names, -1), use_container_width=True)
     nxt.button("next ▶", on_click=step_layer, args=(names, 1), use_container_width=True)
-    name = st.session_state["layer"]
+    name = st.session_state[CHOSEN] = st.session_state["layer"]
     layer = layers[names.index(name)]
     shown = cache.layer_pngs(opened.key, name, threshold, opened)
     kh_kw = "x".join(map(str, layer.kernel))

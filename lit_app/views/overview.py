@@ -14,7 +14,7 @@ def open_selected_row() -> None:
     state = st.session_state.get("overview_table")
     rows = state.selection.rows if state is not None else []
     if rows:
-        st.session_state["layer"] = st.session_state["overview_names"][rows[0]]
+        layer.go_to_layer(st.session_state["overview_names"][rows[0]])
         st.session_state["view"] = layer.TITLE
 
 
