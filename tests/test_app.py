@@ -238,6 +238,9 @@ def test_report_html_totals_come_from_the_reports_and_the_label_is_escaped(grade
     assert 0 < unused < total and f"{unused} of {total} input channels unused at threshold 0.3" in page
     assert "&lt;b&gt;graded&lt;/b&gt;" in page and "<b>graded</b>" not in page
     assert page.count("<tr>") == len(reports) + 1 and "$" not in page
+    styles = page.split("<style>")[1].split("</style>")[0]  # scoped: shown in the viewer, it must not restyle it
+    rules = [rule.split("{")[0] for rule in styles.split("}") if "{" in rule]
+    assert rules and all(".lit-report" in selector for selector in rules) and "LIT 0" in page  # and says who made it
 
 
 @pytest.mark.slow
