@@ -93,6 +93,14 @@ def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.
     return data.prune_preview(_opened.loaded, cached_model_graph(model_key, _opened), threshold, round_to, target_macs)
 
 
+@st.cache_resource(max_entries=16, show_spinner="Planning what lit prune keeps…")
+def cached_kept(model_key: str, threshold: float, round_to: int, _opened: data.OpenedModel) -> dict:
+    """Per layer, what `lit prune` at these settings keeps (its plan only: no slicing, no proof), for the Overview."""
+    from lit.cost.removable import removable_in_plan
+
+    return removable_in_plan(cached_model_graph(model_key, _opened).planner.plan(threshold, round_to))
+
+
 @st.cache_resource(max_entries=6, show_spinner="Tracing the channel graph…")
 def cached_channel_groups(model_key: str, _opened: data.OpenedModel) -> dict[str, ChannelGroup]:
     return channel_groups(cached_model_graph(model_key, _opened).planner.graph)

@@ -79,6 +79,9 @@ def test_overview_and_prune_preview(monkeypatch, graded_ckpt):
     assert any("layers" in m.value and "input channels unused" in m.value for m in app.markdown)
     app.slider(key="threshold").set_value(0.7).run()  # the random-init SHG is dense: little goes below 0.5
     app.number_input(key="round_to").set_value(1).run()
+    overview = app.dataframe[0].value  # what lit prune keeps, beside A.4's used filters (issue 36)
+    pruned_here = lit.prune(load(graded_ckpt).module, example_input(load(graded_ckpt).input_shape, "x"), 0.7, round_to=1)
+    assert list(overview["prune keeps filters"]) == [len(pruned_here.plan.keep_out[name]) for name in overview["layer"]]
     app.session_state["view"] = "Prune preview"
     app.run()
     assert not app.exception

@@ -24,6 +24,11 @@ class Removable:
     why_kept: str | None  # the group's frozen reason; None when every kept output is in use
 
 
+def removable_in_plan(plan: PrunePlan, names: dict[str, str] | None = None) -> dict[str, Removable]:
+    """Per sliced layer of ``plan`` (named by ``names`` where given): its kept channels and why."""
+    return _per_layer(plan, names)
+
+
 def _per_layer(plan: PrunePlan, names: dict[str, str] | None = None) -> dict[str, Removable]:
     frozen = {member: group.frozen for group in plan.groups if group.frozen for member in group.members}
     found = {}

@@ -4,6 +4,7 @@ from __future__ import annotations
 import streamlit as st
 
 from lit import units
+from lit.errors import LitError
 from lit_app import cache, costs, data, figures
 from lit_app.views import Page, layer, table
 
@@ -22,6 +23,14 @@ def render(page: Page) -> None:
     opened, threshold = page.opened, page.threshold
     reports = cache.layer_reports(opened.key, threshold, opened)
     rows, profile = costs.overview_rows(opened, data.overview_rows(reports))
+    if opened.loaded.prunable:  # what `lit prune` at these settings keeps, beside A.4's "used" (issue 36)
+        try:
+            kept = cache.cached_kept(opened.key, threshold, page.round_to, opened)
+        except LitError:
+            kept = {}
+        for row in rows:
+            found = kept.get(row["layer"])
+            row["prune keeps filters"] = found.kept_outputs if found else None
     st.session_state["overview_names"] = [r["layer"] for r in rows]
     total_c = sum(r["channels"] for r in rows)
     unused_c = total_c - sum(r["used channels"] for r in rows)
