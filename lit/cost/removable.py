@@ -26,10 +26,6 @@ class Removable:
 
 def removable_in_plan(plan: PrunePlan, names: dict[str, str] | None = None) -> dict[str, Removable]:
     """Per sliced layer of ``plan`` (named by ``names`` where given): its kept channels and why."""
-    return _per_layer(plan, names)
-
-
-def _per_layer(plan: PrunePlan, names: dict[str, str] | None = None) -> dict[str, Removable]:
     frozen = {member: group.frozen for group in plan.groups if group.frozen for member in group.members}
     found = {}
     for name, use in plan.layers.items():  # every sliced layer: inspect's rows pick the conv/linear ones
@@ -47,7 +43,7 @@ def removable_in_module(model: nn.Module, example: torch.Tensor, threshold: floa
 
     with evaluating(model):
         plan = Planner(trace_for_channels(model, example)).plan(threshold, round_to)
-    return _per_layer(plan), plan
+    return removable_in_plan(plan), plan
 
 
 def removable_in_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, round_to: int) -> tuple[
@@ -56,4 +52,4 @@ def removable_in_onnx(proto, input_shape: tuple[int, ...] | None, threshold: flo
     from lit.onnx.prune_file import prune_onnx
 
     done = prune_onnx(proto, input_shape, threshold, round_to)
-    return _per_layer(done.result.plan, done.layer_names), done.result.plan
+    return removable_in_plan(done.result.plan, done.layer_names), done.result.plan

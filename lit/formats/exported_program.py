@@ -98,7 +98,7 @@ def _with_defaults(args, defaults: tuple) -> list:
     return list(args)[:len(defaults)] + list(defaults[len(args):])
 
 
-def _conv_layer(args, params):
+def _conv_layer(args, rank):
     x, weight, bias, stride, padding, dilation, groups = _with_defaults(args, (None, None, None, 1, 0, 1, 1))
     dims = weight.dim() - 2
     if isinstance(padding, str) or dims not in (1, 2, 3):
@@ -108,12 +108,12 @@ def _conv_layer(args, params):
     return layer, {"weight": weight, "bias": bias}
 
 
-def _linear_layer(args, params):
+def _linear_layer(args, rank):
     x, weight, bias = _with_defaults(args, (None, None, None))
     return nn.Linear(weight.shape[1], weight.shape[0], bias=bias is not None), {"weight": weight, "bias": bias}
 
 
-def _batch_norm_layer(args, params, rank):
+def _batch_norm_layer(args, rank):
     x, weight, bias, mean, var, training, momentum, eps = (list(args) + [None] * 9)[:8]
     if training or rank not in (2, 3, 4, 5) or mean is None:
         return None
@@ -134,12 +134,13 @@ def _as_layer(gm: fx.GraphModule, node: fx.Node) -> bool:
     owner = _owner(gm, tensor_nodes)
     if owner is None or node.kwargs:
         return False
-    values = [gm.get_submodule(owner).get_parameter(t.target.rpartition(".")[2]) if t is not None and t.target in
-              dict(gm.named_parameters()) else (gm.get_buffer(t.target) if t is not None else None) for t in tensor_nodes]
+    parameters = dict(gm.named_parameters())
+    values = [None if t is None else parameters[t.target] if t.target in parameters else gm.get_buffer(t.target)
+              for t in tensor_nodes]
     args = list(node.args) + [None] * (max(positions) + 1 - len(node.args))
     for k, value in zip(positions, values):
         args[k] = value
-    made = build(args, values, _rank(node.args[0])) if build is _batch_norm_layer else build(args, values)
+    made = build(args, _rank(node.args[0]))
     if made is None:
         return False
     layer, tensors = made

@@ -123,9 +123,7 @@ class TorchScriptFile(Format):
     def open(self, path, trust_pickle, upload):
         from lit.formats.torch_files import load_torch
 
-        if upload:
-            raise LitError(f"{path.name}: TorchScript is not accepted as an upload; run `lit view {path.name}` instead")
-        return load_torch(path, trust_pickle)
+        return load_torch(path, trust_pickle)  # never an upload: load() refuses formats that are not upload_safe
 
 
 class TorchFile(Format):
