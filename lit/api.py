@@ -46,7 +46,7 @@ def check_onnx(model: nn.Module, onnx_path: str | Path, inputs: np.ndarray | tor
     return parity_check(model, onnx_path, np.ascontiguousarray(inputs, dtype=np.float32), rtol, atol_scale)
 
 
-def prune(model, example: torch.Tensor | None = None, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
+def prune(model, example=None, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
           target_macs: float | None = None, target_params: float | None = None, criterion="a4", rules=None,
           budget=None, trust_pickle: bool = False):
     """Plan, apply and prove, whichever door the model comes through (issue 36): an ``nn.Module`` (with its
@@ -67,9 +67,10 @@ def prune(model, example: torch.Tensor | None = None, threshold: float = DEFAULT
     import onnx
 
     if isinstance(model, onnx.ModelProto):
+        from lit.inputs import as_inputs
         from lit.onnx.prune_file import prune_onnx
 
-        shape = tuple(example.shape) if example is not None else None
+        shape = tuple(as_inputs(example).first.shape) if example is not None else None
         done = prune_onnx(model, shape, threshold, round_to, target_macs, target_params, criterion, budget)
         return replace(done.result, model=done.proto)
     if example is None:

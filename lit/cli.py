@@ -38,6 +38,10 @@ def _common(parser: argparse.ArgumentParser, shape: bool = False) -> None:
     if shape:
         parser.add_argument("--input-shape", type=parse_shape, default=None,
                             help="example input shape, e.g. 1,2,256,256 (default: the shape the checkpoint records)")
+        parser.add_argument("--example", metavar="MODULE:CALLABLE", default=None,
+                            help="your code returns the model's example input instead: a tensor, a tuple of "
+                                 "positional inputs or a dict of keyword inputs (token ids, masks, several "
+                                 "images), e.g. my_inputs.py:batch")
         _arch_flags(parser)
 
 

@@ -31,14 +31,30 @@ def _load(args):
 def _open_module(args, command: str, loaded=None, need_example: bool = True):
     """Load MODEL (unless ``loaded``), insist on an architecture, refuse NaN/Inf weights, make the example input."""
     from lit.formats.loaded import refuse_nonfinite, require_module
-    from lit.graph.tracing import example_input
 
     loaded = loaded or _load(args)
     module = require_module(loaded, command)
     if not getattr(args, "allow_nonfinite", False):
         refuse_nonfinite(module, args.model)
+    example, shape = _example(args, loaded) if need_example else (None, args.input_shape or loaded.input_shape)
+    return loaded, module, example, shape
+
+
+def _example(args, loaded):
+    """The example input and the shape a written checkpoint records: ``--example``'s code, else a seeded random
+    input of ``--input-shape`` or the shape the file records. (inputs, shape or None for several inputs)."""
+    from lit.graph.tracing import example_input
+    from lit.inputs import as_inputs
+
+    if getattr(args, "example", None):
+        if args.input_shape:
+            raise LitError("--example and --input-shape both give the example input; pass one")
+        from lit.formats.user_code import build_example
+
+        example = build_example(args.example)
+        return example, tuple(example.first.shape) if example.single else None
     shape = args.input_shape or loaded.input_shape
-    return loaded, module, example_input(shape, str(args.model)) if need_example else None, shape
+    return as_inputs(example_input(shape, str(args.model))), shape
 
 
 def _reporter(args):
@@ -223,6 +239,10 @@ def run_export(args) -> int:
                                                              OnnxFile.suffixes[0]))
     check_output(out, [args.model], args.force)
     loaded, module, example, _ = _open_module(args, "export")
+    if not example.single:
+        raise LitError(f"lit export writes ONNX files of one input ('input'); this example has several "
+                       f"({example.describe()}): call torch.onnx.export with them")
+    example = example.first
     if args.no_merge:
         names = export(module, example, out, args.opset, args.exporter, tidy=True)
     else:
@@ -375,17 +395,14 @@ def _prune_view(args, model):
     """What `lit prune` at these settings would keep, per layer (lit.cost.removable: the prune's own plan), and
     the plan; ({}, None) with a note where the model cannot be planned (no architecture or shape, a refusal)."""
     from lit.cost.removable import removable_in_module, removable_in_onnx
-    from lit.graph.tracing import example_input
 
     try:
         with units.working("planning the prune this table compares with"):
             if model.onnx_model is not None:
                 return removable_in_onnx(model.onnx_model, args.input_shape, args.thresh, args.round_to)
-            shape = args.input_shape or model.input_shape
-            if not model.prunable or shape is None:
+            if not model.prunable or (args.input_shape or model.input_shape or getattr(args, "example", None)) is None:
                 return {}, None
-            return removable_in_module(model.module, example_input(shape, str(args.model)), args.thresh,
-                                       args.round_to)
+            return removable_in_module(model.module, _example(args, model)[0], args.thresh, args.round_to)
     except LitError as exc:
         print(f"(no 'prune keeps' column: {exc})", file=sys.stderr)
         return {}, None
@@ -398,22 +415,24 @@ def _model_cost(args, model):
     from lit.cost.counting import model_costs
     from lit.cost.inspection import ModelCost
     from lit.cost.ort_profile import measure_time
-    from lit.graph.tracing import example_input
 
-    shape = args.input_shape or model.input_shape
-    if not model.prunable or shape is None:
+    if not model.prunable or (args.input_shape or model.input_shape or getattr(args, "example", None)) is None:
         if args.time:
             raise LitError("--time needs the architecture and an input shape (--input-shape, or --arch for a "
                            "state_dict)")
         return None
-    example = example_input(shape, str(args.model))
+    example, shape = _example(args, model)
     try:
         costs, params = model_costs(model.module, example)
     except LitError as exc:
         print(f"(no per-layer cost: {exc})", file=sys.stderr)
         return None
+    shape = tuple(example.first.shape)
     if not args.time:
-        return ModelCost(costs, params, tuple(shape))
+        return ModelCost(costs, params, shape)
+    if not example.single:
+        raise LitError(f"--time exports the model to ONNX with one input; this example has several "
+                       f"({example.describe()})")
     with units.working("timing in ONNX Runtime: the model and its narrowest prunes"):
-        return ModelCost(costs, params, tuple(shape), measure_time(model.module, example),
-                         narrowing_ceiling(model.module, example))
+        return ModelCost(costs, params, shape, measure_time(model.module, example.first),
+                         narrowing_ceiling(model.module, example.first))

@@ -29,6 +29,7 @@ from lit.graph.tracing import (
     trace,
     untraced_submodules,
 )
+from lit.inputs import as_inputs
 from lit.modes import evaluating
 
 MERGE_TOLERANCE = 1e-4  # of the largest output; folding in float64 stays orders of magnitude below
@@ -122,11 +123,11 @@ def _why_not_foldable(gm: fx.GraphModule, bn_node: fx.Node, bn_name: str, uses: 
     return None
 
 
-def merge_batchnorm(model: nn.Module, example: torch.Tensor) -> MergeResult:
+def merge_batchnorm(model: nn.Module, example) -> MergeResult:
     """Return a folded deep copy of ``model`` (in eval mode); ``model`` itself is untouched (its mode too). Every
     BatchNorm the graph shows is folded or listed with the reason; the merged model is checked
-    against the original on ``example``."""
-    merged = copy.deepcopy(model).eval()
+    against the original on ``example`` (a tensor, tuple or dict: ``lit.inputs``)."""
+    merged, example = copy.deepcopy(model).eval(), as_inputs(example)
     gm = trace(merged, example)
     uses = _uses(gm)
     result = MergeResult(merged, layers_before=len(compute_nodes(gm)))
@@ -154,7 +155,7 @@ def merge_batchnorm(model: nn.Module, example: torch.Tensor) -> MergeResult:
     identities = sum(n.op == "call_function" and batch_norm_owner(after, n) in folded_bns for n in after.graph.nodes)
     result.layers_after = len(compute_nodes(after)) - identities  # identity BNs: the export drops them
     with torch.no_grad(), evaluating(model):
-        result.max_output_change = max_relative_change(model(example), merged(example))
+        result.max_output_change = max_relative_change(example.run(model), example.run(merged))
     if result.max_output_change > MERGE_TOLERANCE:
         raise LitBug(f"merging changed the output by {result.max_output_change:.2e} of its largest value")
     return result

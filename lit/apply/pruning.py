@@ -13,10 +13,11 @@ import torch
 from torch import nn
 
 from lit.apply.outputs import max_relative_change, same_structure
-from lit.apply.self_check import second_input, self_check
+from lit.apply.self_check import self_check
 from lit.apply.surgery import apply
 from lit.errors import LitBug, first_line
 from lit.graph.channel_graph import trace_for_channels
+from lit.inputs import as_inputs
 from lit.modes import evaluating
 from lit.plan.budget import Budget, budget_of
 from lit.plan.criteria import Criterion
@@ -40,42 +41,44 @@ class PruneResult:
     proved_in: str = "PyTorch"  # where the self-check ran (an ONNX file's: ONNX Runtime)
 
 
-def prune(model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
+def prune(model: nn.Module, example, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
           target_macs: float | None = None, target_params: float | None = None, criterion: str | Criterion = "a4",
           rules: RuleTable | None = None, budget: Budget | None = None) -> PruneResult:
     """Plan, apply and prove: the pruned model must compute what the masked original computes, on
     ``example`` and on a second seeded input (``SelfCheck``); otherwise LitBug is raised and nothing
-    is returned. ``max_output_change`` is what the threshold cost (pruned vs the original).
+    is returned. ``example`` is what the model is called on: a tensor, a tuple of positional inputs or a dict
+    of keyword inputs (``lit.inputs``; integer token ids and masks included). ``max_output_change`` is what the threshold cost (pruned vs the original).
     ``criterion`` picks the importance (lit.plan.criteria: "a4", the default, "bn-scale", or a Criterion object of
     your own); ``rules`` the op rule table (default: ``lit.rules.RULES``).
 
     With a ``budget`` (``lit.Budget.macs(0.3)``; ``target_macs=0.3`` / ``target_params=`` say the same), the
     threshold is the lowest that meets it (``result.plan.threshold``) and ``threshold`` is ignored. ``model``
     is left as it was (its mode included); the pruned copy is in eval mode."""
-    budget = budget_of(budget, target_macs, target_params)
+    budget, example = budget_of(budget, target_macs, target_params), as_inputs(example)
     with evaluating(model):
         planner = Planner(trace_for_channels(model, example, rules), criterion, rules=rules)
         return prune_planned(planner, model, example, threshold, round_to, budget)
 
 
-def prune_planned(planner: Planner, model: nn.Module, example: torch.Tensor, threshold: float = DEFAULT_THRESHOLD,
+def prune_planned(planner: Planner, model: nn.Module, example, threshold: float = DEFAULT_THRESHOLD,
                   round_to: int = 1, budget: Budget | None = None) -> PruneResult:
     """``prune`` with a planner of ``model`` traced on ``example`` already at hand (the viewer keeps one
     per model: one trace for its prune preview, pruning curve and channel groups)."""
+    example = as_inputs(example)
     with evaluating(model):
         the_plan = plan_for(planner, threshold, round_to, budget)
         pruned = apply(model, the_plan).eval()
         with torch.no_grad():
-            reference = model(example)
+            reference = example.run(model)
             try:
-                got = pruned(example)
+                got = example.run(pruned)
             except Exception as exc:  # any failure of the sliced model is a wrong rule: reported as a bug
                 raise LitBug(f"the pruned model does not run ({first_line(exc, 160)}): an op rule of the channel "
                              f"graph is wrong for this model{registered_rules_hint(planner.rules)}; nothing written") from exc
         if not same_structure(reference, got):
             raise LitBug("the pruned model's outputs differ in structure or shape from the original's; "
                          "nothing written")
-        proof = self_check(model, pruned, the_plan, [example, second_input(example)])
+        proof = self_check(model, pruned, the_plan, [example, example.redrawn()])
     if not proof.passed:
         where = f", first at layer {proof.first_divergence}" if proof.first_divergence else ""
         raise LitBug(f"self-check failed: the pruned model differs from the masked original by "
@@ -96,17 +99,18 @@ def counted(planner: Planner, model: nn.Module, pruned: nn.Module, the_plan: Pru
                        plan_macs(gm, the_plan), change, error, proved_in)
 
 
-def prune_alike(model: nn.Module, the_plan: PrunePlan, example: torch.Tensor) -> tuple[nn.Module, float]:
+def prune_alike(model: nn.Module, the_plan: PrunePlan, example) -> tuple[nn.Module, float]:
     """Apply a plan made for another copy of the same architecture (an EMA copy of the weights) to ``model``,
     proved by the self-check like any prune. Returns the pruned copy and its output change against ``model``
     (what removing those channels costs this copy's weights)."""
+    example = as_inputs(example)
     with evaluating(model):
         pruned = apply(model, the_plan).eval()
-        proof = self_check(model, pruned, the_plan, [example, second_input(example)])
+        proof = self_check(model, pruned, the_plan, [example, example.redrawn()])
         if not proof.passed:
             raise LitBug(f"self-check failed on a copy pruned with the same plan ({proof.max_error:.2e}); nothing written")
         with torch.no_grad():
-            return pruned, max_relative_change(model(example), pruned(example))
+            return pruned, max_relative_change(example.run(model), example.run(pruned))
 
 
 CURVE_THRESHOLDS = (0.0, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
@@ -120,17 +124,17 @@ class CurvePoint:
     output_change: float  # on the example input, the plan applied and run
 
 
-def pruning_curve(planner: Planner, model: nn.Module, example: torch.Tensor, round_to: int = 1,
+def pruning_curve(planner: Planner, model: nn.Module, example, round_to: int = 1,
                   thresholds: tuple[float, ...] = CURVE_THRESHOLDS) -> list[CurvePoint]:
     """What a prune of ``model`` (traced into ``planner``) leaves at each threshold; ``model`` is left as it was."""
-    gm = planner.gm
+    gm, example = planner.gm, as_inputs(example)
     macs0, params0 = plan_macs(gm, planner.plan(0.0, 1)), count_params(model)
     with torch.no_grad(), evaluating(model):
-        reference = model(example)
+        reference = example.run(model)
         points = []
         for threshold in thresholds:
             the_plan = planner.plan(threshold, round_to)
-            change = max_relative_change(reference, apply(model, the_plan).eval()(example))
+            change = max_relative_change(reference, example.run(apply(model, the_plan).eval()))
             points.append(CurvePoint(threshold, plan_params(gm, the_plan) / params0, plan_macs(gm, the_plan) / macs0,
                                      change))
     return points

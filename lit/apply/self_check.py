@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from lit.apply.outputs import max_relative_change
+from lit.inputs import ModelInputs, as_inputs
 from lit.plan.prune_plan import PrunePlan
 
 SELF_CHECK_TOLERANCE = 1e-5  # of the largest output; float32 rounding of a sound prune stays far below
@@ -41,26 +42,26 @@ def masked_original(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
     return masked
 
 
-def _run_all(model: nn.Module, inputs: list[torch.Tensor]) -> list:
+def _run_all(model: nn.Module, inputs: list[ModelInputs]) -> list:
     with torch.no_grad():
-        return [model(x) for x in inputs]
+        return [x.run(model) for x in inputs]
 
 
 def _worst_change(references: list, candidates: list) -> float:
     return max(max_relative_change(a, b) for a, b in zip(references, candidates))
 
 
-def _in_double(masked: nn.Module, pruned: nn.Module, inputs: list[torch.Tensor]) -> float | None:
+def _in_double(masked: nn.Module, pruned: nn.Module, inputs: list[ModelInputs]) -> float | None:
     """The same comparison in float64; None where the model cannot run in double."""
     try:
-        doubles = [x.double() for x in inputs]
+        doubles = [x.double() for x in inputs]  # integer inputs (token ids) stay integers
         return _worst_change(_run_all(copy.deepcopy(masked).double(), doubles),
                              _run_all(copy.deepcopy(pruned).double(), doubles))
     except Exception:  # a model that cannot run in float64 (a dtype-fixed op) has no float64 answer
         return None
 
 
-def first_divergence(masked: nn.Module, pruned: nn.Module, the_plan: PrunePlan, x: torch.Tensor,
+def first_divergence(masked: nn.Module, pruned: nn.Module, the_plan: PrunePlan, x: ModelInputs,
                      tolerance: float = SELF_CHECK_TOLERANCE) -> str | None:
     """The first planned layer (in graph order) whose output, at the positions it keeps, differs."""
     seen: dict[str, list[torch.Tensor]] = {}
@@ -71,8 +72,8 @@ def first_divergence(masked: nn.Module, pruned: nn.Module, the_plan: PrunePlan, 
             hooks.append(model.get_submodule(name).register_forward_hook(record))
     try:
         with torch.no_grad():
-            masked(x)
-            pruned(x)
+            x.run(masked)
+            x.run(pruned)
     except Exception:  # hooks on the user's modules: any failure means no layer can be named
         return None
     finally:
@@ -89,8 +90,9 @@ def first_divergence(masked: nn.Module, pruned: nn.Module, the_plan: PrunePlan, 
     return None
 
 
-def self_check(model: nn.Module, pruned: nn.Module, the_plan: PrunePlan, inputs: list[torch.Tensor],
+def self_check(model: nn.Module, pruned: nn.Module, the_plan: PrunePlan, inputs: list[ModelInputs],
                tolerance: float = SELF_CHECK_TOLERANCE) -> SelfCheck:
+    inputs = [as_inputs(x) for x in inputs]
     masked = masked_original(model, the_plan)
     try:
         error = _worst_change(_run_all(masked, inputs), _run_all(pruned, inputs))
@@ -103,9 +105,5 @@ def self_check(model: nn.Module, pruned: nn.Module, the_plan: PrunePlan, inputs:
         return SelfCheck(error, True)  # float32 rounding amplified by the network, not a wrong graph
     return SelfCheck(error, False, first_divergence(masked, pruned, the_plan, inputs[0], tolerance))
 
-
-def second_input(example: torch.Tensor, seed: int = 1) -> torch.Tensor:
-    generator = torch.Generator().manual_seed(seed)
-    return torch.randn(example.shape, generator=generator, dtype=example.dtype)
 
 

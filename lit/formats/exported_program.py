@@ -203,10 +203,14 @@ def _user_inputs(program) -> set[str]:
     return {spec.arg.name for spec in program.graph_signature.input_specs if spec.kind.name == "USER_INPUT"}
 
 
-def save_exported_program(model: nn.Module, example: torch.Tensor, write) -> None:
-    """Export ``model`` at ``example`` and hand ``write`` a function that saves the program to a path."""
+def save_exported_program(model: nn.Module, example, write) -> None:
+    """Export ``model`` at ``example`` (a tensor, tuple or dict: ``lit.inputs``) and hand ``write`` a
+    function that saves the program to a path."""
+    from lit.inputs import as_inputs
+
+    example = as_inputs(example)
     try:
-        program = torch.export.export(model, (example,))
+        program = torch.export.export(model, example.args, kwargs=example.kwargs)
     except Exception as exc:  # torch.export raises its own error types for what it cannot export
         raise LitError(f"torch.export cannot export the pruned model ({first_line(exc)})") from exc
     buffer = io.BytesIO()  # torch.export.save wants a name ending in .pt2; the atomic writer's temporary has none

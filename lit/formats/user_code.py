@@ -36,19 +36,40 @@ def build_architecture(spec: str, kwargs: dict | None = None) -> nn.Module:
     return model
 
 
-def _import_user_module(name: str):
+def build_example(spec: str):
+    """``--example MODULE:CALLABLE`` (or ``FILE.py:CALLABLE``): the user's code returns the model's example
+    input, a tensor, tuple or dict (``lit.inputs``); imported like ``--arch``."""
+    from lit.inputs import as_inputs
+
+    module_name, _, attribute = spec.rpartition(":") if spec.count(":") > 1 else spec.partition(":")
+    if not module_name or not attribute:
+        raise LitError(f"--example must be MODULE:CALLABLE or FILE.py:CALLABLE, e.g. my_inputs.py:batch, got {spec!r}")
+    target = _import_user_module(module_name, "--example")
+    try:
+        for part in attribute.split("."):
+            target = getattr(target, part)
+        value = target()
+    except Exception as exc:  # the user's function may raise anything
+        raise LitError(f"--example: {spec}() failed ({first_line(exc)})") from exc
+    try:
+        return as_inputs(value)
+    except LitError as exc:
+        raise LitError(f"--example: {spec}() returned a {type(value).__name__}; {exc}") from None
+
+
+def _import_user_module(name: str, flag: str = "--arch"):
     """``name`` as a file path (``nets/mine.py``) or a module name, with the current folder first on the path."""
     if name.endswith(".py"):
         path = Path(name).resolve()
         if not path.is_file():
-            raise LitError(f"--arch: no file {name} (from {Path.cwd()})")
+            raise LitError(f"{flag}: no file {name} (from {Path.cwd()})")
         spec = importlib.util.spec_from_file_location(path.stem, path)
         module = importlib.util.module_from_spec(spec)
         sys.modules.setdefault(path.stem, module)  # classes defined there pickle and repr by that name
         try:
             spec.loader.exec_module(module)
         except Exception as exc:  # the user's file: running it may raise anything
-            raise LitError(f"--arch: {name} fails to import ({first_line(exc)})") from exc
+            raise LitError(f"{flag}: {name} fails to import ({first_line(exc)})") from exc
         return module
     cwd = str(Path.cwd())
     added = cwd not in sys.path
@@ -57,10 +78,10 @@ def _import_user_module(name: str):
     try:
         return importlib.import_module(name)
     except ModuleNotFoundError as exc:
-        raise LitError(f"--arch: no module named {exc.name or name} (searched the current folder {cwd} and "
+        raise LitError(f"{flag}: no module named {exc.name or name} (searched the current folder {cwd} and "
                        "Python's path; a file can be given as path/to/file.py:CALLABLE)") from exc
     except Exception as exc:  # the user's module: importing it may raise anything
-        raise LitError(f"--arch: cannot import {name} ({first_line(exc)})") from exc
+        raise LitError(f"{flag}: cannot import {name} ({first_line(exc)})") from exc
     finally:
         if added:
             sys.path.remove(cwd)

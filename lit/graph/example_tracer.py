@@ -3,9 +3,10 @@ input runs them.
 
 Plain ``torch.fx`` refuses three everyday patterns; this tracer answers them from the example input:
 
-- ``forward(self, x, *args, **kwargs)`` and defaulted parameters: only the parameters without a default
-  become graph inputs; the others take their defaults, ``*args`` and ``**kwargs`` stay empty (the
-  example is one tensor, and that is how the model is called on it).
+- ``forward(self, x, *args, **kwargs)`` and defaulted parameters: the parameters the example gives
+  (``lit.inputs``: by position, then by keyword) and those without a default become graph inputs;
+  the others take their defaults, ``*args`` and ``**kwargs`` stay empty (that is how the model is
+  called on the example).
 - ``list(x.chunk(2, 1))``, ``for part in x.split(...)``, ``len(...)``: the number of items is the one
   the example gives (a split's count depends on shapes only). ``y[:, 0::3] = ...`` is recorded as an
   ``operator.setitem`` node (no rule handles it: its channels are kept).
@@ -27,6 +28,9 @@ import threading
 import torch
 from torch import fx, nn
 
+from lit.errors import LitError
+from lit.inputs import as_inputs
+
 _SHAPE_ATTRIBUTES = frozenset({"shape", "ndim", "dtype", "device", "is_cuda", "layout"})
 _SHAPE_METHODS = frozenset({"size", "dim", "numel", "ndimension", "nelement", "get_device"})
 
@@ -35,9 +39,10 @@ class ExampleTracer(fx.Tracer):
     """torch.fx's tracer with some submodules kept whole (leaves), control flow on shapes and item counts
     answered from ``example``, and a note of the innermost module whose forward() failed to trace."""
 
-    def __init__(self, example: torch.Tensor, leaves: set[str], leaf_types: tuple[type, ...] = ()):
+    def __init__(self, example, leaves: set[str], leaf_types: tuple[type, ...] = ()):
         super().__init__()
-        self.example, self.leaves, self.leaf_types = example, leaves, leaf_types
+        self.example, self.leaves, self.leaf_types = as_inputs(example), leaves, leaf_types
+        self.inputs: dict[str, object] = {}  # graph input (placeholder target) -> its example value, in graph order
         self.culprit: str | None = None
         self._values: dict[fx.Node, object] = {}
         self._running = False
@@ -67,18 +72,31 @@ class ExampleTracer(fx.Tracer):
             raise
 
     def create_args_for_root(self, root_fn, is_module, concrete_args=None):
-        """One graph input per parameter without a default; defaults as written; no ``*args``/``**kwargs``."""
+        """One graph input per parameter the example gives or without a default; other defaults as written;
+        no ``*args``/``**kwargs``. A keyword the forward does not take is refused."""
         if concrete_args is not None:
             return super().create_args_for_root(root_fn, is_module, concrete_args)
         parameters = list(inspect.signature(inspect.unwrap(root_fn)).parameters.values())
+        parameters = parameters[1:] if is_module else parameters
+        positional = list(self.example.args)
         args: list = [self.root] if is_module else []
-        for parameter in parameters[1:] if is_module else parameters:
+        taken = set()
+        for parameter in parameters:
             if parameter.kind not in (parameter.POSITIONAL_ONLY, parameter.POSITIONAL_OR_KEYWORD):
                 break
-            if parameter.default is parameter.empty:
+            taken.add(parameter.name)
+            given = bool(positional) or parameter.name in self.example.kwargs
+            if given or parameter.default is parameter.empty:
+                value = positional.pop(0) if positional else self.example.kwargs.get(parameter.name)
+                self.inputs[parameter.name] = value
                 args.append(self.create_proxy("placeholder", parameter.name, (), {}))
             else:
                 args.append(parameter.default)
+        unknown = [k for k in self.example.kwargs if k not in taken]
+        if positional or unknown:
+            what = f"{len(positional)} more positional inputs" if positional else f"keyword input {unknown[0]!r}"
+            raise LitError(f"the example gives {what} than forward() of {type(self.root).__name__} takes "
+                           f"by name ({', '.join(taken) or 'none'})")
         return root_fn, args
 
     def proxy(self, node: fx.Node) -> fx.Proxy:
@@ -133,7 +151,8 @@ class ExampleTracer(fx.Tracer):
     def _run(self, node: fx.Node, args, kwargs):
         with torch.no_grad():
             if node.op == "placeholder":
-                return self.example.clone()
+                value = self.inputs[node.target]
+                return value.clone() if isinstance(value, torch.Tensor) else value
             if node.op == "get_attr":
                 value = functools.reduce(getattr, node.target.split("."), self.root)
                 return value.clone() if isinstance(value, torch.Tensor) else value

@@ -13,6 +13,7 @@ from torch.fx.passes.shape_prop import ShapeProp
 from lit.errors import LitError, first_line
 from lit.families import CONVS, LAYER_FUNCTIONS
 from lit.graph.example_tracer import ExampleTracer
+from lit.inputs import ModelInputs, as_inputs
 from lit.modes import attributes_restored
 
 MAX_INPUT_ELEMENTS = 1 << 28  # 1 GiB of float32: past that an example input is a mistake, not a model
@@ -45,8 +46,8 @@ def example_input(shape: tuple[int, ...] | None, source: str, seed: int = 0) -> 
 _ONE_TRACE_AT_A_TIME = threading.RLock()
 
 
-def _trace_graph(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...],
-                 max_leaves: int = 200) -> tuple[fx.GraphModule, dict[str, str]]:
+def _trace_graph(model: nn.Module, example: ModelInputs, leaf_types: tuple[type, ...],
+                 max_leaves: int = 200) -> tuple[fx.GraphModule, dict[str, str], list]:
     """Trace; a submodule that cannot be traced becomes a leaf (kept whole), and tracing starts over.
     Only a model whose own forward() cannot be traced is refused."""
     untraced: dict[str, str] = {}
@@ -54,7 +55,9 @@ def _trace_graph(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type
         tracer = ExampleTracer(example, set(untraced), leaf_types)
         with attributes_restored(model), _ONE_TRACE_AT_A_TIME:
             try:
-                return fx.GraphModule(model, tracer.trace(model)), untraced
+                return fx.GraphModule(model, tracer.trace(model)), untraced, list(tracer.inputs.values())
+            except LitError:
+                raise
             except Exception as exc:  # whatever a forward() raises under tracing
                 if tracer.culprit is None or tracer.culprit in untraced:
                     raise LitError(f"cannot trace {type(model).__name__} with torch.fx ({first_line(exc)}); "
@@ -65,24 +68,32 @@ def _trace_graph(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type
 
 # What a trace knows beside its graph, kept in the GraphModule's meta (fx's own place for it, which fx
 # passes and copies carry along) and read only through source_model() and untraced_submodules().
-_SOURCE, _UNTRACED, _OUTPUT = "lit.source", "lit.untraced", "lit.example_output"
+_SOURCE, _UNTRACED, _OUTPUT, _INPUTS = "lit.source", "lit.untraced", "lit.example_output", "lit.inputs"
 
 
-def trace(model: nn.Module, example: torch.Tensor, leaf_types: tuple[type, ...] = ()) -> fx.GraphModule:
+def trace(model: nn.Module, example, leaf_types: tuple[type, ...] = ()) -> fx.GraphModule:
     """Symbolically trace ``model`` (torch.nn layers stay leaves, and so do the classes in ``leaf_types``
     and submodules that cannot be traced: ``untraced_submodules`` names them) and record every node's
-    output shape. ``model`` is run once on ``example`` (in its own mode: call it in eval mode)."""
-    module, untraced = _trace_graph(model, example, tuple(leaf_types))
+    output shape. ``model`` is run once on ``example`` (a tensor, a tuple of positional inputs or a dict of
+    keyword inputs: ``lit.inputs``), in its own mode: call it in eval mode."""
+    example = as_inputs(example)
+    module, untraced, graph_inputs = _trace_graph(model, example, tuple(leaf_types))
     module.meta[_SOURCE] = model
     module.meta[_UNTRACED] = untraced
+    module.meta[_INPUTS] = graph_inputs
     try:
         with torch.no_grad(), contextlib.redirect_stderr(io.StringIO()):  # ShapeProp prints a traceback itself
-            module.meta[_OUTPUT] = ShapeProp(module).propagate(example)
+            module.meta[_OUTPUT] = ShapeProp(module).propagate(*graph_inputs)
     except Exception as exc:  # the user's forward() may raise anything
         raise LitError(input_mismatch(module, example) or
-                       f"the model does not run on an input of shape {tuple(example.shape)} "
+                       f"the model does not run on an input of shape {example.describe()} "
                        f"({first_line(_root_cause(exc))}); pass the right --input-shape") from exc
     return module
+
+
+def graph_inputs(gm: fx.GraphModule) -> list:
+    """The example's values in the order ``gm`` takes them (its placeholders): ``gm(*graph_inputs(gm))``."""
+    return list(gm.meta.get(_INPUTS, []))
 
 
 def _root_cause(exc: BaseException) -> BaseException:
@@ -92,15 +103,15 @@ def _root_cause(exc: BaseException) -> BaseException:
     return exc
 
 
-def input_mismatch(gm: fx.GraphModule, example: torch.Tensor) -> str | None:
+def input_mismatch(gm: fx.GraphModule, example: ModelInputs) -> str | None:
     """What the model's first layer expects and the example does not give, in one line (None if it fits):
     "the model's first Conv2d (stem.conv) expects 2 input channels; the input shape (1, 3, 64, 64) gives 3"."""
     first = next((n for n in gm.graph.nodes if n.op == "call_module"
                   and isinstance(gm.get_submodule(n.target), (*CONVS, nn.Linear))), None)
-    if first is None or not first.args or getattr(first.args[0], "op", None) != "placeholder":
+    if not example.single or first is None or not first.args or getattr(first.args[0], "op", None) != "placeholder":
         return None
     layer = gm.get_submodule(first.target)
-    shape, kind = tuple(example.shape), f"the model's first {type(layer).__name__} ({first.target})"
+    shape, kind = tuple(example.first.shape), f"the model's first {type(layer).__name__} ({first.target})"
     if isinstance(layer, nn.Linear):
         return None if shape[-1] == layer.in_features else (
             f"{kind} expects {layer.in_features} input features in the last dim; the input shape {shape} gives {shape[-1]}")

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from lit.graph.channel_graph import build_channel_graph, trace_for_channels
+from lit.inputs import as_inputs
 from lit.modes import evaluating
 from lit.plan.backtrace import Usage, backtrace
 from lit.plan.macs import count_macs, plan_macs
@@ -45,10 +46,10 @@ class ChannelTraining:
     ``rules``: the rule table the channel classes come from, the one the prune will use; default
     ``lit.rules.RULES``). Subclasses say what a step does (``_step``)."""
 
-    def __init__(self, model: nn.Module, example: torch.Tensor, include_producers: bool = False,
+    def __init__(self, model: nn.Module, example, include_producers: bool = False,
                  rules: RuleTable | None = None):
         self.model = model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
-        self.example, self.rules = example.detach().clone(), rules
+        self.example, self.rules = as_inputs(example).detached(), rules
         with evaluating(self.model):
             self.gm = trace_for_channels(self.model, example, rules)  # shares the model's modules: sees every update
         self.graph = build_channel_graph(self.gm, rules)
