@@ -155,8 +155,23 @@ def test_functional_conv_and_batch_norm_on_a_module_s_own_tensors_are_layers():
 
 
 def test_a_norm_across_channels_keeps_them():
-    records, graph = walk(lambda m, a: m.gn(a))
-    assert records["gn"].rule == "keep_norm" and frozen(graph, a_ids(graph))
+    records, graph = walk(lambda m, a: F.layer_norm(a, a.shape[1:]))
+    assert records["layer_norm"].rule == "keep_norm" and frozen(graph, a_ids(graph))
+
+
+@pytest.mark.parametrize("op", [lambda m, a: m.gn(a),
+                                lambda m, a: F.group_norm(a, m.gn.num_groups, m.gn.weight, m.gn.bias)])
+def test_group_norm_ties_each_group_into_one_class_and_keeps_groups_apart(op):
+    records, graph = walk(op)
+    assert graph.layers["gn"].kind.name == "group_norm" and not frozen(graph, a_ids(graph))
+    roots = [graph.find(i) for i in a_ids(graph)]
+    assert roots[0] == roots[1] and roots[2] == roots[3] and roots[0] != roots[2]  # GroupNorm(2, 4)
+    assert [graph.find(i) for i in b_reads(graph)] == roots
+
+
+def test_group_norm_on_other_tensors_keeps_its_channels():
+    records, graph = walk(lambda m, a: F.group_norm(a, 2, m.bn.weight, m.bn.bias))
+    assert records["group_norm"].rule == "group_norm" and frozen(graph, a_ids(graph))
 
 
 def test_the_default_table_maps_each_op_to_its_rule_module():

@@ -92,6 +92,8 @@ class ExampleTracer(fx.Tracer):
                 args.append(self.create_proxy("placeholder", parameter.name, (), {}))
             else:
                 args.append(parameter.default)
+        while len(args) > (1 if is_module else 0) and not isinstance(args[-1], fx.Proxy):
+            args.pop()  # trailing defaults are left to the signature: a decorator may pass them itself (HF)
         unknown = [k for k in self.example.kwargs if k not in taken]
         if positional or unknown:
             what = f"{len(positional)} more positional inputs" if positional else f"keyword input {unknown[0]!r}"

@@ -13,6 +13,8 @@ one line in ``KINDS``; a rule (``lit.rules``) decides which modules are of which
 - ``depthwise``: groups == in == out channels: channel c in, channel c out.
 - ``per_channel``: one entry per channel on dim 0 of each own tensor (BatchNorm, InstanceNorm,
   PReLU, a learned per-channel scale).
+- ``group_norm``: per channel, and the channel count of each group: removed in whole groups only
+  (the channel graph ties a group's channels into one class), ``num_groups`` follows.
 - ``pieces``: no tensors, but bounds: a split or slice along the channels (ONNX Split/Slice) whose
   sizes follow the channels each piece keeps.
 """
@@ -238,6 +240,18 @@ class PerChannel(LayerKind):
         return [ChannelEntries(p, 0, "in") for _, p in self._own_tensors(module, width) if isinstance(p, nn.Parameter)]
 
 
+class GroupNormKind(PerChannel):
+    """GroupNorm: per-channel weight and bias, normalized within groups of equal size. A group is removed
+    whole (its channels are one class) or not at all, so the group size stays and ``num_groups`` follows."""
+
+    name = "group_norm"
+
+    def slice(self, module, rows, cols):
+        size = module.num_channels // module.num_groups
+        super().slice(module, rows, cols)
+        module.num_groups = len(rows) // size
+
+
 class Pieces(LayerKind):
     """A module that cuts its input's channels into contiguous pieces (``module.pieces``: (start, stop)
     per output): its inputs are every channel, its outputs the channels the pieces hold, in order.
@@ -264,7 +278,8 @@ class Pieces(LayerKind):
 
 
 DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, PIECES = Dense(), Grouped(), Depthwise(), PerChannel(), Pieces()
-KINDS: dict[str, LayerKind] = {kind.name: kind for kind in (DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, PIECES)}
+GROUP_NORM = GroupNormKind()
+KINDS: dict[str, LayerKind] = {kind.name: kind for kind in (DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, GROUP_NORM, PIECES)}
 
 
 def kind_named(name: str) -> LayerKind:

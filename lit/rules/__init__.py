@@ -38,7 +38,7 @@ from lit.rules.pointwise import (
 )
 from lit.rules.shapes import concat, flatten_module, getitem, movedim, permute, reduction, reshape, split, transpose
 from lit.rules.table import RuleTable
-from lit.rules.weighted import batch_norm_function, dense_module, layer_function, per_channel_module
+from lit.rules.weighted import batch_norm_function, dense_module, group_norm, layer_function, per_channel_module
 
 __all__ = [
     "RULES", "Rule", "RuleTable", "register_rule",
@@ -70,6 +70,8 @@ _SPATIAL_FUNCTIONS = (
     F.max_pool1d, F.max_pool2d, F.max_pool3d, F.avg_pool1d, F.avg_pool2d, F.avg_pool3d,
     F.adaptive_avg_pool1d, F.adaptive_avg_pool2d, F.adaptive_avg_pool3d, F.adaptive_max_pool1d,
     F.adaptive_max_pool2d, F.adaptive_max_pool3d, F.interpolate, F.upsample,
+    torch.max_pool1d, torch.max_pool2d, torch.max_pool3d, torch.avg_pool1d, torch.adaptive_avg_pool1d,
+    torch.adaptive_max_pool1d,
 )
 
 
@@ -81,7 +83,7 @@ def _builtin_table() -> RuleTable:
         *[(cls, per_channel_module) for cls in _PER_CHANNEL_MODULES],
         *[(cls, dense_module) for cls in DENSE_LAYERS],
         (nn.Softmax, softmax_module), (nn.LogSoftmax, softmax_module), (nn.Flatten, flatten_module),
-        (nn.LayerNorm, keep_norm), (nn.GroupNorm, keep_norm),
+        (nn.LayerNorm, keep_norm), (nn.GroupNorm, group_norm),
         *[(fn, elementwise) for fn in _POINTWISE_FUNCTIONS],
         *[(fn, spatial) for fn in _SPATIAL_FUNCTIONS],
         (getattr, metadata), (operator.getitem, getitem), (F.pad, pad),
@@ -93,7 +95,7 @@ def _builtin_table() -> RuleTable:
         (torch.mean, reduction), (torch.sum, reduction), (torch.amax, reduction),
         (F.batch_norm, batch_norm_function),
         *[(fn, layer_function) for fn in LAYER_FUNCTIONS],
-        (F.layer_norm, keep_norm), (F.group_norm, keep_norm), (F.normalize, keep_norm),
+        (F.layer_norm, keep_norm), (F.group_norm, group_norm), (F.normalize, keep_norm),
         # library functions torch.fx keeps as calls (torch.fx.wrap), by qualified name: LIT does not import them
         ("torchvision.ops.stochastic_depth.stochastic_depth", eval_identity),
     ]

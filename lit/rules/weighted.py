@@ -10,9 +10,10 @@ from torch import fx, nn
 
 from lit.formats.weighted_layers import module_layout
 from lit.graph.channels import Channels
-from lit.graph.kinds import DENSE, DEPTHWISE, GROUPED, PER_CHANNEL
-from lit.graph.tracing import batch_norm_owner, layer_owner, node_arg
+from lit.graph.kinds import DENSE, DEPTHWISE, GROUP_NORM, GROUPED, PER_CHANNEL
+from lit.graph.tracing import batch_norm_owner, layer_owner, node_arg, param_owner
 from lit.rules.base import one_tensor_call
+from lit.rules.pointwise import keep_norm
 
 if TYPE_CHECKING:
     from lit.graph.channel_graph import Builder
@@ -40,6 +41,32 @@ def per_channel_module(b: Builder, node: fx.Node) -> Channels | None:
     if not one_tensor_call(b, node):
         return b.keep(node, f"{node.target}: called with unusual arguments")
     return _per_channel(b, node, node.target, node.args[0])
+
+
+def group_norm(b: Builder, node: fx.Node) -> Channels | None:
+    """GroupNorm (the module, or F.group_norm on one GroupNorm's own weight and bias): a channel changes its
+    group's mean and variance, so each group's channels are tied into one class and go only together; the
+    groups are independent of each other. A GroupNorm without affine tensors (nothing to slice), or one read
+    any other way: keep."""
+    x = node.args[0] if node.args else None
+    if node.op == "call_module":
+        owner = node.target if one_tensor_call(b, node) else None
+    else:
+        params = [node_arg(node, 2, "weight"), node_arg(node, 3, "bias")]
+        owner = param_owner(b.gm, params, ("weight", "bias"), (nn.GroupNorm,)) if params[0] is not None else None
+        if owner is not None and node_arg(node, 1, "num_groups") != b.module(owner).num_groups:
+            owner = None
+    module = b.module(owner) if owner is not None else None
+    chans = b.chans.get(x)
+    if (module is None or not module.affine or chans is None or chans.dim != 1
+            or len(chans.ids) != module.num_channels or b.shape(node) != b.shape(x)):
+        return keep_norm(b, node)
+    size = module.num_channels // module.num_groups
+    for g in range(module.num_groups):
+        group = chans.ids[g * size:(g + 1) * size]
+        b.graph.tie([group[0]] * (size - 1), group[1:])
+    b.record(owner, GROUP_NORM, chans.ids, chans.ids)
+    return _claimed(b, node, owner, chans) if node.op != "call_module" else chans
 
 
 def _dense(b: Builder, node: fx.Node, name: str, x: fx.Node) -> Channels | None:

@@ -1,0 +1,110 @@
+"""Beyond convolution bodies, end to end: GroupNorm in whole groups, a Linear after flatten, Hugging Face
+transformers' MLPs. Each prunes what is planted (provably unread) and is exact."""
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+import lit
+
+
+class TimmStyleGroupNorm(nn.GroupNorm):
+    """A library's GroupNorm subclass whose forward torch.fx traces into (F.group_norm on its own tensors)."""
+
+    def forward(self, x):
+        return F.group_norm(x, self.num_groups, self.weight, self.bias, self.eps)
+
+
+class GroupNormNet(nn.Module):
+    def __init__(self, norm=nn.GroupNorm):
+        super().__init__()
+        self.a, self.gn, self.b = nn.Conv2d(3, 16, 3, padding=1), norm(4, 16), nn.Conv2d(16, 8, 3, padding=1)
+
+    def forward(self, x):
+        return self.b(torch.relu(self.gn(self.a(x))))
+
+
+@pytest.mark.parametrize("norm", [nn.GroupNorm, TimmStyleGroupNorm])
+def test_group_norm_loses_whole_groups_only(norm):
+    torch.manual_seed(0)
+    model = GroupNormNet(norm).eval()
+    with torch.no_grad():
+        model.b.weight[:, 4:8] = 0  # group 1 unread
+        model.b.weight[:, 9] = 0  # one channel of group 2: its group still reads it through the statistics
+    x = torch.randn(2, 3, 8, 8)
+    result = lit.prune(model, x, threshold=1e-6)
+    assert (result.model.gn.num_groups, result.model.gn.num_channels, result.model.a.out_channels) == (3, 12, 12)
+    with torch.no_grad():
+        assert torch.allclose(result.model(x), model(x), atol=1e-5)
+    rounded = lit.prune(model, x, threshold=1e-6, round_to=8)  # 12 rounds up to 16: the group comes back whole
+    assert rounded.model.gn.num_groups * 4 == rounded.model.gn.num_channels == rounded.model.a.out_channels
+
+
+class LeNet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.c1, self.c2 = nn.Conv2d(1, 6, 5), nn.Conv2d(6, 16, 5)
+        self.f1, self.f2 = nn.Linear(16 * 4 * 4, 120), nn.Linear(120, 10)
+
+    def forward(self, x):
+        x = torch.max_pool2d(torch.relu(self.c1(x)), 2)
+        x = torch.max_pool2d(torch.relu(self.c2(x)), 2)
+        return self.f2(torch.relu(self.f1(torch.flatten(x, 1))))
+
+
+def test_a_dead_conv_channel_before_flatten_takes_its_columns_of_the_linear():
+    torch.manual_seed(0)
+    model = LeNet().eval()
+    with torch.no_grad():
+        model.f1.weight[:, :16 * 3] = 0  # the 4x4 columns of c2's channels 0, 1, 2
+    x = torch.randn(1, 1, 28, 28)
+    result = lit.prune(model, x, threshold=1e-6)
+    assert result.model.c2.out_channels == 13 and result.model.f1.in_features == 13 * 16
+    with torch.no_grad():
+        assert torch.allclose(result.model(x), model(x), atol=1e-5)
+
+
+def _transformers():
+    from model_zoo import import_vision
+
+    import_vision("torchvision")  # transformers imports torchvision when it is installed
+    transformers = pytest.importorskip("transformers")
+    transformers.utils.logging.set_verbosity_error()
+    return transformers
+
+
+def _plant_dead_mlp_units(model, dead: int) -> int:
+    """Zero the first ``dead`` input columns of every MLP's second Linear (the hidden units nobody reads);
+    returns how many units that makes."""
+    count = 0
+    with torch.no_grad():
+        for name, module in model.named_modules():
+            if isinstance(module, nn.Linear) and (name.endswith("mlp.fc2") or
+                                                   (name.endswith("output.dense") and "attention" not in name)):
+                module.weight[:, :dead] = 0
+                count += dead
+    return count
+
+
+@pytest.mark.parametrize("arch", ["bert", "vit"])
+def test_hugging_face_models_lose_their_unread_mlp_units(arch):
+    transformers = _transformers()
+    torch.manual_seed(0)
+    if arch == "bert":
+        config = transformers.BertConfig(vocab_size=100, hidden_size=32, num_hidden_layers=2, num_attention_heads=4,
+                                         intermediate_size=64, max_position_embeddings=32)
+        model = transformers.BertModel(config).eval()
+        example = {"input_ids": torch.randint(0, 100, (1, 8)), "attention_mask": torch.ones(1, 8, dtype=torch.long)}
+    else:
+        config = transformers.ViTConfig(image_size=32, patch_size=8, hidden_size=32, num_hidden_layers=2,
+                                        num_attention_heads=4, intermediate_size=64, num_labels=3)
+        model = transformers.ViTForImageClassification(config).eval()
+        example = torch.randn(1, 3, 32, 32)
+    units = _plant_dead_mlp_units(model, 16)
+    result = lit.prune(model, example, threshold=1e-6)
+    assert result.params_before - result.params_after == units * (2 * 32 + 1)  # a row + bias in, a column out
+    assert result.self_check_error < 1e-5
+    with torch.no_grad():
+        args = example if isinstance(example, dict) else {"pixel_values": example}
+        before, after = model(**args)[0], result.model(**args)[0]
+    assert torch.allclose(before, after, atol=1e-5)
