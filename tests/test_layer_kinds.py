@@ -108,3 +108,81 @@ def test_hugging_face_models_lose_their_unread_mlp_units(arch):
         args = example if isinstance(example, dict) else {"pixel_values": example}
         before, after = model(**args)[0], result.model(**args)[0]
     assert torch.allclose(before, after, atol=1e-5)
+
+
+class HeadsAttention(nn.Module):
+    """Attention written the way Hugging Face writes it: view(B, N, -1, head_dim), matmuls or SDPA."""
+
+    def __init__(self, width=32, head_dim=8, fused=False):
+        super().__init__()
+        self.q, self.k, self.v, self.o = (nn.Linear(width, width) for _ in range(4))
+        self.head_dim, self.fused = head_dim, fused
+
+    def forward(self, x):
+        batch, tokens, _ = x.shape
+        q, k, v = (p(x).view(batch, tokens, -1, self.head_dim).transpose(1, 2) for p in (self.q, self.k, self.v))
+        if self.fused:
+            y = F.scaled_dot_product_attention(q, k, v)
+        else:
+            y = torch.softmax(q @ k.transpose(-2, -1) * self.head_dim ** -0.5, dim=-1) @ v
+        return self.o(y.transpose(1, 2).reshape(batch, tokens, -1))
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_an_attention_head_goes_whole_when_its_output_columns_are_zero(fused):
+    torch.manual_seed(0)
+    model = HeadsAttention(fused=fused).eval()
+    with torch.no_grad():
+        model.o.weight[:, 8:16] = 0  # head 1 contributes nothing
+        model.o.weight[:, 20] = 0  # one column of head 2: a part of a head is never removed
+    x = torch.randn(2, 5, 32)
+    result = lit.prune(model, x, threshold=1e-6)
+    assert [result.model.q.out_features, result.model.v.out_features, result.model.o.in_features] == [24, 24, 24]
+    with torch.no_grad():
+        assert torch.allclose(result.model(x), model(x), atol=1e-5)
+
+
+def test_timm_attention_heads_go_with_num_heads_rewritten():
+    from model_zoo import import_vision
+
+    timm = import_vision("timm")
+    if timm is None:
+        pytest.skip("timm is not installed")
+    torch.manual_seed(0)
+    model = timm.create_model("vit_small_patch16_224", pretrained=False, img_size=32, patch_size=8, depth=1,
+                              embed_dim=64, num_heads=4, num_classes=3).eval()
+    attention = model.blocks[0].attn  # qkv.reshape(B, N, 3, self.num_heads, self.head_dim), reshape(.., self.attn_dim)
+    with torch.no_grad():
+        attention.proj.weight[:, 16:32] = 0  # head 1 of 4 (head_dim 16)
+    x = torch.randn(1, 3, 32, 32)
+    result = lit.prune(model, x, threshold=1e-6)
+    pruned = result.model.blocks[0].attn
+    assert (pruned.num_heads, pruned.attn_dim, pruned.qkv.out_features, pruned.proj.in_features) == (3, 48, 144, 48)
+    assert result.plan.attributes["blocks.0.attn"] == {"num_heads": 3, "attn_dim": 48}
+    assert attention.num_heads == 4  # the caller's model as it was
+    with torch.no_grad():
+        assert torch.allclose(result.model(x), model(x), atol=1e-5)
+
+
+@pytest.mark.parametrize("arch", ["bert", "vit"])
+def test_hugging_face_attention_heads_go_whole(arch):
+    transformers = _transformers()
+    torch.manual_seed(0)
+    if arch == "bert":
+        model = transformers.BertModel(transformers.BertConfig(
+            vocab_size=100, hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=64,
+            max_position_embeddings=32)).eval()
+        example = {"input_ids": torch.randint(0, 100, (1, 8)), "attention_mask": torch.ones(1, 8, dtype=torch.long)}
+    else:
+        model = transformers.ViTForImageClassification(transformers.ViTConfig(
+            image_size=32, patch_size=8, hidden_size=32, num_hidden_layers=2, num_attention_heads=4,
+            intermediate_size=64, num_labels=3)).eval()
+        example = {"pixel_values": torch.randn(1, 3, 32, 32)}
+    outputs = [m for n, m in model.named_modules() if n.endswith(("attention.output.dense", "attention.o_proj"))]
+    with torch.no_grad():
+        for projection in outputs:
+            projection.weight[:, :16] = 0  # heads 0 and 1 of 4 (head size 8) in every layer
+    result = lit.prune(model, example, threshold=1e-6)
+    assert result.params_before - result.params_after == len(outputs) * 16 * (3 * 33 + 32)  # q, k, v rows; o columns
+    with torch.no_grad():
+        assert torch.allclose(result.model(**example)[0], model(**example)[0], atol=1e-5)

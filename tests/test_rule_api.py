@@ -196,11 +196,14 @@ def test_an_unknown_op_keeps_every_channel_it_touches():
 
 
 def test_every_kind_is_named_in_plans_and_found_again():
-    assert set(KINDS) == {"dense", "grouped", "depthwise", "per_channel", "pieces"}
+    assert set(KINDS) == {"dense", "grouped", "depthwise", "per_channel", "group_norm", "pieces"}
     bn = nn.BatchNorm2d(8)
     PER_CHANNEL.slice(bn, [0, 3, 5], [0, 3, 5])
     assert bn.num_features == 3 and tuple(bn.running_var.shape) == (3,) and tuple(bn.weight.shape) == (3,)
     assert PER_CHANNEL.widths(LayerScale(7)) == (7, 7)
+    gn = nn.GroupNorm(4, 8)  # groups of 2: the plan keeps whole groups, and num_groups follows
+    KINDS["group_norm"].slice(gn, [2, 3, 6, 7], [2, 3, 6, 7])
+    assert (gn.num_groups, gn.num_channels, tuple(gn.weight.shape)) == (2, 4, (4,))
 
 
 def test_pieces_kind_recomputes_each_piece_from_the_channels_it_keeps():

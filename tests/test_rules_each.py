@@ -193,3 +193,23 @@ def test_the_default_table_maps_each_op_to_its_rule_module():
         pass
 
     assert MyConv not in RULES.modules
+
+
+def test_products_tie_heads_pass_rows_and_keep_what_they_sum_over():
+    """lit.rules.attention: a matmul over a batch of heads ties them; the contracted dim is kept."""
+    from lit.rules.attention import matmul, scaled_dot_product_attention
+
+    assert matmul.__module__ == scaled_dot_product_attention.__module__ == "lit.rules.attention"
+
+    def per_channel_matrices(m, a):  # (1, 4, 8, 8) @ (8, 8): one product per channel (a batch dim): they pass
+        return a @ torch.ones(8, 8)
+
+    records, graph = walk(per_channel_matrices)
+    assert records["matmul"].rule == "matmul" and not frozen(graph, a_ids(graph))
+    assert [graph.find(i) for i in b_reads(graph)] == [graph.find(i) for i in a_ids(graph)]
+
+    def contracted(m, a):  # channels-last (1, 8, 8, 4) @ (4, 4): summed over the channels: keep
+        return (a.permute(0, 2, 3, 1) @ torch.ones(4, 4)).permute(0, 3, 1, 2)
+
+    records, graph = walk(contracted)
+    assert records["matmul"].rule == "matmul" and frozen(graph, a_ids(graph))

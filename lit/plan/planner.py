@@ -136,6 +136,10 @@ class Planner:
             names = [k for k, v in vars(module).items() if type(v) is int and v == len(part) and not k.startswith("_")]
             if len(names) == 1:
                 found.setdefault(owner, {})[names[0]] = new
+        for owner, attribute, ids in self.graph.sized_attributes:
+            new = sum(self.graph.find(i) not in removed for i in ids)
+            if new != len(ids):
+                found.setdefault(owner, {})[attribute] = new
         return found
 
     def for_budget(self, budget: Budget, round_to: int = 1) -> PrunePlan:

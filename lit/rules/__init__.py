@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from lit.families import BATCH_NORMS, DENSE_LAYERS, INSTANCE_NORMS, LAYER_FUNCTIONS
+from lit.rules.attention import matmul, scaled_dot_product_attention
 from lit.rules.base import Rule
 from lit.rules.pointwise import (
     elementwise,
@@ -93,6 +94,8 @@ def _builtin_table() -> RuleTable:
         *[(fn, reshape) for fn in (torch.flatten, torch.reshape, torch.squeeze, torch.unsqueeze)],
         (torch.permute, permute), (torch.transpose, transpose), (torch.swapaxes, transpose), (torch.movedim, movedim),
         (torch.mean, reduction), (torch.sum, reduction), (torch.amax, reduction),
+        (operator.matmul, matmul), (torch.matmul, matmul), (torch.bmm, matmul),
+        (F.scaled_dot_product_attention, scaled_dot_product_attention),
         (F.batch_norm, batch_norm_function),
         *[(fn, layer_function) for fn in LAYER_FUNCTIONS],
         (F.layer_norm, keep_norm), (F.group_norm, group_norm), (F.normalize, keep_norm),
@@ -108,7 +111,7 @@ def _builtin_table() -> RuleTable:
         (("mean", "sum", "amax"), reduction),
         (("split", "chunk", "unbind", "tensor_split"), split),
         (("permute",), permute), (("transpose", "swapaxes"), transpose), (("movedim",), movedim),
-        (("softmax", "log_softmax"), softmax_function),
+        (("softmax", "log_softmax"), softmax_function), (("matmul", "bmm"), matmul),
     ]
     for op, rule in entries:
         table.register(op, rule)

@@ -9,7 +9,7 @@ from torch import fx
 
 from lit.graph.channels import Channels
 from lit.graph.kinds import PIECES
-from lit.graph.tracing import node_arg
+from lit.graph.tracing import node_arg, source_module
 from lit.rules.base import norm_dim, one_tensor_call
 
 if TYPE_CHECKING:
@@ -90,14 +90,67 @@ def reshape(b: Builder, node: fx.Node) -> Channels | None:
     if chans is None or before is None or after is None or len(after) < 1:
         return b.keep(node, f"{node.name}: reshape not understood")
     mapped = _reshaped_ids(before, after, chans)
-    if mapped is None:
-        return b.keep(node, f"{node.name}: reshape over channels")
-    ids, out_dim = mapped
     sizes = _literal_sizes(node)
+    if mapped is None:
+        return _split_channels(b, node, before, after, chans, sizes)
+    ids, out_dim = mapped
     if sizes is not None and out_dim < len(sizes) and isinstance(sizes[out_dim], int) and sizes[out_dim] != -1 \
             and len(chans.ids) > 1:
-        return b.keep(node, f"{node.name}: reshape to a literal channel count")
+        sized_by = _size_attribute(b, node, sizes[out_dim]) if len(ids) == sizes[out_dim] else None
+        if sized_by is None:
+            return b.keep(node, f"{node.name}: reshape to a literal channel count")
+        b.graph.sized_attributes.append((*sized_by, ids))
     return Channels(ids, out_dim)
+
+
+def _split_channels(b: Builder, node: fx.Node, before: tuple, after: tuple, chans: Channels, sizes) -> Channels | None:
+    """A view that splits the channel dim into several (C -> (H, D): attention heads; 3C -> (3, H, D): fused q, k, v).
+
+    The one output dim whose size the forward leaves to the tensor (written -1, or computed) carries the
+    channels: every channel with the same coordinate there is tied into one class (a head is removed whole),
+    and the dims written as literal numbers (the head size) never change. Anything else: keep."""
+    d = chans.dim
+    start = next((s for s in range(1, len(after)) if math.prod(after[:s]) == math.prod(before[:d])), None)
+    end = None if start is None else next((e for e in range(start + 2, len(after) + 1)
+                                           if math.prod(after[start:e]) == before[d]), None)
+    if end is None or sizes is None or len(sizes) != len(after) or math.prod(after[end:]) != math.prod(before[d + 1:]):
+        return b.keep(node, f"{node.name}: reshape over channels")
+    free = [j for j in range(start, end) if isinstance(sizes[j], fx.Node) or sizes[j] == -1]
+    sized_by = None
+    if not free:  # every size written as a number: the outermost that is one attribute of the module (num_heads)
+        written = list(sizes[start:end])
+        backed = [(j, found) for j in range(start, end) if written.count(sizes[j]) == 1
+                  and (found := _size_attribute(b, node, sizes[j])) is not None]  # (3, 3, 64): which is num_heads?
+        free, sized_by = ([backed[0][0]], backed[0][1]) if backed else ([], None)
+    if len(free) != 1 or not all(isinstance(sizes[j], int) for j in range(start, end) if j != free[0]):
+        return b.keep(node, f"{node.name}: reshape splits the channels into literal sizes")
+    carrier = free[0]
+    inner, width = math.prod(after[carrier + 1:end]), after[carrier]
+    groups: dict[int, list[int]] = {}
+    for i, channel in enumerate(chans.ids):
+        groups.setdefault((i // inner) % width, []).append(channel)
+    for members in groups.values():
+        b.graph.tie([members[0]] * (len(members) - 1), members[1:])
+    heads = [groups[k][0] for k in range(width)]
+    if sized_by is not None:
+        b.graph.sized_attributes.append((*sized_by, heads))
+    return Channels(heads, carrier)
+
+
+def _size_attribute(b: Builder, node: fx.Node, value) -> tuple[str, str] | None:
+    """The module whose forward() ``node`` is in, and its one int attribute equal to ``value`` (timm's
+    ``self.num_heads``, ``self.attn_dim``): the size a reshape was written with, which the plan then sets to
+    the kept count. None when the value is no such attribute, or several (which one is it?)."""
+    stack = node.meta.get("nn_module_stack") or {}
+    if not stack or type(value) is not int or value < 2:
+        return None
+    owner = list(stack.values())[-1][0]
+    try:
+        module = source_module(b.gm, owner)
+    except AttributeError:
+        return None
+    names = [k for k, v in vars(module).items() if type(v) is int and v == value and not k.startswith("_")]
+    return (owner, names[0]) if len(names) == 1 else None
 
 
 def _literal_sizes(node: fx.Node):
