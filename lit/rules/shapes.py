@@ -94,6 +94,9 @@ def reshape(b: Builder, node: fx.Node) -> Channels | None:
     if mapped is None:
         return _split_channels(b, node, before, after, chans, sizes)
     ids, out_dim = mapped
+    if sizes is not None and out_dim < len(sizes) and isinstance(sizes[out_dim], fx.Node) \
+            and not _follows(sizes[out_dim], x) and len(chans.ids) > 1:
+        return b.keep(node, f"{node.name}: reshape to the channel count of another tensor")
     if sizes is not None and out_dim < len(sizes) and isinstance(sizes[out_dim], int) and sizes[out_dim] != -1 \
             and len(chans.ids) > 1:
         sized_by = _size_attribute(b, node, sizes[out_dim]) if len(ids) == sizes[out_dim] else None
@@ -103,19 +106,47 @@ def reshape(b: Builder, node: fx.Node) -> Channels | None:
     return Channels(ids, out_dim)
 
 
+_SHAPE_ARITHMETIC = ("add", "sub", "mul", "floordiv", "truediv", "getitem", "neg")
+
+
+def _follows(size: fx.Node, x: fx.Node) -> bool:
+    """Whether a size computed in forward() reads only ``x``'s own shape (``C = x.shape[1]``, ``x.size(-1) // 8``):
+    then it follows ``x`` when channels go. A size read from another tensor's shape (the block's input, in
+    ``(v @ attn).view(B, C, H, W)``) would not."""
+    def sources(n) -> set | None:
+        if not isinstance(n, fx.Node):
+            return set()
+        if n.op == "call_function" and n.target is getattr and len(n.args) > 1 and n.args[1] == "shape":
+            return {n.args[0]}
+        if n.op == "call_method" and n.target == "size":
+            return {n.args[0]}
+        if n.op == "call_function" and getattr(n.target, "__name__", "") in _SHAPE_ARITHMETIC:
+            found: set = set()
+            for arg in n.args:
+                more = sources(arg)
+                if more is None:
+                    return None
+                found |= more
+            return found
+        return None
+
+    found = sources(size)
+    return found is not None and found <= {x}
+
+
 def _split_channels(b: Builder, node: fx.Node, before: tuple, after: tuple, chans: Channels, sizes) -> Channels | None:
     """A view that splits the channel dim into several (C -> (H, D): attention heads; 3C -> (3, H, D): fused q, k, v).
 
     The one output dim whose size the forward leaves to the tensor (written -1, or computed) carries the
     channels: every channel with the same coordinate there is tied into one class (a head is removed whole),
     and the dims written as literal numbers (the head size) never change. Anything else: keep."""
-    d = chans.dim
+    d, x = chans.dim, node.args[0]
     start = next((s for s in range(1, len(after)) if math.prod(after[:s]) == math.prod(before[:d])), None)
     end = None if start is None else next((e for e in range(start + 2, len(after) + 1)
                                            if math.prod(after[start:e]) == before[d]), None)
     if end is None or sizes is None or len(sizes) != len(after) or math.prod(after[end:]) != math.prod(before[d + 1:]):
         return b.keep(node, f"{node.name}: reshape over channels")
-    free = [j for j in range(start, end) if isinstance(sizes[j], fx.Node) or sizes[j] == -1]
+    free = [j for j in range(start, end) if (isinstance(sizes[j], fx.Node) and _follows(sizes[j], x)) or sizes[j] == -1]
     sized_by = None
     if not free:  # every size written as a number: the outermost that is one attribute of the module (num_heads)
         written = list(sizes[start:end])
