@@ -186,3 +186,46 @@ def test_hugging_face_attention_heads_go_whole(arch):
     assert result.params_before - result.params_after == len(outputs) * 16 * (3 * 33 + 32)  # q, k, v rows; o columns
     with torch.no_grad():
         assert torch.allclose(result.model(**example)[0], model(**example)[0], atol=1e-5)
+
+
+class Recurrent(nn.Module):
+    def __init__(self, cls=nn.LSTM, bidirectional=False):
+        super().__init__()
+        self.rnn = cls(8, 16, batch_first=True, bidirectional=bidirectional)
+        self.out = nn.Linear(32 if bidirectional else 16, 4)
+
+    def forward(self, x):
+        return self.out(self.rnn(x)[0])
+
+
+@pytest.mark.parametrize("cls, bidirectional", [(nn.LSTM, False), (nn.GRU, False), (nn.LSTM, True)])
+def test_recurrent_units_go_when_neither_the_next_layer_nor_their_own_gates_read_them(cls, bidirectional):
+    torch.manual_seed(0)
+    model = Recurrent(cls, bidirectional).eval()
+    directions = 2 if bidirectional else 1
+    with torch.no_grad():
+        for d in range(directions):
+            model.out.weight[:, d * 16:d * 16 + 6] = 0  # units 0-5 of each direction: the next layer ignores them
+        for name, weight in model.rnn.named_parameters():
+            if name.startswith("weight_hh"):
+                weight[:, :4] = 0  # units 0-3 are not read by the recurrence either; 4 and 5 still are
+    x = torch.randn(2, 6, 8)
+    result = lit.prune(model, x, threshold=1e-6)
+    assert result.model.rnn.hidden_size == 12 and result.model.out.in_features == 12 * directions
+    with torch.no_grad():
+        assert torch.allclose(result.model(x), model(x), atol=1e-5)
+
+
+def test_a_recurrent_unit_read_through_the_final_state_is_kept():
+    class FinalState(Recurrent):
+        def forward(self, x):
+            output, (state, _) = self.rnn(x)
+            return self.out(output) + state[-1].unsqueeze(1).sum(-1, keepdim=True)
+
+    torch.manual_seed(0)
+    model = FinalState().eval()
+    with torch.no_grad():
+        model.out.weight[:, :4] = 0
+        model.rnn.weight_hh_l0[:, :4] = 0
+    result = lit.prune(model, torch.randn(2, 6, 8), threshold=1e-6)
+    assert result.model.rnn.hidden_size == 16

@@ -15,6 +15,9 @@ one line in ``KINDS``; a rule (``lit.rules``) decides which modules are of which
   PReLU, a learned per-channel scale).
 - ``group_norm``: per channel, and the channel count of each group: removed in whole groups only
   (the channel graph ties a group's channels into one class), ``num_groups`` follows.
+- ``recurrent``: an LSTM or GRU of one layer: its inputs are the input features, then its own hidden units
+  (the recurrent columns: a unit goes only when nobody reads it, its own gates included), its outputs the
+  hidden units of each direction; a unit's rows go in every gate.
 - ``pieces``: no tensors, but bounds: a split or slice along the channels (ONNX Split/Slice) whose
   sizes follow the channels each piece keeps.
 """
@@ -252,6 +255,79 @@ class GroupNormKind(PerChannel):
         module.num_groups = len(rows) // size
 
 
+class Recurrent(LayerKind):
+    """nn.LSTM / nn.GRU with num_layers=1 (either direction count, no projection). Positions: inputs are the
+    ``input_size`` features, then each direction's hidden units (what the recurrent weights read); outputs are
+    each direction's hidden units. Every direction keeps the same count (the channel graph says so)."""
+
+    name = "recurrent"
+    reads_channels = True
+    conv_or_linear = False
+
+    @staticmethod
+    def _suffixes(module) -> list[str]:
+        return ["_l0", "_l0_reverse"] if module.bidirectional else ["_l0"]
+
+    @staticmethod
+    def _gates(module) -> int:
+        return module.weight_ih_l0.shape[0] // module.hidden_size
+
+    def widths(self, module):
+        hidden = module.hidden_size * len(self._suffixes(module))
+        return module.input_size + hidden, hidden
+
+    def _combined(self, module) -> torch.Tensor:
+        """Every gate row of every direction against every input position (zero where a direction's recurrent
+        weights do not read the other direction's units)."""
+        size, suffixes = module.hidden_size, self._suffixes(module)
+        blocks = []
+        for d, suffix in enumerate(suffixes):
+            recurrent = torch.zeros(getattr(module, "weight_hh" + suffix).shape[0], size * len(suffixes))
+            recurrent[:, d * size:(d + 1) * size] = getattr(module, "weight_hh" + suffix).detach()
+            blocks.append(torch.cat([getattr(module, "weight_ih" + suffix).detach(), recurrent], 1))
+        return torch.cat(blocks)
+
+    def slice(self, module, rows, cols):
+        size, suffixes, gates = module.hidden_size, self._suffixes(module), self._gates(module)
+        features = [c for c in cols if c < module.input_size]
+        for d, suffix in enumerate(suffixes):
+            units = [r - d * size for r in rows if d * size <= r < (d + 1) * size]
+            gate_rows = [g * size + u for g in range(gates) for u in units]
+            for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
+                tensor = getattr(module, kind + suffix, None)
+                if tensor is None:
+                    continue
+                index = [(0, gate_rows)]
+                if kind == "weight_ih":
+                    index.append((1, features))
+                elif kind == "weight_hh":
+                    index.append((1, units))
+                setattr(module, kind + suffix, _parameter(tensor, *index))
+        module.hidden_size = len(rows) // len(suffixes)
+        module.input_size = len(features)
+        module._init_flat_weights()  # the parameter list the RNN kernel reads
+
+    def zero_inputs(self, module, positions):
+        size = module.hidden_size
+        with torch.no_grad():
+            for d, suffix in enumerate(self._suffixes(module)):
+                features = [p for p in positions if p < module.input_size]
+                own = [p - module.input_size - d * size for p in positions
+                       if 0 <= p - module.input_size - d * size < size]
+                getattr(module, "weight_ih" + suffix).index_fill_(1, _long(features), 0.0)
+                getattr(module, "weight_hh" + suffix).index_fill_(1, _long(own), 0.0)
+
+    def patches(self, module):
+        """A.4 per (unit, input position): the unit's gate rows are its patch, as a kernel is a filter's."""
+        directions, gates, size = len(self._suffixes(module)), self._gates(module), module.hidden_size
+        combined = self._combined(module)  # (directions * gates * size, inputs), gate-major per direction
+        per_unit = combined.reshape(directions, gates, size, -1).permute(0, 2, 3, 1).reshape(directions * size, -1, gates)
+        return patch_activation(per_unit, "conv", 1)[0]
+
+    def entries(self, module, producers):
+        return []  # several tensors per position: sparsity training does not drive recurrent units
+
+
 class Pieces(LayerKind):
     """A module that cuts its input's channels into contiguous pieces (``module.pieces``: (start, stop)
     per output): its inputs are every channel, its outputs the channels the pieces hold, in order.
@@ -278,8 +354,9 @@ class Pieces(LayerKind):
 
 
 DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, PIECES = Dense(), Grouped(), Depthwise(), PerChannel(), Pieces()
-GROUP_NORM = GroupNormKind()
-KINDS: dict[str, LayerKind] = {kind.name: kind for kind in (DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, GROUP_NORM, PIECES)}
+GROUP_NORM, RECURRENT = GroupNormKind(), Recurrent()
+KINDS: dict[str, LayerKind] = {kind.name: kind for kind in (DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, GROUP_NORM,
+                                                            RECURRENT, PIECES)}
 
 
 def kind_named(name: str) -> LayerKind:

@@ -37,9 +37,28 @@ from lit.rules.pointwise import (
     spatial,
     spatial_module,
 )
-from lit.rules.shapes import concat, flatten_module, getitem, movedim, permute, reduction, reshape, split, transpose
+from lit.rules.shapes import (
+    concat,
+    flatten_module,
+    getitem,
+    movedim,
+    permute,
+    pixel_shuffle,
+    pixel_shuffle_module,
+    reduction,
+    reshape,
+    split,
+    transpose,
+)
 from lit.rules.table import RuleTable
-from lit.rules.weighted import batch_norm_function, dense_module, group_norm, layer_function, per_channel_module
+from lit.rules.weighted import (
+    batch_norm_function,
+    dense_module,
+    group_norm,
+    layer_function,
+    per_channel_module,
+    recurrent_module,
+)
 
 __all__ = [
     "RULES", "Rule", "RuleTable", "register_rule",
@@ -84,11 +103,13 @@ def _builtin_table() -> RuleTable:
         *[(cls, per_channel_module) for cls in _PER_CHANNEL_MODULES],
         *[(cls, dense_module) for cls in DENSE_LAYERS],
         (nn.Softmax, softmax_module), (nn.LogSoftmax, softmax_module), (nn.Flatten, flatten_module),
-        (nn.LayerNorm, keep_norm), (nn.GroupNorm, group_norm),
+        (nn.PixelShuffle, pixel_shuffle_module), (nn.PixelUnshuffle, pixel_shuffle_module),
+        (nn.LayerNorm, keep_norm), (nn.GroupNorm, group_norm), (nn.LSTM, recurrent_module), (nn.GRU, recurrent_module),
         *[(fn, elementwise) for fn in _POINTWISE_FUNCTIONS],
         *[(fn, spatial) for fn in _SPATIAL_FUNCTIONS],
         (getattr, metadata), (operator.getitem, getitem), (F.pad, pad),
         (F.softmax, softmax_function), (F.log_softmax, softmax_function), (torch.softmax, softmax_function),
+        (F.pixel_shuffle, pixel_shuffle), (F.pixel_unshuffle, pixel_shuffle),  # torch.pixel_shuffle is the same
         (torch.cat, concat), (torch.concat, concat), (torch.concatenate, concat),
         *[(fn, split) for fn in (torch.split, torch.chunk, torch.unbind, torch.tensor_split)],
         *[(fn, reshape) for fn in (torch.flatten, torch.reshape, torch.squeeze, torch.unsqueeze)],

@@ -325,6 +325,31 @@ def getitem(b: Builder, node: fx.Node) -> Channels | None:
     return b.keep(node, f"{node.name}: indexing not understood")
 
 
+def pixel_shuffle(b: Builder, node: fx.Node) -> Channels | None:
+    """pixel_shuffle(x, r): output channel k is input channels k*r*r .. k*r*r + r*r - 1 moved into space, so
+    those r*r are tied into one class; pixel_unshuffle: each input channel becomes r*r output channels. The
+    module forms (nn.PixelShuffle) and the functions alike; channels off dim 1: keep."""
+    x = node.args[0] if node.args else None
+    chans, before, after = b.chans.get(x), b.shape(x), b.shape(node)
+    if chans is None or chans.dim != 1 or before is None or after is None or len(before) < 4 or len(after) != len(before):
+        return b.keep(node, f"{node.name}: pixel shuffle not understood")
+    if after[1] < before[1]:  # shuffle: r*r inputs per output
+        block = before[1] // after[1]
+        groups = [chans.ids[k * block:(k + 1) * block] for k in range(after[1])]
+        for group in groups:
+            b.graph.tie([group[0]] * (block - 1), group[1:])
+        return Channels([group[0] for group in groups], 1)
+    block = after[1] // before[1]
+    return Channels([i for i in chans.ids for _ in range(block)], 1)
+
+
+def pixel_shuffle_module(b: Builder, node: fx.Node) -> Channels | None:
+    """nn.PixelShuffle / nn.PixelUnshuffle: as the functions."""
+    if not one_tensor_call(b, node):
+        return b.keep(node, f"{node.target}: called with unusual arguments")
+    return pixel_shuffle(b, node)
+
+
 def flatten_module(b: Builder, node: fx.Node) -> Channels | None:
     """nn.Flatten: as reshape."""
     if not one_tensor_call(b, node):

@@ -3,6 +3,7 @@ of channels) and per-channel modules (BatchNorm, InstanceNorm, PReLU), as module
 F.batch_norm on a module's own tensors. Each records its module with a layer kind (``lit.graph.kinds``)."""
 from __future__ import annotations
 
+import operator
 from typing import TYPE_CHECKING
 
 import torch.nn.functional as F
@@ -10,7 +11,7 @@ from torch import fx, nn
 
 from lit.formats.weighted_layers import module_layout
 from lit.graph.channels import Channels
-from lit.graph.kinds import DENSE, DEPTHWISE, GROUP_NORM, GROUPED, PER_CHANNEL
+from lit.graph.kinds import DENSE, DEPTHWISE, GROUP_NORM, GROUPED, PER_CHANNEL, RECURRENT
 from lit.graph.tracing import batch_norm_owner, layer_owner, node_arg, param_owner
 from lit.rules.base import one_tensor_call
 from lit.rules.pointwise import keep_norm
@@ -67,6 +68,34 @@ def group_norm(b: Builder, node: fx.Node) -> Channels | None:
         b.graph.tie([group[0]] * (size - 1), group[1:])
     b.record(owner, GROUP_NORM, chans.ids, chans.ids)
     return _claimed(b, node, owner, chans) if node.op != "call_module" else chans
+
+
+def recurrent_module(b: Builder, node: fx.Node) -> Channels | None:
+    """nn.LSTM / nn.GRU of one layer, called on its input alone, whose sequence output (``[0]``) is all that is
+    read: a hidden unit is one class in every direction (each keeps the same count), read by the next layer
+    and by the recurrent weights of its own direction. Stacked layers, an initial state, a projection, or the
+    final state read: keep."""
+    module = b.module(node.target)
+    x = node.args[0] if node.args else None
+    shape = b.shape(x)
+    users_ok = all(u.op == "call_function" and u.target is operator.getitem and u.args[1] == 0 for u in node.users)
+    if (not one_tensor_call(b, node) or module.num_layers != 1 or getattr(module, "proj_size", 0)
+            or shape is None or not users_ok):
+        return b.keep(node, f"{node.target}: {type(module).__name__} with several layers, a state or outputs "
+                            "beyond its sequence")
+    chans, dim = b.chans.get(x), len(shape) - 1
+    if chans.dim != dim or len(chans.ids) != module.input_size:
+        b.graph.freeze(chans.ids, f"{node.target}: reads a dimension that does not hold these channels")
+        chans = Channels(b.graph.fresh(module.input_size), dim)
+        b.graph.freeze(chans.ids, f"{node.target}: input channels of unknown origin")
+    directions = 2 if module.bidirectional else 1
+    out_ids = b.graph.spaces.get(node.target) or b.graph.fresh(module.hidden_size * directions)
+    b.graph.spaces[node.target] = out_ids
+    b.record(node.target, RECURRENT, chans.ids + out_ids, out_ids, dim)
+    if directions == 2:
+        b.graph.equal.append([out_ids[:module.hidden_size], out_ids[module.hidden_size:]])
+    b.parts[node] = [Channels(out_ids, dim), None]
+    return None
 
 
 def _dense(b: Builder, node: fx.Node, name: str, x: fx.Node) -> Channels | None:
