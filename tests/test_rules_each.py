@@ -51,6 +51,8 @@ def frozen(graph, ids) -> bool:
     (lambda m, a: m.bn(a), "per_channel_module"),
     (lambda m, a: F.pad(a, (1, 1, 1, 1)), "pad"),
     (lambda m, a: a.mean((2, 3), keepdim=True), "reduction"),
+    (lambda m, a: torch.stack([a, m.c(a)], 1).sum(1), "stack"),  # SKNet's branches
+    (lambda m, a: F.pixel_unshuffle(F.pixel_shuffle(a, 2), 2), "pixel_shuffle"),
 ])
 def test_ops_that_keep_each_channel_pass_its_id(op, rule):
     records, graph = walk(op)

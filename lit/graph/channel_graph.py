@@ -121,7 +121,7 @@ class Builder:
                 rule = getattr(found, "__name__", "rule") if found is not None else "keep"
                 self.recorded_now = []
                 chans = found(self, node) if found is not None else self.keep(node, f"{what} is not understood")
-                if found is not None and not getattr(found, "__module__", "").startswith("lit."):
+                if found is not None and not (getattr(found, "__module__", None) or "").startswith("lit."):
                     self._check_contract(node, rule, chans)
             if chans is not None:
                 self.chans[node] = chans

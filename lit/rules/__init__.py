@@ -48,6 +48,7 @@ from lit.rules.shapes import (
     reduction,
     reshape,
     split,
+    stack,
     transpose,
 )
 from lit.rules.table import RuleTable
@@ -110,7 +111,7 @@ def _builtin_table() -> RuleTable:
         (getattr, metadata), (operator.getitem, getitem), (F.pad, pad),
         (F.softmax, softmax_function), (F.log_softmax, softmax_function), (torch.softmax, softmax_function),
         (F.pixel_shuffle, pixel_shuffle), (F.pixel_unshuffle, pixel_shuffle),  # torch.pixel_shuffle is the same
-        (torch.cat, concat), (torch.concat, concat), (torch.concatenate, concat),
+        (torch.cat, concat), (torch.stack, stack), (torch.concat, concat), (torch.concatenate, concat),
         *[(fn, split) for fn in (torch.split, torch.chunk, torch.unbind, torch.tensor_split)],
         *[(fn, reshape) for fn in (torch.flatten, torch.reshape, torch.squeeze, torch.unsqueeze)],
         (torch.permute, permute), (torch.transpose, transpose), (torch.swapaxes, transpose), (torch.movedim, movedim),

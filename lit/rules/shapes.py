@@ -233,6 +233,24 @@ def concat(b: Builder, node: fx.Node) -> Channels | None:
     return parts[0]
 
 
+def stack(b: Builder, node: fx.Node) -> Channels | None:
+    """stack along a new dim: channel c of every part lands in channel c (the parts are tied), which moves one
+    dim on when the new dim is before it."""
+    tensors = node_arg(node, 0, "tensors")
+    dim = node_arg(node, 1, "dim", 0)
+    out = b.shape(node)
+    if (not isinstance(tensors, (list, tuple)) or not tensors or not isinstance(dim, int) or out is None
+            or any(t not in b.chans for t in tensors)):
+        return b.keep(node, f"{node.name}: stack not understood")
+    parts = [b.chans[t] for t in tensors]
+    if any(p.dim != parts[0].dim or len(p.ids) != len(parts[0].ids) for p in parts):
+        return b.keep(node, f"{node.name}: stack of tensors with different channels")
+    for part in parts[1:]:
+        b.graph.tie(parts[0].ids, part.ids)
+    new_dim = norm_dim(dim, len(out))
+    return Channels(parts[0].ids, parts[0].dim + (new_dim <= parts[0].dim))
+
+
 def split(b: Builder, node: fx.Node) -> Channels | None:
     """split/chunk/unbind/tensor_split along another dim: every part carries the channels. Along them,
     ``chunk(n)`` / ``tensor_split(x, n)`` into equal parts: each part its own channels, all keeping the
