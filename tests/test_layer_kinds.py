@@ -184,8 +184,11 @@ def test_hugging_face_attention_heads_go_whole(arch):
             projection.weight[:, :16] = 0  # heads 0 and 1 of 4 (head size 8) in every layer
     result = lit.prune(model, example, threshold=1e-6)
     assert result.params_before - result.params_after == len(outputs) * 16 * (3 * 33 + 32)  # q, k, v rows; o columns
+    reloaded = lit.apply_plan(type(model)(model.config), result.plan.to_json())  # how docs/layer-kinds.md reloads it
+    reloaded.load_state_dict(result.model.state_dict(), strict=True)
     with torch.no_grad():
         assert torch.allclose(result.model(**example)[0], model(**example)[0], atol=1e-5)
+        assert torch.allclose(reloaded.eval()(**example)[0], model(**example)[0], atol=1e-5)
 
 
 class Recurrent(nn.Module):
