@@ -1,5 +1,5 @@
 """Shared by the benchmarks: the default SHG with trained-looking statistics, planted dead channels.
-Paired timing is lit.cost.timing.paired; timing sessions are lit.onnx.io.ort_session(..., optimize, threads)."""
+Timing is lit.cost.timing.blocked (alternating blocks of back-to-back runs, a named regime); timing sessions are lit.onnx.io.ort_session(..., optimize, threads)."""
 from __future__ import annotations
 
 import torch

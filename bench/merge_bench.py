@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from lit.apply.batchnorm_merge import merge_batchnorm
-from lit.cost.timing import paired
+from lit.cost.timing import blocked
 from lit.models.hourglass import DEFAULT_INPUT_SHAPE
 from lit.onnx.io import export, ort_session, parity_check
 
@@ -57,7 +57,7 @@ def main() -> None:
     print(f"merged vs unmerged fp32 error: {rel:.2e} of the largest output")
 
     with torch.no_grad():
-        eager = paired({"unmerged": lambda: model(x), "merged": lambda: merged(x)}, args.repeats)
+        eager = blocked({"unmerged": lambda: model(x), "merged": lambda: merged(x)}, args.repeats)
     print(f"PyTorch eager ({args.threads} threads): unmerged {eager['unmerged'] * 1e3:.1f} ms, "
           f"merged {eager['merged'] * 1e3:.1f} ms, speedup {eager['unmerged'] / eager['merged']:.2f}x")
 
@@ -72,7 +72,7 @@ def main() -> None:
             "unmerged, ORT opt on": ort_session(unmerged_onnx, optimize=True, threads=args.threads),
             "merged, ORT opt on": ort_session(merged_onnx, optimize=True, threads=args.threads),
         }
-        ort_times = paired({k: (lambda s=s: s.run(None, feed)) for k, s in sessions.items()}, args.repeats)
+        ort_times = blocked({k: (lambda s=s: s.run(None, feed)) for k, s in sessions.items()}, args.repeats)
     base = ort_times["unmerged, ORT opt off"]
     for name, t in ort_times.items():
         print(f"ONNX Runtime {name:22}: {t * 1e3:7.1f} ms   speedup vs unmerged/off {base / t:.2f}x")

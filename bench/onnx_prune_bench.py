@@ -14,7 +14,7 @@ both at `lit prune`'s default round-to 8 (the channels given back are zero ones:
 Columns: weights and conv/linear output channels before -> after, prune time (import, plan,
 write-back, both proofs), the largest output change against the input file in ONNX Runtime (at the
 values the proofs compare), and ONNX Runtime latency before/after (all optimizations on, 2
-threads, paired in one process: a ratio, measured with the machine otherwise idle).
+threads, in alternating blocks in one process, hot: a ratio, measured with the machine otherwise idle).
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from lit.cost.timing import paired  # noqa: E402
+from lit.cost.timing import blocked  # noqa: E402
 from lit.onnx.io import ort_session  # noqa: E402
 from lit.onnx.prune_file import onnx_input_shape, prune_onnx, weight_count  # noqa: E402
 
@@ -115,7 +115,7 @@ def main() -> None:
             done = prune_onnx(proto, shape, threshold, round_to=8)  # lit prune's default
             seconds = time.perf_counter() - start
             shape = onnx_input_shape(proto, shape)
-            times = paired({"before": latency(proto, shape),
+            times = blocked({"before": latency(proto, shape),
                             "after": latency(done.proto, shape)}, args.repeats)
             w0, w1, c0, c1 = weight_count(proto), weight_count(done.proto), channels(proto), channels(done.proto)
             print(f"| {name} | {source} | {w0:,} -> {w1:,} ({1 - w1 / w0:.0%} fewer) | {c0:,} -> {c1:,} | "

@@ -97,7 +97,7 @@ def float64_change(model, pruned, x) -> float:
 
 def latency(name: str) -> str:
     """Paired ORT latency of the planted and pruned model, both exported as ``lit export`` writes them."""
-    from lit.cost.timing import paired
+    from lit.cost.timing import blocked
     from lit.onnx.runtime import ort_session
 
     model = yolo_models.build(name)
@@ -112,7 +112,7 @@ def latency(name: str) -> str:
             export_deployed(m, x, path)
         sessions = [ort_session(p, optimize=True, threads=2) for p in paths]
         feed = {sessions[0].get_inputs()[0].name: x.numpy()}
-        times = paired({"original": lambda: sessions[0].run(None, feed),
+        times = blocked({"original": lambda: sessions[0].run(None, feed),
                         "pruned": lambda: sessions[1].run(None, feed)}, repeats=20)
     before, after = times["original"], times["pruned"]
     macs = 1 - result.macs_after / result.macs_before

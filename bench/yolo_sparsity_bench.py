@@ -8,7 +8,7 @@ best.pt (Ultralytics' EMA copy) pruned by ``lit prune`` at exact zeros.
 
 Prints per model: mAP50 on the validation images of the dense run, of the LIT run, and of its pruned file
 (Ultralytics' own val), MACs, the prune's output change, and ONNX Runtime latency of dense vs pruned (both
-exported as ``lit export`` writes them (BatchNorm merged, folding on), all optimizations, 2 threads, paired in one process). CPU only;
+exported as ``lit export`` writes them (BatchNorm merged, folding on), all optimizations, 2 threads, alternating blocks in one process, hot). CPU only;
 run it on an otherwise idle machine.
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 import yolo_models  # noqa: E402
 
 import lit  # noqa: E402
-from lit.cost.timing import paired  # noqa: E402
+from lit.cost.timing import blocked  # noqa: E402
 from lit.formats.checkpoint import save  # noqa: E402
 from lit.onnx.io import export_deployed  # noqa: E402
 from lit.onnx.runtime import ort_session  # noqa: E402
@@ -58,7 +58,7 @@ def latency(dense: Path, slim: Path, imgsz: int, folder: Path) -> tuple[float, f
         paths.append(path)
     sessions = [ort_session(p, optimize=True, threads=2) for p in paths]
     feed = {sessions[0].get_inputs()[0].name: x.numpy()}
-    times = paired({"dense": lambda: sessions[0].run(None, feed), "slim": lambda: sessions[1].run(None, feed)}, 30)
+    times = blocked({"dense": lambda: sessions[0].run(None, feed), "slim": lambda: sessions[1].run(None, feed)}, 30)
     return times["dense"], times["slim"]
 
 

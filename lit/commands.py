@@ -379,10 +379,9 @@ def run_inspect(args) -> int:
     if plan is not None:
         print(prune_view_line(plan, args.thresh))
     if cost is not None and cost.time is not None:
-        print(f"ONNX Runtime, the model as `lit export` deploys it (BatchNorm merged): {cost.time.total_ms:.2f} ms "
-              f"per run at input {list(cost.input_shape)} with graph optimizations up to 'extended' (per-layer "
-              f"times), {cost.time.deployed_ms:.2f} ms with all of them; "
-              f"{cost.time.threads} thread(s), {cost.time.machine}")
+        print(f"ONNX Runtime, the model as `lit export` deploys it (BatchNorm merged), input {list(cost.input_shape)}: "
+              f"{cost.time.total_ms:.2f} ms per run profiled with graph optimizations up to 'extended' (the per-layer "
+              f"times); with all of them {cost.time.deployed_line()}")
     if cost is not None and cost.ceiling is not None:
         print(cost.ceiling.sentence())
     if json_path:

@@ -27,11 +27,11 @@ def _ask_for_time(label: str) -> None:
 def _time_caption(profile: TimeProfile, what: str) -> None:
     st.caption(f"ONNX Runtime time of {what}, exported as it is deployed (`lit export`: BatchNorm merged): "
                f"{profile.total_ms:.2f} ms per run at the example input, mean of "
-               f"{profile.runs} profiled runs on {profile.machine}, {profile.threads} thread(s), graph optimizations "
+               f"{profile.runs} profiled runs on {profile.machine}, {profile.threads} thread(s), spinning on, graph optimizations "
                "up to 'extended' (BatchNorm and activations fused into the convolutions, each layer's node keeps "
                "its name). ORT % is of that run; the rest is pooling, adds, resizes and time outside kernels. "
                f"With every optimization (the NCHWc layout pass, which renames the nodes it rewrites, so its time "
-               f"cannot be attributed per layer) the whole run takes {profile.deployed_ms:.2f} ms."
+               f"cannot be attributed per layer) the whole run takes {profile.deployed_line()}."
                + (f" {len(profile.unmapped)} layer nodes could not be named." if profile.unmapped else ""))
 
 
@@ -119,10 +119,13 @@ def prune_section(opened: data.OpenedModel, preview: data.PrunePreview) -> None:
     st.markdown("**Cost per layer, before and after** (sort by *MACs saved %*)")
     table(rows, key="prune_costs")
     if before_time and after_time:
-        st.caption(f"whole run, every ORT optimization on: {before_time.deployed_ms:.2f} ms before, "
-                   f"{after_time.deployed_ms:.2f} ms after ({before_time.deployed_ms / after_time.deployed_ms:.2f}x); "
-                   f"at the profiled level {before_time.total_ms:.2f} -> {after_time.total_ms:.2f} ms; same machine "
-                   "and settings")
+        st.caption(f"whole run, every ORT optimization on, hot: {before_time.deployed_ms:.2f} ms before, "
+                   f"{after_time.deployed_ms:.2f} ms after ({before_time.deployed_ms / after_time.deployed_ms:.2f}x)"
+                   + (f"; nospin {before_time.deployed_nospin_ms:.2f} -> {after_time.deployed_nospin_ms:.2f} ms "
+                      f"({before_time.deployed_nospin_ms / after_time.deployed_nospin_ms:.2f}x)"
+                      if before_time.deployed_nospin_ms and after_time.deployed_nospin_ms else "")
+                   + f"; at the profiled level {before_time.total_ms:.2f} -> {after_time.total_ms:.2f} ms; "
+                   f"{after_time.timing}")
         _time_caption(after_time, "the pruned preview")
     else:
         _ask_for_time("Measure ONNX Runtime time, before and after")

@@ -65,7 +65,8 @@ def test_time_is_attributed_to_every_layer():
     profile = measure_time(CostNet().eval(), torch.randn(SHAPE), threads=1, runs=5)
     assert set(profile.per_layer) == set(HAND) and not profile.unmapped
     assert all(ms > 0 for ms in profile.per_layer.values()) and profile.kernels_ms >= sum(profile.per_layer.values())
-    assert profile.threads == 1 and "onnxruntime" in profile.machine and profile.deployed_ms > 0
+    assert profile.threads == 1 and "ONNX Runtime" in profile.machine and profile.deployed_ms > 0
+    assert profile.deployed_nospin_ms > 0 and "1 thread(s), batch 1, median of" in profile.timing
 
 
 def test_the_narrowest_network_keeps_every_operator_at_the_rounded_width():
@@ -156,17 +157,21 @@ def test_prune_preview_shows_cost_before_and_after(monkeypatch, costnet_pickle):
     assert list(table["MACs saved %"]) == [37.5, 37.5, 0.0]
 
 
-def test_timing_sessions_spin_as_deployed_and_stop_when_a_run_returns(tmp_path):
-    """Timing keeps ORT's default thread spinning (a deployment does not turn it off) and stops it after each
-    run, so that in paired timing one session's threads do not spin against the next (DEVELOPERS.md)."""
+def test_timing_sessions_run_in_the_regime_they_name(tmp_path):
+    """hot keeps ORT's default thread spinning (back-to-back inference), nospin turns it off (requests with gaps);
+    neither stops the spinning after a run (that third regime read the bundled pipeline 3.0x where hot said 4.5x)."""
     from lit.onnx.io import export_deployed
-    from lit.onnx.runtime import ort_session
+    from lit.onnx.runtime import HOT, NOSPIN, ort_session
 
     x = torch.randn(1, 3, 8, 8)
     path = tmp_path / "m.onnx"
     export_deployed(nn.Sequential(nn.Conv2d(3, 4, 3), nn.ReLU()).eval(), x, path)
-    options = ort_session(path, optimize=True, threads=2).get_session_options()
-    assert options.intra_op_num_threads == 2
-    assert options.get_session_config_entry("session.force_spinning_stop") == "1"
+    hot = ort_session(path, optimize=True, threads=2, regime=HOT).get_session_options()
+    assert hot.intra_op_num_threads == 2
+    for options in (hot, ort_session(path, optimize=True, threads=2, regime=NOSPIN).get_session_options()):
+        with pytest.raises(RuntimeError, match="force_spinning_stop"):
+            options.get_session_config_entry("session.force_spinning_stop")
     with pytest.raises(RuntimeError, match="allow_spinning"):  # not set: ORT's default, spinning on
-        options.get_session_config_entry("session.intra_op.allow_spinning")
+        hot.get_session_config_entry("session.intra_op.allow_spinning")
+    nospin = ort_session(path, optimize=True, threads=2, regime=NOSPIN).get_session_options()
+    assert nospin.get_session_config_entry("session.intra_op.allow_spinning") == "0"

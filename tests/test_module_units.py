@@ -11,7 +11,7 @@ from torch import nn
 
 from lit.apply.pruning import prune
 from lit.apply.surgery import apply_plan
-from lit.cost.timing import paired
+from lit.cost.timing import blocked
 from lit.errors import LitError
 from lit.families import BATCH_NORMS, CONVS, DENSE_LAYERS
 from lit.formats.atomic import atomic_write, atomic_write_text, check_output, derived_path
@@ -105,7 +105,7 @@ def test_paired_timing_runs_each_candidate_and_gives_each_a_time():
             sum(range(n))
         return work
 
-    times = paired({"fast": run("fast", 10), "slow": run("slow", 200_000)}, repeats=5)
+    times = blocked({"fast": run("fast", 10), "slow": run("slow", 200_000)}, repeats=5)
     assert set(times) == {"fast", "slow"} and times["slow"] > times["fast"] > 0
     assert calls["fast"] == calls["slow"] >= 5
 

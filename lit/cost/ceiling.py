@@ -1,5 +1,6 @@
 """The narrowing ceiling: how fast the model runs with every prunable channel class removed (widths rounded
-to LIT's and ONNX Runtime's blocks), timed paired against the model: what pruning widths can reach here."""
+to LIT's and ONNX Runtime's blocks), timed against the model in alternating blocks (lit.cost.timing), hot:
+what pruning widths can reach here."""
 from __future__ import annotations
 
 import tempfile
@@ -19,12 +20,13 @@ CEILING_ROUNDINGS = (1, 8, 16)  # LIT's own and ORT's CPU blocking (NCHWc 8 on A
 
 @dataclass(frozen=True)
 class NarrowingCeiling:
-    """How fast the narrowest network a prune of this model can leave runs, timed paired with the model."""
+    """How fast the narrowest network a prune of this model can leave runs, timed against the model in blocks."""
 
     model_ms: float
     narrowest_ms: float
     round_to: int  # the rounding whose narrowest network ran fastest
     macs_share: float  # its MACs, a share of the model's
+    timing: str = ""  # how both were timed (lit.cost.timing.Timing.describe)
 
     @property
     def speedup(self) -> float:
@@ -33,8 +35,8 @@ class NarrowingCeiling:
     def sentence(self) -> str:
         return (f"Narrowing ceiling: with every prunable channel removed (widths rounded up to {self.round_to}, "
                 f"{self.macs_share:.1%} of the MACs) it runs {self.narrowest_ms:.2f} ms against {self.model_ms:.2f} ms, "
-                f"{self.speedup:.1f}x (paired): about as fast as narrowing its widths can make it on this machine; "
-                "past that, only removing operators helps")
+                f"{self.speedup:.1f}x ({self.timing}): about as fast as narrowing its widths can make it on this "
+                "machine; past that, only removing operators helps")
 
 
 def _narrowest_plans(model: nn.Module, example: torch.Tensor,
@@ -60,12 +62,13 @@ def narrowest(model: nn.Module, example: torch.Tensor, round_to: int = 1) -> nn.
 
 def narrowing_ceiling(model: nn.Module, example: torch.Tensor, threads: int | None = None,
                       repeats: int = 100) -> NarrowingCeiling | None:
-    """The model and its narrowest networks (``CEILING_ROUNDINGS``) deployed and timed paired in ONNX Runtime:
+    """The model and its narrowest networks (``CEILING_ROUNDINGS``) deployed and timed in alternating blocks in ONNX Runtime:
     narrowing the widths cannot make the model much faster than the fastest of them, which keeps every
     operator; past it, only removing operators can. None when no narrowest network can be exported."""
     from lit.apply.surgery import apply
-    from lit.cost.timing import file_latencies
+    from lit.cost.timing import Timing, file_latencies
     from lit.errors import LitBug, LitError
+    from lit.onnx.runtime import HOT
     from lit.plan.macs import count_macs, plan_macs
 
     threads = timing_threads(threads)
@@ -85,4 +88,5 @@ def narrowing_ceiling(model: nn.Module, example: torch.Tensor, threads: int | No
         times = file_latencies(paths, example, repeats, threads)
     best = min((r for r in paths if r != "model"), key=times.get)
     share = plan_macs(gm, plans[best]) / max(1, count_macs(gm))
-    return NarrowingCeiling(times["model"] * 1e3, times[best] * 1e3, best, share)
+    timing = Timing(HOT, threads, int(example.shape[0]), repeats).describe()
+    return NarrowingCeiling(times["model"] * 1e3, times[best] * 1e3, best, share, timing)

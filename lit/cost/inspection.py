@@ -71,6 +71,8 @@ class ModelCost:
     def summary(self) -> dict:
         time = None if self.time is None else {
             "run_ms": round(self.time.total_ms, 4), "deployed_run_ms": round(self.time.deployed_ms, 4),
+            "deployed_run_ms_nospin": None if self.time.deployed_nospin_ms is None else round(self.time.deployed_nospin_ms, 4),
+            "timing": self.time.timing,
             "level": "extended", "threads": self.time.threads, "runs": self.time.runs, "machine": self.time.machine}
         ceiling = None if self.ceiling is None else {
             "model_ms": round(self.ceiling.model_ms, 4), "narrowest_ms": round(self.ceiling.narrowest_ms, 4),

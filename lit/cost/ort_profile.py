@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -31,11 +30,18 @@ class TimeProfile:
     per_layer: dict[str, float]  # module name -> ms per run (its convolution or matmul node)
     total_ms: float  # wall time per run at the "extended" level, measured around session.run
     kernels_ms: float  # every node's kernel time per run
-    deployed_ms: float  # wall time per run at ORT's full optimization, unprofiled (what deployment gets)
+    deployed_ms: float  # wall time per run at ORT's full optimization, unprofiled, hot (what deployment gets)
     threads: int
     runs: int
     machine: str  # what it was measured on, for the page to say
     unmapped: list[str] = field(default_factory=list)  # layer nodes whose module could not be named
+    deployed_nospin_ms: float | None = None  # the same with the thread pool sleeping between runs
+    timing: str = ""  # how deployed_ms was measured (lit.cost.timing.Timing.describe)
+
+    def deployed_line(self) -> str:
+        """The deployed time in both regimes and how it was measured, in one line."""
+        nospin = f", {self.deployed_nospin_ms:.2f} ms nospin" if self.deployed_nospin_ms is not None else ""
+        return f"{self.deployed_ms:.2f} ms hot{nospin} ({self.timing})"
 
 
 def with_times(costs: list[LayerCost], profile: TimeProfile) -> list[LayerCost]:
@@ -89,16 +95,14 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
     return wall, [NodeTime(name, op, ms) for (name, op), ms in nodes.items()]
 
 
-def wall_ms(path: Path, feed: dict, threads: int, runs: int, warmup: int = 5) -> float:
-    """Median wall time of a run at ORT's full optimization (the NCHWc layout pass included), profiler off
-    (the median: on a shared machine a mean is the few runs another process interrupted)."""
-    from lit.cost.timing import paired
-    from lit.onnx.runtime import ort_session
+def wall_ms(path: Path, feed: dict, threads: int, runs: int, regime=None) -> float:
+    """Median wall time of a run at ORT's full optimization (the NCHWc layout pass included), profiler off,
+    in ``regime`` (default hot), in blocks of back-to-back runs (lit.cost.timing)."""
+    from lit.cost.timing import blocked
+    from lit.onnx.runtime import HOT, ort_session
 
-    session = ort_session(path, optimize=True, threads=threads)
-    for _ in range(warmup):
-        session.run(None, feed)
-    return paired({"run": lambda: session.run(None, feed)}, runs)["run"] * 1e3
+    session = ort_session(path, optimize=True, threads=threads, regime=regime or HOT)
+    return blocked({"run": lambda: session.run(None, feed)}, runs)["run"] * 1e3
 
 
 def timing_threads(threads: int | None) -> int:
@@ -112,7 +116,9 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
     ``runs`` times in ONNX Runtime with its profiler on, and attribute each convolution's or matmul's
     kernel time to its module; then time the whole run at ORT's full optimization too."""
     import onnx
-    import onnxruntime as ort
+
+    from lit.cost.timing import Timing, machine
+    from lit.onnx.runtime import HOT, NOSPIN
 
     threads = timing_threads(threads)
     with tempfile.TemporaryDirectory() as tmp:
@@ -121,7 +127,8 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
         owners = _weight_owners(onnx.load(str(path)))
         feed = {"input": example.detach().cpu().numpy()}
         wall, nodes = profile_onnx(path, feed, threads, runs, warmup)
-        deployed = wall_ms(path, feed, threads, runs, warmup)
+        deployed = wall_ms(path, feed, threads, runs, HOT)
+        deployed_nospin = wall_ms(path, feed, threads, runs, NOSPIN)
     per_layer: dict[str, float] = {}
     unmapped = set()
     for node in nodes:
@@ -129,5 +136,6 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
             per_layer[owners[node.node]] = per_layer.get(owners[node.node], 0.0) + node.ms
         elif node.op in _LAYER_OPS | {"FusedConv", "FusedGemm", "FusedMatMul"}:
             unmapped.add(node.node)
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, onnxruntime {ort.__version__}"
-    return TimeProfile(per_layer, wall, sum(n.ms for n in nodes), deployed, threads, runs, machine, sorted(unmapped))
+    timing = Timing(HOT, threads, int(example.shape[0]), runs).describe().replace("hot (spinning on), ", "")
+    return TimeProfile(per_layer, wall, sum(n.ms for n in nodes), deployed, threads, runs, machine(), sorted(unmapped),
+                       deployed_nospin, timing)

@@ -1,27 +1,68 @@
-"""Paired latency measurement: candidates interleaved in one process, so machine drift hits all alike."""
+"""One timing helper for every figure LIT prints: blocks of back-to-back runs, alternating between the
+candidates, in a named regime (``lit.onnx.runtime.Regime``: hot or nospin).
+
+Timed run by run in turn, two ONNX Runtime sessions disturb each other through their thread pools (a 6 ms
+model read 14 ms after the other's spinning threads); in blocks, each candidate's runs follow each other as
+in deployment, and alternating the blocks spreads the machine's drift over all of them alike.
+"""
 from __future__ import annotations
 
+import os
+import platform
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
+
+from lit.onnx.runtime import HOT, Regime
+
+BLOCK = 10  # runs per block
 
 
-def paired(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
-    """Median seconds per call of each function, after one warm-up call each."""
+def blocked(fns: dict[str, Callable[[], object]], repeats: int, block: int = BLOCK) -> dict[str, float]:
+    """Median seconds per call of each function: ``repeats`` calls each, in blocks of ``block`` back-to-back
+    calls, the blocks alternating between the functions; one block each first as warm-up."""
     times: dict[str, list[float]] = {name: [] for name in fns}
+    block = max(1, min(block, repeats))
     for fn in fns.values():
-        fn()
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
+        for _ in range(block):
             fn()
-            times[name].append(time.perf_counter() - t0)
+    for _ in range(max(1, -(-repeats // block))):
+        for name, fn in fns.items():
+            for _ in range(block):
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
     return {name: statistics.median(ts) for name, ts in times.items()}
 
 
-def ort_latencies(models: dict, example, repeats: int, threads: int = 2) -> dict[str, float]:
+def machine() -> str:
+    """The CPU and runtime a time was measured on."""
+    import onnxruntime as ort
+
+    cpu = platform.processor() or platform.machine()
+    return f"{cpu}, {os.cpu_count()} cores, ONNX Runtime {ort.__version__} CPU"
+
+
+@dataclass(frozen=True)
+class Timing:
+    """How a time was measured, in words a reader can reproduce."""
+
+    regime: Regime
+    threads: int
+    batch: int
+    repeats: int
+    block: int = BLOCK
+
+    def describe(self) -> str:
+        spin = "spinning on" if self.regime.spinning else "spinning off"
+        return (f"{self.regime.name} ({spin}), {self.threads} thread(s), batch {self.batch}, median of "
+                f"{self.repeats} runs in alternating blocks of {min(self.block, self.repeats)}, {machine()}")
+
+
+def ort_latencies(models: dict, example, repeats: int, threads: int = 2, regime: Regime = HOT) -> dict[str, float]:
     """Median seconds of one ONNX Runtime run for each model as it is deployed (exported as ``lit export``
-    writes it: BatchNorm merged, exporter folding on; every ORT optimization on), paired."""
+    writes it: BatchNorm merged, exporter folding on; every ORT optimization on), in ``regime``."""
     import tempfile
     from pathlib import Path
 
@@ -32,13 +73,13 @@ def ort_latencies(models: dict, example, repeats: int, threads: int = 2) -> dict
         for index, (name, model) in enumerate(models.items()):
             paths[name] = Path(tmp) / f"{index}.onnx"
             export_deployed(model, example, paths[name])
-        return file_latencies(paths, example, repeats, threads)
+        return file_latencies(paths, example, repeats, threads, regime)
 
 
-def file_latencies(paths: dict, example, repeats: int, threads: int = 2) -> dict[str, float]:
-    """Median seconds of one ONNX Runtime run of each ONNX file (every optimization on), paired."""
+def file_latencies(paths: dict, example, repeats: int, threads: int = 2, regime: Regime = HOT) -> dict[str, float]:
+    """Median seconds of one ONNX Runtime run of each ONNX file (every optimization on), in ``regime``."""
     from lit.onnx.io import ort_session
 
-    sessions = {name: ort_session(path, optimize=True, threads=threads) for name, path in paths.items()}
+    sessions = {name: ort_session(path, optimize=True, threads=threads, regime=regime) for name, path in paths.items()}
     feed = {"input": example.numpy()}
-    return paired({name: (lambda s=s: s.run(None, feed)) for name, s in sessions.items()}, repeats)
+    return blocked({name: (lambda s=s: s.run(None, feed)) for name, s in sessions.items()}, repeats)

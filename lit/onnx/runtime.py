@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Callable
+from dataclasses import dataclass
 from threading import Lock
 
 import numpy as np
@@ -32,16 +33,31 @@ class BoundedCache:
         return len(self._entries)
 
 
-def set_timing_threads(options, threads: int) -> None:
-    """``threads`` intra-op threads on ``options``, as every timing runs them: the pool threads spin between a
-    run's ops (ORT's default, as deployed) but stop when the run returns, so that in paired timing they do not
-    spin on against the next session (spinning off instead made the bundled example's pruned model 1.4x
-    slower on 2 cores; left on, the original ran 1.9x slower)."""
-    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
-    options.add_session_config_entry("session.force_spinning_stop", "1")
+@dataclass(frozen=True)
+class Regime:
+    """How ONNX Runtime's thread pool waits between runs, the one choice a CPU timing depends on most:
+    ``hot`` spins (ORT's default: back-to-back inference, a video stream), ``nospin`` sleeps (requests with
+    gaps: a server). On 2 cores the two differ by up to 20%; every printed time names its regime."""
+
+    name: str
+    spinning: bool
+
+    def apply(self, options, threads: int) -> None:
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+        if not self.spinning:
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
 
 
-def ort_session(path, optimize: bool = False, threads: int | None = None):
+HOT, NOSPIN = Regime("hot", True), Regime("nospin", False)
+REGIMES = {r.name: r for r in (HOT, NOSPIN)}
+
+
+def set_timing_threads(options, threads: int, regime: Regime = HOT) -> None:
+    """``threads`` intra-op threads on ``options`` in ``regime`` (default ``hot``, ORT's own default)."""
+    regime.apply(options, threads)
+
+
+def ort_session(path, optimize: bool = False, threads: int | None = None, regime: Regime = HOT):
     """ONNX Runtime on the CPU. By default every graph optimization is off: the parity check must not
     let ORT repair what we exported. ``optimize=True`` is the deployment setting, for timing."""
     import onnxruntime as ort
@@ -51,7 +67,7 @@ def ort_session(path, optimize: bool = False, threads: int | None = None):
                                         else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
     options.log_severity_level = 3
     if threads:
-        set_timing_threads(options, threads)
+        set_timing_threads(options, threads, regime)
     source = path if isinstance(path, bytes) else str(path)  # a file, or a serialized model
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 
