@@ -46,14 +46,18 @@ def check_onnx(model: nn.Module, onnx_path: str | Path, inputs: np.ndarray | tor
     return parity_check(model, onnx_path, np.ascontiguousarray(inputs, dtype=np.float32), rtol, atol_scale)
 
 
-def prune(model, example=None, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
+def prune(model, example=None, threshold: float = DEFAULT_THRESHOLD, round_to: int | None = None,
           target_macs: float | None = None, target_params: float | None = None, criterion="a4", rules=None,
           budget=None, trust_pickle: bool = False):
     """Plan, apply and prove, whichever door the model comes through (issue 36): an ``nn.Module`` (with its
     ``example`` input), an ``onnx.ModelProto``, or a path of any format LIT reads (``lit.formats.registry``:
     the example then defaults to the shape the file records). Always a ``PruneResult``; its ``model`` is of
     the kind given (a pruned ``ModelProto`` for an ONNX model, proved in ONNX Runtime). See
-    ``lit.apply.pruning.prune`` for the rest; the caller's model is left as it was."""
+    ``lit.apply.pruning.prune`` for the rest; the caller's model is left as it was.
+
+    ``budget=lit.Budget.latency_ms(T)`` plans to a deployed latency on this machine, by measuring
+    (``lit.cost.latency_budget``; ``result.latency`` has what was measured); ``round_to`` is then chosen by
+    measured speed unless given. Otherwise ``round_to`` defaults to 1."""
     from dataclasses import replace
 
     from lit.apply import pruning
@@ -66,15 +70,46 @@ def prune(model, example=None, threshold: float = DEFAULT_THRESHOLD, round_to: i
             example = example_input(loaded.input_shape, str(loaded.path))
     import onnx
 
+    latency = budget is not None and budget.measure == "latency"
     if isinstance(model, onnx.ModelProto):
         from lit.inputs import as_inputs
+
+        if latency:
+            from lit.errors import LitError
+
+            raise LitError("a latency budget prunes torch models for now; prune the model the file was exported from")
         from lit.onnx.prune_file import prune_onnx
 
         shape = tuple(as_inputs(example).first.shape) if example is not None else None
-        done = prune_onnx(model, shape, threshold, round_to, target_macs, target_params, criterion, budget)
+        done = prune_onnx(model, shape, threshold, round_to or 1, target_macs, target_params, criterion, budget)
         return replace(done.result, model=done.proto)
     if example is None:
         from lit.errors import LitError
 
         raise LitError("lit.prune(module, example): a torch module needs an example input")
-    return pruning.prune(model, example, threshold, round_to, target_macs, target_params, criterion, rules, budget)
+    if latency:
+        return _prune_to_latency(model, example, budget, round_to, criterion, rules)
+    return pruning.prune(model, example, threshold, 1 if round_to is None else round_to, target_macs, target_params,
+                         criterion, rules, budget)
+
+
+def _prune_to_latency(model: nn.Module, example, budget, round_to: int | None, criterion, rules):
+    """A latency budget: the search measures candidates (lit.cost.latency_budget), the chosen plan is proved."""
+    from dataclasses import replace
+
+    from lit.apply.pruning import prove
+    from lit.cost.latency_budget import plan_for_latency
+    from lit.errors import LitError
+    from lit.graph.channel_graph import trace_for_channels
+    from lit.inputs import as_inputs
+    from lit.modes import evaluating
+    from lit.plan.planner import Planner
+
+    example = as_inputs(example)
+    if not example.single:
+        raise LitError(f"a latency budget times the model as an ONNX file of one input; this example has several "
+                       f"({example.describe()})")
+    with evaluating(model):
+        planner = Planner(trace_for_channels(model, example, rules), criterion, rules=rules)
+    search = plan_for_latency(planner, model, example.first, budget, round_to)
+    return replace(prove(planner, model, example, search.plan), latency=search)

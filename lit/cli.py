@@ -116,8 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, shape=True)
     _output(p, "default: MODEL.pruned.pt beside the input")
     _threshold(p)
-    p.add_argument("--round-to", type=int, default=DEFAULT_ROUND_TO,
-                   help=f"keep widths a multiple of N (default {DEFAULT_ROUND_TO}, see README)")
+    p.add_argument("--round-to", type=int, default=None,
+                   help=f"keep widths a multiple of N (default {DEFAULT_ROUND_TO}; with --target-ms the fastest of "
+                        "1, 8 and 16 as measured)")
     p.add_argument("--plan", type=Path, default=None,
                    help="write the plan (kept channels per module) as JSON; always written for state_dict inputs "
                         "(default OUT.plan.json), where it is what reshapes your model to load the weights")
@@ -127,6 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="find the lowest threshold that leaves at most this share of the MACs (e.g. 0.5)")
     budget.add_argument("--target-params", type=float, default=None, metavar="FRACTION",
                         help="the same for the parameter count")
+    budget.add_argument("--target-ms", type=float, default=None, metavar="MS",
+                        help="plan to a deployed latency on this machine: the model as `lit export` writes it, "
+                             "timed in ONNX Runtime (each candidate measured)")
+    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime threads for --target-ms (default 2)")
+    p.add_argument("--regime", choices=("hot", "nospin"), default="hot",
+                   help="--target-ms timing: hot (thread spinning on, back-to-back runs) or nospin (requests "
+                        "with gaps); default hot")
     p.add_argument("--criterion", choices=CRITERIA, default="a4",
                    help="channel importance: a4 (the reader's weights, default) or bn-scale (times the BatchNorm "
                         "scale of what flows in, network slimming); see lit/plan/criteria.py")

@@ -94,14 +94,19 @@ class _Pruned:
 def run_prune(args) -> int:
     from lit.formats.atomic import atomic_write_text, check_output, derived_path
     from lit.plan.budget import Budget
-    from lit.plan.planner import check_round_to
+    from lit.plan.planner import DEFAULT_ROUND_TO, check_round_to
     from lit.presentation import kept_lines, summary_lines, to_json
     from lit.significance import check_threshold
 
     say = _reporter(args)
     check_threshold(args.thresh)  # before loading anything: bad arguments fail fast
-    check_round_to(args.round_to)
-    args.budget = Budget.from_shares(args.target_macs, args.target_params, ("--target-macs", "--target-params"))
+    if args.target_ms is not None:
+        args.budget = Budget.latency_ms(args.target_ms, args.threads, args.regime)
+    else:
+        args.budget = Budget.from_shares(args.target_macs, args.target_params, ("--target-macs", "--target-params"))
+        args.round_to = DEFAULT_ROUND_TO if args.round_to is None else args.round_to
+    if args.round_to is not None:
+        check_round_to(args.round_to)
     fmt = _format_of(args)
     out = fmt.output_path(args.output or derived_path(args.model, "pruned"))
     plan_path = args.plan or (out.with_name(out.name + ".plan.json") if args.arch and not args.dry_run else None)
@@ -113,7 +118,9 @@ def run_prune(args) -> int:
     pruned = (_prune_onnx_graph if loaded.onnx_model is not None else _prune_torch_model)(args, loaded, fmt, out, say)
     result = pruned.result
     if args.budget is not None:
-        say(f"budget {args.budget}: threshold {result.plan.threshold:.4g}")
+        say(f"budget {args.budget}: threshold {result.plan.threshold:.4g}, round-to {result.plan.round_to}")
+    if result.latency is not None:
+        say("\n".join(result.latency.lines()))
     say("\n".join([*summary_lines(result), *pruned.lines]))
     document = {**to_json(result, str(args.model)), **pruned.document}
     if plan_path:
@@ -132,11 +139,13 @@ def run_prune(args) -> int:
 
 
 def _prune_torch_model(args, loaded, fmt, out, say) -> _Pruned:
-    from lit.apply.pruning import prune
+    from lit.api import prune  # every budget, a latency's included
     from lit.formats.registry import Written
 
     loaded, module, example, shape = _open_module(args, "prune", loaded)
-    with units.working("pruning: tracing, planning, the self-check"):
+    latency = args.budget is not None and args.budget.measure == "latency"
+    with units.working("pruning to a latency: each candidate exported and timed in ONNX Runtime" if latency
+                       else "pruning: tracing, planning, the self-check"):
         result = prune(module, example, args.thresh, args.round_to, criterion=args.criterion, budget=args.budget)
     lines = []
     current_config = getattr(result.model, "current_config", None)  # LIT's own architectures rebuild from it
@@ -146,7 +155,7 @@ def _prune_torch_model(args, loaded, fmt, out, say) -> _Pruned:
 
     def write() -> None:
         meta = {**loaded.meta, "pruned_from": str(args.model), "threshold": result.plan.threshold,
-                "round_to": args.round_to}
+                "round_to": result.plan.round_to}
         companions = _pruned_companions(loaded, result.plan, example, say)
         fmt.write(loaded, result.model, out, Written(example, shape, meta, companions), say)
     return _Pruned(result, lines, {}, write)
@@ -168,6 +177,9 @@ def _prune_onnx_graph(args, loaded, fmt, out, say) -> _Pruned:
     from lit.formats.registry import Written
     from lit.onnx.prune_file import prune_onnx
 
+    if args.budget is not None and args.budget.measure == "latency":
+        raise LitError("--target-ms prunes torch models for now (the model is timed as `lit export` writes it); "
+                       "prune the model this file was exported from, or use --target-macs")
     with units.working("pruning the ONNX file: normal form, import, plan, proof in ONNX Runtime"):
         done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, criterion=args.criterion,
                           budget=args.budget)

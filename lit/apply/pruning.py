@@ -39,6 +39,7 @@ class PruneResult:
     max_output_change: float  # max |pruned - original| / max |original| on the example input
     self_check_error: float = 0.0  # max |pruned - masked original| / max |masked original|: the proof, ~0
     proved_in: str = "PyTorch"  # where the self-check ran (an ONNX file's: ONNX Runtime)
+    latency: object | None = None  # for a latency budget, what the search measured (lit.cost.latency_budget)
 
 
 def prune(model: nn.Module, example, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
@@ -64,9 +65,14 @@ def prune_planned(planner: Planner, model: nn.Module, example, threshold: float 
                   round_to: int = 1, budget: Budget | None = None) -> PruneResult:
     """``prune`` with a planner of ``model`` traced on ``example`` already at hand (the viewer keeps one
     per model: one trace for its prune preview, pruning curve and channel groups)."""
+    return prove(planner, model, example, plan_for(planner, threshold, round_to, budget))
+
+
+def prove(planner: Planner, model: nn.Module, example, the_plan: PrunePlan) -> PruneResult:
+    """Apply ``the_plan`` (made by ``planner``, traced from ``model``) and prove it: the pruned model must run, give
+    outputs of the original's structure and pass the self-check; otherwise LitBug and nothing is returned."""
     example = as_inputs(example)
     with evaluating(model):
-        the_plan = plan_for(planner, threshold, round_to, budget)
         pruned = apply(model, the_plan).eval()
         with torch.no_grad():
             reference = example.run(model)

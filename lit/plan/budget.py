@@ -11,18 +11,28 @@ from typing import Literal
 
 from lit.errors import LitError
 
-Measure = Literal["macs", "params"]
-_WORDS = {"macs": "MACs", "params": "parameters"}
+Measure = Literal["macs", "params", "latency"]
+_WORDS = {"macs": "MACs", "params": "parameters", "latency": "latency"}
 
 
 @dataclass(frozen=True)
 class Budget:
     measure: Measure
-    share: float  # of the original's, in (0, 1]
+    share: float = 1.0  # of the original's, in (0, 1] (MACs, parameters)
+    ms: float | None = None  # a latency budget: milliseconds per run as deployed, measured on this machine
+    threads: int = 2  # ... on this many ONNX Runtime threads
+    regime: str = "hot"  # ... in this regime (lit.onnx.runtime.REGIMES: hot, nospin)
 
     def __post_init__(self):
         if self.measure not in _WORDS:
             raise LitError(f"a budget measures one of {', '.join(_WORDS)}, not {self.measure!r}")
+        if self.measure == "latency":
+            if isinstance(self.ms, bool) or not isinstance(self.ms, (int, float)) or not 0 < self.ms < float("inf"):
+                raise LitError(f"a latency budget is a positive number of milliseconds, got {self.ms!r}")
+            if self.regime not in ("hot", "nospin") or not isinstance(self.threads, int) or self.threads < 1:
+                raise LitError(f"a latency budget runs hot or nospin on 1 or more threads, got {self.regime!r} "
+                               f"on {self.threads!r}")
+            return
         if isinstance(self.share, bool) or not isinstance(self.share, (int, float)) or not 0 < self.share <= 1:
             raise LitError(f"the budget must be a share of the original in (0, 1], got {self.share!r}")
 
@@ -35,6 +45,13 @@ class Budget:
     def params(cls, share: float) -> Budget:
         """At most ``share`` of the original's parameters."""
         return cls("params", share)
+
+    @classmethod
+    def latency_ms(cls, ms: float, threads: int = 2, regime: str = "hot") -> Budget:
+        """At most ``ms`` milliseconds per run of the deployed model (``lit export``'s file in ONNX Runtime, on
+        this machine, ``threads`` threads, ``regime`` hot or nospin): planned by measuring
+        (``lit.cost.latency_budget``)."""
+        return cls("latency", ms=ms, threads=threads, regime=regime)
 
     @classmethod
     def from_shares(cls, target_macs: float | None = None, target_params: float | None = None,
@@ -56,9 +73,13 @@ class Budget:
         return _WORDS[self.measure]
 
     def __str__(self) -> str:
+        if self.measure == "latency":
+            return f"{self.ms:.2f} ms per run ({self.regime}, {self.threads} thread(s))"
         return f"{self.share:.0%} of the {self.words}"
 
     def to_json(self) -> dict:
+        if self.measure == "latency":
+            return {"measure": "latency", "ms": self.ms, "threads": self.threads, "regime": self.regime}
         return {"measure": self.measure, "share": self.share}
 
 

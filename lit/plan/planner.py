@@ -145,6 +145,9 @@ class Planner:
     def for_budget(self, budget: Budget, round_to: int = 1) -> PrunePlan:
         """The plan with the lowest threshold whose MACs (or parameters) are at most the budget's share of the
         original's: bisection over the threshold (plans are cheap), to the resolution one channel makes."""
+        if budget.measure == "latency":
+            raise LitError("a latency budget is met by measuring the deployed model: lit.prune(..., "
+                           "budget=lit.Budget.latency_ms(T)) or `lit prune --target-ms T`")
         target = budget.share
         size = (lambda p: plan_macs(self.gm, p)) if budget.measure == "macs" else (lambda p: plan_params(self.gm, p))
         full = size(self.plan(0.0, round_to))
