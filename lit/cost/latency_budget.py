@@ -88,7 +88,7 @@ def plan_for_latency(planner: Planner, model: nn.Module, example, budget: Budget
     gm = planner.gm
     full_macs = count_macs(gm)
     with evaluating(model), tempfile.TemporaryDirectory() as tmp:
-        measured: dict[tuple, float] = {}
+        measured: dict[tuple, LatencyPoint] = {}
 
         def measure(plans: dict[str, PrunePlan | None]) -> dict[str, float]:
             paths = {}
@@ -113,12 +113,13 @@ def plan_for_latency(planner: Planner, model: nn.Module, example, budget: Budget
             except LitError:  # even threshold 1 leaves more: the smallest plan there is
                 low = share
                 continue
-            macs = plan_macs(gm, candidate)
-            point = LatencyPoint(share, rounding, macs, 0.0, _predict(points, macs))
-            if _key(candidate) in measured:  # the same plan at another share: its time is known
-                point.ms = measured[_key(candidate)]
+            key = _key(candidate)
+            if key in measured:  # the same plan at another share: measured (and predicted) already
+                point = measured[key]
             else:
-                point.ms = measured[_key(candidate)] = measure({"candidate": candidate})["candidate"]
+                macs = plan_macs(gm, candidate)
+                point = measured[key] = LatencyPoint(share, rounding, macs, 0.0, _predict(points, macs))
+                point.ms = measure({"candidate": candidate})["candidate"]
                 points.append(point)
             if point.ms <= budget.ms:
                 low, best = share, (candidate, point)
