@@ -76,10 +76,34 @@ def ort_latencies(models: dict, example, repeats: int, threads: int = 2, regime:
         return file_latencies(paths, example, repeats, threads, regime)
 
 
-def file_latencies(paths: dict, example, repeats: int, threads: int = 2, regime: Regime = HOT) -> dict[str, float]:
-    """Median seconds of one ONNX Runtime run of each ONNX file (every optimization on), in ``regime``."""
-    from lit.onnx.io import ort_session
+def file_latencies(paths: dict, example, repeats: int, threads: int = 2, regime: Regime = HOT,
+                   block: int = BLOCK) -> dict[str, float]:
+    """Median seconds of one ONNX Runtime run of each ONNX file (every optimization on), in ``regime``.
 
-    sessions = {name: ort_session(path, optimize=True, threads=threads, regime=regime) for name, path in paths.items()}
+    Only one session is alive at a time: each block opens its file's session (ORT's optimized graph is
+    written once and reopened, so a block costs a load, not an optimization), warms it with one run, runs the
+    block and closes it. Two sessions alive at once on a 2-core machine, hot, read one model at twice its
+    time: the idle session's threads spin on a core the running one needs (measured on tv/resnet18:
+    1.8 ms alone, 3.7 ms beside the original's session)."""
+    import tempfile
+    from pathlib import Path
+
+    from lit.onnx.io import ort_session
+    from lit.onnx.runtime import optimized_copy
+
     feed = {"input": example.numpy()}
-    return blocked({name: (lambda s=s: s.run(None, feed)) for name, s in sessions.items()}, repeats)
+    times: dict[str, list[float]] = {name: [] for name in paths}
+    block = max(1, min(block, repeats))
+    with tempfile.TemporaryDirectory() as tmp:
+        optimized = {name: optimized_copy(path, Path(tmp) / f"{index}.onnx")
+                     for index, (name, path) in enumerate(paths.items())}
+        for _ in range(max(1, -(-repeats // block))):
+            for name, path in optimized.items():
+                session = ort_session(path, optimize=False, threads=threads, regime=regime)
+                session.run(None, feed)
+                for _ in range(block):
+                    t0 = time.perf_counter()
+                    session.run(None, feed)
+                    times[name].append(time.perf_counter() - t0)
+                del session
+    return {name: statistics.median(ts) for name, ts in times.items()}

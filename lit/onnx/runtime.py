@@ -72,6 +72,19 @@ def ort_session(path, optimize: bool = False, threads: int | None = None, regime
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 
 
+def optimized_copy(path, out):
+    """``path`` as ONNX Runtime optimizes it at its full level for this machine, written to ``out`` (a session of
+    ``out`` with optimizations off then runs the same graph without optimizing it again)."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.optimized_model_filepath = str(out)
+    options.log_severity_level = 3
+    ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    return out
+
+
 def _session(proto, values: list[str]):
     """ONNX Runtime (every optimization off) on ``proto`` with ``values`` added to its outputs."""
     import onnx
