@@ -58,6 +58,21 @@ def test_the_schedule_reaches_the_target_and_the_prune_is_exact(name):
     assert lit.prune(model, example).max_output_change < 1e-5  # the settle: the default threshold too
 
 
+def test_the_budget_given_to_training_is_what_the_readme_prune_writes():
+    """Issue 40: planned at the rounding the prune uses (round_to=8), a 50% training pruned by README's command
+    (threshold 1e-9, round-to 8) leaves at most 50% (+ the 2% the issue allows), exactly, and the classes the
+    rounding gives back are trained, not zeroed."""
+    torch.manual_seed(0)
+    model = ResNetLike()
+    example = torch.randn(1, 3, 8, 8)
+    sparsity = ChannelSparsity(model, example, target_macs=0.5, total_steps=40, round_to=8)
+    fit(model, sparsity, OPTIMIZERS["adam"](model.parameters()), 40)
+    result = lit.prune(model, example, threshold=1e-9, round_to=8)
+    assert result.macs_after <= 0.52 * result.macs_before and result.max_output_change < 1e-5
+    zero_only = lit.prune(model, example, threshold=1e-9, round_to=1)
+    assert zero_only.macs_after == result.macs_after  # every width the rounding keeps is a trained one
+
+
 def test_a_parameter_budget_is_met_the_same_way():
     torch.manual_seed(0)
     model = ResNetLike()

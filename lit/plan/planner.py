@@ -101,15 +101,21 @@ class Planner:
         removed, scores = backtrace(self.usage, self.graph, threshold)
         return self.plan_removing(removed, scores, round_to, threshold)
 
+    def rounded_removal(self, removed: set[int], scores: dict[int, float], round_to: int = 1) -> set[int]:
+        """Of the classes ``removed``, those a plan removes once widths are rounded up to ``round_to`` and grouped
+        convolutions equalized (the most significant by ``scores`` are given back)."""
+        removed = set(removed)
+        for members in self.member_sets:
+            _round_up(self.graph, members, removed, scores, round_to)
+        _equalize(self.graph, removed, scores)
+        return removed
+
     def plan_removing(self, removed: set[int], scores: dict[int, float], round_to: int = 1,
                       threshold: float = 0.0) -> PrunePlan:
         """The plan that removes the classes ``removed`` (class roots), widths rounded up to ``round_to`` and
         grouped convolutions equalized, both by giving back the removed classes with the highest ``scores``."""
         graph = self.graph
-        removed = set(removed)
-        for members in self.member_sets:
-            _round_up(graph, members, removed, scores, round_to)
-        _equalize(graph, removed, scores)
+        removed = self.rounded_removal(removed, scores, round_to)
         frozen = graph.frozen_classes()
         find = graph.find
         groups = []

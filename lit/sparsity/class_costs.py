@@ -1,7 +1,8 @@
 """What removing channel classes saves: the share of MACs (or parameters) a prune would leave.
 
 The share is computed from the plan that removes exactly the given classes (``Planner.plan_removing``,
-the same rounding and equal-group rules as ``lit prune``), without a backtrace: the backtrace can only
+the same rounding — ``round_to``, the one the prune will use — and equal-group rules as ``lit prune``), without
+a backtrace: the backtrace can only
 remove more (classes nobody reads once these are gone), so this share is an upper bound of what
 ``lit prune`` then leaves, and the controller that uses it never undershoots its reach.
 """
@@ -22,9 +23,10 @@ class ClassCosts:
     """Per sliced layer its cost (MACs per sample, or own parameters), and per class what removing it alone
     saves."""
 
-    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, roots: list[int], measure: str = "macs"):
+    def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, roots: list[int], measure: str = "macs",
+                 round_to: int = 1):
         self.planner = Planner(gm, graph=graph)
-        self.roots = roots
+        self.roots, self.round_to = roots, round_to
         if measure == "macs":
             cost = layer_macs(gm)
             self.total = float(sum(cost.values()))
@@ -48,10 +50,14 @@ class ClassCosts:
                     saving[position[root]] += cost * (1 - use.kind.kept_share(kept_in, kept_out))
         return saving
 
+    def removed_when_rounded(self, removed: set[int], scores: dict[int, float]) -> set[int]:
+        """Of the classes ``removed``, those the prune removes at ``round_to`` (rounding gives the others back)."""
+        return self.planner.rounded_removal(removed, scores, self.round_to)
+
     def share_left(self, removed: set[int], scores: dict[int, float] | None = None) -> float:
         """The share of the cost a prune of the classes ``removed`` (roots) would leave, at most."""
         if not self.total:
             return 1.0
-        plan = self.planner.plan_removing(removed, scores or {})
+        plan = self.planner.plan_removing(removed, scores or {}, self.round_to)
         saved = sum(cost * (1 - plan.kept_cost_share(name)) for name, cost in self.layer_cost.items())
         return (self.total - saved) / self.total

@@ -60,6 +60,11 @@ class ChannelSparsity(ChannelTraining):
             --thresh`` this would still remove are zeroed too, so that such a prune changes nothing
             (None: not done).
         rules: the rule table the channel classes come from (give the prune the same); default ``lit.rules.RULES``.
+        round_to: the rounding the prune will use: the budget is met by the plan with widths rounded up to it
+            (what the rounding gives back is not trained away), so that a prune at that rounding writes at most
+            the share asked for. Pass ``round_to=8`` for the README's command (``lit prune``'s default): planned
+            at 1, a 50% training pruned at 8 left 54% (issue 40). The default stays 1 until the sparsity bench
+            is rerun with 8: on a toy residual net, 8 let the schedule empty a branch and the settle the rest.
         optimizer: the optimizer training ``model``: its state is cleared when the removals end, so that the
             recovery starts from statistics of the network it trains. Adam's second-moment estimate
             (beta2 = 0.999) otherwise remembers the gradients of the wider network the removals went
@@ -71,7 +76,7 @@ class ChannelSparsity(ChannelTraining):
                  total_steps: int | None = None, *, target_params: float | None = None, strength: float | None = None,
                  include_producers: bool = False, settle_threshold: float | None = DEFAULT_THRESHOLD,
                  rules: RuleTable | None = None, optimizer: torch.optim.Optimizer | None = None,
-                 budget: Budget | None = None):
+                 budget: Budget | None = None, round_to: int = 1):
         if strength is not None:
             raise LitError("strength= is the fixed-strength expert mode, a class of its own: "
                            "lit.sparsity.ChannelPenalty(model, example, strength=S)")
@@ -85,7 +90,8 @@ class ChannelSparsity(ChannelTraining):
         self.fading = torch.zeros(count, dtype=torch.long)  # steps left until a removed class reaches zero
         self.importance = torch.zeros(count, dtype=torch.float64)
         self._loss_squares, self._seen = torch.zeros(count, dtype=torch.float64), 0
-        self.costs = ClassCosts(self.gm, self.graph, self.roots, self.measure)
+        self.round_to = round_to
+        self.costs = ClassCosts(self.gm, self.graph, self.roots, self.measure, round_to)
         floor = self.costs.share_left(set(self.roots))
         if floor > self.target:
             raise LitError(f"the budget, {self.budget}, cannot be reached: with every prunable "
@@ -139,7 +145,12 @@ class ChannelSparsity(ChannelTraining):
         while high - low > 1:
             middle = (low + high) // 2
             low, high = (low, middle) if left(middle) <= share else (middle, high)
-        self.fading[order[:high]] = self.schedule.every
+        chosen = committed.clone()
+        chosen[order[:high]] = True
+        kept_by_rounding = self._removed_roots(chosen) - self.costs.removed_when_rounded(self._removed_roots(chosen),
+                                                                                          scores)
+        newly = [k for k in order[:high].tolist() if self.roots[k] not in kept_by_rounding]
+        self.fading[newly] = self.schedule.every  # what the rounding gives back is not trained away
 
     def _cheapest_first(self, alive: torch.Tensor) -> torch.Tensor:
         """The classes ``alive`` (indices), the least loss per unit of cost saved first."""
