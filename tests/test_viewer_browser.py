@@ -98,8 +98,10 @@ def test_pick_layer_and_move_threshold(browser, graded_ckpt):
         settle(page)
         images = page.locator("img")
         expect(images.first).to_be_visible(timeout=30_000)
-        # decoding a picture can finish after the page settles on a loaded machine: wait for it, then look
-        page.wait_for_function("() => [...document.images].every(i => i.complete)", timeout=30_000)
+        # decoding a picture can finish after the page settles on a loaded machine, and a late rerun replaces an
+        # image whose old URL then reads as broken: wait until every image on the page has decoded, then look
+        page.wait_for_function("() => document.images.length >= 4 && "
+                               "[...document.images].every(i => i.complete && i.naturalWidth > 0)", timeout=60_000)
         widths = page.eval_on_selector_all("img", "images => images.map(i => i.complete ? i.naturalWidth : 0)")
         assert len(widths) >= 4 and min(widths) > 0, widths  # matrix, two histograms, weights: all decoded
         ARTIFACTS.mkdir(exist_ok=True)
