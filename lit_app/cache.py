@@ -93,6 +93,12 @@ def cached_prune(model_key: str, threshold: float, round_to: int, _opened: data.
     return data.prune_preview(_opened.loaded, cached_model_graph(model_key, _opened), threshold, round_to, target_macs)
 
 
+@st.cache_data(max_entries=16, show_spinner="Pruning the ONNX file: normal form, import, plan, proof in ONNX Runtime…")
+def cached_onnx_prune(model_key: str, threshold: float, round_to: int, _opened: data.OpenedModel,
+                      target_macs: float | None = None) -> data.PrunePreview:
+    return data.onnx_prune_preview(_opened.loaded, threshold, round_to, target_macs)
+
+
 @st.cache_resource(max_entries=16, show_spinner="Planning what lit prune keeps…")
 def cached_kept(model_key: str, threshold: float, round_to: int, _opened: data.OpenedModel) -> dict:
     """Per layer, what `lit prune` at these settings keeps (its plan only: no slicing, no proof), for the Overview."""

@@ -172,6 +172,24 @@ def prune_preview(loaded: LoadedModel, graph: ModelGraph, threshold: float, roun
                         result.plan.threshold, round_to, result.self_check_error, result.model, result.plan)
 
 
+def onnx_prune_preview(loaded: LoadedModel, threshold: float, round_to: int,
+                       target_macs: float | None = None) -> PrunePreview:
+    """What `lit prune FILE.onnx` at these settings writes: the ONNX prune itself (normal form, import, plan,
+    proof in ONNX Runtime), the pruned file's bytes to download; group names are the file's layer names."""
+    from lit.onnx.prune_file import prune_onnx
+
+    budget = Budget.macs(target_macs) if target_macs is not None else None
+    done = prune_onnx(loaded.onnx_model, None, threshold, round_to, budget=budget)
+    result, names = done.result, done.layer_names
+    groups = [{"members": members_text([names.get(m, m) for m in g.members]), "before": g.width_before,
+               "after": g.width_after, "kept because": g.frozen or ""} for g in result.plan.groups]
+    return PrunePreview(groups, (done.weights_before, done.weights_after), (result.macs_before, result.macs_after),
+                        result.max_output_change,
+                        done.proto.SerializeToString() if result.plan.removes_anything else None,
+                        json.dumps(plan_json(result, loaded.path.name), indent=1), result.plan.removes_anything,
+                        result.plan.threshold, round_to, result.self_check_error, None, result.plan)
+
+
 def curve_csv(points: list[CurvePoint]) -> str:
     keys = [f.name for f in fields(CurvePoint)]
     return "\n".join([",".join(keys)] + [",".join(f"{getattr(p, k):.6g}" for k in keys) for p in points]) + "\n"

@@ -316,3 +316,29 @@ def test_the_layer_page_prefetches_its_neighbours(monkeypatch, small_ckpt):
     assert app.selectbox(key="layer").value == names[1] and not app.exception
     _join_prefetch()
     assert sorted(drawn) == sorted([names[0], names[1], names[-1], names[2]])  # only the new neighbour
+
+
+def test_an_onnx_file_gets_the_prune_preview_lit_prune_writes(monkeypatch, tmp_path):
+    """Issue 36: the prune preview of an ONNX file is the ONNX prune itself, its pruned file to download."""
+    import onnx
+
+    import zoo
+
+    torch.manual_seed(0)
+    model = zoo.TinyUNet().eval()
+    with torch.no_grad():
+        model.dec1[0].weight[:, [9, 10, 19]] = 0.0
+    path = tmp_path / "unet.onnx"
+    torch.onnx.export(model, (torch.randn(1, 3, 32, 32),), str(path), dynamo=False, input_names=["input"])
+    app = start(monkeypatch, path)
+    app.number_input(key="round_to").set_value(1).run()
+    app.session_state["view"] = "Prune preview"
+    app.run()
+    assert not app.exception and not app.error, app.error
+    metrics = {m.label: m.value for m in app.metric}
+    expected = lit.prune(path, threshold=0.05, round_to=1)
+    assert metrics["MACs / sample"] == units.count(expected.macs_after)
+    assert expected.plan.removes_anything and float(metrics["self-check"]) < 1e-4
+    labels = [b.label for b in app.get("download_button")]
+    assert labels == ["pruned model (.onnx)", "plan (.json)"]
+    assert isinstance(expected.model, onnx.ModelProto)
