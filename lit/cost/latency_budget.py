@@ -19,10 +19,9 @@ from pathlib import Path
 from torch import nn
 
 from lit.apply.surgery import apply
-from lit.cost.timing import Timing, file_latencies
+from lit.cost.timing import Timing, export_for_timing, file_latencies
 from lit.errors import LitError
 from lit.modes import evaluating
-from lit.onnx.io import export_deployed
 from lit.onnx.runtime import REGIMES
 from lit.plan.budget import Budget
 from lit.plan.macs import count_macs, plan_macs
@@ -95,7 +94,7 @@ def plan_for_latency(planner: Planner, model: nn.Module, example, budget: Budget
             for name, the_plan in plans.items():
                 paths[name] = Path(tmp) / f"{name}.onnx"
                 candidate = model if the_plan is None else apply(model, the_plan).eval()
-                export_deployed(candidate, example, paths[name], exporter="torchscript")
+                export_for_timing(candidate, example, paths[name])
             return {name: ms * 1e3 for name, ms in file_latencies(paths, example, repeats, threads, regime).items()}
 
         original_ms = measure({"original": None})["original"]

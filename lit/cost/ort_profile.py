@@ -18,7 +18,6 @@ import torch
 from torch import nn
 
 from lit.cost.counting import LayerCost
-from lit.onnx.io import export_deployed
 
 _LAYER_OPS = {"Conv", "ConvTranspose", "Gemm", "MatMul"}
 
@@ -112,18 +111,18 @@ def timing_threads(threads: int | None) -> int:
 
 def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = None, runs: int = 30,
                  warmup: int = 5) -> TimeProfile:
-    """Export ``model`` as ``lit export`` does (BatchNorm merged, folding on: what is deployed), run it
+    """Export ``model`` deployed (BatchNorm merged, folding on; ``lit.cost.timing.export_for_timing``), run it
     ``runs`` times in ONNX Runtime with its profiler on, and attribute each convolution's or matmul's
     kernel time to its module; then time the whole run at ORT's full optimization too."""
     import onnx
 
-    from lit.cost.timing import Timing, machine
+    from lit.cost.timing import Timing, export_for_timing, machine
     from lit.onnx.runtime import HOT, NOSPIN
 
     threads = timing_threads(threads)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.onnx"
-        export_deployed(model, example, path)
+        export_for_timing(model, example, path)
         owners = _weight_owners(onnx.load(str(path)))
         feed = {"input": example.detach().cpu().numpy()}
         wall, nodes = profile_onnx(path, feed, threads, runs, warmup)

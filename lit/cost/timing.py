@@ -60,6 +60,19 @@ class Timing:
                 f"{self.repeats} runs in alternating blocks of {min(self.block, self.repeats)}, {machine()}")
 
 
+def export_for_timing(model, example, path) -> None:
+    """``model`` exported deployed (BatchNorm merged, folding on) for a timing: by the TorchScript-based exporter,
+    5x faster to write than torch.export's and timed alike once ORT has optimized it; torch.export's where the
+    TorchScript one refuses the model."""
+    from lit.errors import LitError
+    from lit.onnx.io import export_deployed
+
+    try:
+        export_deployed(model, example, path, exporter="torchscript")
+    except (LitError, RuntimeError, TypeError, ValueError):
+        export_deployed(model, example, path)
+
+
 def ort_latencies(models: dict, example, repeats: int, threads: int = 2, regime: Regime = HOT) -> dict[str, float]:
     """Median seconds of one ONNX Runtime run for each model as it is deployed (exported as ``lit export``
     writes it: BatchNorm merged, exporter folding on; every ORT optimization on), in ``regime``."""
