@@ -68,7 +68,7 @@ def _trace_graph(model: nn.Module, example: ModelInputs, leaf_types: tuple[type,
 
 # What a trace knows beside its graph, kept in the GraphModule's meta (fx's own place for it, which fx
 # passes and copies carry along) and read only through source_model() and untraced_submodules().
-_SOURCE, _UNTRACED, _OUTPUT, _INPUTS = "lit.source", "lit.untraced", "lit.example_output", "lit.inputs"
+_SOURCE, _UNTRACED, _OUTPUT = "lit.source", "lit.untraced", "lit.example_output"
 
 
 def trace(model: nn.Module, example, leaf_types: tuple[type, ...] = ()) -> fx.GraphModule:
@@ -80,7 +80,6 @@ def trace(model: nn.Module, example, leaf_types: tuple[type, ...] = ()) -> fx.Gr
     module, untraced, graph_inputs = _trace_graph(model, example, tuple(leaf_types))
     module.meta[_SOURCE] = model
     module.meta[_UNTRACED] = untraced
-    module.meta[_INPUTS] = graph_inputs
     try:
         with torch.no_grad(), contextlib.redirect_stderr(io.StringIO()):  # ShapeProp prints a traceback itself
             module.meta[_OUTPUT] = ShapeProp(module).propagate(*graph_inputs)
@@ -89,11 +88,6 @@ def trace(model: nn.Module, example, leaf_types: tuple[type, ...] = ()) -> fx.Gr
                        f"the model does not run on an input of shape {example.describe()} "
                        f"({first_line(_root_cause(exc))}); pass the right --input-shape") from exc
     return module
-
-
-def graph_inputs(gm: fx.GraphModule) -> list:
-    """The example's values in the order ``gm`` takes them (its placeholders): ``gm(*graph_inputs(gm))``."""
-    return list(gm.meta.get(_INPUTS, []))
 
 
 def _root_cause(exc: BaseException) -> BaseException:
