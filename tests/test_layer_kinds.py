@@ -232,3 +232,22 @@ def test_a_recurrent_unit_read_through_the_final_state_is_kept():
         model.rnn.weight_hh_l0[:, :4] = 0
     result = lit.prune(model, torch.randn(2, 6, 8), threshold=1e-6)
     assert result.model.rnn.hidden_size == 16
+
+
+def test_multihead_attention_is_kept_with_its_reason():
+    class Mha(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.attn, self.out = nn.MultiheadAttention(32, 4, batch_first=True), nn.Linear(32, 4)
+
+        def forward(self, x):
+            return self.out(self.attn(x, x, x, need_weights=False)[0])
+
+    torch.manual_seed(0)
+    model = Mha().eval()
+    with torch.no_grad():
+        model.attn.out_proj.weight[:, 8:16] = 0
+    x = torch.randn(2, 5, 32)
+    assert not lit.prune(model, x, threshold=1e-6).plan.removes_anything
+    reasons = set(lit.explain(model, x).graph.frozen_classes().values())
+    assert any("heads cannot be removed" in why for why in reasons), reasons

@@ -86,3 +86,17 @@ def scaled_dot_product_attention(b: Builder, node: fx.Node) -> Channels | None:
         if shape is None or (position is not None and position >= 0 and shape[position] != 1):
             b.graph.freeze(heads.ids, f"{node.name}: a mask per head")
     return heads
+
+
+def multihead_attention_module(b: Builder, node: fx.Node) -> Channels | None:
+    """nn.MultiheadAttention: kept whole, and saying why — its ``embed_dim`` is both its input width and its
+    heads' total width, so a copy with fewer heads and the same input cannot be written as one (attention
+    written with Linear layers, as timm and Hugging Face write it, prunes heads)."""
+    why = (f"{node.target}: nn.MultiheadAttention's embed_dim is its input width and its heads' width at once, "
+           "so its heads cannot be removed")
+    b.keep(node, why)
+    query = b.shape(node.args[0]) if node.args else None  # (L, N, E), (N, L, E) or unbatched (L, E)
+    output = Channels(b.graph.fresh(b.module(node.target).embed_dim), len(query) - 1 if query else 2)
+    b.graph.freeze(output.ids, why)
+    b.parts[node] = [output, None]  # (attention output, weights): what reads the output sees the reason
+    return None
