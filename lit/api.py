@@ -73,11 +73,6 @@ def prune(model, example=None, threshold: float = DEFAULT_THRESHOLD, round_to: i
     latency = budget is not None and budget.measure == "latency"
     if isinstance(model, onnx.ModelProto):
         from lit.inputs import as_inputs
-
-        if latency:
-            from lit.errors import LitError
-
-            raise LitError("a latency budget prunes torch models for now; prune the model the file was exported from")
         from lit.onnx.prune_file import prune_onnx
 
         shape = tuple(as_inputs(example).first.shape) if example is not None else None

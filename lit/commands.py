@@ -143,9 +143,7 @@ def _prune_torch_model(args, loaded, fmt, out, say) -> _Pruned:
     from lit.formats.registry import Written
 
     loaded, module, example, shape = _open_module(args, "prune", loaded)
-    latency = args.budget is not None and args.budget.measure == "latency"
-    with units.working("pruning to a latency: each candidate exported and timed in ONNX Runtime" if latency
-                       else "pruning: tracing, planning, the self-check"):
+    with units.working("pruning: tracing, planning, the self-check (to a latency: each candidate timed)"):
         result = prune(module, example, args.thresh, args.round_to, criterion=args.criterion, budget=args.budget)
     lines = []
     current_config = getattr(result.model, "current_config", None)  # LIT's own architectures rebuild from it
@@ -177,9 +175,6 @@ def _prune_onnx_graph(args, loaded, fmt, out, say) -> _Pruned:
     from lit.formats.registry import Written
     from lit.onnx.prune_file import prune_onnx
 
-    if args.budget is not None and args.budget.measure == "latency":
-        raise LitError("--target-ms prunes torch models for now (the model is timed as `lit export` writes it); "
-                       "prune the model this file was exported from, or use --target-macs")
     with units.working("pruning the ONNX file: normal form, import, plan, proof in ONNX Runtime"):
         done = prune_onnx(loaded.onnx_model, args.input_shape, args.thresh, args.round_to, criterion=args.criterion,
                           budget=args.budget)
@@ -380,9 +375,10 @@ def run_inspect(args) -> int:
             raise LitError(f"no layer named {args.layer!r} in {args.model}{hint}")
         layers = chosen
     check_round_to(args.round_to)
-    cost = _model_cost(args, model)
+    example = _inspect_example(args, model)
+    cost = _model_cost(args, model, example)
     reports = analyze(layers, args.thresh)
-    removable, plan = _prune_view(args, model)
+    removable, plan = _prune_view(args, model, example)
     document = to_json(str(args.model), reports, args.thresh, cost, removable)
     if args.json == "-":
         print(json.dumps(document))
@@ -402,7 +398,13 @@ def run_inspect(args) -> int:
     return 0
 
 
-def _prune_view(args, model):
+def _inspect_example(args, model):
+    """The one example `lit inspect` costs and plans with; None for a model without an architecture or a shape."""
+    known = model.prunable and (args.input_shape or model.input_shape or getattr(args, "example", None)) is not None
+    return _example(args, model)[0] if known else None
+
+
+def _prune_view(args, model, example):
     """What `lit prune` at these settings would keep, per layer (lit.cost.removable: the prune's own plan), and
     the plan; ({}, None) with a note where the model cannot be planned (no architecture or shape, a refusal)."""
     from lit.cost.removable import removable_in_module, removable_in_onnx
@@ -411,15 +413,15 @@ def _prune_view(args, model):
         with units.working("planning the prune this table compares with"):
             if model.onnx_model is not None:
                 return removable_in_onnx(model.onnx_model, args.input_shape, args.thresh, args.round_to)
-            if not model.prunable or (args.input_shape or model.input_shape or getattr(args, "example", None)) is None:
+            if example is None:
                 return {}, None
-            return removable_in_module(model.module, _example(args, model)[0], args.thresh, args.round_to)
+            return removable_in_module(model.module, example, args.thresh, args.round_to)
     except LitError as exc:
         print(f"(no 'prune keeps' column: {exc})", file=sys.stderr)
         return {}, None
 
 
-def _model_cost(args, model):
+def _model_cost(args, model, example):
     """Per-layer MACs, activations (and with --time ONNX Runtime time) where the model has an architecture
     and an input shape; None otherwise (weights-only files), or with a note when it cannot be traced."""
     from lit.cost.ceiling import narrowing_ceiling
@@ -427,12 +429,11 @@ def _model_cost(args, model):
     from lit.cost.inspection import ModelCost
     from lit.cost.ort_profile import measure_time
 
-    if not model.prunable or (args.input_shape or model.input_shape or getattr(args, "example", None)) is None:
+    if example is None:
         if args.time:
             raise LitError("--time needs the architecture and an input shape (--input-shape, or --arch for a "
                            "state_dict)")
         return None
-    example, shape = _example(args, model)
     try:
         costs, params = model_costs(model.module, example)
     except LitError as exc:

@@ -69,13 +69,13 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
     "extended" (fusions, node names kept) or "all" (plus the NCHWc layout pass: deployment)."""
     import onnxruntime as ort
 
-    from lit.onnx.runtime import set_timing_threads
+    from lit.onnx.runtime import HOT
 
     levels = {"extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
               "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}
     options = ort.SessionOptions()
     options.graph_optimization_level = levels[optimize]
-    set_timing_threads(options, threads)
+    HOT.apply(options, threads)
     options.enable_profiling, options.profile_file_prefix = True, str(Path(path).with_suffix("")) + "_profile"
     options.log_severity_level = 3
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
@@ -135,6 +135,6 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
             per_layer[owners[node.node]] = per_layer.get(owners[node.node], 0.0) + node.ms
         elif node.op in _LAYER_OPS | {"FusedConv", "FusedGemm", "FusedMatMul"}:
             unmapped.add(node.node)
-    timing = Timing(HOT, threads, int(example.shape[0]), runs).describe().replace("hot (spinning on), ", "")
+    timing = Timing(HOT, threads, int(example.shape[0]), runs).conditions()  # both regimes: named by deployed_line
     return TimeProfile(per_layer, wall, sum(n.ms for n in nodes), deployed, threads, runs, machine(), sorted(unmapped),
                        deployed_nospin, timing)

@@ -54,10 +54,14 @@ class Timing:
     repeats: int
     block: int = BLOCK
 
+    def conditions(self) -> str:
+        """Everything but the regime: threads, batch, runs, blocks, machine."""
+        return (f"{self.threads} thread(s), batch {self.batch}, median of {self.repeats} runs in alternating blocks "
+                f"of {min(self.block, self.repeats)}, {machine()}")
+
     def describe(self) -> str:
         spin = "spinning on" if self.regime.spinning else "spinning off"
-        return (f"{self.regime.name} ({spin}), {self.threads} thread(s), batch {self.batch}, median of "
-                f"{self.repeats} runs in alternating blocks of {min(self.block, self.repeats)}, {machine()}")
+        return f"{self.regime.name} ({spin}), {self.conditions()}"
 
 
 def export_for_timing(model, example, path) -> None:

@@ -79,6 +79,10 @@ class ChannelGraph:
         for x, y in zip(a, b):
             self.ids.union(x, y)
 
+    def tie_all(self, ids: list[int]) -> None:
+        """One class of all of ``ids`` (a head, a GroupNorm group, a pixel-shuffle block: they go together)."""
+        self.tie(ids[:1] * max(0, len(ids) - 1), ids[1:])
+
     def freeze(self, ids: list[int], why: str) -> None:
         for i in ids:
             self.frozen.setdefault(i, why)

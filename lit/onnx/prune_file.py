@@ -263,6 +263,9 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
                target_macs: float | None = None, target_params: float | None = None,
                criterion: str = "a4", budget: Budget | None = None) -> OnnxPruneResult:
     """Prune an ONNX model; the result is proved in ONNX Runtime (LitBug, nothing returned, otherwise)."""
+    if budget is not None and budget.measure == "latency":  # every door to an ONNX file's prune comes here
+        raise LitError("a latency budget (--target-ms) prunes torch models for now (the model is timed as "
+                       "`lit export` writes it): prune the model this file was exported from, or use --target-macs")
     shape = onnx_input_shape(proto, input_shape)
     inputs = proof_inputs(proto, shape)
     outputs = [o.name for o in proto.graph.output]

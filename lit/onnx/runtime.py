@@ -43,6 +43,7 @@ class Regime:
     spinning: bool
 
     def apply(self, options, threads: int) -> None:
+        """``threads`` intra-op threads on ``options``, waiting between runs as this regime does."""
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         if not self.spinning:
             options.add_session_config_entry("session.intra_op.allow_spinning", "0")
@@ -50,11 +51,6 @@ class Regime:
 
 HOT, NOSPIN = Regime("hot", True), Regime("nospin", False)
 REGIMES = {r.name: r for r in (HOT, NOSPIN)}
-
-
-def set_timing_threads(options, threads: int, regime: Regime = HOT) -> None:
-    """``threads`` intra-op threads on ``options`` in ``regime`` (default ``hot``, ORT's own default)."""
-    regime.apply(options, threads)
 
 
 def ort_session(path, optimize: bool = False, threads: int | None = None, regime: Regime = HOT):
@@ -67,7 +63,7 @@ def ort_session(path, optimize: bool = False, threads: int | None = None, regime
                                         else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
     options.log_severity_level = 3
     if threads:
-        set_timing_threads(options, threads, regime)
+        regime.apply(options, threads)
     source = path if isinstance(path, bytes) else str(path)  # a file, or a serialized model
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 

@@ -161,7 +161,7 @@ def _split_channels(b: Builder, node: fx.Node, before: tuple, after: tuple, chan
     for i, channel in enumerate(chans.ids):
         groups.setdefault((i // inner) % width, []).append(channel)
     for members in groups.values():
-        b.graph.tie([members[0]] * (len(members) - 1), members[1:])
+        b.graph.tie_all(members)
     heads = [groups[k][0] for k in range(width)]
     if sized_by is not None:
         b.graph.sized_attributes.append((*sized_by, heads))
@@ -355,7 +355,7 @@ def pixel_shuffle(b: Builder, node: fx.Node) -> Channels | None:
         block = before[1] // after[1]
         groups = [chans.ids[k * block:(k + 1) * block] for k in range(after[1])]
         for group in groups:
-            b.graph.tie([group[0]] * (block - 1), group[1:])
+            b.graph.tie_all(group)
         return Channels([group[0] for group in groups], 1)
     block = after[1] // before[1]
     return Channels([i for i in chans.ids for _ in range(block)], 1)

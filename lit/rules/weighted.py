@@ -64,8 +64,7 @@ def group_norm(b: Builder, node: fx.Node) -> Channels | None:
         return keep_norm(b, node)
     size = module.num_channels // module.num_groups
     for g in range(module.num_groups):
-        group = chans.ids[g * size:(g + 1) * size]
-        b.graph.tie([group[0]] * (size - 1), group[1:])
+        b.graph.tie_all(chans.ids[g * size:(g + 1) * size])
     b.record(owner, GROUP_NORM, chans.ids, chans.ids)
     return _claimed(b, node, owner, chans) if node.op != "call_module" else chans
 
