@@ -5,6 +5,7 @@ The public API (the CLI is a thin layer over it)::
     import lit
     loaded = lit.load("model.pt")                        # LoadedModel: .module, .input_shape, .layers()
     reports = lit.analyze(loaded)                        # [LayerReport]: A.4 significance per layer
+    seen = lit.inspect("model.onnx")                     # Inspection: A.4 beside what lit.prune keeps, any door
     result = lit.prune(model, example, 0.05, round_to=8) # PruneResult, proved exact by its self-check
     model2 = lit.apply_plan(MyNet(), result.plan)        # reshape your own model to load pruned weights
     merged = lit.merge(result.model, example)            # MergeResult: BatchNorm folded
@@ -26,14 +27,15 @@ from lit.api import (  # noqa: E402
     EXAMPLE_MODEL,
     analyze,
     check_onnx,
+    inspect,
+    merge,
     prune,  # noqa: E402  (every door: module, ModelProto, path)
 )
 from lit.apply.batchnorm_merge import MergeResult  # noqa: E402
-from lit.apply.batchnorm_merge import merge_batchnorm as merge
 from lit.apply.pruning import PruneResult  # noqa: E402
 from lit.apply.self_check import SelfCheck  # noqa: E402
 from lit.apply.surgery import apply_plan  # noqa: E402
-from lit.cost.inspection import LayerReport  # noqa: E402
+from lit.cost.inspection import Inspection, LayerReport  # noqa: E402
 from lit.errors import CheckFailed, LitBug, LitError  # noqa: E402
 from lit.formats.checkpoint import save_model_checkpoint as save_checkpoint  # noqa: E402
 from lit.formats.loaded import LoadedModel  # noqa: E402
@@ -52,7 +54,7 @@ from lit.sparsity import ChannelSparsity, SparsitySummary  # noqa: E402
 __all__ = [
     "__version__", "EXAMPLE_MODEL",
     "load", "LoadedModel", "build_architecture", "with_architecture", "save_checkpoint",
-    "analyze", "LayerReport", "significance", "Significance",
+    "analyze", "inspect", "Inspection", "LayerReport", "significance", "Significance",
     "prune", "apply_plan", "PruneResult", "PrunePlan", "Budget", "SelfCheck", "count_params",
     "merge", "MergeResult", "export_onnx", "check_onnx", "OutputComparison",
     "ChannelSparsity", "SparsitySummary",

@@ -7,9 +7,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from lit.cost.inspection import LayerReport, require_layers
+from lit.apply.batchnorm_merge import MergeResult
+from lit.cost.inspection import Inspection, LayerReport, require_layers
 from lit.cost.inspection import analyze as analyze_layers
-from lit.formats.loaded import LoadedModel
+from lit.errors import LitError
+from lit.formats.loaded import LoadedModel, require_module
 from lit.formats.registry import load
 from lit.formats.weighted_layers import layers_of_module
 from lit.onnx.io import OutputComparison, parity_check
@@ -18,13 +20,96 @@ from lit.significance import DEFAULT_THRESHOLD
 EXAMPLE_MODEL = Path(__file__).resolve().parent / "data" / "example_shg.pt"  # the bundled trained SHG
 
 
-def analyze(model: nn.Module | LoadedModel | str | Path, threshold: float = DEFAULT_THRESHOLD,
-            trust_pickle: bool = False) -> list[LayerReport]:
-    """A.4 channel and filter significance of every conv/linear layer of a module or a model file."""
+def _door(model, example, trust_pickle: bool, command: str):
+    """The model as LIT acts on it, whichever door it came through: (an ``nn.Module`` with its example, or an
+    ``onnx.ModelProto`` with None, or a ``LoadedModel`` without an architecture), from a module, a ModelProto, a
+    ``LoadedModel`` or a path of any format (``lit.formats.registry``; the example then defaults to the shape the
+    file records). The one place ``lit.prune``, ``lit.inspect``, ``lit.merge`` and ``lit.analyze`` resolve it."""
+    from lit.graph.tracing import example_input
+
     if isinstance(model, (str, Path)):
         model = load(model, trust_pickle)
-    layers = model.layers() if isinstance(model, LoadedModel) else layers_of_module(model)
+    if isinstance(model, LoadedModel):
+        if model.onnx_model is not None:
+            return model.onnx_model, example
+        if not model.prunable:
+            return model, None
+        if example is None and model.input_shape is not None:
+            example = example_input(model.input_shape, str(model.path))
+        model = model.module
+    if _is_onnx(model):
+        return model, example
+    if not isinstance(model, nn.Module):
+        raise LitError(f"lit.{command}: expected an nn.Module, an onnx.ModelProto or a model file's path, "
+                       f"not {type(model).__name__}")
+    return model, example
+
+
+def _is_onnx(model) -> bool:
+    return type(model).__name__ == "ModelProto" and type(model).__module__.startswith("onnx")
+
+
+def _input_shape(example) -> tuple[int, ...] | None:
+    from lit.inputs import as_inputs
+
+    return tuple(as_inputs(example).first.shape) if example is not None else None
+
+
+def analyze(model: nn.Module | LoadedModel | str | Path, threshold: float = DEFAULT_THRESHOLD,
+            trust_pickle: bool = False) -> list[LayerReport]:
+    """A.4 channel and filter significance of every conv/linear layer of a module, an ONNX ModelProto or a
+    model file (its weights alone: no example needed)."""
+    from lit.formats.weighted_layers import layers_of_onnx
+
+    if isinstance(model, (str, Path)):
+        model = load(model, trust_pickle)
+    if isinstance(model, LoadedModel):
+        layers = model.layers()
+    elif _is_onnx(model):
+        layers = layers_of_onnx(model)
+    else:
+        layers = layers_of_module(model)
     return analyze_layers(require_layers(layers, type(model).__name__), threshold)
+
+
+def inspect(model, example=None, threshold: float = DEFAULT_THRESHOLD, round_to: int = 1,
+            trust_pickle: bool = False) -> Inspection:
+    """``lit inspect`` as data, whichever door: A.4 significance per layer beside what ``lit.prune`` at the same
+    threshold and round-to keeps (``Inspection.removable``, the prune's own plan). Without an example (a torch
+    module, or a file that records no input shape) or an architecture there is no plan: ``not_planned`` says
+    why, and the significance is still there."""
+    from lit.cost.removable import removable_in_module, removable_in_onnx
+    from lit.plan.planner import check_round_to
+
+    check_round_to(round_to)
+    subject, example = _door(model, example, trust_pickle, "inspect")
+    reports = analyze(subject, threshold)
+    if _is_onnx(subject):
+        removable, plan = removable_in_onnx(subject, _input_shape(example), threshold, round_to)
+    elif isinstance(subject, LoadedModel):
+        return Inspection(reports, threshold, round_to, not_planned=f"a {subject.kind} file has no architecture")
+    elif example is None:
+        return Inspection(reports, threshold, round_to, not_planned="no example input to trace the module with")
+    else:
+        removable, plan = removable_in_module(subject, example, threshold, round_to)
+    return Inspection(reports, threshold, round_to, removable, plan)
+
+
+def merge(model, example=None, trust_pickle: bool = False) -> MergeResult:
+    """Fold BatchNorm into the layer before it, whichever door: a torch module (its ``example`` input; a file's
+    recorded shape by default) gives a merged copy of the module, an ONNX ModelProto (or file) a merged
+    ModelProto proved in ONNX Runtime. Always a ``MergeResult``; the caller's model is left as it was."""
+    from lit.apply.batchnorm_merge import merge_batchnorm
+    from lit.onnx.merge_file import merge_onnx
+
+    subject, example = _door(model, example, trust_pickle, "merge")
+    if _is_onnx(subject):
+        return merge_onnx(subject, _input_shape(example))
+    if isinstance(subject, LoadedModel):
+        require_module(subject, "merge")
+    if example is None:
+        raise LitError("lit.merge(module, example): a torch module needs an example input")
+    return merge_batchnorm(subject, example)
 
 
 def check_onnx(model: nn.Module, onnx_path: str | Path, inputs: np.ndarray | torch.Tensor | None = None,
@@ -61,27 +146,20 @@ def prune(model, example=None, threshold: float = DEFAULT_THRESHOLD, round_to: i
     from dataclasses import replace
 
     from lit.apply import pruning
-    from lit.graph.tracing import example_input
 
-    if isinstance(model, (str, Path)):
-        loaded = load(model, trust_pickle)
-        model = loaded.onnx_model if loaded.onnx_model is not None else loaded.module
-        if example is None and loaded.onnx_model is None:
-            example = example_input(loaded.input_shape, str(loaded.path))
-    import onnx
-
+    subject, example = _door(model, example, trust_pickle, "prune")
     latency = budget is not None and budget.measure == "latency"
-    if isinstance(model, onnx.ModelProto):
-        from lit.inputs import as_inputs
+    if _is_onnx(subject):
         from lit.onnx.prune_file import prune_onnx
 
-        shape = tuple(as_inputs(example).first.shape) if example is not None else None
-        done = prune_onnx(model, shape, threshold, round_to or 1, target_macs, target_params, criterion, budget)
+        done = prune_onnx(subject, _input_shape(example), threshold, round_to or 1, target_macs, target_params,
+                          criterion, budget)
         return replace(done.result, model=done.proto)
+    if isinstance(subject, LoadedModel):
+        require_module(subject, "prune")
     if example is None:
-        from lit.errors import LitError
-
         raise LitError("lit.prune(module, example): a torch module needs an example input")
+    model = subject
     if latency:
         return _prune_to_latency(model, example, budget, round_to, criterion, rules)
     return pruning.prune(model, example, threshold, 1 if round_to is None else round_to, target_macs, target_params,
@@ -94,7 +172,6 @@ def _prune_to_latency(model: nn.Module, example, budget, round_to: int | None, c
 
     from lit.apply.pruning import prove
     from lit.cost.latency_budget import plan_for_latency
-    from lit.errors import LitError
     from lit.graph.channel_graph import trace_for_channels
     from lit.inputs import as_inputs
     from lit.modes import evaluating

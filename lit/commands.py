@@ -222,7 +222,7 @@ def _merge_onnx_graph(args, loaded, fmt, out, say) -> int:
     for bn, why in result.kept:
         say(f"  kept {bn}: {why}")
     say(f"output change in ONNX Runtime: {result.max_output_change:.2e} of the largest value")
-    fmt.write(loaded, result.proto, out, Written(), say)
+    fmt.write(loaded, result.model, out, Written(), say)
     say(f"wrote {out}")
     _write_json(args, {"model": str(args.model), "output": str(out),
                        "folded": [{"layer": conv, "batchnorm": bn} for conv, bn in result.folded],

@@ -238,7 +238,7 @@ def test_onnx_merge_folds_batchnormalization_into_the_conv_before_it(tmp_path):
     lit.export_onnx(model, torch.randn(1, 3, 8, 8), tmp_path / "m.onnx")
     proto = onnx.load(str(tmp_path / "m.onnx"))
     result = merge_onnx(proto, (1, 3, 8, 8))
-    assert len(result.folded) == 1 and "BatchNormalization" not in [n.op_type for n in result.proto.graph.node]
+    assert len(result.folded) == 1 and "BatchNormalization" not in [n.op_type for n in result.model.graph.node]
     x = np.random.default_rng(0).standard_normal((2, 3, 8, 8)).astype(np.float32)
     names = [o.name for o in proto.graph.output]
-    assert np.allclose(run_values(proto, [x], names)[0][0], run_values(result.proto, [x], names)[0][0], atol=1e-5)
+    assert np.allclose(run_values(proto, [x], names)[0][0], run_values(result.model, [x], names)[0][0], atol=1e-5)

@@ -9,6 +9,7 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from torch import nn
 
 from lit.errors import LitBug, LitError
 from lit.onnx.prune_file import prune_onnx
@@ -232,3 +233,43 @@ def test_one_call_whichever_door(tmp_path):
     assert 21 in hidden["module"] and hidden["module"] == hidden["pickle path"]
     assert 21 in hidden["proto"] and hidden["proto"] == hidden["onnx path"]
     assert isinstance(doors["proto"].model, onnx.ModelProto) and isinstance(doors["module"].model, torch.nn.Module)
+
+
+def test_inspect_and_merge_whichever_door(tmp_path):
+    """issue 36: lit.inspect and lit.merge take the same doors as lit.prune and give one result type each;
+    inspect's per-layer 'prune keeps' is what lit.prune keeps, and a module without an example says why it
+    has no plan instead of guessing one."""
+    import lit
+
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Conv2d(3, 8, 3), nn.BatchNorm2d(8), nn.ReLU(), nn.Conv2d(8, 6, 3), nn.ReLU(),
+                          nn.Conv2d(6, 4, 1)).eval()
+    with torch.no_grad():
+        model[1].running_mean.uniform_(-1, 1)
+        model[3].weight[:, :3] = 0  # conv 0's first three filters: nothing reads them
+        model[5].weight[:, 4:] = 0
+    x = torch.randn(1, 3, 12, 12)
+    lit.export_onnx(model, x, tmp_path / "m.onnx")
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    doors = {"module": lit.inspect(model, x, 1e-6), "proto": lit.inspect(onnx.load(str(tmp_path / "m.onnx")), None, 1e-6),
+             "onnx path": lit.inspect(tmp_path / "m.onnx", threshold=1e-6)}
+    assert all(isinstance(seen, lit.Inspection) and seen.not_planned is None for seen in doors.values())
+    kept = {door: sorted(r.kept_outputs for name, r in seen.removable.items()
+                         if name in {rep.layer.name for rep in seen.reports}) for door, seen in doors.items()}
+    assert kept["module"] == kept["proto"] == kept["onnx path"] == [4, 4, 5]
+    assert doors["module"].kept_outputs() == sum(len(lit.prune(model, x, 1e-6).plan.keep_out[name])
+                                                 for name in ("0", "3", "5"))
+    assert doors["module"].to_json()["layers"][0]["prune_kept_outputs"] == 5
+    assert "prune keeps" in doors["onnx path"].table()
+    unplanned = lit.inspect(model)
+    assert unplanned.removable == {} and "example" in unplanned.not_planned and len(unplanned.reports) == 3
+
+    merged = {"module": lit.merge(model, x), "proto": lit.merge(onnx.load(str(tmp_path / "m.onnx"))),
+              "onnx path": lit.merge(tmp_path / "m.onnx")}
+    assert all(isinstance(m, lit.MergeResult) and len(m.folded) == 1 and m.max_output_change < 1e-5
+               for m in merged.values())
+    assert isinstance(merged["module"].model, nn.Module) and isinstance(merged["proto"].model, onnx.ModelProto)
+    assert "BatchNormalization" not in [n.op_type for n in merged["onnx path"].model.graph.node]
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    with pytest.raises(lit.LitError, match="nn.Module, an onnx.ModelProto"):
+        lit.merge([model])

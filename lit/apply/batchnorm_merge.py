@@ -37,7 +37,10 @@ MERGE_TOLERANCE = 1e-4  # of the largest output; folding in float64 stays orders
 
 @dataclass
 class MergeResult:
-    model: nn.Module
+    """What a merge did, whichever door (``lit.merge``): ``model`` is the merged copy, an ``nn.Module`` or, for an
+    ONNX model, a ``ModelProto`` (layers then count its nodes)."""
+
+    model: object
     folded: list[tuple[str, str]] = field(default_factory=list)  # (layer, batchnorm)
     kept: list[tuple[str, str]] = field(default_factory=list)  # (batchnorm, why)
     layers_before: int = 0

@@ -1,7 +1,7 @@
 """Whole-model report: one record per weighted layer, as JSON or as a terminal table."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from lit import units
 from lit.cost.ceiling import NarrowingCeiling
@@ -47,6 +47,30 @@ class LayerReport:
 def analyze(layers: list[Layer], threshold: float = DEFAULT_THRESHOLD) -> list[LayerReport]:
     check_threshold(threshold)
     return [LayerReport(layer, significance(layer.weight, layer.layout, layer.groups), threshold) for layer in layers]
+
+
+@dataclass
+class Inspection:
+    """``lit inspect`` as data (``lit.inspect``): A.4 significance per layer beside what ``lit prune`` at the same
+    threshold and round-to keeps, from the prune's own plan (``removable``, by layer name; empty with
+    ``not_planned`` saying why where there is no plan)."""
+
+    reports: list[LayerReport]
+    threshold: float
+    round_to: int
+    removable: dict = field(default_factory=dict)  # layer name -> lit.cost.removable.Removable
+    plan: object = None  # the PrunePlan
+    not_planned: str | None = None
+
+    def table(self, width: int | None = None) -> str:
+        return format_table(self.reports, width=width, removable=self.removable)
+
+    def to_json(self, model_name: str = "model") -> dict:
+        return to_json(model_name, self.reports, self.threshold, removable=self.removable)
+
+    def kept_outputs(self) -> int:
+        """Filters (output channels) the prune keeps, over the conv/linear layers reported."""
+        return sum(self.removable[r.layer.name].kept_outputs for r in self.reports if r.layer.name in self.removable)
 
 
 COST_KEYS = {"macs": "MACs", "macs_share": "MACs %", "params_share": "params %",

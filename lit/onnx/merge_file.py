@@ -5,10 +5,9 @@ ConvTranspose with constant weights that nothing else reads; every other one is 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from lit.apply.batchnorm_merge import MergeResult
 from lit.errors import LitBug
 from lit.onnx.access import OnnxGraph, attributes
 from lit.onnx.prune_file import onnx_input_shape, proof_inputs, proof_values, set_constant, worst_change
@@ -16,14 +15,6 @@ from lit.onnx.rewrites import fold_constants
 from lit.onnx.runtime import run_values
 
 MERGE_TOLERANCE = 1e-4  # merged vs original in ONNX Runtime, of the largest compared value
-
-
-@dataclass
-class OnnxMergeResult:
-    proto: object
-    folded: list[tuple[str, str]]  # (conv node, batchnorm node)
-    kept: list[tuple[str, str]]  # (batchnorm node, why)
-    max_output_change: float
 
 
 def _why_not(node, producer, uses, constants, outputs) -> str | None:
@@ -41,7 +32,8 @@ def _why_not(node, producer, uses, constants, outputs) -> str | None:
     return None
 
 
-def merge_onnx(proto, input_shape: tuple[int, ...] | None = None) -> OnnxMergeResult:
+def merge_onnx(proto, input_shape: tuple[int, ...] | None = None) -> MergeResult:
+    """A merged copy of ``proto`` (``MergeResult.model``), folded (conv node, batchnorm node) and kept (node, why)."""
     from onnx import numpy_helper
 
     merged = fold_constants(proto)  # a copy: weights shared or computed on their way in become initializers
@@ -98,4 +90,4 @@ def merge_onnx(proto, input_shape: tuple[int, ...] | None = None) -> OnnxMergeRe
     if not change <= MERGE_TOLERANCE:
         raise LitBug(f"the merged ONNX file differs from the input by {change:.2e} of the largest value; "
                      "nothing written")
-    return OnnxMergeResult(merged, folded, kept, change)
+    return MergeResult(merged, folded, kept, len(proto.graph.node), len(merged.graph.node), change)
