@@ -117,8 +117,10 @@ class ChannelsLastBlock(torch.nn.Module):
         return self.head(x + self.scale * h)
 
 
-@pytest.mark.parametrize("dynamo", [False, True])
-def test_a_channels_last_mlp_prunes_from_onnx_as_from_torch(tmp_path, dynamo):
+@pytest.mark.parametrize("form", ["torchscript", "dynamo", "onnxsim"])
+def test_a_channels_last_mlp_prunes_from_onnx_as_from_torch(tmp_path, form):
+    """ConvNeXt's MLP, as either exporter writes it and as onnx-simplifier rewrites it (Reshape to rows, Gemm,
+    Reshape back, with literal channel counts: read as the MatMul it is)."""
     import lit
 
     torch.manual_seed(0)
@@ -128,11 +130,16 @@ def test_a_channels_last_mlp_prunes_from_onnx_as_from_torch(tmp_path, dynamo):
     x = torch.randn(1, 3, 8, 8)
     from_torch = lit.prune(model, x, 1e-6, 1)
     path = tmp_path / "block.onnx"
-    if dynamo:
+    if form == "dynamo":
         lit.export_onnx(model, x, path)
     else:
-        torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17, input_names=["input"])
-    from_onnx = prune_onnx(onnx.load(str(path)), None, threshold=1e-6)
+        torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17, input_names=["input"],
+                          dynamic_axes={"input": {0: "n"}})
+    proto = onnx.load(str(path))
+    if form == "onnxsim":
+        proto = _simplify(proto, path)
+        assert "Gemm" in [n.op_type for n in proto.graph.node]
+    from_onnx = prune_onnx(proto, None, threshold=1e-6)
     assert from_torch.model.fc1.out_features == 21
     hidden = [use for name, use in from_onnx.result.plan.layers.items() if len(use.outputs) == 32]
     assert [len(from_onnx.result.plan.keep_out[use.name]) for use in hidden] == [21]

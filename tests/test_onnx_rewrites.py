@@ -21,6 +21,7 @@ from lit.onnx.rewrites import (
 from lit.onnx.runtime import run_values
 from lit.onnx.tool_rewrites import (
     float32_twin,
+    gemm_over_last_axis,
     low_precision,
     plain_fused_ops,
     share_equal_copies,
@@ -133,6 +134,22 @@ def test_computed_flatten_becomes_flatten_and_other_reshapes_stay():
     assert ops(rewritten).count("Flatten") == 1 and ops(rewritten).count("Reshape") == 1
     for a, b in zip(outputs(model, X), outputs(rewritten, X)):
         assert np.array_equal(a, b)
+
+
+def test_gemm_over_collapsed_rows_becomes_a_matmul_and_other_gemms_stay():
+    """onnx-simplifier's Linear over the last axis: Reshape(x, [-1, K]) -> Gemm -> Reshape back. The second Gemm's
+    result goes back to another layout ((N, 3, 2, 5): not x's rows), so it stays."""
+    text = f'''{HEADER} g (float[N, 6, 4] x) => (float[N, 6, 5] y, float[N, 3, 2, 5] z) {{
+        rows = Reshape(x, to_rows) h = Gemm <transB = 1> (rows, w, b) y = Reshape(h, back)
+        rows2 = Reshape(x, to_rows) h2 = Gemm <transB = 1> (rows2, w, b) z = Reshape(h2, other) }}'''
+    model = parse(text, to_rows=np.array([-1, 4], np.int64), back=np.array([-1, 6, 5], np.int64),
+                  other=np.array([-1, 3, 2, 5], np.int64), w=rng.standard_normal((5, 4)).astype(np.float32),
+                  b=rng.standard_normal(5).astype(np.float32))
+    rewritten = gemm_over_last_axis(model)
+    assert ops(rewritten).count("MatMul") == 1 and ops(rewritten).count("Gemm") == 1
+    x = rng.standard_normal((3, 6, 4)).astype(np.float32)
+    for a, b in zip(outputs(model, x), outputs(rewritten, x)):
+        assert a.shape == b.shape and np.allclose(a, b, atol=1e-6)
 
 
 def test_remove_unused_drops_dead_nodes_and_initializers():

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from lit.onnx.rewrites import flatten_computed_reshapes, fold_constants, sequence_splits, static_shapes
-from lit.onnx.tool_rewrites import plain_fused_ops, unshare_constants
+from lit.onnx.tool_rewrites import gemm_over_last_axis, plain_fused_ops, unshare_constants
 
 
 def normalize(proto, input_shape: tuple[int, ...]):
     """The file in LIT's normal form (see the module's docstring); the input proto is not changed."""
     plain = plain_fused_ops(proto)
-    return unshare_constants(flatten_computed_reshapes(sequence_splits(fold_constants(static_shapes(plain))), input_shape))
+    folded = sequence_splits(fold_constants(static_shapes(plain)))
+    return unshare_constants(gemm_over_last_axis(flatten_computed_reshapes(folded, input_shape)))

@@ -5,6 +5,9 @@ equal tensors and fuse ops, converters store float16. Each is a pattern, a check
 - ``plain_fused_ops``: ONNX Runtime's offline-optimized files hold ``com.microsoft.FusedConv`` and
   ``FusedGemm``, a Conv or Gemm with an activation (and FusedConv's optional sum) in one node, and
   ``QuickGelu`` and ``BiasGelu``; each is written back as the standard ops it stands for;
+- ``gemm_over_last_axis``: onnx-simplifier writes a Linear over the last axis of a rank-3+ tensor as Reshape to
+  rows, Gemm, Reshape back, with the channel counts as literals; it is written back as the MatMul (+ Add) the
+  exporters write;
 - ``unshare_constants``: a float constant read by several nodes (onnxslim, onnx-simplifier and ONNX
   Runtime deduplicate equal tensors, so one initializer can be the weight of several Convs) gets one copy
   per reader, so each reader's tensor can be sliced on its own; ``share_equal_copies`` undoes it for
@@ -124,6 +127,91 @@ def plain_fused_ops(proto):
         del out.opset_import[:]
         out.opset_import.extend(kept)
     return out
+
+
+def gemm_over_last_axis(proto):
+    """Pattern: ``Reshape(x, [-1, K]) -> Gemm(., B, C) -> Reshape(., s)``, onnx-simplifier's form of a Linear
+    over the last axis of a rank-r tensor x (ConvNeXt's channels-last MLP, every ViT-style MLP). Check: x's
+    last dim is K, ``s`` gives back x's leading dims with the Gemm's N last, the Gemm is a plain A·B + C (no
+    transA, alpha = beta = 1, C one value per output or none) and nothing else reads the two values between.
+    Rewrite: ``MatMul(x, B) (+ C)``, what the exporters write for it, whose channels LIT reads (the Reshapes'
+    literal K and N would otherwise keep every unit)."""
+    from onnx import helper, numpy_helper
+
+    graph = OnnxGraph(proto)
+    gemms = [k for k, n in enumerate(proto.graph.node) if n.op_type == "Gemm" and n.domain in ("", "ai.onnx")]
+    if not gemms:
+        return proto
+    try:
+        from lit.onnx.access import value_shapes
+
+        shapes = value_shapes(proto)
+    except Exception:  # inference is a help here: a file it cannot type keeps its Gemms
+        return proto
+    constants, producer, readers, uses = graph.constants, graph.producer, graph.readers, graph.uses
+    rewritten, dropped, added = {}, set(), []
+    for k in gemms:
+        gemm = proto.graph.node[k]
+        attrs = {a.name: helper.get_attribute_value(a) for a in gemm.attribute}
+        before, weight = producer.get(gemm.input[0]), gemm.input[1]
+        after = [proto.graph.node[j] for j in readers.get(gemm.output[0], [])]
+        if (attrs.get("transA", 0) or attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0
+                or before is None or before.op_type != "Reshape" or len(after) != 1 or after[0].op_type != "Reshape"
+                or weight not in constants or uses.get(gemm.input[0]) != 1 or uses.get(gemm.output[0]) != 1):
+            continue
+        x, rows_shape, back_shape = before.input[0], constants.get(before.input[1]), constants.get(after[0].input[1])
+        b = constants[weight].T if attrs.get("transB", 0) else constants[weight]
+        bias = constants.get(gemm.input[2]) if len(gemm.input) > 2 and gemm.input[2] else None
+        x_shape = shapes.get(x)
+        if rows_shape is None or back_shape is None or x_shape is None or len(x_shape) < 3 or b.ndim != 2:
+            continue
+        if len(gemm.input) > 2 and gemm.input[2] and (bias is None or bias.size != b.shape[1]):
+            continue
+        if not _collapses_rows(x_shape, rows_shape, b.shape[0]) or not _restores_rows(x_shape, back_shape, b.shape[1]):
+            continue
+        product = after[0].output[0] if bias is None else f"{gemm.output[0]}.lit_product"
+        b_name = weight if not attrs.get("transB", 0) else f"{weight}.lit_transposed"
+        if b_name != weight:
+            added.append(numpy_helper.from_array(np.ascontiguousarray(b), b_name))
+        matmul = helper.make_node("MatMul", [x, b_name], [product], name=gemm.name)
+        matmul.metadata_props.extend(gemm.metadata_props)
+        nodes = [matmul]
+        if bias is not None:
+            bias_name = f"{gemm.input[2]}.lit_row"
+            added.append(numpy_helper.from_array(bias.reshape(-1), bias_name))
+            nodes.append(helper.make_node("Add", [product, bias_name], [after[0].output[0]]))
+        rewritten[k] = nodes
+        dropped.update({id(before), id(after[0])})
+    if not rewritten:
+        return proto
+    out = copy_model(proto)
+    nodes = [n for k, node in enumerate(proto.graph.node) if id(node) not in dropped for n in rewritten.get(k, [node])]
+    del out.graph.node[:]
+    out.graph.node.extend(nodes)
+    out.graph.initializer.extend(added)
+    del out.graph.value_info[:]
+    return remove_unused(out)
+
+
+def _collapses_rows(x_shape: tuple, rows_shape: np.ndarray, k: int) -> bool:
+    """``Reshape(x, rows_shape)`` is (every row of x, K) with K x's last dim."""
+    rows = [int(v) for v in rows_shape.reshape(-1)]
+    if len(rows) != 2 or rows[1] != k or x_shape[-1] != k:
+        return False
+    leading = x_shape[:-1]
+    return rows[0] == -1 or (None not in leading and rows[0] == int(np.prod(leading)))
+
+
+def _restores_rows(x_shape: tuple, back_shape: np.ndarray, n: int) -> bool:
+    """``Reshape(rows, back_shape)`` gives back x's leading dims (a symbolic one as the one -1) with N last."""
+    back = [int(v) for v in back_shape.reshape(-1)]
+    if len(back) != len(x_shape) or back[-1] != n or 0 in back:
+        return False
+    open_dims = [i for i, d in enumerate(x_shape[:-1]) if d is None]
+    if len(open_dims) > 1:
+        return False
+    return all(want == -1 if d is None else want == d or (want == -1 and not open_dims and back.count(-1) == 1)
+               for want, d in zip(back[:-1], x_shape[:-1]))
 
 
 COPY_MARK = ".lit_copy"  # name of a constant's copy for one of its readers: "<name>.lit_copy<k>"
