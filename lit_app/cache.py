@@ -101,10 +101,21 @@ def cached_onnx_prune(model_key: str, threshold: float, round_to: int, _opened: 
 
 @st.cache_resource(max_entries=16, show_spinner="Planning what lit prune keeps…")
 def cached_kept(model_key: str, threshold: float, round_to: int, _opened: data.OpenedModel) -> dict:
-    """Per layer, what `lit prune` at these settings keeps (its plan only: no slicing, no proof), for the Overview."""
+    """Per layer, what `lit prune` at these settings keeps, for the Overview: a torch model's plan only (no
+    slicing, no proof); an ONNX file's from its prune preview (the ONNX prune is one step), by the file's names."""
     from lit.cost.removable import removable_in_plan
 
+    if _opened.loaded.onnx_model is not None:
+        preview = cached_onnx_prune(model_key, threshold, round_to, _opened)
+        return removable_in_plan(preview.plan, preview.layer_names)
     return removable_in_plan(cached_model_graph(model_key, _opened).planner.plan(threshold, round_to))
+
+
+def cached_preview(opened: data.OpenedModel, threshold: float, round_to: int,
+                   target_macs: float | None = None) -> data.PrunePreview:
+    """The prune preview whichever door: a torch model's, or an ONNX file's (the ONNX prune itself)."""
+    prune = cached_onnx_prune if opened.loaded.onnx_model is not None else cached_prune
+    return prune(opened.key, threshold, round_to, opened, target_macs)
 
 
 @st.cache_resource(max_entries=6, show_spinner="Tracing the channel graph…")

@@ -6,7 +6,7 @@ import hashlib
 import io
 import json
 import tempfile
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import torch
@@ -135,8 +135,9 @@ class PrunePreview:
     threshold: float = 0.0  # the threshold used (found by the budget search when a budget was given)
     round_to: int = 1
     self_check_error: float = 0.0
-    pruned: object = None  # the pruned nn.Module, for comparing with the original in one click
+    pruned: object = None  # the pruned nn.Module (an ONNX file's: its ModelProto), for the compare view
     plan: object = None  # the PrunePlan, for the per-layer cost before and after
+    layer_names: dict = field(default_factory=dict)  # an ONNX file's: plan layer -> the file's layer name
 
 
 @dataclass
@@ -187,7 +188,7 @@ def onnx_prune_preview(loaded: LoadedModel, threshold: float, round_to: int,
                         result.max_output_change,
                         done.proto.SerializeToString() if result.plan.removes_anything else None,
                         json.dumps(plan_json(result, loaded.path.name), indent=1), result.plan.removes_anything,
-                        result.plan.threshold, round_to, result.self_check_error, None, result.plan)
+                        result.plan.threshold, round_to, result.self_check_error, done.proto, result.plan, names)
 
 
 def curve_csv(points: list[CurvePoint]) -> str:
@@ -197,7 +198,9 @@ def curve_csv(points: list[CurvePoint]) -> str:
 
 def preview_as_model(opened: OpenedModel, preview: PrunePreview) -> OpenedModel:
     """The pruned preview as model B of the compare view (in memory: nothing is unpickled)."""
-    loaded = LoadedModel(Path(f"{opened.loaded.path.stem}.pruned"), opened.loaded.kind, module=preview.pruned,
+    onnx_file = opened.loaded.onnx_model is not None
+    loaded = LoadedModel(Path(f"{opened.loaded.path.stem}.pruned"), opened.loaded.kind,
+                         module=None if onnx_file else preview.pruned, onnx_model=preview.pruned if onnx_file else None,
                          input_shape=opened.loaded.input_shape)
     return OpenedModel(loaded, f"pruned preview of {opened.label} (threshold {preview.threshold:.3g})",
                        preview_key(opened, preview))

@@ -342,3 +342,24 @@ def test_an_onnx_file_gets_the_prune_preview_lit_prune_writes(monkeypatch, tmp_p
     labels = [b.label for b in app.get("download_button")]
     assert labels == ["pruned model (.onnx)", "plan (.json)"]
     assert isinstance(expected.model, onnx.ModelProto)
+
+    # the other pages work on the file as on a torch model: the Overview's 'prune keeps', Compare, the Report
+    seen = lit.inspect(path, threshold=0.05, round_to=1)
+    app.session_state["view"] = "Overview"
+    app.run()
+    assert not app.exception and not app.error, app.error
+    rows = app.dataframe[0].value
+    assert dict(zip(rows["layer"], rows["prune keeps filters"])) == {
+        name: r.kept_outputs for name, r in seen.removable.items() if name in set(rows["layer"])}
+    assert (rows["prune keeps filters"] < rows["filters"]).any()
+    app.session_state["view"] = "Compare"
+    app.run()
+    next(b for b in app.button if b.key == "compare_preview").click().run()
+    assert not app.exception and not app.error, app.error
+    compared = app.dataframe[0].value
+    assert (compared["B filters"] < compared["A filters"]).sum() == (rows["prune keeps filters"] < rows["filters"]).sum()
+    app.session_state["view"] = "Report"
+    app.run()
+    assert not app.exception and not app.error, app.error
+    page = app.get("html")[0].proto.body
+    assert "Prune at threshold 0.05" in page and page.count("data:image/png;base64,") == 2  # width profile, unused

@@ -30,11 +30,12 @@ def render(page: Page) -> None:
         return
     if other is None and st.button("Compare with the pruned preview", key="compare_preview"):
         try:
-            preview = cache.cached_prune(opened.key, threshold, round_to, opened)
+            preview = cache.cached_preview(opened, threshold, round_to)
         except (LitError, LitBug) as exc:
             st.error(str(exc))
             return
-        other = data.preview_as_model(opened, preview) if opened.loaded.prunable else None
+        prunable = opened.loaded.prunable or opened.loaded.onnx_model is not None
+        other = data.preview_as_model(opened, preview) if prunable else None
     if other is None:
         st.info("Upload model B, compare with the pruned preview (the button), or start with "
                 "`lit view A --compare B`.")

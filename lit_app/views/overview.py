@@ -23,7 +23,7 @@ def render(page: Page) -> None:
     opened, threshold = page.opened, page.threshold
     reports = cache.layer_reports(opened.key, threshold, opened)
     rows, profile = costs.overview_rows(opened, data.overview_rows(reports))
-    if opened.loaded.prunable:  # what `lit prune` at these settings keeps, beside A.4's "used" (issue 36)
+    if opened.loaded.prunable or opened.loaded.onnx_model is not None:  # what `lit prune` keeps (issue 36)
         try:
             kept = cache.cached_kept(opened.key, threshold, page.round_to, opened)
         except LitError:

@@ -23,8 +23,7 @@ def render(page: Page) -> None:
     if st.toggle("prune to a MACs budget instead of the threshold", key="use_budget"):
         target = st.slider("MACs left (share of the original)", 0.05, 1.0, 0.5, 0.05, key="budget")
     try:
-        prune = cache.cached_onnx_prune if onnx_file else cache.cached_prune
-        preview = prune(opened.key, threshold, round_to, opened, target)
+        preview = cache.cached_preview(opened, threshold, round_to, target)
     except (LitError, LitBug) as exc:
         st.error(str(exc))
         return

@@ -16,11 +16,12 @@ def render(page: Page) -> None:
     reports = cache.layer_reports(opened.key, threshold, opened)
     rows, _ = costs.overview_rows(opened, data.overview_rows(reports))
     pictures, preview = {"unused": figures.unused_chart(rows)}, None
-    if opened.loaded.prunable:
+    if opened.loaded.prunable or opened.loaded.onnx_model is not None:
         try:
-            preview = cache.cached_prune(opened.key, threshold, round_to, opened)
-            pictures["curve"] = figures.to_png(figures.pruning_curve(cache.cached_curve(opened.key, round_to, opened),
-                                                                     preview.threshold))
+            preview = cache.cached_preview(opened, threshold, round_to)
+            if opened.loaded.prunable:  # the curve re-plans a torch model per threshold; an ONNX file's is not drawn
+                pictures["curve"] = figures.to_png(figures.pruning_curve(cache.cached_curve(opened.key, round_to, opened),
+                                                                         preview.threshold))
             pictures["profile"] = figures.to_png(figures.width_profile(preview.groups))
         except (LitError, LitBug) as exc:
             st.error(str(exc))
