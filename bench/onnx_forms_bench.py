@@ -1,10 +1,12 @@
 """One model, one answer, whichever door (issue 36): each model with dead channels planted, pruned by
 ``lit.prune`` in PyTorch, then exported (TorchScript-based, opset 17, dynamic batch) and rewritten the ways
 users' files are: onnxslim (Ultralytics' ``export(simplify=True)``), onnx-simplifier, ONNX Runtime's
-offline optimization at BASIC and EXTENDED, float16 (onnxconverter-common, keep_io_types), opsets 11 and
-21; each file pruned as ONNX at the same threshold (1e-6, round-to 1).
+offline optimization at BASIC and EXTENDED, float16 (onnxconverter-common, keep_io_types; and the model itself in
+float16 through the exporter, as Ultralytics' export(half=True) writes on a GPU), opsets 11 and 21; each file pruned
+as ONNX at the same threshold (1e-6, round-to 1).
 
     python bench/onnx_forms_bench.py [--models tv/resnet18 ...] [--yolo yolov8n.yaml ...] [--plant readers|producers]
+                                     [--forms plain float16 half-export ...]
 
 ``--plant readers`` zeroes readers' columns (as the zoo bench does); ``producers`` zeroes BatchNorm weight and
 bias of 40% of the channels (what network slimming leaves), readers untouched. Prints per model and form: the
@@ -15,6 +17,7 @@ both in this process (machine otherwise idle for the time column to mean anythin
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import tempfile
 import time
@@ -64,8 +67,10 @@ def _half(src: Path, dst: Path) -> None:
     onnx.save(float16.convert_float_to_float16(onnx.load(str(src)), keep_io_types=True), str(dst))
 
 
+# "half-export": the model itself in float16 through the exporter, input too (Ultralytics' export(half=True) on a GPU)
 FORMS = {"plain": None, "onnxslim": _slim, "onnxsim": _simplify, "ort-basic": _ort("ORT_ENABLE_BASIC"),
-         "ort-extended": _ort("ORT_ENABLE_EXTENDED"), "float16": _half, "opset11": 11, "opset21": 21}
+         "ort-extended": _ort("ORT_ENABLE_EXTENDED"), "float16": _half, "half-export": "half", "opset11": 11,
+         "opset21": 21}
 
 
 def plant_producers(model: torch.nn.Module, fraction: float = 0.4, seed: int = 0) -> None:
@@ -82,7 +87,7 @@ def export(model, x, path: Path, opset: int = 17) -> None:
                       dynamic_axes={"input": {0: "batch"}})
 
 
-def row(name: str, model, x, folder: Path) -> None:
+def row(name: str, model, x, folder: Path, forms: list[str]) -> None:
     params = sum(p.numel() for p in model.parameters())
     start = time.perf_counter()
     torch_removed = 1 - sum(p.numel() for p in lit.prune(model, x, 1e-6, 1).model.parameters()) / params
@@ -90,11 +95,13 @@ def row(name: str, model, x, folder: Path) -> None:
     print(f"| {name} | torch | {torch_removed:.1%} | | exact | {torch_seconds:.1f} s |", flush=True)
     plain = folder / "plain.onnx"
     export(model, x, plain)
-    for form, how in FORMS.items():
-        path = folder / f"{form}.onnx"
+    for form in forms:
+        how, path = FORMS[form], folder / f"{form}.onnx"
         try:
             if how is None:
                 path = plain
+            elif how == "half":
+                export(copy.deepcopy(model).half(), x.half(), path)
             elif isinstance(how, int):
                 export(model, x, path, how)
             else:
@@ -123,6 +130,7 @@ def main() -> None:
     parser.add_argument("--models", nargs="*", default=DEFAULT)
     parser.add_argument("--yolo", nargs="*", default=[])
     parser.add_argument("--plant", choices=("readers", "producers"), default="readers")
+    parser.add_argument("--forms", nargs="*", default=list(FORMS), choices=list(FORMS))
     args = parser.parse_args()
     print("| model | form | weights removed | output change | outcome | prune time (vs torch) |")
     print("|---|---|---|---|---|---|")
@@ -133,14 +141,14 @@ def main() -> None:
             model = randomize_norms(builder().eval(), 0)
             x = torch.randn(*shape)
             plant_dead_channels(model, x) if args.plant == "readers" else plant_producers(model)
-            row(name, model, x, Path(folder))
+            row(name, model, x, Path(folder), args.forms)
         if args.yolo:
             import_vision("torchvision")  # Ultralytics imports it; its compiled ops are not needed here
             for name in args.yolo:
                 model = yolo_models.build(name)
                 x = torch.randn(1, 3, 320, 320)
                 yolo_models.plant(model, x.shape) if args.plant == "readers" else plant_producers(model)
-                row(name, model, x, Path(folder))
+                row(name, model, x, Path(folder), args.forms)
 
 
 if __name__ == "__main__":

@@ -209,6 +209,37 @@ def test_fused_conv_and_gemm_of_onnx_runtime_become_standard_ops():
         assert np.allclose(a, b, atol=1e-5)
 
 
+def test_a_model_exported_in_float16_prunes_in_float16(tmp_path):
+    """The model itself in float16 through the exporter (what Ultralytics' export(half=True) writes), with a
+    second output so small it is subnormal in float16: its one-step (6e-8) rounding differences are no
+    change, measured against the smallest normal float16, not against its own largest value."""
+    from lit.onnx.prune_file import worst_change
+
+    class TwoHeads(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.body, self.head = nn.Conv2d(3, 12, 3, padding=1), nn.Conv2d(12, 4, 1)
+
+        def forward(self, x):
+            y = self.head(torch.relu(self.body(x)))
+            return y, y * 1e-7
+
+    torch.manual_seed(0)
+    model = TwoHeads().eval()
+    with torch.no_grad():
+        model.head.weight[:, :5] = 0
+    x = torch.randn(1, 3, 8, 8)
+    torch.onnx.export(model.half(), (x.half(),), str(tmp_path / "h.onnx"), dynamo=False, input_names=["x"])
+    half = onnx.load(str(tmp_path / "h.onnx"))
+    result = prune_onnx(half, None, threshold=1e-6)
+    pruned = {k: v for k, v in OnnxGraph(result.proto).constants.items() if v.ndim == 4}
+    assert sorted(v.shape[0] for v in pruned.values()) == [4, 7] and all(v.dtype == np.float16 for v in pruned.values())
+    assert "float16" in result.result.proved_in
+    step = np.float16(6e-8)
+    assert worst_change([[np.array([step, 0], np.float16)]], [[np.array([0, step], np.float16)]]) < 1e-3
+    assert worst_change([[np.array([1.0, 0], np.float32)]], [[np.array([0.5, 0], np.float32)]]) == 0.5
+
+
 def test_a_float16_file_is_planned_in_float32_and_pruned_in_float16():
     from onnxconverter_common import float16
 

@@ -225,7 +225,9 @@ def _arrays(output, count: int) -> list[np.ndarray]:
 
 
 def worst_change(references: list[list[np.ndarray]], candidates: list[list[np.ndarray]]) -> float:
-    """The largest difference of any compared value, relative to that value's largest magnitude."""
+    """The largest difference of any compared value, relative to that value's largest magnitude, or to the
+    dtype's smallest normal number where the whole value is below it (a float16 value of subnormals only, such
+    as a random-init detector's raw maps, resolves 6e-8 steps: one step is no difference)."""
     worst = 0.0
     for ref_outputs, got_outputs in zip(references, candidates):
         for ref, got in zip(ref_outputs, got_outputs):
@@ -234,7 +236,7 @@ def worst_change(references: list[list[np.ndarray]], candidates: list[list[np.nd
             if not np.issubdtype(ref.dtype, np.floating):
                 worst = max(worst, 0.0 if np.array_equal(ref, got) else float("inf"))
                 continue
-            scale = float(np.abs(ref).max()) or 1.0
+            scale = max(float(np.abs(ref).max()) or 1.0, float(np.finfo(ref.dtype).tiny))
             worst = max(worst, float(np.abs(ref.astype(np.float64) - got).max()) / scale)
     return worst
 
