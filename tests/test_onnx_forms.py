@@ -56,9 +56,12 @@ def _forms():
             "ort-extended": _ort(levels.ORT_ENABLE_EXTENDED), "float16": _half}
 
 
-def _plain(seed: int, path):
+def _plain(seed: int, path, half: bool = False):
+    """The random network's export; ``half``: the model itself in float16 (Ultralytics' export(half=True) form)."""
     model = random_nets.build(seed, 8)
     x = random_nets.example(seed)[:1]
+    if half:
+        model, x = model.half(), x.half()
     torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17, input_names=["input"],
                       dynamic_axes={"input": {0: "batch"}})
     return onnx.load(str(path))
@@ -84,17 +87,20 @@ def test_every_form_of_a_random_network_prunes_like_the_plain_export(tmp_path, s
     assert reference is not None and _removed(reference) > 0.05
     sample = np.random.default_rng(seed).standard_normal((2, 3, random_nets.SIZE, random_nets.SIZE)).astype(np.float32)
     pruned_forms = 0
-    for name, rewrite in _forms().items():
+    forms = {**_forms(), "half-export": lambda proto, path: _plain(seed, path, half=True)}
+    for name, rewrite in forms.items():
         form = rewrite(plain, tmp_path / f"{name}.onnx")
         result = _outcome(form)
         if result is None:  # refused with a reason (onnxconverter-common writes some files ORT cannot load)
             continue
         pruned_forms += 1
-        tolerance = 2e-2 if name == "float16" else 1e-4
-        before, after = (run_values(p, [sample], [o.name for o in p.graph.output])[0][0] for p in (form, result.proto))
+        tolerance = 2e-2 if name in ("float16", "half-export") else 1e-4
+        feed = sample.astype(np.float16) if name == "half-export" else sample
+        before, after = (run_values(p, [feed], [o.name for o in p.graph.output])[0][0].astype(np.float32)
+                         for p in (form, result.proto))
         assert np.abs(before - after).max() <= tolerance * max(1.0, np.abs(before).max()), name
         assert abs(_removed(result) - _removed(reference)) <= 0.02, (name, _removed(result), _removed(reference))
-    assert pruned_forms >= 4
+    assert pruned_forms >= 5
 
 
 class ChannelsLastBlock(torch.nn.Module):
