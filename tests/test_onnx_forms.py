@@ -286,3 +286,38 @@ def test_inspect_and_merge_whichever_door(tmp_path):
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
     with pytest.raises(lit.LitError, match="nn.Module, an onnx.ModelProto"):
         lit.merge([model])
+
+
+class TwoLinearsInOneModule(nn.Module):
+    """torchvision Swin's attention: two weights applied with F.linear inside one module, a bias Add beside them."""
+
+    def __init__(self):
+        super().__init__()
+        self.stem = nn.Conv2d(3, 8, 1)
+        self.w1, self.w2 = nn.Parameter(torch.randn(16, 8)), nn.Parameter(torch.randn(8, 16))
+        self.shift = nn.Parameter(torch.randn(16))
+
+    def forward(self, x):
+        h = self.stem(x).permute(0, 2, 3, 1)
+        h = torch.relu(nn.functional.linear(h, self.w1) + self.shift)
+        return nn.functional.linear(h, self.w2)
+
+
+def test_layers_sharing_one_module_path_get_distinct_names_and_their_own_figures(tmp_path):
+    """issue 36: the file's layer names are unique (``path``, ``path#2``), so inspect's row of each layer shows that
+    layer's own 'prune keeps', which is what the pruned file has."""
+    import lit
+    from lit.formats.weighted_layers import layers_of_onnx
+
+    torch.manual_seed(0)
+    model = nn.Sequential(TwoLinearsInOneModule()).eval()  # the scope "0" then names both linears
+    with torch.no_grad():
+        model[0].w2[:, :6] = 0  # six hidden units nobody reads
+    x = torch.randn(1, 3, 4, 4)
+    torch.onnx.export(model, (x,), str(tmp_path / "m.onnx"), dynamo=False, opset_version=17, input_names=["input"])
+    seen = lit.inspect(tmp_path / "m.onnx", threshold=1e-6)
+    names = [r.layer.name for r in seen.reports]
+    assert len(set(names)) == len(names) == 3 and any(name.endswith("#2") for name in names)
+    pruned = {layer.name: layer.filters for layer in layers_of_onnx(lit.prune(tmp_path / "m.onnx", threshold=1e-6).model)}
+    assert {name: seen.removable[name].kept_outputs for name in names} == pruned
+    assert sorted(pruned.values()) == [8, 8, 10]

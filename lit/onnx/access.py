@@ -157,7 +157,30 @@ class OnnxGraph:
 
     def layer_name(self, node, index: int) -> str:
         """A readable name for a layer node: the module path the exporter recorded (torch.export-based
-        exporter's name scopes, or a weight named ``<module>.weight``), else the node's own name."""
+        exporter's name scopes, or a weight named ``<module>.weight``), else the node's own name. Unique among
+        the nodes: where several share a module path (torchvision's Swin applies its qkv and proj weights with
+        F.linear inside one module, beside its bias Adds), the second and later are ``<path>#2``, ``#3``...,
+        the conv/linear nodes numbered first in graph order (one conv in its scope keeps the plain path), so
+        inspect's rows and prune's plan never fold two layers into one name."""
+        base = self._base_layer_name(node, index)
+        occurrence = self._occurrences.get(index, 1)
+        return base if occurrence == 1 else f"{base}#{occurrence}"
+
+    @cached_property
+    def _occurrences(self) -> dict[int, int]:
+        """Node index -> which occurrence of its base name it is (1 for the first), conv/linear nodes first."""
+        layers = [node.op_type in ("Conv", "ConvTranspose", "Gemm", "MatMul") for node in self.graph.node]
+        order = [k for k, is_layer in enumerate(layers) if is_layer] + [k for k, is_layer in enumerate(layers)
+                                                                          if not is_layer]
+        seen: dict[str, int] = {}
+        found = {}
+        for k in order:
+            base = self._base_layer_name(self.graph.node[k], k)
+            seen[base] = seen.get(base, 0) + 1
+            found[k] = seen[base]
+        return found
+
+    def _base_layer_name(self, node, index: int) -> str:
         for prop in node.metadata_props:
             if prop.key == "pkg.torch.onnx.name_scopes":
                 try:
