@@ -228,6 +228,41 @@ def test_a_spatial_crop_passes_channels_a_channel_reversal_keeps_them(tmp_path):
     assert removed[False] > 0 and removed[True] == 0
 
 
+def test_a_resize_to_sizes_follows_the_channels_it_is_given(tmp_path):
+    """DeepLabV3's image pooling: F.interpolate(size=...) after a 1x1 conv on pooled features. The exporter writes
+    Resize with sizes computed from Shape(x); the normal form folds them into a constant (N, C, H, W) that names
+    the channel count. The written file's constant follows the pruned channels (it used to fail in ONNX Runtime:
+    an internal error); the prune removes what the torch prune removes."""
+    import torch.nn.functional as F
+
+    import lit
+
+    class ImagePooling(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.a, self.pool_conv, self.head = nn.Conv2d(3, 8, 3, padding=1), nn.Conv2d(8, 6, 1), nn.Conv2d(14, 2, 1)
+
+        def forward(self, x):
+            h = torch.relu(self.a(x))
+            g = torch.relu(self.pool_conv(F.adaptive_avg_pool2d(h, 1)))
+            return self.head(torch.cat([h, F.interpolate(g, size=h.shape[-2:], mode="bilinear")], 1))
+
+    torch.manual_seed(0)
+    model = ImagePooling().eval()
+    with torch.no_grad():
+        model.head.weight[:, 8:11] = 0  # three of the pooled branch's channels nobody reads
+    x = torch.randn(1, 3, 8, 8)
+    src, out = tmp_path / "pool.onnx", tmp_path / "pruned.onnx"
+    torch.onnx.export(model, (x,), str(src), dynamo=False, opset_version=17, input_names=["input"])
+    assert main(["prune", str(src), "--thresh", "1e-6", "--round-to", "1", "-o", str(out)]) == 0
+    assert weights(src) - weights(out) == lit.prune(model, x, 1e-6).params_before - lit.prune(model, x, 1e-6).params_after
+    sizes = [onnx.numpy_helper.to_array(t).tolist() for t in onnx.load(str(out)).graph.initializer if t.data_type == 7
+             and len(t.dims) == 1 and t.dims[0] == 4]
+    assert [1, 3, 8, 8] in sizes
+    sample = np.random.default_rng(0).standard_normal((1, 3, 8, 8)).astype(np.float32)
+    assert np.allclose(run(src, sample)[0], run(out, sample)[0], atol=1e-5)
+
+
 def test_an_onnx_input_gives_an_onnx_output(tmp_path, capsys):
     src = bn_onnx(tmp_path / "bn.onnx")
     for command in ("prune", "merge"):

@@ -52,6 +52,7 @@ class ImportedOnnx:
     input_name: str
     values: dict[str, str] = field(default_factory=dict)  # ONNX value name -> fx node name
     flattens: dict[str, str] = field(default_factory=dict)  # Reshape shape constant -> the value it flattens
+    resized: dict[str, str] = field(default_factory=dict)  # Resize sizes constant -> the value it resizes
 
 
 class _Importer:
@@ -59,6 +60,7 @@ class _Importer:
         self.proto, self.shapes, self.onnx = proto, shapes, OnnxGraph(proto)
         self.ranks = {name: len(shape) for name, shape in shapes.items()}
         self.flattens: dict[str, str] = {}  # Reshape-to-(N, -1) shape constant -> the value it reshapes
+        self.resized: dict[str, str] = {}  # Resize output-sizes constant -> the value it resizes
         self.outputs = outputs or self.onnx.outputs
         self.constants, self.uses, self.opset = self.onnx.constants, self.onnx.uses, self.onnx.opset
         self.graph, self.root, self.values = fx.Graph(), nn.Module(), {}
@@ -109,11 +111,11 @@ class _Importer:
         self.sources[name] = Source(index, {role: (v, tuple(self.constants[v].shape)) for role, v in tensors.items()})
         return self.graph.call_module(name, tuple(self.values[i] for i in inputs))
 
-    def opaque(self, index: int, node, kind: type[OnnxOp] = OnnxOp):
+    def opaque(self, index: int, node, kind: type[OnnxOp] = OnnxOp, follows: str | None = None):
         name = self.name_for(index, node)
         needed = [*node.input, *outer_scope(node)]
         version = next((o.version for o in self.proto.opset_import if o.domain == node.domain), 1)
-        module = kind(node, {n: self.constants[n] for n in needed if n in self.constants}, self.opset, version)
+        module = kind(node, {n: self.constants[n] for n in needed if n in self.constants}, self.opset, version, follows)
         self._add(name, module)
         return self.graph.call_module(name, tuple(self.values[n] for n in module.variable))
 
@@ -138,7 +140,8 @@ class _Importer:
         results = [self.values[name] for name in self.outputs]
         self.graph.output(results[0] if len(results) == 1 else tuple(results))
         names = {value: node.name for value, node in self.values.items()}
-        return ImportedOnnx(fx.GraphModule(self.root, self.graph), self.sources, inputs[0], names, self.flattens)
+        return ImportedOnnx(fx.GraphModule(self.root, self.graph), self.sources, inputs[0], names, self.flattens,
+                            self.resized)
 
     def _module_of(self, result) -> nn.Module | None:
         return self.root.get_submodule(result.target) if result.op == "call_module" else None
@@ -161,10 +164,22 @@ class _Importer:
         scalar_rest = len(variable) == 1 and all(self.constants[n].size == 1 for n in ins if n and n != variable[0])
         if op in POINTWISE and scalar_rest and len(node.output) == 1 and ins[0] == variable[0]:
             return self.opaque(index, node, OnnxPointwise)
-        spatial = op in SPATIAL or (op == "Slice" and self.slices_spatial_dims(node))
+        sized = op == "Resize" and len(ins) > 3 and bool(ins[3])  # output sizes given: N and C among them
+        spatial = (op in SPATIAL and (not sized or self.sizes_follow(ins[0], ins[3]))) or (
+            op == "Slice" and self.slices_spatial_dims(node))
         if spatial and ins and ins[0] == variable[0] and len(variable) == 1 and len(node.output) == 1:
-            return self.opaque(index, node, OnnxSpatial)  # its rule checks that N and C stay
+            if sized:
+                self.resized[ins[3]] = ins[0]
+            return self.opaque(index, node, OnnxSpatial, follows=ins[3] if sized else None)  # its rule: N, C stay
         return self.opaque(index, node)
+
+    def sizes_follow(self, value: str, sizes_name: str) -> bool:
+        """Whether a Resize's constant output ``sizes`` (the normal form folds ``Shape(x)[:2]`` into them) begin
+        with ``value``'s own N and C, and only this Resize reads them: then N and C follow the input when
+        channels go (``OnnxOp.follows``, and the written file's constant, lit.onnx.prune_file.write_back)."""
+        sizes, shape = self.constants.get(sizes_name), self.shapes.get(value)
+        return (sizes is not None and shape is not None and sizes.ndim == 1 and len(sizes) == len(shape) >= 3
+                and self.uses.get(sizes_name) == 1 and [int(v) for v in sizes[:2]] == list(shape[:2]))
 
     def slices_spatial_dims(self, node) -> bool:
         """A Slice whose axes are all after the channels (a crop): N and C pass, in order."""

@@ -28,9 +28,11 @@ SESSIONS = BoundedCache(2048)
 
 class OnnxOp(nn.Module):
     """One ONNX node, computed by ONNX Runtime on its own (a one-node model per input dtypes); LIT keeps
-    its channels whole."""
+    its channels whole. ``follows``: a constant whose first two entries are the first input's N and C (a
+    Resize's output sizes), set from the input at each run, so the node follows a pruned input."""
 
-    def __init__(self, node, constants: dict[str, np.ndarray], opset: int, domain_version: int = 1):
+    def __init__(self, node, constants: dict[str, np.ndarray], opset: int, domain_version: int = 1,
+                 follows: str | None = None):
         super().__init__()
         from onnx import numpy_helper
 
@@ -41,8 +43,9 @@ class OnnxOp(nn.Module):
         self.opset, self.outputs = opset, sum(1 for n in node.output if n)
         self.domain, self.domain_version = node.domain, domain_version  # an op of ONNX Runtime's own (com.microsoft)
         self.key = hashlib.sha1(self.node_bytes + b"".join(self.constant_bytes)).hexdigest()
+        self.follows = follows
 
-    def _model(self, dtypes: tuple[np.dtype, ...] | None):
+    def _model(self, dtypes: tuple[np.dtype, ...] | None, leading: tuple[int, ...] = ()):
         import onnx
         from onnx import helper
 
@@ -50,6 +53,12 @@ class OnnxOp(nn.Module):
         inputs = [helper.make_tensor_value_info(n, helper.np_dtype_to_tensor_dtype(d) if dtypes else 0, None)
                   for n, d in zip(self.variable, dtypes or [None] * len(self.variable))]
         constants = [onnx.TensorProto.FromString(b) for b in self.constant_bytes]
+        if leading:  # the followed constant's N and C from this run's input
+            from onnx import numpy_helper
+
+            constants = [c if c.name != self.follows else numpy_helper.from_array(
+                np.concatenate([np.array(leading, np.int64), numpy_helper.to_array(c)[len(leading):]]), c.name)
+                for c in constants]
         if dtypes and np.dtype(np.float64) in dtypes:  # the self-check's float64 retry: constants follow
             from onnx import numpy_helper
 
@@ -62,28 +71,29 @@ class OnnxOp(nn.Module):
             opsets.append(helper.make_opsetid(self.domain, self.domain_version))
         return helper.make_model(graph, opset_imports=opsets)
 
-    def _session(self, dtypes: tuple[np.dtype, ...]):
+    def _session(self, dtypes: tuple[np.dtype, ...], leading: tuple[int, ...]):
         from lit.onnx.runtime import ort_session
 
         # one thread (no pool threads to spin): hundreds of these sessions run between torch's own ops
-        return ort_session(self._model(dtypes).SerializeToString(), threads=1)
+        return ort_session(self._model(dtypes, leading).SerializeToString(), threads=1)
 
-    def _reference(self, dtypes: tuple[np.dtype, ...]):
+    def _reference(self, dtypes: tuple[np.dtype, ...], leading: tuple[int, ...]):
         import onnx
         from onnx.reference import ReferenceEvaluator
 
-        return ReferenceEvaluator(onnx.ModelProto.FromString(self._model(dtypes).SerializeToString()))
+        return ReferenceEvaluator(onnx.ModelProto.FromString(self._model(dtypes, leading).SerializeToString()))
 
-    def _make(self, dtypes: tuple[np.dtype, ...]):
+    def _make(self, dtypes: tuple[np.dtype, ...], leading: tuple[int, ...]):
         try:
-            return self._session(dtypes)
+            return self._session(dtypes, leading)
         except Exception:  # no ONNX Runtime kernel for these dtypes (float64, in the self-check's retry)
-            return self._reference(dtypes)
+            return self._reference(dtypes, leading)
 
     def forward(self, *inputs: torch.Tensor):
         feeds = [x.detach().cpu().numpy() for x in inputs]
         dtypes = tuple(f.dtype for f in feeds)
-        session = SESSIONS.get((self.key, self.opset, dtypes), lambda: self._make(dtypes))
+        leading = tuple(int(d) for d in feeds[0].shape[:2]) if self.follows else ()
+        session = SESSIONS.get((self.key, self.opset, dtypes, leading), lambda: self._make(dtypes, leading))
         results = session.run(None, dict(zip(self.variable, feeds)))
         results = [torch.from_numpy(np.array(r)) for r in results]
         return results[0] if self.outputs == 1 else tuple(results)

@@ -106,18 +106,19 @@ def _onnx_layout(module, role: str, original: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(tensor.reshape(shape))
 
 
-def _sample_sizes(imported: ImportedOnnx, model, example: torch.Tensor) -> dict[str, int]:
-    """Per flattened value, its size per sample in ``model`` (the pruned graph has fewer channels)."""
+def _shapes_now(imported: ImportedOnnx, model, example: torch.Tensor) -> dict[str, tuple[int, ...]]:
+    """The shape in ``model`` (the pruned graph has fewer channels) of each value a flattening Reshape or a
+    sized Resize reads."""
     from torch import fx
 
-    wanted = {imported.values[value]: value for value in imported.flattens.values()}
-    sizes: dict[str, int] = {}
+    wanted = {imported.values[value]: value for value in [*imported.flattens.values(), *imported.resized.values()]}
+    sizes: dict[str, tuple[int, ...]] = {}
 
     class Recorder(fx.Interpreter):
         def run_node(self, node):
             result = super().run_node(node)
             if node.name in wanted:
-                sizes[wanted[node.name]] = int(np.prod(result.shape[1:]))
+                sizes[wanted[node.name]] = tuple(result.shape)
             return result
 
     if wanted:
@@ -171,8 +172,8 @@ def _write_pieces(proto, node, module: ChannelPieces, source: OnnxGraph) -> None
 
 
 def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> object:
-    """A copy of ``proto`` with every imported layer's tensors taken from ``model`` (same layer names), and
-    each flattening Reshape's sample size computed anew."""
+    """A copy of ``proto`` with every imported layer's tensors taken from ``model`` (same layer names), each
+    flattening Reshape's sample size and each sized Resize's channel count computed anew."""
     import onnx
 
     view = OnnxGraph(proto)
@@ -188,10 +189,15 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
             for attr in out.graph.node[source.node].attribute:
                 if attr.name == "group":
                     attr.i = int(module.groups)
-    sizes = _sample_sizes(imported, model, example)
+    shapes = _shapes_now(imported, model, example)
     for shape_name, value in imported.flattens.items():
         first, second = (int(v) for v in view.constants[shape_name])
-        set_constant(out, shape_name, np.array([first, -1 if second == -1 else sizes[value]], dtype=np.int64))
+        per_sample = int(np.prod(shapes[value][1:]))
+        set_constant(out, shape_name, np.array([first, -1 if second == -1 else per_sample], dtype=np.int64))
+    for sizes_name, value in imported.resized.items():
+        sizes = view.constants[sizes_name].astype(np.int64).copy()
+        sizes[1] = shapes[value][1]
+        set_constant(out, sizes_name, sizes)
     del out.graph.value_info[:]  # intermediate shapes changed; ORT infers them again
     return share_equal_copies(remove_unused(out))
 
