@@ -29,6 +29,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 import lit  # noqa: E402
 from lit.inputs import as_inputs  # noqa: E402
 
+from layer_kind_models import (  # noqa: E402
+    HeadsAttention,
+    LeNet,
+    MultiheadAttentionNet,
+    Recurrent,
+    tiny_transformer,
+    transformers_module,
+)
+
 
 @dataclass
 class Case:
@@ -116,18 +125,6 @@ def _residual():
     return model, torch.randn(1, 3, 8, 8)
 
 
-class LeNet(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.c1, self.c2 = nn.Conv2d(1, 6, 5), nn.Conv2d(6, 16, 5)
-        self.f1, self.f2 = nn.Linear(256, 120), nn.Linear(120, 10)
-
-    def forward(self, x):
-        x = F.max_pool2d(torch.relu(self.c1(x)), 2)
-        x = F.max_pool2d(torch.relu(self.c2(x)), 2)
-        return self.f2(torch.relu(self.f1(x.view(x.size(0), -1))))
-
-
 def _lenet():
     model = LeNet().eval()
     with torch.no_grad():
@@ -202,56 +199,25 @@ def _tokens():
 
 
 # -- attention and recurrent units -------------------------------------------------------------------
-class Heads(nn.Module):
-    def __init__(self, fused=False):
-        super().__init__()
-        self.q, self.k, self.v, self.o = (nn.Linear(32, 32) for _ in range(4))
-        self.fused = fused
-
-    def forward(self, x):
-        b, n, _ = x.shape
-        q, k, v = (p(x).view(b, n, -1, 8).transpose(1, 2) for p in (self.q, self.k, self.v))
-        y = F.scaled_dot_product_attention(q, k, v) if self.fused else (q @ k.transpose(-2, -1)).softmax(-1) @ v
-        return self.o(y.transpose(1, 2).reshape(b, n, -1))
-
-
 def _heads(fused):
     def built():
-        model = Heads(fused).eval()
+        model = HeadsAttention(fused=fused).eval()
         with torch.no_grad():
             model.o.weight[:, 8:24] = 0  # heads 1 and 2 of 4
         return model, torch.randn(2, 5, 32)
     return built
 
 
-class Mha(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.attn, self.out = nn.MultiheadAttention(32, 4, batch_first=True), nn.Linear(32, 4)
-
-    def forward(self, x):
-        return self.out(self.attn(x, x, x, need_weights=False)[0])
-
-
 def _mha():
-    model = Mha().eval()
+    model = MultiheadAttentionNet().eval()
     with torch.no_grad():
         model.attn.out_proj.weight[:, 8:16] = 0  # head 1 of 4
     return model, torch.randn(2, 5, 32)
 
 
 def _recurrent(cls, bidirectional=False):
-    class Net(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.rnn = cls(8, 16, batch_first=True, bidirectional=bidirectional)
-            self.out = nn.Linear(32 if bidirectional else 16, 4)
-
-        def forward(self, x):
-            return self.out(self.rnn(x)[0])
-
     def built():
-        model = Net().eval()
+        model = Recurrent(cls, bidirectional).eval()
         with torch.no_grad():
             model.out.weight[:, :4] = 0
             if bidirectional:
@@ -265,32 +231,17 @@ def _recurrent(cls, bidirectional=False):
 
 def _transformers_case(arch):
     def built():
-        from model_zoo import import_vision
-
-        import_vision("torchvision")
-        import transformers
-
-        transformers.utils.logging.set_verbosity_error()
-        if arch == "bert":
-            model = transformers.BertModel(transformers.BertConfig(
-                vocab_size=100, hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=64,
-                max_position_embeddings=32)).eval()
-            example = {"input_ids": torch.randint(0, 100, (1, 8)), "attention_mask": torch.ones(1, 8, dtype=torch.long)}
-        elif arch == "vit":
-            model = transformers.ViTForImageClassification(transformers.ViTConfig(
-                image_size=32, patch_size=8, hidden_size=32, num_hidden_layers=2, num_attention_heads=4,
-                intermediate_size=64, num_labels=3)).eval()
-            example = {"pixel_values": torch.randn(1, 3, 32, 32)}
-        else:
-            model = transformers.GPT2Model(transformers.GPT2Config(vocab_size=100, n_embd=32, n_layer=2, n_head=4,
-                                                                   n_positions=32, use_cache=False)).eval()
-            example = {"input_ids": torch.randint(0, 100, (1, 8))}
+        if transformers_module() is None:
+            raise ImportError("transformers is not installed")
+        model, example = tiny_transformer("gpt2" if arch == "gpt2-mlp" else arch)
         with torch.no_grad():
             for name, module in model.named_modules():
                 if name.endswith(("attention.output.dense", "attention.o_proj")):
                     module.weight[:, :8] = 0  # head 0 of 4 in every layer
-                if name.endswith("attn.c_proj"):
+                if name.endswith("attn.c_proj") and arch == "gpt2":
                     module.weight[:8, :] = 0  # GPT-2's Conv1D stores (in, out)
+                if name.endswith("mlp.c_proj") and arch == "gpt2-mlp":
+                    module.weight[:16, :] = 0  # 16 MLP units of 64
         return model, example
     return built
 
@@ -345,6 +296,8 @@ CASES: dict[str, Case] = {
     "HF ViT heads": Case(_seeded(_transformers_case("vit")), _head_width, 16),
     "HF GPT-2 heads": Case(_seeded(_transformers_case("gpt2")),
                            lambda m: sum(b.attn.c_attn.weight.shape[1] for b in m.h) // 3, 16),
+    "HF GPT-2 MLP (Conv1D)": Case(_seeded(_transformers_case("gpt2-mlp")),
+                                  lambda m: sum(b.mlp.c_fc.weight.shape[1] for b in m.h), 32),
 }
 
 

@@ -27,12 +27,11 @@ import onnx
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-import yolo_models  # noqa: E402
-
 import lit  # noqa: E402
 from lit.errors import LitBug, LitError  # noqa: E402
 from lit.onnx.prune_file import prune_onnx  # noqa: E402
 
+import yolo_models  # noqa: E402
 from model_zoo import ZOO, import_vision, plant_dead_channels, randomize_norms  # noqa: E402
 
 DEFAULT = ["tv/resnet18", "tv/mobilenet_v2", "tv/efficientnet_b0", "tv/densenet121", "tv/convnext_tiny"]

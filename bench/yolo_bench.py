@@ -26,8 +26,6 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-import yolo_models  # noqa: E402
-
 import lit  # noqa: E402
 from lit.apply.pruning import prune_planned  # noqa: E402
 from lit.errors import LitBug, LitError  # noqa: E402
@@ -35,6 +33,8 @@ from lit.graph.channel_graph import trace_for_channels  # noqa: E402
 from lit.modes import evaluating  # noqa: E402
 from lit.onnx.io import export_deployed  # noqa: E402
 from lit.plan.planner import Planner  # noqa: E402
+
+import yolo_models  # noqa: E402
 
 ATTENTION = ("Attn", "Attention", "PSA", "AIFI", "Transformer", "Decoder", "A2C2f")
 

@@ -21,13 +21,13 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-import yolo_models  # noqa: E402
-
 import lit  # noqa: E402
 from lit.cost.timing import blocked  # noqa: E402
 from lit.formats.checkpoint import save  # noqa: E402
 from lit.onnx.io import export_deployed  # noqa: E402
 from lit.onnx.runtime import ort_session  # noqa: E402
+
+import yolo_models  # noqa: E402
 
 
 def train(name: str, data: Path, folder: Path, run: str, epochs: int, imgsz: int, callbacks=None) -> Path:

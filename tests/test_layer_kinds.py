@@ -7,6 +7,15 @@ from torch import nn
 
 import lit
 
+from layer_kind_models import (
+    HeadsAttention,
+    LeNet,
+    MultiheadAttentionNet,
+    Recurrent,
+    tiny_transformer,
+    transformers_module,
+)
+
 
 class TimmStyleGroupNorm(nn.GroupNorm):
     """A library's GroupNorm subclass whose forward torch.fx traces into (F.group_norm on its own tensors)."""
@@ -40,18 +49,6 @@ def test_group_norm_loses_whole_groups_only(norm):
     assert rounded.model.gn.num_groups * 4 == rounded.model.gn.num_channels == rounded.model.a.out_channels
 
 
-class LeNet(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.c1, self.c2 = nn.Conv2d(1, 6, 5), nn.Conv2d(6, 16, 5)
-        self.f1, self.f2 = nn.Linear(16 * 4 * 4, 120), nn.Linear(120, 10)
-
-    def forward(self, x):
-        x = torch.max_pool2d(torch.relu(self.c1(x)), 2)
-        x = torch.max_pool2d(torch.relu(self.c2(x)), 2)
-        return self.f2(torch.relu(self.f1(torch.flatten(x, 1))))
-
-
 def test_a_dead_conv_channel_before_flatten_takes_its_columns_of_the_linear():
     torch.manual_seed(0)
     model = LeNet().eval()
@@ -65,11 +62,9 @@ def test_a_dead_conv_channel_before_flatten_takes_its_columns_of_the_linear():
 
 
 def _transformers():
-    from model_zoo import import_vision
-
-    import_vision("torchvision")  # transformers imports torchvision when it is installed
-    transformers = pytest.importorskip("transformers")
-    transformers.utils.logging.set_verbosity_error()
+    transformers = transformers_module()
+    if transformers is None:
+        pytest.skip("transformers is not installed")
     return transformers
 
 
@@ -83,23 +78,20 @@ def _plant_dead_mlp_units(model, dead: int) -> int:
                                                    (name.endswith("output.dense") and "attention" not in name)):
                 module.weight[:, :dead] = 0
                 count += dead
+            elif name.endswith("mlp.c_proj"):  # GPT-2's Conv1D stores its weight (in, out)
+                module.weight[:dead] = 0
+                count += dead
     return count
 
 
-@pytest.mark.parametrize("arch", ["bert", "vit"])
+@pytest.mark.parametrize("arch", ["bert", "vit", "gpt2"])
 def test_hugging_face_models_lose_their_unread_mlp_units(arch):
+    """GPT-2's MLP is two HF Conv1D (torch.addmm on an (in, out) weight, the output width read from ``self.nf``):
+    a dense_in_out layer whose ``nf`` the plan rewrites, so the pruned model runs at any sequence length and a
+    fresh model reshaped by the plan loads the pruned weights."""
     transformers = _transformers()
     torch.manual_seed(0)
-    if arch == "bert":
-        config = transformers.BertConfig(vocab_size=100, hidden_size=32, num_hidden_layers=2, num_attention_heads=4,
-                                         intermediate_size=64, max_position_embeddings=32)
-        model = transformers.BertModel(config).eval()
-        example = {"input_ids": torch.randint(0, 100, (1, 8)), "attention_mask": torch.ones(1, 8, dtype=torch.long)}
-    else:
-        config = transformers.ViTConfig(image_size=32, patch_size=8, hidden_size=32, num_hidden_layers=2,
-                                        num_attention_heads=4, intermediate_size=64, num_labels=3)
-        model = transformers.ViTForImageClassification(config).eval()
-        example = torch.randn(1, 3, 32, 32)
+    model, example = tiny_transformer(arch)
     units = _plant_dead_mlp_units(model, 16)
     result = lit.prune(model, example, threshold=1e-6)
     assert result.params_before - result.params_after == units * (2 * 32 + 1)  # a row + bias in, a column out
@@ -108,24 +100,13 @@ def test_hugging_face_models_lose_their_unread_mlp_units(arch):
         args = example if isinstance(example, dict) else {"pixel_values": example}
         before, after = model(**args)[0], result.model(**args)[0]
     assert torch.allclose(before, after, atol=1e-5)
-
-
-class HeadsAttention(nn.Module):
-    """Attention written the way Hugging Face writes it: view(B, N, -1, head_dim), matmuls or SDPA."""
-
-    def __init__(self, width=32, head_dim=8, fused=False):
-        super().__init__()
-        self.q, self.k, self.v, self.o = (nn.Linear(width, width) for _ in range(4))
-        self.head_dim, self.fused = head_dim, fused
-
-    def forward(self, x):
-        batch, tokens, _ = x.shape
-        q, k, v = (p(x).view(batch, tokens, -1, self.head_dim).transpose(1, 2) for p in (self.q, self.k, self.v))
-        if self.fused:
-            y = F.scaled_dot_product_attention(q, k, v)
-        else:
-            y = torch.softmax(q @ k.transpose(-2, -1) * self.head_dim ** -0.5, dim=-1) @ v
-        return self.o(y.transpose(1, 2).reshape(batch, tokens, -1))
+    if arch == "gpt2":
+        assert result.plan.attributes == {f"h.{i}.mlp.c_fc": {"nf": 48} for i in range(2)}
+        longer = {"input_ids": torch.randint(0, 100, (2, 13))}
+        fresh = lit.apply_plan(transformers.GPT2Model(model.config), result.plan.to_json())
+        fresh.load_state_dict(result.model.state_dict())
+        with torch.no_grad():
+            assert torch.allclose(model(**longer)[0], fresh.eval()(**longer)[0], atol=1e-5)
 
 
 @pytest.mark.parametrize("fused", [False, True])
@@ -166,18 +147,9 @@ def test_timm_attention_heads_go_with_num_heads_rewritten():
 
 @pytest.mark.parametrize("arch", ["bert", "vit"])
 def test_hugging_face_attention_heads_go_whole(arch):
-    transformers = _transformers()
+    _transformers()
     torch.manual_seed(0)
-    if arch == "bert":
-        model = transformers.BertModel(transformers.BertConfig(
-            vocab_size=100, hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=64,
-            max_position_embeddings=32)).eval()
-        example = {"input_ids": torch.randint(0, 100, (1, 8)), "attention_mask": torch.ones(1, 8, dtype=torch.long)}
-    else:
-        model = transformers.ViTForImageClassification(transformers.ViTConfig(
-            image_size=32, patch_size=8, hidden_size=32, num_hidden_layers=2, num_attention_heads=4,
-            intermediate_size=64, num_labels=3)).eval()
-        example = {"pixel_values": torch.randn(1, 3, 32, 32)}
+    model, example = tiny_transformer(arch)
     outputs = [m for n, m in model.named_modules() if n.endswith(("attention.output.dense", "attention.o_proj"))]
     with torch.no_grad():
         for projection in outputs:
@@ -189,16 +161,6 @@ def test_hugging_face_attention_heads_go_whole(arch):
     with torch.no_grad():
         assert torch.allclose(result.model(**example)[0], model(**example)[0], atol=1e-5)
         assert torch.allclose(reloaded.eval()(**example)[0], model(**example)[0], atol=1e-5)
-
-
-class Recurrent(nn.Module):
-    def __init__(self, cls=nn.LSTM, bidirectional=False):
-        super().__init__()
-        self.rnn = cls(8, 16, batch_first=True, bidirectional=bidirectional)
-        self.out = nn.Linear(32 if bidirectional else 16, 4)
-
-    def forward(self, x):
-        return self.out(self.rnn(x)[0])
 
 
 @pytest.mark.parametrize("cls, bidirectional", [(nn.LSTM, False), (nn.GRU, False), (nn.LSTM, True)])
@@ -235,16 +197,8 @@ def test_a_recurrent_unit_read_through_the_final_state_is_kept():
 
 
 def test_multihead_attention_is_kept_with_its_reason():
-    class Mha(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.attn, self.out = nn.MultiheadAttention(32, 4, batch_first=True), nn.Linear(32, 4)
-
-        def forward(self, x):
-            return self.out(self.attn(x, x, x, need_weights=False)[0])
-
     torch.manual_seed(0)
-    model = Mha().eval()
+    model = MultiheadAttentionNet().eval()
     with torch.no_grad():
         model.attn.out_proj.weight[:, 8:16] = 0
     x = torch.randn(2, 5, 32)

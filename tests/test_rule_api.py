@@ -196,7 +196,8 @@ def test_an_unknown_op_keeps_every_channel_it_touches():
 
 
 def test_every_kind_is_named_in_plans_and_found_again():
-    assert set(KINDS) == {"dense", "grouped", "depthwise", "per_channel", "group_norm", "recurrent", "pieces"}
+    assert set(KINDS) == {"dense", "dense_in_out", "grouped", "depthwise", "per_channel", "group_norm", "recurrent",
+                          "pieces"}
     bn = nn.BatchNorm2d(8)
     PER_CHANNEL.slice(bn, [0, 3, 5], [0, 3, 5])
     assert bn.num_features == 3 and tuple(bn.running_var.shape) == (3,) and tuple(bn.weight.shape) == (3,)
@@ -204,6 +205,11 @@ def test_every_kind_is_named_in_plans_and_found_again():
     gn = nn.GroupNorm(4, 8)  # groups of 2: the plan keeps whole groups, and num_groups follows
     KINDS["group_norm"].slice(gn, [2, 3, 6, 7], [2, 3, 6, 7])
     assert (gn.num_groups, gn.num_channels, tuple(gn.weight.shape)) == (2, 4, (4,))
+    in_out = nn.Module()  # a weight stored (in, out), applied by torch.addmm (HF Conv1D)
+    in_out.weight, in_out.bias = nn.Parameter(torch.arange(12.0).view(3, 4)), nn.Parameter(torch.arange(4.0))
+    KINDS["dense_in_out"].slice(in_out, [1, 3], [0, 2])  # outputs are columns, inputs rows
+    assert in_out.weight.tolist() == [[1.0, 3.0], [9.0, 11.0]] and in_out.bias.tolist() == [1.0, 3.0]
+    assert KINDS["dense_in_out"].widths(in_out) == (2, 2)
 
 
 def test_pieces_kind_recomputes_each_piece_from_the_channels_it_keeps():

@@ -6,11 +6,11 @@ import shutil
 import numpy as np
 import pytest
 import torch
-import yolo_models
 
 import lit
 from lit.onnx.runtime import ort_session
 
+import yolo_models
 from helpers import run_lit
 
 pytestmark = pytest.mark.skipif(not yolo_models.available(), reason="needs ultralytics (pip install -e '.[yolo]')")

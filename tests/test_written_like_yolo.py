@@ -6,7 +6,6 @@ import copy
 
 import pytest
 import torch
-from pattern_models import ConvBN, SplitBlock, WrittenLikeYolo, kill_at_producer, randomize_statistics
 from torch import fx, nn
 
 import lit
@@ -14,6 +13,7 @@ from lit.graph.tracing import trace, untraced_submodules
 from lit.graph.zeros import zero_channels
 
 from helpers import run_lit
+from pattern_models import ConvBN, SplitBlock, WrittenLikeYolo, kill_at_producer, randomize_statistics
 
 X = torch.randn(1, 3, 16, 16, generator=torch.Generator().manual_seed(0))
 

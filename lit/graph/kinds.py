@@ -9,6 +9,7 @@ one line in ``KINDS``; a rule (``lit.rules``) decides which modules are of which
 
 - ``dense``: conv, transposed conv or linear with groups=1: a column per input channel, a row
   per filter (a reader: its columns decide what the backtrace keeps).
+- ``dense_in_out``: a linear layer whose weight is stored (in, out), applied by ``torch.addmm`` (GPT-2's Conv1D).
 - ``grouped``: a conv with 1 < groups < channels: the same, block-diagonal, per group.
 - ``depthwise``: groups == in == out channels: channel c in, channel c out.
 - ``per_channel``: one entry per channel on dim 0 of each own tensor (BatchNorm, InstanceNorm,
@@ -134,6 +135,38 @@ class Dense(LayerKind):
         found = [ChannelEntries(module.weight, in_axis, "in")]
         if producers:
             found.append(ChannelEntries(module.weight, out_axis, "out"))
+            if module.bias is not None:
+                found.append(ChannelEntries(module.bias, 0, "out"))
+        return found
+
+
+class DenseInOut(LayerKind):
+    """A linear layer whose 2-D weight is stored (in, out) and applied as ``torch.addmm(bias, x, weight)``
+    (GPT-2's Conv1D: the graph shows the use, whatever the class). The module's own int attribute for its
+    output width, where its forward() reads one, is a sized attribute of the plan (``ChannelGraph``), not
+    set here."""
+
+    name = "dense_in_out"
+    reads_channels = True
+
+    def widths(self, module):
+        return int(module.weight.shape[0]), int(module.weight.shape[1])
+
+    def slice(self, module, rows, cols):
+        module.weight = _parameter(module.weight, (1, rows), (0, cols))
+        module.bias = _parameter(module.bias, (0, rows))
+
+    def zero_inputs(self, module, positions):
+        with torch.no_grad():
+            module.weight.index_fill_(0, _long(positions), 0.0)
+
+    def patches(self, module):
+        return patch_activation(module.weight.t(), "linear", 1)[0]
+
+    def entries(self, module, producers):
+        found = [ChannelEntries(module.weight, 0, "in")]
+        if producers:
+            found.append(ChannelEntries(module.weight, 1, "out"))
             if module.bias is not None:
                 found.append(ChannelEntries(module.bias, 0, "out"))
         return found
@@ -354,9 +387,9 @@ class Pieces(LayerKind):
 
 
 DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, PIECES = Dense(), Grouped(), Depthwise(), PerChannel(), Pieces()
-GROUP_NORM, RECURRENT = GroupNormKind(), Recurrent()
-KINDS: dict[str, LayerKind] = {kind.name: kind for kind in (DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, GROUP_NORM,
-                                                            RECURRENT, PIECES)}
+GROUP_NORM, RECURRENT, DENSE_IN_OUT = GroupNormKind(), Recurrent(), DenseInOut()
+KINDS: dict[str, LayerKind] = {kind.name: kind for kind in (DENSE, DENSE_IN_OUT, GROUPED, DEPTHWISE, PER_CHANNEL,
+                                                            GROUP_NORM, RECURRENT, PIECES)}
 
 
 def kind_named(name: str) -> LayerKind:

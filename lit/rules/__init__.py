@@ -53,6 +53,7 @@ from lit.rules.shapes import (
 )
 from lit.rules.table import RuleTable
 from lit.rules.weighted import (
+    addmm_on_own_weight,
     batch_norm_function,
     dense_module,
     group_norm,
@@ -85,7 +86,7 @@ _POINTWISE_FUNCTIONS = (
     F.hardsigmoid, F.hardtanh, F.softplus, F.sigmoid, F.tanh, torch.relu, torch.relu_, torch.sigmoid, torch.tanh,
     torch.abs, torch.neg, torch.exp, torch.clamp, torch.clip, F.dropout, F.dropout1d, F.dropout2d, F.dropout3d,
     operator.neg, operator.add, operator.sub, operator.mul, operator.truediv, operator.iadd, operator.isub,
-    operator.imul, torch.add, torch.sub, torch.mul, torch.div, torch.maximum, torch.minimum,
+    operator.imul, torch.add, torch.sub, torch.mul, torch.div, torch.maximum, torch.minimum, torch.pow, operator.pow,
 )
 _SPATIAL_FUNCTIONS = (
     F.max_pool1d, F.max_pool2d, F.max_pool3d, F.avg_pool1d, F.avg_pool2d, F.avg_pool3d,
@@ -119,7 +120,7 @@ def _builtin_table() -> RuleTable:
         (torch.mean, reduction), (torch.sum, reduction), (torch.amax, reduction),
         (operator.matmul, matmul), (torch.matmul, matmul), (torch.bmm, matmul),
         (F.scaled_dot_product_attention, scaled_dot_product_attention),
-        (F.batch_norm, batch_norm_function),
+        (F.batch_norm, batch_norm_function), (torch.addmm, addmm_on_own_weight),
         *[(fn, layer_function) for fn in LAYER_FUNCTIONS],
         (F.layer_norm, keep_norm), (F.group_norm, group_norm), (F.normalize, keep_norm),
         # library functions torch.fx keeps as calls (torch.fx.wrap), by qualified name: LIT does not import them
@@ -127,7 +128,7 @@ def _builtin_table() -> RuleTable:
     ]
     methods: list[tuple[tuple[str, ...], Rule]] = [
         (("relu", "relu_", "sigmoid", "sigmoid_", "tanh", "tanh_", "abs", "neg", "exp", "clamp", "clamp_", "clip",
-          "add", "sub", "mul", "div", "add_", "sub_", "mul_", "div_", "maximum", "minimum"), elementwise),
+          "add", "sub", "mul", "div", "add_", "sub_", "mul_", "div_", "maximum", "minimum", "pow"), elementwise),
         (("contiguous", "clone", "detach", "float", "to", "type_as"), first_operand),
         (("size", "dim", "numel", "type", "get_device"), metadata),
         (("flatten", "view", "reshape", "squeeze", "unsqueeze"), reshape),

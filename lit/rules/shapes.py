@@ -3,13 +3,14 @@ reductions, concatenation, split/chunk and indexing."""
 from __future__ import annotations
 
 import math
+import operator
 from typing import TYPE_CHECKING
 
 from torch import fx
 
 from lit.graph.channels import Channels
 from lit.graph.kinds import PIECES
-from lit.graph.tracing import node_arg, source_module
+from lit.graph.tracing import node_arg, output_shape, source_module
 from lit.rules.base import norm_dim, one_tensor_call
 
 if TYPE_CHECKING:
@@ -185,14 +186,39 @@ def _size_attribute(b: Builder, node: fx.Node, value) -> tuple[str, str] | None:
 
 
 def _literal_sizes(node: fx.Node):
-    """The target sizes of view/reshape as written (ints are literals, nodes computed), else None."""
+    """The target sizes of view/reshape as written (ints are literals, nodes computed), else None. A size
+    tuple computed in forward() is read element by element where it can be (``x.size()[:-1] + (self.nf,)``,
+    GPT-2's Conv1D): each element from a shape is that shape's node (``_follows`` reads where it comes
+    from), each literal an int — so a literal channel count inside it is seen, not taken as computed."""
     name = node.target if node.op == "call_method" else getattr(node.target, "__name__", "")
     if name not in ("view", "reshape"):
         return None
     sizes = node.args[1:] if node.op == "call_method" else node.args[1:2]
-    if len(sizes) == 1 and isinstance(sizes[0], (list, tuple)):
+    if len(sizes) == 1 and isinstance(sizes[0], (list, tuple, fx.Node)):
         sizes = sizes[0]
-    return list(sizes) if not isinstance(sizes, fx.Node) else None
+    return _size_elements(sizes)
+
+
+def _size_elements(sizes) -> list | None:
+    """The elements of a size sequence: a tuple or list as written, ``shape``/``size()`` of a tensor (its rank
+    from the trace), a slice of one, or the ``+`` of two; None for anything else."""
+    if isinstance(sizes, (list, tuple)):
+        return list(sizes)
+    if not isinstance(sizes, fx.Node):
+        return None
+    if sizes.op == "call_function" and sizes.target is operator.add and len(sizes.args) == 2:
+        left, right = (_size_elements(a) for a in sizes.args)
+        return None if left is None or right is None else left + right
+    if sizes.op == "call_function" and sizes.target is operator.getitem and isinstance(sizes.args[1], slice):
+        whole = _size_elements(sizes.args[0])
+        return None if whole is None else [sizes] * len(whole[sizes.args[1]])
+    source = None
+    if sizes.op == "call_method" and sizes.target == "size" and len(sizes.args) == 1:
+        source = sizes.args[0]
+    elif sizes.op == "call_function" and sizes.target is getattr and sizes.args[1:] == ("shape",):
+        source = sizes.args[0]
+    shape = output_shape(source) if isinstance(source, fx.Node) else None
+    return None if shape is None else [sizes] * len(shape)
 
 
 def reduction(b: Builder, node: fx.Node) -> Channels | None:

@@ -11,7 +11,7 @@ from torch import fx, nn
 
 from lit.formats.weighted_layers import module_layout
 from lit.graph.channels import Channels
-from lit.graph.kinds import DENSE, DEPTHWISE, GROUP_NORM, GROUPED, PER_CHANNEL, RECURRENT
+from lit.graph.kinds import DENSE, DENSE_IN_OUT, DEPTHWISE, GROUP_NORM, GROUPED, PER_CHANNEL, RECURRENT
 from lit.graph.tracing import batch_norm_owner, layer_owner, node_arg, param_owner
 from lit.rules.base import one_tensor_call
 from lit.rules.pointwise import keep_norm
@@ -140,6 +140,29 @@ def dense_module(b: Builder, node: fx.Node) -> Channels | None:
     if not one_tensor_call(b, node):
         return b.keep(node, f"{node.target}: called with unusual arguments")
     return _dense(b, node, node.target, node.args[0])
+
+
+def addmm_on_own_weight(b: Builder, node: fx.Node) -> Channels | None:
+    """``torch.addmm(bias, x, weight)`` on one module's own bias and 2-D weight, x of shape (rows, in): a linear
+    layer whose weight is stored (in, out) (GPT-2's Conv1D), recorded as ``dense_in_out``. Anything else
+    (scaled by beta/alpha, computed tensors, x's channels elsewhere): keep."""
+    if len(node.args) != 3 or node.kwargs.get("beta", 1) != 1 or node.kwargs.get("alpha", 1) != 1:
+        return b.keep(node, f"{node.name}: addmm with scales or extra arguments")
+    bias, x, weight = node.args
+    owner = param_owner(b.gm, [weight, bias], ("weight", "bias"), (nn.Module,))
+    shape, chans = b.shape(x), b.chans.get(x)
+    if owner is None or shape is None or len(shape) != 2 or b.module(owner).weight.dim() != 2:
+        return b.keep(node, f"{node.name}: addmm on tensors that are not one module's own (in, out) weight")
+    width_in, width = DENSE_IN_OUT.widths(b.module(owner))
+    if chans is None or chans.dim != 1 or len(chans.ids) != width_in:
+        if chans is not None:
+            b.graph.freeze(chans.ids, f"{owner}: reads a dimension that does not hold these channels")
+        chans = Channels(b.graph.fresh(width_in), 1)
+        b.graph.freeze(chans.ids, f"{owner}: input channels of unknown origin")
+    out_ids = b.graph.spaces.get(owner) or b.graph.fresh(width)
+    b.graph.spaces[owner] = out_ids
+    b.record(owner, DENSE_IN_OUT, chans.ids, out_ids, 1)
+    return _claimed(b, node, owner, Channels(out_ids, 1))
 
 
 def batch_norm_function(b: Builder, node: fx.Node) -> Channels | None:
