@@ -22,7 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 import lit  # noqa: E402
-from lit.errors import LitError  # noqa: E402
+from lit.errors import LitBug, LitError  # noqa: E402
 from lit.formats.weighted_layers import layers_of_module, layers_of_onnx  # noqa: E402
 
 import model_zoo  # noqa: E402
@@ -72,7 +72,11 @@ def main() -> None:
                                           input_names=["input"])
                         seen = lit.inspect(path, threshold=1e-6, round_to=1)
                         written = layers_of_onnx(lit.prune(path, threshold=1e-6, round_to=1).model)
-            except (LitError, RuntimeError) as exc:
+            except LitBug as exc:  # LIT's own failure: counted, and the bench goes on
+                print(f"| {name} | {door} | INTERNAL ERROR: {str(exc)[:80]} | | | **no** | |", flush=True)
+                compared += 1
+                continue
+            except LitError as exc:
                 print(f"| {name} | {door} | refused: {str(exc)[:80]} | | | | |", flush=True)
                 continue
             said, has, layers, differ = _compare(seen, written)

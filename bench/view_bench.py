@@ -1,6 +1,7 @@
 """Time from opening the viewer's URL to a settled page, in headless Chromium (Debian's chromium).
 
     python bench/view_bench.py
+    python bench/view_bench.py --walk 3     # every step a newcomer takes on the bundled model (issue 38)
 
 For the default SHG and for two 2048x2048x3x3 layers. "first visit" is from the moment
 `lit view` prints its URL to a settled page (model load, analysis, figures; `lit view` has
@@ -104,7 +105,72 @@ def visit(browser, url: str, step: bool) -> tuple[float, float | None]:
     return opened, stepped
 
 
+IDLE = """() => document.querySelectorAll('[data-stale="true"]').length === 0
+    && [...document.images].every(i => i.complete) && !document.querySelector('[data-testid="stSpinner"]')"""
+
+
+def _tab(page, name: str):
+    return page.locator("[data-testid='stButtonGroup']").get_by_text(name, exact=True)
+
+
+def walk(browser, model: Path) -> list[tuple[str, float]]:
+    """Each step a newcomer takes on ``model``, from the click to a settled page (the text the step shows
+    visible, nothing stale, no spinner, every picture loaded), in one fresh server."""
+    process, url, _, printed = serve(model)
+    steps: list[tuple[str, float]] = []
+
+    def timed(name: str, action, shows) -> None:
+        t0 = time.perf_counter()
+        action()
+        shows().wait_for(timeout=180_000)
+        page.wait_for_function(IDLE, timeout=180_000)
+        steps.append((name, time.perf_counter() - t0))
+
+    try:
+        wait_until_up(url)
+        context = browser.new_context(viewport={"width": 1400, "height": 1400})
+        page = context.new_page()
+        page.goto(url)
+        page.get_by_text("used channels → used filters").wait_for(timeout=120_000)
+        page.wait_for_function(SETTLED, timeout=120_000)
+        steps.append(("first visit (URL printed -> settled)", time.perf_counter() - printed))
+        steps.append(("next layer", press_next(page)))
+        timed("Overview", lambda: _tab(page, "Overview").click(), lambda: page.get_by_text("unused fraction per layer"))
+        timed("measure ONNX Runtime time", lambda: page.get_by_role("button", name="Measure ONNX Runtime time per layer")
+              .click(), lambda: page.get_by_text("ONNX Runtime time of this model"))
+        timed("Prune preview", lambda: _tab(page, "Prune preview").click(), lambda: page.get_by_text("width profile:"))
+        timed("Compare tab", lambda: _tab(page, "Compare").click(),
+              lambda: page.get_by_role("button", name="Compare with the pruned preview"))
+        timed("compare with the pruned preview", lambda: page.get_by_role(
+            "button", name="Compare with the pruned preview").click(), lambda: page.get_by_text("pruned preview of"))
+        timed("Report", lambda: _tab(page, "Report").click(), lambda: page.get_by_role("heading", name="Kept because"))
+        timed("back to the Layer page", lambda: _tab(page, "Layer").click(),
+              lambda: page.get_by_text("used channels → used filters"))
+        context.close()
+        return steps
+    finally:
+        process.terminate()
+        process.wait(30)
+
+
+def main_walk(walks: int) -> None:
+    """``--walk``: every step of the viewer on the bundled model, ``walks`` fresh servers; median and range."""
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium",
+                                    args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"])
+        runs = [walk(browser, EXAMPLE_MODEL) for _ in range(walks)]
+        browser.close()
+    print(f"| step (bundled model, {walks} fresh walks) | median s | range s |")
+    print("|---|---|---|")
+    for k, (name, _) in enumerate(runs[0]):
+        times = sorted(run[k][1] for run in runs)
+        print(f"| {name} | {times[len(times) // 2]:.2f} | {times[0]:.2f}-{times[-1]:.2f} |")
+
+
 def main() -> None:
+    if "--walk" in sys.argv:
+        walks = int(sys.argv[sys.argv.index("--walk") + 1]) if len(sys.argv) > sys.argv.index("--walk") + 1 else 3
+        return main_walk(walks)
     with tempfile.TemporaryDirectory() as tmp:
         shg = Path(tmp) / "shg.pt"
         save_model_checkpoint(StackedHourglass(), shg, DEFAULT_INPUT_SHAPE)

@@ -11,16 +11,18 @@ from lit.errors import LitError
 from lit_app import cache, data, figures
 from lit_app.views import table
 
-TIME_KEY = "measure_time"  # session flag: the user asked for ONNX Runtime time (then it is measured once, cached)
+TIME_KEY = "measure_time"  # session: the models (and previews) whose ONNX Runtime time the user asked for
 
 
-def _timed() -> bool:
-    return bool(st.session_state.get(TIME_KEY))
+def _timed(key: str) -> bool:
+    """Whether the user asked for the time of ``key`` (a model's, or a prune preview's): timing takes seconds,
+    so it is measured only where asked (once, cached), never because another page was timed (issue 38)."""
+    return key in st.session_state.get(TIME_KEY, set())
 
 
-def _ask_for_time(label: str) -> None:
-    if not _timed() and st.button(label, key=f"{TIME_KEY}_button_{label}"):
-        st.session_state[TIME_KEY] = True
+def _ask_for_time(label: str, key: str) -> None:
+    if st.button(label, key=f"{TIME_KEY}_button_{label}"):
+        st.session_state[TIME_KEY] = {*st.session_state.get(TIME_KEY, set()), key}
         st.rerun()
 
 
@@ -44,7 +46,7 @@ def overview_rows(opened: data.OpenedModel, rows: list[dict]) -> tuple[list[dict
     except LitError as exc:
         st.caption(f"per-layer cost: {exc}")
         return rows, None
-    profile = _time_of(opened) if _timed() else None
+    profile = _time_of(opened) if _timed(opened.key) else None
     if profile:
         costs = with_times(costs, profile)
     by_name = {row["layer"]: row for row in cost_rows(costs, params, profile.total_ms if profile else None)}
@@ -73,7 +75,7 @@ def overview_section(opened: data.OpenedModel, rows: list[dict], profile: TimePr
     if profile:
         _time_caption(profile, "this model")
     else:
-        _ask_for_time("Measure ONNX Runtime time per layer")
+        _ask_for_time("Measure ONNX Runtime time per layer", opened.key)
 
 
 def layer_line(opened: data.OpenedModel, name: str) -> None:
@@ -103,7 +105,7 @@ def prune_section(opened: data.OpenedModel, preview: data.PrunePreview) -> None:
     costs, _ = cache.cached_costs(opened.key, opened)
     after = planned_costs(costs, preview.plan)
     before_time = after_time = None
-    if _timed():
+    if _timed(data.preview_key(opened, preview)):
         before_time, after_time = _time_of(opened), _time_of(opened, preview)
     rows = []
     for b, a in zip(costs, after):
@@ -128,7 +130,7 @@ def prune_section(opened: data.OpenedModel, preview: data.PrunePreview) -> None:
                    f"{after_time.timing}")
         _time_caption(after_time, "the pruned preview")
     else:
-        _ask_for_time("Measure ONNX Runtime time, before and after")
+        _ask_for_time("Measure ONNX Runtime time, before and after", data.preview_key(opened, preview))
 
 
 def _rounded(value: float | None) -> float | None:

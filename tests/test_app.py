@@ -363,3 +363,21 @@ def test_an_onnx_file_gets_the_prune_preview_lit_prune_writes(monkeypatch, tmp_p
     assert not app.exception and not app.error, app.error
     page = app.get("html")[0].proto.body
     assert "Prune at threshold 0.05" in page and page.count("data:image/png;base64,") == 2  # width profile, unused
+
+
+def test_time_is_measured_where_asked_and_not_because_another_page_was(monkeypatch, graded_ckpt):
+    """Issue 38: timing takes seconds. Measuring the model's time on the Overview used to turn timing on for the
+    whole session, so the next prune preview profiled the pruned model too without being asked."""
+    app = start(monkeypatch, graded_ckpt)
+    app.session_state["view"] = "Overview"
+    app.run()
+    next(b for b in app.button if b.label == "Measure ONNX Runtime time per layer").click().run()
+    assert not app.exception and not app.error, app.error
+    assert "ORT ms" in app.dataframe[0].value.columns
+    app.session_state["view"] = "Prune preview"
+    app.run()
+    costs = app.dataframe[-1].value
+    assert "MACs saved %" in costs.columns and "ORT ms after" not in costs.columns
+    next(b for b in app.button if b.label == "Measure ONNX Runtime time, before and after").click().run()
+    assert not app.exception and not app.error, app.error
+    assert {"ORT ms before", "ORT ms after"} <= set(app.dataframe[-1].value.columns)
