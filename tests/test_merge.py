@@ -82,7 +82,7 @@ def test_unfoldable_patterns_kept_and_still_correct():
     assert "not a conv or linear" in reasons["after_relu"] or "not a layer" in reasons["after_relu"]
     assert "also read elsewhere" in reasons["bn_a"] and "also read elsewhere" in reasons["bn_b"]
     assert result.folded == [("conv1", "bn1")]
-    assert result.layers_after < result.layers_before
+    assert result.layers_after == result.layers_before - 1  # bn1's node: the export drops the identity
 
 
 def test_bn_without_running_stats_is_kept():

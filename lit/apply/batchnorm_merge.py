@@ -154,9 +154,8 @@ def merge_batchnorm(model: nn.Module, example) -> MergeResult:
         for name, module in merged.get_submodule(leaf).named_modules():
             if isinstance(module, nn.modules.batchnorm._BatchNorm):
                 result.kept.append((f"{leaf}.{name}" if name else leaf, f"inside {leaf}, which could not be traced"))
-    after, folded_bns = trace(merged, example), {bn for _, bn in result.folded}
-    identities = sum(n.op == "call_function" and batch_norm_owner(after, n) in folded_bns for n in after.graph.nodes)
-    result.layers_after = len(compute_nodes(after)) - identities  # identity BNs: the export drops them
+    folded_bns = {bn for _, bn in result.folded}  # each folded BN's node is an identity now: the export drops it
+    result.layers_after = result.layers_before - sum(batch_norm_owner(gm, n) in folded_bns for n in gm.graph.nodes)
     with torch.no_grad(), evaluating(model):
         result.max_output_change = max_relative_change(example.run(model), example.run(merged))
     if result.max_output_change > MERGE_TOLERANCE:
