@@ -133,8 +133,10 @@ def cached_costs(model_key: str, _opened: data.OpenedModel) -> tuple[list[LayerC
 
 @st.cache_resource(max_entries=12, show_spinner="Measuring in ONNX Runtime (export, then profiled runs)…")
 def cached_time(model_key: str, _module, _example) -> TimeProfile:
-    """ONNX Runtime's per-layer time of one model (the original or a pruned preview, by ``model_key``)."""
-    return measure_time(_module, _example)
+    """ONNX Runtime's per-layer time of one model (the original or a pruned preview, by ``model_key``), measured
+    alone: the prefetch waits meanwhile (a second busy thread on 2 cores distorts every figure)."""
+    with ALONE:
+        return measure_time(_module, _example)
 
 
 @st.cache_data(max_entries=8, show_spinner="Computing the pruning curve…")
@@ -146,34 +148,48 @@ def cached_curve(model_key: str, round_to: int, _opened: data.OpenedModel) -> li
 
 _in_flight: set[tuple] = set()
 _in_flight_lock = threading.Lock()
+ALONE = threading.Lock()  # held by a timing, and by each prefetch step: a timing never runs beside one
 
 
 PREFETCH_DELAY_S = 3.0  # let the page load its own pictures first: on 2 cores, drawing meanwhile slows it
 
 
-def _draw_quietly(opened: data.OpenedModel, names: list[str], threshold: float, delay: float = 0.0) -> None:
+def _quietly(key: tuple, work) -> None:
+    """One prefetch step, unless it is under way already; never beside a timing; a failure is the page's to
+    show when it computes the same (a prefetch never fails the page)."""
+    with _in_flight_lock:
+        if key in _in_flight:
+            return
+        _in_flight.add(key)
+    try:
+        with ALONE:
+            work()
+    except Exception:  # noqa: BLE001 - see the docstring
+        pass
+    finally:
+        with _in_flight_lock:
+            _in_flight.discard(key)
+
+
+def _draw_quietly(opened: data.OpenedModel, names: list[str], threshold: float, round_to: int | None,
+                  delay: float = 0.0) -> None:
     threading.Event().wait(delay)
     for name in names:
-        key = (opened.key, name, threshold)
-        with _in_flight_lock:
-            if key in _in_flight:
-                continue
-            _in_flight.add(key)
-        try:
-            layer_pngs(opened.key, name, threshold, opened)
-        except Exception:  # noqa: BLE001 - a prefetch never fails the page; the page computes it again
-            pass
-        finally:
-            with _in_flight_lock:
-                _in_flight.discard(key)
+        _quietly((opened.key, name, threshold), lambda name=name: layer_pngs(opened.key, name, threshold, opened))
+    if round_to is None or not (opened.loaded.prunable or opened.loaded.onnx_model is not None):
+        return
+    _quietly((opened.key, "preview", threshold, round_to), lambda: cached_preview(opened, threshold, round_to))
+    if opened.loaded.prunable:
+        _quietly((opened.key, "curve", round_to), lambda: cached_curve(opened.key, round_to, opened))
 
 
-def prefetch(opened: data.OpenedModel, names: list[str], threshold: float) -> None:
-    """Draw these layers' pages in a background thread while the user looks at this one (the cache's
-    per-key lock makes a page asked for meanwhile wait for this drawing instead of repeating it)."""
+def prefetch(opened: data.OpenedModel, names: list[str], threshold: float, round_to: int | None = None) -> None:
+    """Draw these layers' pages in a background thread while the user looks at this one, then (with
+    ``round_to``) the prune preview and its pruning curve at these settings, the slowest pages (the cache's
+    per-key lock makes a page asked for meanwhile wait for this work instead of repeating it)."""
     from streamlit.runtime.scriptrunner import add_script_run_ctx, get_script_run_ctx
 
-    thread = threading.Thread(target=_draw_quietly, args=(opened, names, threshold, PREFETCH_DELAY_S),
+    thread = threading.Thread(target=_draw_quietly, args=(opened, names, threshold, round_to, PREFETCH_DELAY_S),
                               daemon=True, name="lit-prefetch")
     add_script_run_ctx(thread, get_script_run_ctx(suppress_warning=True))
     thread.start()

@@ -381,3 +381,29 @@ def test_time_is_measured_where_asked_and_not_because_another_page_was(monkeypat
     next(b for b in app.button if b.label == "Measure ONNX Runtime time, before and after").click().run()
     assert not app.exception and not app.error, app.error
     assert {"ORT ms before", "ORT ms after"} <= set(app.dataframe[-1].value.columns)
+
+
+def test_the_prune_preview_is_computed_while_the_user_reads_a_layer(monkeypatch, graded_ckpt):
+    """Issue 38: the slowest page (the prune and its proof, then the pruning curve) is computed by the layer page's
+    prefetch thread, so opening the Prune preview afterwards finds it done (computed once, in that thread)."""
+    import threading
+
+    from lit_app import cache
+
+    made = []
+    original = data.prune_preview
+
+    def recording(*args, **kwargs):
+        made.append(threading.current_thread().name)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(data, "prune_preview", recording)
+    monkeypatch.setattr(cache, "PREFETCH_DELAY_S", 0.0)
+    app = start(monkeypatch, graded_ckpt)
+    for thread in [t for t in threading.enumerate() if t.name == "lit-prefetch"]:
+        thread.join(120)
+    assert made == ["lit-prefetch"]
+    app.session_state["view"] = "Prune preview"
+    app.run()
+    assert not app.exception and not app.error, app.error
+    assert made == ["lit-prefetch"] and any(m.label == "MACs / sample" for m in app.metric)

@@ -92,4 +92,4 @@ def render(page: Page) -> None:
         costs.layer_line(opened, name)
         channel_group_panel(opened, name)
     index = names.index(name)
-    cache.prefetch(opened, [names[(index + 1) % len(names)], names[index - 1]], threshold)
+    cache.prefetch(opened, [names[(index + 1) % len(names)], names[index - 1]], threshold, page.round_to)
