@@ -1,7 +1,8 @@
 """Time from opening the viewer's URL to a settled page, in headless Chromium (Debian's chromium).
 
     python bench/view_bench.py
-    python bench/view_bench.py --walk 3     # every step a newcomer takes on the bundled model (issue 38)
+    python bench/view_bench.py --walk 3 [--dwell 5]   # every step on the bundled model (issue 38); --dwell: seconds
+                                                      # a reader spends on each page before the next click
 
 For the default SHG and for two 2048x2048x3x3 layers. "first visit" is from the moment
 `lit view` prints its URL to a settled page (model load, analysis, figures; `lit view` has
@@ -113,13 +114,15 @@ def _tab(page, name: str):
     return page.locator("[data-testid='stButtonGroup']").get_by_text(name, exact=True)
 
 
-def walk(browser, model: Path) -> list[tuple[str, float]]:
+def walk(browser, model: Path, dwell: float = 0.0) -> list[tuple[str, float]]:
     """Each step a newcomer takes on ``model``, from the click to a settled page (the text the step shows
-    visible, nothing stale, no spinner, every picture loaded), in one fresh server."""
+    visible, nothing stale, no spinner, every picture loaded), in one fresh server; ``dwell`` seconds on each
+    settled page before the next click (a reader looking at it: the viewer's prefetch works meanwhile)."""
     process, url, _, printed = serve(model)
     steps: list[tuple[str, float]] = []
 
     def timed(name: str, action, shows) -> None:
+        time.sleep(dwell)
         t0 = time.perf_counter()
         action()
         shows().wait_for(timeout=180_000)
@@ -134,6 +137,7 @@ def walk(browser, model: Path) -> list[tuple[str, float]]:
         page.get_by_text("used channels → used filters").wait_for(timeout=120_000)
         page.wait_for_function(SETTLED, timeout=120_000)
         steps.append(("first visit (URL printed -> settled)", time.perf_counter() - printed))
+        time.sleep(dwell)
         steps.append(("next layer", press_next(page)))
         timed("Overview", lambda: _tab(page, "Overview").click(), lambda: page.get_by_text("unused fraction per layer"))
         timed("measure ONNX Runtime time", lambda: page.get_by_role("button", name="Measure ONNX Runtime time per layer")
@@ -153,14 +157,14 @@ def walk(browser, model: Path) -> list[tuple[str, float]]:
         process.wait(30)
 
 
-def main_walk(walks: int) -> None:
-    """``--walk``: every step of the viewer on the bundled model, ``walks`` fresh servers; median and range."""
+def main_walk(walks: int, dwell: float) -> None:
+    """``--walk N [--dwell S]``: every step of the viewer on the bundled model, N fresh servers; median and range."""
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path="/usr/bin/chromium",
                                     args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"])
-        runs = [walk(browser, EXAMPLE_MODEL) for _ in range(walks)]
+        runs = [walk(browser, EXAMPLE_MODEL, dwell) for _ in range(walks)]
         browser.close()
-    print(f"| step (bundled model, {walks} fresh walks) | median s | range s |")
+    print(f"| step (bundled model, {walks} fresh walks, {dwell:g} s on each page) | median s | range s |")
     print("|---|---|---|")
     for k, (name, _) in enumerate(runs[0]):
         times = sorted(run[k][1] for run in runs)
@@ -170,7 +174,8 @@ def main_walk(walks: int) -> None:
 def main() -> None:
     if "--walk" in sys.argv:
         walks = int(sys.argv[sys.argv.index("--walk") + 1]) if len(sys.argv) > sys.argv.index("--walk") + 1 else 3
-        return main_walk(walks)
+        dwell = float(sys.argv[sys.argv.index("--dwell") + 1]) if "--dwell" in sys.argv else 0.0
+        return main_walk(walks, dwell)
     with tempfile.TemporaryDirectory() as tmp:
         shg = Path(tmp) / "shg.pt"
         save_model_checkpoint(StackedHourglass(), shg, DEFAULT_INPUT_SHAPE)

@@ -45,6 +45,7 @@ def sidebar(args) -> tuple[float, int]:
 
 def main() -> None:
     st.set_page_config(page_title="LIT — Layer Inspection Tool", layout="wide")
+    cache.count_page_run()
     args = app_args(sys.argv[1:])
     threshold, round_to = sidebar(args)
     try:

@@ -6,6 +6,8 @@ import json
 import threading
 
 import streamlit as st
+import torch
+from torch import nn
 
 from lit.apply.pruning import CurvePoint, pruning_curve
 from lit.cost.counting import LayerCost, layer_costs
@@ -139,6 +141,13 @@ def cached_time(model_key: str, _module, _example) -> TimeProfile:
         return measure_time(_module, _example)
 
 
+@st.cache_data(max_entries=64, show_spinner=False)
+def chart(model_key: str, name: str, settings: tuple, _draw) -> bytes:
+    """A page's chart as PNG bytes, drawn once per model, chart and the settings it depends on (the Overview,
+    Prune preview and Report redrew theirs on every run of the page: 0.2-0.5 s each here)."""
+    return _draw()
+
+
 @st.cache_data(max_entries=8, show_spinner="Computing the pruning curve…")
 def cached_curve(model_key: str, round_to: int, _opened: data.OpenedModel) -> list[CurvePoint]:
     graph = cached_model_graph(model_key, _opened)
@@ -149,6 +158,12 @@ def cached_curve(model_key: str, round_to: int, _opened: data.OpenedModel) -> li
 _in_flight: set[tuple] = set()
 _in_flight_lock = threading.Lock()
 ALONE = threading.Lock()  # held by a timing, and by each prefetch step: a timing never runs beside one
+RUN_KEY = "lit_page_runs"  # the session's page runs: a prefetch for one run stops once the user has moved on
+
+
+def count_page_run() -> None:
+    """Called at the start of every run of the page script (app.main)."""
+    st.session_state[RUN_KEY] = st.session_state.get(RUN_KEY, 0) + 1
 
 
 PREFETCH_DELAY_S = 3.0  # let the page load its own pictures first: on 2 cores, drawing meanwhile slows it
@@ -171,25 +186,44 @@ def _quietly(key: tuple, work) -> None:
             _in_flight.discard(key)
 
 
+_ONNX_WARM = threading.Event()
+
+
+def _warm_onnx() -> None:
+    """The process's first ONNX export and ONNX Runtime sessions (onnx and onnxruntime imported, the exporter's
+    first run) on a tiny model, once: the user's first 'Measure ONNX Runtime time' then pays for their model only
+    (the bundled model: 3.4 s on a cold process, 1.65 s warm, here)."""
+    if not _ONNX_WARM.is_set():
+        measure_time(nn.Sequential(nn.Conv2d(1, 2, 1)).eval(), torch.zeros(1, 1, 4, 4))
+        _ONNX_WARM.set()
+
+
 def _draw_quietly(opened: data.OpenedModel, names: list[str], threshold: float, round_to: int | None,
-                  delay: float = 0.0) -> None:
+                  delay: float = 0.0, run: int | None = None) -> None:
     threading.Event().wait(delay)
     for name in names:
         _quietly((opened.key, name, threshold), lambda name=name: layer_pngs(opened.key, name, threshold, opened))
     if round_to is None or not (opened.loaded.prunable or opened.loaded.onnx_model is not None):
         return
-    _quietly((opened.key, "preview", threshold, round_to), lambda: cached_preview(opened, threshold, round_to))
+    pages = [((opened.key, "preview", threshold, round_to), lambda: cached_preview(opened, threshold, round_to))]
     if opened.loaded.prunable:
-        _quietly((opened.key, "curve", round_to), lambda: cached_curve(opened.key, round_to, opened))
+        pages.append(((opened.key, "curve", round_to), lambda: cached_curve(opened.key, round_to, opened)))
+        pages.append((("warm onnx",), _warm_onnx))
+    for key, work in pages:  # seconds each: only while the user is still on the page that asked (the same run)
+        if st.session_state.get(RUN_KEY) != run:
+            return
+        _quietly(key, work)
 
 
 def prefetch(opened: data.OpenedModel, names: list[str], threshold: float, round_to: int | None = None) -> None:
     """Draw these layers' pages in a background thread while the user looks at this one, then (with
-    ``round_to``) the prune preview and its pruning curve at these settings, the slowest pages (the cache's
-    per-key lock makes a page asked for meanwhile wait for this work instead of repeating it)."""
+    ``round_to``) the prune preview and its pruning curve at these settings, the slowest pages, while the user
+    is still on this page: a click elsewhere stops the prefetch before its next step, so the user's own request
+    never waits for work nobody asked for (the cache's per-key lock makes a page asked for meanwhile wait for
+    this work instead of repeating it)."""
     from streamlit.runtime.scriptrunner import add_script_run_ctx, get_script_run_ctx
 
-    thread = threading.Thread(target=_draw_quietly, args=(opened, names, threshold, round_to, PREFETCH_DELAY_S),
-                              daemon=True, name="lit-prefetch")
+    thread = threading.Thread(target=_draw_quietly, daemon=True, name="lit-prefetch",
+                              args=(opened, names, threshold, round_to, PREFETCH_DELAY_S, st.session_state.get(RUN_KEY)))
     add_script_run_ctx(thread, get_script_run_ctx(suppress_warning=True))
     thread.start()

@@ -21,9 +21,12 @@ def _timed(key: str) -> bool:
 
 
 def _ask_for_time(label: str, key: str) -> None:
-    if st.button(label, key=f"{TIME_KEY}_button_{label}"):
-        st.session_state[TIME_KEY] = {*st.session_state.get(TIME_KEY, set()), key}
-        st.rerun()
+    """The button: its callback runs before the page's next run, so that one run measures (no second rerun)."""
+    st.button(label, key=f"{TIME_KEY}_button_{label}", on_click=_ask, args=(key,))
+
+
+def _ask(key: str) -> None:
+    st.session_state[TIME_KEY] = {*st.session_state.get(TIME_KEY, set()), key}
 
 
 def _time_caption(profile: TimeProfile, what: str) -> None:
@@ -68,8 +71,9 @@ def overview_section(opened: data.OpenedModel, rows: list[dict], profile: TimePr
         st.info(f"Per-layer MACs, activations and time need the architecture: a {opened.loaded.kind} file has "
                 "none (open a LIT checkpoint, a full pickle with --trust-pickle, or pass --arch).")
         return
-    chart = figures.to_png(figures.cost_bars([r["layer"] for r in rows], [r.get("MACs %", 0.0) for r in rows],
-                                             [r.get("ORT %") for r in rows] if profile else None))
+    chart = cache.chart(opened.key, "cost", (profile is not None,), lambda: figures.to_png(figures.cost_bars(
+        [r["layer"] for r in rows], [r.get("MACs %", 0.0) for r in rows], [r.get("ORT %") for r in rows] if profile
+        else None)))
     st.image(chart, caption="where the MACs" + (" and the time" if profile else "") + " go, per layer")
     st.download_button("cost chart PNG", chart, "cost_per_layer.png", "image/png", on_click="ignore")
     if profile:

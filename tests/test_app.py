@@ -407,3 +407,22 @@ def test_the_prune_preview_is_computed_while_the_user_reads_a_layer(monkeypatch,
     app.run()
     assert not app.exception and not app.error, app.error
     assert made == ["lit-prefetch"] and any(m.label == "MACs / sample" for m in app.metric)
+
+
+def test_the_prefetch_stops_once_the_user_has_moved_on(monkeypatch, graded_ckpt):
+    """A click elsewhere before the prefetch's delay is over: the preview is not computed in the background (the
+    user's own page would wait for it), and the Overview the user went to is what runs."""
+    import threading
+
+    from lit_app import cache
+
+    made = []
+    original = data.prune_preview
+    monkeypatch.setattr(data, "prune_preview", lambda *a, **k: made.append(1) or original(*a, **k))
+    monkeypatch.setattr(cache, "PREFETCH_DELAY_S", 2.0)
+    app = start(monkeypatch, graded_ckpt)
+    app.session_state["view"] = "Overview"
+    app.run()
+    for thread in [t for t in threading.enumerate() if t.name == "lit-prefetch"]:
+        thread.join(120)
+    assert not app.exception and made == []

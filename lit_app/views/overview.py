@@ -40,6 +40,6 @@ def render(page: Page) -> None:
                 "Click a column to sort, a row to open that layer.")
     table(rows, key="overview_table", on_select=open_selected_row, selection_mode="single-row")
     costs.overview_section(opened, rows, profile)
-    chart = figures.unused_chart(rows)
+    chart = cache.chart(opened.key, "unused", (threshold,), lambda: figures.unused_chart(rows))
     st.image(chart, caption="unused fraction per layer")
     st.download_button("chart PNG", chart, "unused_fraction.png", "image/png", on_click="ignore")

@@ -34,11 +34,13 @@ def render(page: Page) -> None:
         st.success(f"Nothing unused at threshold {threshold:.2f}; the groups below say what is kept and why.")
     if not onnx_file:  # the curve re-plans per threshold: a torch model's planner, one ONNX prune per point
         curve = cache.cached_curve(opened.key, round_to, opened)
-        curve_png = figures.to_png(figures.pruning_curve(curve, preview.threshold))
+        curve_png = cache.chart(opened.key, "curve", (round_to, preview.threshold),
+                                lambda: figures.to_png(figures.pruning_curve(curve, preview.threshold)))
         st.image(curve_png, caption="pruning curve: what each threshold leaves, and what it costs")
         st.download_button("curve PNG", curve_png, "pruning_curve.png", "image/png", on_click="ignore")
         st.download_button("curve CSV", data.curve_csv(curve), "pruning_curve.csv", "text/csv", on_click="ignore")
-    profile_png = figures.to_png(figures.width_profile(preview.groups))
+    profile_png = cache.chart(data.preview_key(opened, preview), "profile", (),
+                              lambda: figures.to_png(figures.width_profile(preview.groups)))
     names = "the file's layer names" if onnx_file else "the slim architecture"
     st.image(profile_png, caption=f"width profile: each channel group before and after ({names})")
     table(preview.groups)

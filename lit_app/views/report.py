@@ -15,14 +15,17 @@ def render(page: Page) -> None:
     opened, threshold, round_to = page.opened, page.threshold, page.round_to
     reports = cache.layer_reports(opened.key, threshold, opened)
     rows, _ = costs.overview_rows(opened, data.overview_rows(reports))
-    pictures, preview = {"unused": figures.unused_chart(rows)}, None
+    pictures = {"unused": cache.chart(opened.key, "unused", (threshold,), lambda: figures.unused_chart(rows))}
+    preview = None
     if opened.loaded.prunable or opened.loaded.onnx_model is not None:
         try:
             preview = cache.cached_preview(opened, threshold, round_to)
             if opened.loaded.prunable:  # the curve re-plans a torch model per threshold; an ONNX file's is not drawn
-                pictures["curve"] = figures.to_png(figures.pruning_curve(cache.cached_curve(opened.key, round_to, opened),
-                                                                         preview.threshold))
-            pictures["profile"] = figures.to_png(figures.width_profile(preview.groups))
+                curve = cache.cached_curve(opened.key, round_to, opened)
+                pictures["curve"] = cache.chart(opened.key, "curve", (round_to, preview.threshold),
+                                                lambda: figures.to_png(figures.pruning_curve(curve, preview.threshold)))
+            pictures["profile"] = cache.chart(data.preview_key(opened, preview), "profile", (),
+                                              lambda: figures.to_png(figures.width_profile(preview.groups)))
         except (LitError, LitBug) as exc:
             st.error(str(exc))
     html = report_html(opened.label, reports, rows, threshold, pictures, preview)
