@@ -11,7 +11,7 @@ from torch import nn
 
 from lit.apply.pruning import prune
 from lit.apply.surgery import apply_plan
-from lit.cost.timing import blocked
+from lit.cost.timing import blocked, in_blocks
 from lit.errors import LitError
 from lit.families import BATCH_NORMS, CONVS, DENSE_LAYERS
 from lit.formats.atomic import atomic_write, atomic_write_text, check_output, derived_path
@@ -108,6 +108,30 @@ def test_paired_timing_runs_each_candidate_and_gives_each_a_time():
     times = blocked({"fast": run("fast", 10), "slow": run("slow", 200_000)}, repeats=5)
     assert set(times) == {"fast", "slow"} and times["slow"] > times["fast"] > 0
     assert calls["fast"] == calls["slow"] >= 5
+
+
+def test_blocks_open_their_candidate_afresh_and_one_is_alive_at_a_time():
+    """file_latencies' sessions: each block opens its own and drops it before the next block opens another (two
+    ORT sessions alive at once disturb each other's times)."""
+    alive, most, opened = [0], [0], {"a": 0, "b": 0}
+
+    class Session:
+        def __init__(self, name):
+            opened[name] += 1
+            alive[0] += 1
+            most[0] = max(most[0], alive[0])
+
+        def __del__(self):
+            alive[0] -= 1
+
+    def opener(name):
+        def open_block():
+            session = Session(name)
+            return lambda: session
+        return open_block
+
+    times = in_blocks({"a": opener("a"), "b": opener("b")}, repeats=6, block=2)
+    assert set(times) == {"a", "b"} and opened == {"a": 3, "b": 3} and most[0] == 1 and alive[0] == 0
 
 
 def test_the_layer_families_hold_torch_layers_of_their_kind():

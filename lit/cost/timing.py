@@ -19,21 +19,30 @@ from lit.onnx.runtime import HOT, Regime
 BLOCK = 10  # runs per block
 
 
-def blocked(fns: dict[str, Callable[[], object]], repeats: int, block: int = BLOCK) -> dict[str, float]:
-    """Median seconds per call of each function: ``repeats`` calls each, in blocks of ``block`` back-to-back
-    calls, the blocks alternating between the functions; one block each first as warm-up."""
-    times: dict[str, list[float]] = {name: [] for name in fns}
+def in_blocks(openers: dict[str, Callable[[], Callable[[], object]]], repeats: int,
+              block: int = BLOCK) -> dict[str, float]:
+    """The one timing loop: median seconds per call of each candidate, ``repeats`` calls each, in blocks of
+    ``block`` back-to-back calls, the blocks alternating between the candidates. Each block calls what its
+    candidate's opener gives it and drops it afterwards (a session can live for its block only)."""
+    times: dict[str, list[float]] = {name: [] for name in openers}
     block = max(1, min(block, repeats))
-    for fn in fns.values():
-        for _ in range(block):
-            fn()
     for _ in range(max(1, -(-repeats // block))):
-        for name, fn in fns.items():
+        for name, opener in openers.items():
+            fn = opener()
             for _ in range(block):
                 t0 = time.perf_counter()
                 fn()
                 times[name].append(time.perf_counter() - t0)
+            del fn
     return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def blocked(fns: dict[str, Callable[[], object]], repeats: int, block: int = BLOCK) -> dict[str, float]:
+    """``in_blocks`` for functions that stay alive (models, open sessions): one block each first as warm-up."""
+    for fn in fns.values():
+        for _ in range(max(1, min(block, repeats))):
+            fn()
+    return in_blocks({name: (lambda fn=fn: fn) for name, fn in fns.items()}, repeats, block)
 
 
 def machine() -> str:
@@ -83,13 +92,11 @@ def ort_latencies(models: dict, example, repeats: int, threads: int = 2, regime:
     import tempfile
     from pathlib import Path
 
-    from lit.onnx.io import export_deployed
-
     with tempfile.TemporaryDirectory() as tmp:
         paths = {}
         for index, (name, model) in enumerate(models.items()):
             paths[name] = Path(tmp) / f"{index}.onnx"
-            export_deployed(model, example, paths[name])
+            export_for_timing(model, example, paths[name])
         return file_latencies(paths, example, repeats, threads, regime)
 
 
@@ -109,18 +116,15 @@ def file_latencies(paths: dict, example, repeats: int, threads: int = 2, regime:
     from lit.onnx.runtime import optimized_copy
 
     feed = {"input": example.numpy()}
-    times: dict[str, list[float]] = {name: [] for name in paths}
-    block = max(1, min(block, repeats))
+
+    def opener(path):
+        def open_block():
+            session = ort_session(path, optimize=False, threads=threads, regime=regime)
+            session.run(None, feed)  # a fresh session's first run allocates: not timed
+            return lambda: session.run(None, feed)
+        return open_block
+
     with tempfile.TemporaryDirectory() as tmp:
         optimized = {name: optimized_copy(path, Path(tmp) / f"{index}.onnx")
                      for index, (name, path) in enumerate(paths.items())}
-        for _ in range(max(1, -(-repeats // block))):
-            for name, path in optimized.items():
-                session = ort_session(path, optimize=False, threads=threads, regime=regime)
-                session.run(None, feed)
-                for _ in range(block):
-                    t0 = time.perf_counter()
-                    session.run(None, feed)
-                    times[name].append(time.perf_counter() - t0)
-                del session
-    return {name: statistics.median(ts) for name, ts in times.items()}
+        return in_blocks({name: opener(path) for name, path in optimized.items()}, repeats, block)
