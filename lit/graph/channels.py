@@ -64,10 +64,9 @@ class ChannelGraph:
     layers: dict[str, LayerUse] = field(default_factory=dict)
     spaces: dict[str, list[int]] = field(default_factory=dict)  # producer module -> its filters' ids
     equal: list[list[list[int]]] = field(default_factory=list)  # segments that must keep equal widths (groups)
-    part_owners: list[tuple[str, list[int]]] = field(default_factory=list)  # module whose forward() cut equal
-    # parts along the channels (chunk), and the ids of its first part: the plan updates the part width it stores
     sized_attributes: list[tuple[str, str, list[int]]] = field(default_factory=list)  # (module, int attribute,
-    # the ids it counts): a reshape written with that attribute (num_heads); the plan sets it to the kept count
+    # the ids it counts): a size the module's forward() reads from that attribute (a reshape's num_heads, GPT-2
+    # Conv1D's nf, the part width a chunk's module stores: C2f's self.c); the plan sets it to the kept count
 
     def fresh(self, count: int) -> list[int]:
         return self.ids.add(count)

@@ -14,7 +14,6 @@ from torch import fx
 from lit.errors import LitError
 from lit.graph.channel_graph import build_channel_graph
 from lit.graph.channels import ChannelGraph, UnionFind
-from lit.graph.tracing import source_module
 from lit.plan.backtrace import Usage, backtrace
 from lit.plan.budget import Budget
 from lit.plan.criteria import Criterion, criterion_named
@@ -127,21 +126,12 @@ class Planner:
         keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
         keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
         return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion.name,
-                         self._part_widths(removed))
+                         self._sized_attributes(removed))
 
-    def _part_widths(self, removed: set[int]) -> dict[str, dict[str, int]]:
-        """A module that chunks a tensor into equal parts and stores the part width (C2f's ``self.c``, read by
-        its other forward paths): its one int attribute equal to the old width gets the new one. With none,
-        or several (which one is it?), nothing is set; the forward() the self-check runs needs none."""
+    def _sized_attributes(self, removed: set[int]) -> dict[str, dict[str, int]]:
+        """The int attributes the kept widths change (``ChannelGraph.sized_attributes``: each the one attribute
+        of its module equal to the size a forward() read; with none, or several, the rule recorded nothing)."""
         found: dict[str, dict[str, int]] = {}
-        for owner, part in self.graph.part_owners:
-            new = sum(self.graph.find(i) not in removed for i in part)
-            if new == len(part):
-                continue
-            module = source_module(self.gm, owner)
-            names = [k for k, v in vars(module).items() if type(v) is int and v == len(part) and not k.startswith("_")]
-            if len(names) == 1:
-                found.setdefault(owner, {})[names[0]] = new
         for owner, attribute, ids in self.graph.sized_attributes:
             new = sum(self.graph.find(i) not in removed for i in ids)
             if new != len(ids):

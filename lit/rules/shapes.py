@@ -298,9 +298,9 @@ def split(b: Builder, node: fx.Node) -> Channels | None:
             # equal parts computed from the width: any width works, if every part keeps the same count
             parts = [chans.ids[i * widths[0]:(i + 1) * widths[0]] for i in range(len(widths))]
             b.graph.equal.append(parts)
-            stack = node.meta.get("nn_module_stack") or {}
-            if stack:
-                b.graph.part_owners.append((list(stack.values())[-1][0], parts[0]))
+            stored = _size_attribute(b, node, widths[0])  # the part width the module keeps (C2f's self.c)
+            if stored is not None:
+                b.graph.sized_attributes.append((*stored, parts[0]))
             b.parts[node] = [Channels(part, dim) for part in parts]
             return None
         b.graph.freeze(chans.ids, f"{node.name}: {name} along channels (its sizes are fixed in forward())")
