@@ -386,12 +386,8 @@ def run_inspect(args) -> int:
     print(format_table(reports, cost, removable=removable))
     if plan is not None:
         print(prune_view_line(plan, args.thresh))
-    if cost is not None and cost.time is not None:
-        print(f"ONNX Runtime, the model as `lit export` deploys it (BatchNorm merged), input {list(cost.input_shape)}: "
-              f"{cost.time.total_ms:.2f} ms per run profiled with graph optimizations up to 'extended' (the per-layer "
-              f"times); with all of them {cost.time.deployed_line()}")
-    if cost is not None and cost.ceiling is not None:
-        print(cost.ceiling.sentence())
+    for line in cost.time_lines(model.onnx_model is not None) if cost is not None else []:
+        print(line)
     if json_path:
         atomic_write_text(json_path, json.dumps(document, indent=1))
         print(f"wrote {json_path}")
@@ -426,9 +422,12 @@ def _model_cost(args, model, example):
     and an input shape; None otherwise (weights-only files), or with a note when it cannot be traced."""
     from lit.cost.ceiling import narrowing_ceiling
     from lit.cost.counting import model_costs
-    from lit.cost.inspection import ModelCost
+    from lit.cost.inspection import ModelCost, file_cost
     from lit.cost.ort_profile import measure_time
 
+    if model.onnx_model is not None:
+        with units.working("counting the file's layers" + (" and timing it in ONNX Runtime" if args.time else "")):
+            return file_cost(model.onnx_model, args.input_shape, args.time)
     if example is None:
         if args.time:
             raise LitError("--time needs the architecture and an input shape (--input-shape, or --arch for a "

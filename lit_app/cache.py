@@ -10,9 +10,9 @@ import torch
 from torch import nn
 
 from lit.apply.pruning import CurvePoint, pruning_curve
-from lit.cost.counting import LayerCost, layer_costs
+from lit.cost.counting import LayerCost, layer_costs, onnx_costs
 from lit.cost.inspection import LayerReport
-from lit.cost.ort_profile import TimeProfile, measure_time
+from lit.cost.ort_profile import TimeProfile, measure_file_time, measure_time
 from lit.plan.explain import ChannelGroup, channel_groups
 from lit.plan.macs import count_params
 from lit.significance import Significance, check_threshold, significance
@@ -127,7 +127,10 @@ def cached_channel_groups(model_key: str, _opened: data.OpenedModel) -> dict[str
 
 @st.cache_resource(max_entries=6, show_spinner=False)
 def cached_costs(model_key: str, _opened: data.OpenedModel) -> tuple[list[LayerCost], int]:
-    """Per-layer MACs, parameters and activation bytes from the model's one trace, and its parameter count."""
+    """Per-layer MACs, parameters and activation bytes from the model's one trace, and its parameter count (an
+    ONNX file's: counted on the graph its prune plans on, under the file's layer names, and its weight count)."""
+    if _opened.loaded.onnx_model is not None:
+        return onnx_costs(_opened.loaded.onnx_model)
     graph = cached_model_graph(model_key, _opened)
     module = _opened.loaded.module
     return layer_costs(module, graph.example, graph.planner.gm), count_params(module)
@@ -139,6 +142,13 @@ def cached_time(model_key: str, _module, _example) -> TimeProfile:
     alone: the prefetch waits meanwhile (a second busy thread on 2 cores distorts every figure)."""
     with ALONE:
         return measure_time(_module, _example)
+
+
+@st.cache_resource(max_entries=6, show_spinner="Measuring the file in ONNX Runtime (profiled runs)…")
+def cached_file_time(model_key: str, _opened: data.OpenedModel) -> TimeProfile:
+    """ONNX Runtime's per-layer time of an ONNX file as given, measured alone (as ``cached_time``)."""
+    with ALONE:
+        return measure_file_time(_opened.loaded.onnx_model)
 
 
 @st.cache_data(max_entries=64, show_spinner=False)

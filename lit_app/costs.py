@@ -29,8 +29,9 @@ def _ask(key: str) -> None:
     st.session_state[TIME_KEY] = {*st.session_state.get(TIME_KEY, set()), key}
 
 
-def _time_caption(profile: TimeProfile, what: str) -> None:
-    st.caption(f"ONNX Runtime time of {what}, exported as it is deployed (`lit export`: BatchNorm merged): "
+def _time_caption(profile: TimeProfile, what: str, as_given: bool = False) -> None:
+    how = "the file as given" if as_given else "exported as it is deployed (`lit export`: BatchNorm merged)"
+    st.caption(f"ONNX Runtime time of {what}, {how}: "
                f"{profile.total_ms:.2f} ms per run at the example input, mean of "
                f"{profile.runs} profiled runs on {profile.machine}, {profile.threads} thread(s), spinning on, graph optimizations "
                "up to 'extended' (BatchNorm and activations fused into the convolutions, each layer's node keeps "
@@ -41,8 +42,9 @@ def _time_caption(profile: TimeProfile, what: str) -> None:
 
 
 def overview_rows(opened: data.OpenedModel, rows: list[dict]) -> tuple[list[dict], TimeProfile | None]:
-    """The Overview's rows with each layer's cost columns added (prunable models: the cost needs a trace)."""
-    if not opened.loaded.prunable:
+    """The Overview's rows with each layer's cost columns added (a torch model with its architecture, or an ONNX
+    file: the cost needs a graph)."""
+    if not _has_graph(opened):
         return rows, None
     try:
         costs, params = cache.cached_costs(opened.key, opened)
@@ -63,10 +65,14 @@ def overview_rows(opened: data.OpenedModel, rows: list[dict]) -> tuple[list[dict
 FIRST = ("layer", "type", "unused channels %", "unused filters %")
 
 
+def _has_graph(opened: data.OpenedModel) -> bool:
+    return opened.loaded.prunable or opened.loaded.onnx_model is not None
+
+
 def overview_section(opened: data.OpenedModel, rows: list[dict], profile: TimeProfile | None) -> None:
     """Below the Overview table: the picture of where the cost goes, and the time button or its caption."""
     if "MACs" not in (rows[0] if rows else {}):
-        if opened.loaded.prunable:
+        if _has_graph(opened):
             return  # the trace failed: overview_rows said why
         st.info(f"Per-layer MACs, activations and time need the architecture: a {opened.loaded.kind} file has "
                 "none (open a LIT checkpoint, a full pickle with --trust-pickle, or pass --arch).")
@@ -77,14 +83,14 @@ def overview_section(opened: data.OpenedModel, rows: list[dict], profile: TimePr
     st.image(chart, caption="where the MACs" + (" and the time" if profile else "") + " go, per layer")
     st.download_button("cost chart PNG", chart, "cost_per_layer.png", "image/png", on_click="ignore")
     if profile:
-        _time_caption(profile, "this model")
+        _time_caption(profile, "this model", as_given=opened.loaded.onnx_model is not None)
     else:
         _ask_for_time("Measure ONNX Runtime time per layer", opened.key)
 
 
 def layer_line(opened: data.OpenedModel, name: str) -> None:
     """The layer header's cost: MACs and activation memory per sample, each as a share of the model."""
-    if not opened.loaded.prunable:
+    if not _has_graph(opened):
         return
     try:
         costs, _ = cache.cached_costs(opened.key, opened)
@@ -97,7 +103,10 @@ def layer_line(opened: data.OpenedModel, name: str) -> None:
 
 
 def _time_of(opened: data.OpenedModel, preview: data.PrunePreview | None = None) -> TimeProfile:
-    """ONNX Runtime's profile of the model, or of its pruned preview, at the model's example input (cached)."""
+    """ONNX Runtime's profile of the model, or of its pruned preview, at the model's example input (cached); an
+    ONNX file's, of the file as given."""
+    if opened.loaded.onnx_model is not None and preview is None:
+        return cache.cached_file_time(opened.key, opened)
     example = cache.cached_model_graph(opened.key, opened).example
     if preview is None:
         return cache.cached_time(opened.key, opened.loaded.module, example)

@@ -352,6 +352,14 @@ def test_an_onnx_file_gets_the_prune_preview_lit_prune_writes(monkeypatch, tmp_p
     assert dict(zip(rows["layer"], rows["prune keeps filters"])) == {
         name: r.kept_outputs for name, r in seen.removable.items() if name in set(rows["layer"])}
     assert (rows["prune keeps filters"] < rows["filters"]).any()
+    from lit.cost.counting import model_costs  # the file's cost columns: the torch model's, per layer name
+
+    torch_macs = {c.name: c.macs for c in model_costs(model, torch.randn(1, 3, 32, 32))[0]}
+    assert dict(zip(rows["layer"], rows["MACs"])) == {name: torch_macs[name] for name in rows["layer"]}
+    next(b for b in app.button if b.label == "Measure ONNX Runtime time per layer").click().run()
+    assert not app.exception and not app.error, app.error
+    timed = app.dataframe[0].value
+    assert timed["ORT ms"].notna().all() and any("the file as given" in c.value for c in app.caption)
     app.session_state["view"] = "Compare"
     app.run()
     next(b for b in app.button if b.key == "compare_preview").click().run()

@@ -321,3 +321,25 @@ def test_layers_sharing_one_module_path_get_distinct_names_and_their_own_figures
     pruned = {layer.name: layer.filters for layer in layers_of_onnx(lit.prune(tmp_path / "m.onnx", threshold=1e-6).model)}
     assert {name: seen.removable[name].kept_outputs for name in names} == pruned
     assert sorted(pruned.values()) == [8, 8, 10]
+
+
+def test_inspect_counts_an_onnx_file_as_its_torch_model(tmp_path, capsys):
+    """issue 36: `lit inspect FILE.onnx` has the cost columns a torch model has (MACs, activations per layer,
+    under the file's layer names), counted on the graph the ONNX prune plans on: the same numbers."""
+    import json
+
+    from lit.cli import main
+    from lit.cost.counting import model_costs
+
+    torch.manual_seed(0)
+    model = ChannelsLastBlock().eval()
+    x = torch.randn(1, 3, 8, 8)
+    path = tmp_path / "m.onnx"
+    torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17, input_names=["input"])
+    assert main(["inspect", str(path), "--json", "-"]) == 0
+    layers = {layer["name"]: layer for layer in json.loads(capsys.readouterr().out)["layers"]}
+    expected = {c.name: c for c in model_costs(model, x)[0]}
+    assert {name: layer["macs"] for name, layer in layers.items()} == {name: expected[name].macs for name in layers}
+    assert all(layer["activation_kb"] is not None for layer in layers.values())
+    assert main(["inspect", str(path)]) == 0
+    assert "MACs" in capsys.readouterr().out

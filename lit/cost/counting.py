@@ -3,7 +3,7 @@ parameters, also after a plan without building the model."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import fx, nn
@@ -59,6 +59,29 @@ def planned_costs(costs: list[LayerCost], the_plan: PrunePlan) -> list[LayerCost
         after.append(LayerCost(cost.name, round(cost.macs * share), round(cost.params * share),
                                round(cost.activation_bytes * kept_out)))
     return after
+
+
+def onnx_costs(proto, input_shape: tuple[int, ...] | None = None) -> tuple[list[LayerCost], int]:
+    """``layer_costs`` of an ONNX model, each layer under the file's name for it (as ``lit inspect`` names it),
+    and the file's weight count: counted on LIT's import of the file's normal form, the graph the ONNX prune
+    plans on, at ``input_shape`` (the file's own, a dynamic batch as 1, by default)."""
+    from lit.graph.channel_graph import trace_for_channels
+    from lit.onnx.importer import import_onnx
+    from lit.onnx.normal_form import normalize
+    from lit.onnx.ops import onnx_rules
+    from lit.onnx.prune_file import layer_names, onnx_input_shape, proof_inputs, weight_count
+    from lit.onnx.tool_rewrites import float32_twin, low_precision
+
+    shape = onnx_input_shape(proto, input_shape)
+    work = normalize(proto, shape)
+    planned = float32_twin(work) if low_precision(work) else work
+    imported = import_onnx(planned, shape)
+    example = torch.from_numpy(proof_inputs(planned, shape)[0])
+    with evaluating(imported.module):
+        gm = trace_for_channels(imported.module, example, onnx_rules())
+        costs = layer_costs(imported.module, example, gm)
+    names = layer_names(work, imported)
+    return [replace(c, name=names.get(c.name, c.name)) for c in costs], weight_count(proto)
 
 
 def model_costs(model: nn.Module, example: torch.Tensor) -> tuple[list[LayerCost], int]:

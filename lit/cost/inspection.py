@@ -88,6 +88,19 @@ class ModelCost:
     time: TimeProfile | None = None
     ceiling: NarrowingCeiling | None = None  # with the time: how fast the narrowest prune of it runs
 
+    def time_lines(self, onnx_file: bool) -> list[str]:
+        """What was timed, in words (an ONNX file as given; a torch model as `lit export` deploys it), and the
+        narrowing ceiling where it was measured."""
+        lines = []
+        if self.time is not None:
+            what = "the file as given" if onnx_file else "the model as `lit export` deploys it (BatchNorm merged)"
+            lines.append(f"ONNX Runtime, {what}, input {list(self.input_shape)}: {self.time.total_ms:.2f} ms per run "
+                         "profiled with graph optimizations up to 'extended' (the per-layer times); with all of them "
+                         f"{self.time.deployed_line()}")
+        if self.ceiling is not None:
+            lines.append(self.ceiling.sentence())
+        return lines
+
     def rows(self) -> dict[str, dict]:
         layers = with_times(self.layers, self.time) if self.time else self.layers
         return {row["layer"]: row for row in cost_rows(layers, self.params, self.time.total_ms if self.time else None)}
@@ -103,6 +116,18 @@ class ModelCost:
             "round_to": self.ceiling.round_to, "macs_share": round(self.ceiling.macs_share, 4)}
         return {"input_shape": list(self.input_shape), "macs": sum(c.macs for c in self.layers),
                 "params": self.params, "ort": time, "narrowing_ceiling": ceiling}
+
+
+def file_cost(proto, input_shape: tuple[int, ...] | None, timed: bool) -> ModelCost:
+    """An ONNX model's per-layer cost (``lit.cost.counting.onnx_costs``: the graph the ONNX prune plans on, the
+    file's layer names), and with ``timed`` ONNX Runtime's time of the file as given."""
+    from lit.cost.counting import onnx_costs
+    from lit.cost.ort_profile import measure_file_time
+    from lit.onnx.prune_file import onnx_input_shape
+
+    costs, weights = onnx_costs(proto, input_shape)
+    return ModelCost(costs, weights, onnx_input_shape(proto, input_shape),
+                     measure_file_time(proto, input_shape) if timed else None)
 
 
 def to_json(model_name: str, reports: list[LayerReport], threshold: float, cost: ModelCost | None = None,

@@ -116,18 +116,43 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
     kernel time to its module; then time the whole run at ORT's full optimization too."""
     import onnx
 
-    from lit.cost.timing import Timing, export_for_timing, machine
-    from lit.onnx.runtime import HOT, NOSPIN
+    from lit.cost.timing import export_for_timing
 
-    threads = timing_threads(threads)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.onnx"
         export_for_timing(model, example, path)
-        owners = _weight_owners(onnx.load(str(path)))
-        feed = {"input": example.detach().cpu().numpy()}
-        wall, nodes = profile_onnx(path, feed, threads, runs, warmup)
-        deployed = wall_ms(path, feed, threads, runs, HOT)
-        deployed_nospin = wall_ms(path, feed, threads, runs, NOSPIN)
+        return _measured(path, {"input": example.detach().cpu().numpy()}, _weight_owners(onnx.load(str(path))),
+                         threads, runs, warmup)
+
+
+def measure_file_time(proto, input_shape: tuple[int, ...] | None = None, threads: int | None = None, runs: int = 30,
+                      warmup: int = 5) -> TimeProfile:
+    """``measure_time`` of an ONNX model as given (no export): each conv/matmul node's kernel time under the
+    file's layer name for it (``lit inspect``'s), at ``input_shape`` (the file's own, a dynamic batch as 1)."""
+    from lit.onnx.access import OnnxGraph
+    from lit.onnx.prune_file import onnx_input_shape, proof_inputs
+
+    graph = OnnxGraph(proto)
+    shape = onnx_input_shape(proto, input_shape)
+    owners = {node.name: graph.layer_name(node, k) for k, node in enumerate(proto.graph.node)
+              if node.op_type in _LAYER_OPS and node.name}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "model.onnx"
+        path.write_bytes(proto.SerializeToString())
+        return _measured(path, {graph.input().name: proof_inputs(proto, shape)[0]}, owners, threads, runs, warmup)
+
+
+def _measured(path: Path, feed: dict, owners: dict[str, str], threads: int | None, runs: int,
+              warmup: int) -> TimeProfile:
+    """The profile of one ONNX file: per-layer kernel times (``owners``: node name -> layer name), the whole run
+    profiled, and deployed (every optimization on) in both regimes."""
+    from lit.cost.timing import Timing, machine
+    from lit.onnx.runtime import HOT, NOSPIN
+
+    threads = timing_threads(threads)
+    wall, nodes = profile_onnx(path, feed, threads, runs, warmup)
+    deployed = wall_ms(path, feed, threads, runs, HOT)
+    deployed_nospin = wall_ms(path, feed, threads, runs, NOSPIN)
     per_layer: dict[str, float] = {}
     unmapped = set()
     for node in nodes:
@@ -135,6 +160,7 @@ def measure_time(model: nn.Module, example: torch.Tensor, threads: int | None = 
             per_layer[owners[node.node]] = per_layer.get(owners[node.node], 0.0) + node.ms
         elif node.op in _LAYER_OPS | {"FusedConv", "FusedGemm", "FusedMatMul"}:
             unmapped.add(node.node)
-    timing = Timing(HOT, threads, int(example.shape[0]), runs).conditions()  # both regimes: named by deployed_line
+    batch = int(next(iter(feed.values())).shape[0])
+    timing = Timing(HOT, threads, batch, runs).conditions()  # both regimes: named by deployed_line
     return TimeProfile(per_layer, wall, sum(n.ms for n in nodes), deployed, threads, runs, machine(), sorted(unmapped),
                        deployed_nospin, timing)

@@ -308,7 +308,7 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
         sliced = apply(imported.module, the_plan).eval()
     if not the_plan.removes_anything:  # the file as given, byte for byte: nothing to write back or prove
         result = counted(planner, imported.module, sliced, the_plan, 0.0, 0.0, "ONNX Runtime (file unchanged)")
-        return OnnxPruneResult(proto, result, weight_count(proto), weight_count(proto), _layer_names(work, imported))
+        return OnnxPruneResult(proto, result, weight_count(proto), weight_count(proto), layer_names(work, imported))
     pruned = write_back(work, imported, sliced, example)
     masked = write_back(work, imported, masked_original(imported.module, the_plan), example)
     try:
@@ -328,10 +328,10 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
         raise LitBug("the pruned ONNX file's outputs changed shape; nothing written")
     where = f"ONNX Runtime, {precision} (to {tolerance:.0e})" if precision else "ONNX Runtime"
     result = counted(planner, imported.module, sliced, the_plan, change, error, where)
-    return OnnxPruneResult(pruned, result, weight_count(proto), weight_count(pruned), _layer_names(work, imported))
+    return OnnxPruneResult(pruned, result, weight_count(proto), weight_count(pruned), layer_names(work, imported))
 
 
-def _layer_names(proto, imported: ImportedOnnx) -> dict[str, str]:
+def layer_names(proto, imported: ImportedOnnx) -> dict[str, str]:
     """Each imported layer's name as ``lit inspect`` names the node it came from (lit.onnx.access.layer_name)."""
     graph = OnnxGraph(proto)
     return {name: graph.layer_name(proto.graph.node[source.node], source.node) for name, source in imported.sources.items()}
