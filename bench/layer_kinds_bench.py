@@ -215,9 +215,9 @@ def _mha():
     return model, torch.randn(2, 5, 32)
 
 
-def _recurrent(cls, bidirectional=False):
+def _recurrent(cls, bidirectional=False, num_layers=1):
     def built():
-        model = Recurrent(cls, bidirectional).eval()
+        model = Recurrent(cls, bidirectional, num_layers).eval()
         with torch.no_grad():
             model.out.weight[:, :4] = 0
             if bidirectional:
@@ -225,6 +225,8 @@ def _recurrent(cls, bidirectional=False):
             for name, p in model.rnn.named_parameters():
                 if name.startswith("weight_hh"):
                     p[:, :4] = 0  # units 0-3 read by nobody, their own recurrence included
+                if name.startswith("weight_ih") and not name.startswith("weight_ih_l0"):
+                    p[:, :4] = 0  # nor by the layers above (stacked)
         return model, torch.randn(2, 6, 8)
     return built
 
@@ -291,6 +293,7 @@ CASES: dict[str, Case] = {
     "LSTM hidden units": Case(_seeded(_recurrent(nn.LSTM)), lambda m: m.rnn.hidden_size, 4),
     "GRU hidden units": Case(_seeded(_recurrent(nn.GRU)), lambda m: m.rnn.hidden_size, 4),
     "bidirectional LSTM": Case(_seeded(_recurrent(nn.LSTM, bidirectional=True)), lambda m: 2 * m.rnn.hidden_size, 8),
+    "stacked LSTM (3 layers)": Case(_seeded(_recurrent(nn.LSTM, num_layers=3)), lambda m: m.rnn.hidden_size, 4),
     "timm ViT heads + MLP": Case(_seeded(_timm_vit), _timm_width, 2 * (16 + 32)),
     "HF BERT heads": Case(_seeded(_transformers_case("bert")), _head_width, 16),
     "HF ViT heads": Case(_seeded(_transformers_case("vit")), _head_width, 16),

@@ -181,6 +181,31 @@ def test_recurrent_units_go_when_neither_the_next_layer_nor_their_own_gates_read
         assert torch.allclose(result.model(x), model(x), atol=1e-5)
 
 
+@pytest.mark.parametrize("cls, bidirectional", [(nn.LSTM, False), (nn.GRU, True)])
+def test_a_stacked_recurrent_unit_goes_when_no_layer_reads_it(cls, bidirectional):
+    """Three layers share one hidden_size: unit j goes only when it is unread in every layer (the next layer's input
+    columns, its own recurrent columns, the readers of the last layer). Units 0-3 are; unit 4 is still read by
+    layer 1's input weights, so it stays."""
+    torch.manual_seed(0)
+    model = Recurrent(cls, bidirectional, num_layers=3).eval()
+    directions = 2 if bidirectional else 1
+    with torch.no_grad():
+        for d in range(directions):
+            model.out.weight[:, d * 16:d * 16 + 5] = 0
+        for name, weight in model.rnn.named_parameters():
+            if name.startswith("weight_hh"):
+                weight[:, :5] = 0
+            if name.startswith("weight_ih_l1") or name.startswith("weight_ih_l2"):
+                for d in range(directions):
+                    weight[:, d * 16:d * 16 + 4] = 0  # unit 4's column left: layer 1 and 2 read it
+    x = torch.randn(2, 6, 8)
+    result = lit.prune(model, x, threshold=1e-6)
+    assert result.model.rnn.hidden_size == 12 and result.model.out.in_features == 12 * directions
+    assert result.model.rnn.weight_ih_l1.shape[1] == 12 * directions
+    with torch.no_grad():
+        assert torch.allclose(result.model(x), model(x), atol=1e-5)
+
+
 def test_a_recurrent_unit_read_through_the_final_state_is_kept():
     class FinalState(Recurrent):
         def forward(self, x):

@@ -16,9 +16,10 @@ one line in ``KINDS``; a rule (``lit.rules``) decides which modules are of which
   PReLU, a learned per-channel scale).
 - ``group_norm``: per channel, and the channel count of each group: removed in whole groups only
   (the channel graph ties a group's channels into one class), ``num_groups`` follows.
-- ``recurrent``: an LSTM or GRU of one layer: its inputs are the input features, then its own hidden units
-  (the recurrent columns: a unit goes only when nobody reads it, its own gates included), its outputs the
-  hidden units of each direction; a unit's rows go in every gate.
+- ``recurrent``: an LSTM or GRU (stacked too): its inputs are the input features, then its own hidden units
+  (the recurrent columns, and every later layer's input columns: a unit goes only when nobody reads it in any
+  layer, its own gates included), its outputs the hidden units of each direction; a unit's rows go in every
+  gate of every layer.
 - ``pieces``: no tensors, but bounds: a split or slice along the channels (ONNX Split/Slice) whose
   sizes follow the channels each piece keeps.
 """
@@ -289,73 +290,90 @@ class GroupNormKind(PerChannel):
 
 
 class Recurrent(LayerKind):
-    """nn.LSTM / nn.GRU with num_layers=1 (either direction count, no projection). Positions: inputs are the
-    ``input_size`` features, then each direction's hidden units (what the recurrent weights read); outputs are
-    each direction's hidden units. Every direction keeps the same count (the channel graph says so)."""
+    """nn.LSTM / nn.GRU (any layer count, either direction count, no projection). Positions: inputs are the
+    ``input_size`` features, then each direction's hidden units (what the recurrent weights, and every layer
+    after the first, read); outputs are each direction's hidden units. One position is unit j of its direction
+    in *every* layer (a module has one ``hidden_size``), so a unit goes only when no layer reads it: the next
+    layer's input columns, its own recurrent columns, and the module's readers for the last layer. Every
+    direction keeps the same count (the channel graph says so)."""
 
     name = "recurrent"
     reads_channels = True
     conv_or_linear = False
 
     @staticmethod
-    def _suffixes(module) -> list[str]:
-        return ["_l0", "_l0_reverse"] if module.bidirectional else ["_l0"]
+    def _directions(module) -> list[str]:
+        return ["", "_reverse"] if module.bidirectional else [""]
 
     @staticmethod
     def _gates(module) -> int:
         return module.weight_ih_l0.shape[0] // module.hidden_size
 
     def widths(self, module):
-        hidden = module.hidden_size * len(self._suffixes(module))
+        hidden = module.hidden_size * len(self._directions(module))
         return module.input_size + hidden, hidden
 
     def _combined(self, module) -> torch.Tensor:
-        """Every gate row of every direction against every input position (zero where a direction's recurrent
-        weights do not read the other direction's units)."""
-        size, suffixes = module.hidden_size, self._suffixes(module)
+        """|weight| of every gate row (layer-major, then direction) against every input position: layer 0's input
+        weights read the features, a later layer's read the units of every direction, the recurrent weights
+        their own direction's units. Magnitudes, so two weights on one position (a later layer's input and
+        recurrent columns of the same unit) never cancel."""
+        size, directions = module.hidden_size, self._directions(module)
         blocks = []
-        for d, suffix in enumerate(suffixes):
-            recurrent = torch.zeros(getattr(module, "weight_hh" + suffix).shape[0], size * len(suffixes))
-            recurrent[:, d * size:(d + 1) * size] = getattr(module, "weight_hh" + suffix).detach()
-            blocks.append(torch.cat([getattr(module, "weight_ih" + suffix).detach(), recurrent], 1))
+        for layer in range(module.num_layers):
+            for d, suffix in enumerate(directions):
+                ih = getattr(module, f"weight_ih_l{layer}{suffix}").detach().abs()
+                hh = getattr(module, f"weight_hh_l{layer}{suffix}").detach().abs()
+                row = torch.zeros(ih.shape[0], module.input_size + size * len(directions))
+                if layer == 0:
+                    row[:, :module.input_size] = ih
+                else:
+                    row[:, module.input_size:] = ih
+                own = module.input_size + d * size
+                row[:, own:own + size] += hh
+                blocks.append(row)
         return torch.cat(blocks)
 
     def slice(self, module, rows, cols):
-        size, suffixes, gates = module.hidden_size, self._suffixes(module), self._gates(module)
+        size, directions, gates = module.hidden_size, self._directions(module), self._gates(module)
         features = [c for c in cols if c < module.input_size]
-        for d, suffix in enumerate(suffixes):
-            units = [r - d * size for r in rows if d * size <= r < (d + 1) * size]
-            gate_rows = [g * size + u for g in range(gates) for u in units]
-            for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
-                tensor = getattr(module, kind + suffix, None)
-                if tensor is None:
-                    continue
-                index = [(0, gate_rows)]
-                if kind == "weight_ih":
-                    index.append((1, features))
-                elif kind == "weight_hh":
-                    index.append((1, units))
-                setattr(module, kind + suffix, _parameter(tensor, *index))
-        module.hidden_size = len(rows) // len(suffixes)
+        for layer in range(module.num_layers):
+            for d, suffix in enumerate(directions):
+                units = [r - d * size for r in rows if d * size <= r < (d + 1) * size]
+                gate_rows = [g * size + u for g in range(gates) for u in units]
+                for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
+                    tensor = getattr(module, f"{kind}_l{layer}{suffix}", None)
+                    if tensor is None:
+                        continue
+                    index = [(0, gate_rows)]
+                    if kind == "weight_ih":
+                        index.append((1, features if layer == 0 else rows))  # a later layer reads every kept unit
+                    elif kind == "weight_hh":
+                        index.append((1, units))
+                    setattr(module, f"{kind}_l{layer}{suffix}", _parameter(tensor, *index))
+        module.hidden_size = len(rows) // len(directions)
         module.input_size = len(features)
         module._init_flat_weights()  # the parameter list the RNN kernel reads
 
     def zero_inputs(self, module, positions):
-        size = module.hidden_size
+        size, directions = module.hidden_size, self._directions(module)
+        features = [p for p in positions if p < module.input_size]
+        units = [p - module.input_size for p in positions if p >= module.input_size]  # (direction, unit) positions
         with torch.no_grad():
-            for d, suffix in enumerate(self._suffixes(module)):
-                features = [p for p in positions if p < module.input_size]
-                own = [p - module.input_size - d * size for p in positions
-                       if 0 <= p - module.input_size - d * size < size]
-                getattr(module, "weight_ih" + suffix).index_fill_(1, _long(features), 0.0)
-                getattr(module, "weight_hh" + suffix).index_fill_(1, _long(own), 0.0)
+            for layer in range(module.num_layers):
+                for d, suffix in enumerate(directions):
+                    ih = getattr(module, f"weight_ih_l{layer}{suffix}")
+                    ih.index_fill_(1, _long(features if layer == 0 else units), 0.0)
+                    own = [u - d * size for u in units if d * size <= u < (d + 1) * size]
+                    getattr(module, f"weight_hh_l{layer}{suffix}").index_fill_(1, _long(own), 0.0)
 
     def patches(self, module):
-        """A.4 per (unit, input position): the unit's gate rows are its patch, as a kernel is a filter's."""
-        directions, gates, size = len(self._suffixes(module)), self._gates(module), module.hidden_size
-        combined = self._combined(module)  # (directions * gates * size, inputs), gate-major per direction
-        per_unit = combined.reshape(directions, gates, size, -1).permute(0, 2, 3, 1).reshape(directions * size, -1, gates)
-        return patch_activation(per_unit, "conv", 1)[0]
+        """A.4 per (unit, input position): the unit's gate rows in every layer are its patch, as a kernel is a
+        filter's."""
+        directions, gates, size = len(self._directions(module)), self._gates(module), module.hidden_size
+        combined = self._combined(module)  # (layers * directions * gates * size, inputs)
+        per_unit = combined.reshape(module.num_layers, directions, gates, size, -1).permute(1, 3, 4, 0, 2)
+        return patch_activation(per_unit.reshape(directions * size, combined.shape[1], -1), "conv", 1)[0]
 
     def entries(self, module, producers):
         return []  # several tensors per position: sparsity training does not drive recurrent units

@@ -70,18 +70,17 @@ def group_norm(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def recurrent_module(b: Builder, node: fx.Node) -> Channels | None:
-    """nn.LSTM / nn.GRU of one layer, called on its input alone, whose sequence output (``[0]``) is all that is
-    read: a hidden unit is one class in every direction (each keeps the same count), read by the next layer
-    and by the recurrent weights of its own direction. Stacked layers, an initial state, a projection, or the
-    final state read: keep."""
+    """nn.LSTM / nn.GRU, called on its input alone, whose sequence output (``[0]``) is all that is read: hidden unit
+    j is one class in every layer (the module has one ``hidden_size``) and each direction keeps the same count;
+    it is read by the module's readers, by every later layer's input weights and by its own recurrent weights
+    (the ``recurrent`` kind). An initial state, a projection, or the final state read: keep."""
     module = b.module(node.target)
     x = node.args[0] if node.args else None
     shape = b.shape(x)
     users_ok = all(u.op == "call_function" and u.target is operator.getitem and u.args[1] == 0 for u in node.users)
-    if (not one_tensor_call(b, node) or module.num_layers != 1 or getattr(module, "proj_size", 0)
-            or shape is None or not users_ok):
-        return b.keep(node, f"{node.target}: {type(module).__name__} with several layers, a state or outputs "
-                            "beyond its sequence")
+    if not one_tensor_call(b, node) or getattr(module, "proj_size", 0) or shape is None or not users_ok:
+        return b.keep(node, f"{node.target}: {type(module).__name__} with a state, a projection or outputs beyond "
+                            "its sequence")
     chans, dim = b.chans.get(x), len(shape) - 1
     if chans.dim != dim or len(chans.ids) != module.input_size:
         b.graph.freeze(chans.ids, f"{node.target}: reads a dimension that does not hold these channels")
