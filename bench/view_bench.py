@@ -73,17 +73,23 @@ def press_next(page) -> float:
     return time.perf_counter() - t0
 
 
+def opened_page(browser, url: str):
+    """A fresh browser context's page on ``url``, once the layer page has settled; (context, page)."""
+    context = browser.new_context(viewport={"width": 1400, "height": 1400})
+    page = context.new_page()
+    page.goto(url)
+    page.get_by_text("used channels → used filters").wait_for(timeout=120_000)
+    page.wait_for_function(SETTLED, timeout=120_000)
+    return context, page
+
+
 def first_visit(browser, model: Path) -> tuple[float, float, float]:
     """(URL printed -> settled, command -> settled, next pressed at once -> settled: drawn on demand, before
     the page's prefetch has started)."""
     process, url, started, printed = serve(model)
     try:
         wait_until_up(url)
-        context = browser.new_context(viewport={"width": 1400, "height": 1400})
-        page = context.new_page()
-        page.goto(url)
-        page.get_by_text("used channels → used filters").wait_for(timeout=120_000)
-        page.wait_for_function(SETTLED, timeout=120_000)
+        context, page = opened_page(browser, url)
         now = time.perf_counter()
         on_demand = press_next(page)
         context.close()
@@ -131,11 +137,7 @@ def walk(browser, model: Path, dwell: float = 0.0) -> list[tuple[str, float]]:
 
     try:
         wait_until_up(url)
-        context = browser.new_context(viewport={"width": 1400, "height": 1400})
-        page = context.new_page()
-        page.goto(url)
-        page.get_by_text("used channels → used filters").wait_for(timeout=120_000)
-        page.wait_for_function(SETTLED, timeout=120_000)
+        context, page = opened_page(browser, url)
         steps.append(("first visit (URL printed -> settled)", time.perf_counter() - printed))
         time.sleep(dwell)
         steps.append(("next layer", press_next(page)))
