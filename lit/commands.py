@@ -425,15 +425,15 @@ def _model_cost(args, model, example):
     from lit.cost.inspection import ModelCost, file_cost
     from lit.cost.ort_profile import measure_time
 
-    if model.onnx_model is not None:
-        with units.working("counting the file's layers" + (" and timing it in ONNX Runtime" if args.time else "")):
-            return file_cost(model.onnx_model, args.input_shape, args.time)
-    if example is None:
+    if example is None and model.onnx_model is None:
         if args.time:
             raise LitError("--time needs the architecture and an input shape (--input-shape, or --arch for a "
                            "state_dict)")
         return None
     try:
+        if model.onnx_model is not None:
+            with units.working("counting the file's layers" + (" and timing it in ONNX Runtime" if args.time else "")):
+                return file_cost(model.onnx_model, args.input_shape, args.time)
         costs, params = model_costs(model.module, example)
     except LitError as exc:
         print(f"(no per-layer cost: {exc})", file=sys.stderr)
