@@ -21,10 +21,11 @@ EXAMPLE_MODEL = Path(__file__).resolve().parent / "data" / "example_shg.pt"  # t
 
 
 def _door(model, example, trust_pickle: bool, command: str):
-    """The model as LIT acts on it, whichever door it came through: (an ``nn.Module`` with its example, or an
-    ``onnx.ModelProto`` with None, or a ``LoadedModel`` without an architecture), from a module, a ModelProto, a
-    ``LoadedModel`` or a path of any format (``lit.formats.registry``; the example then defaults to the shape the
-    file records). The one place ``lit.prune``, ``lit.inspect``, ``lit.merge`` and ``lit.analyze`` resolve it."""
+    """The model as LIT acts on it, whichever door it came through, and its example: an ``nn.Module`` (the example
+    given, else a random one of the shape its file records), an ``onnx.ModelProto`` (the example, if given, only
+    sets the input shape), or a ``LoadedModel`` without an architecture (example None); from a module, a
+    ModelProto, a ``LoadedModel`` or a path of any format (``lit.formats.registry``). The one place
+    ``lit.prune``, ``lit.inspect`` and ``lit.merge`` resolve it."""
     from lit.graph.tracing import example_input
 
     if isinstance(model, (str, Path)):
