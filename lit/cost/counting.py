@@ -65,28 +65,16 @@ def onnx_costs(proto, input_shape: tuple[int, ...] | None = None) -> tuple[list[
     """``layer_costs`` of an ONNX model, each layer under the file's name for it (as ``lit inspect`` names it),
     and the file's weight count: counted on LIT's import of the file's normal form, the graph the ONNX prune
     plans on, at ``input_shape`` (the file's own, a dynamic batch as 1, by default)."""
-    from lit.errors import LitError, first_line
     from lit.graph.channel_graph import trace_for_channels
-    from lit.onnx.importer import import_onnx
-    from lit.onnx.normal_form import normalize
     from lit.onnx.ops import onnx_rules
-    from lit.onnx.prune_file import layer_names, onnx_input_shape, proof_inputs, weight_count
-    from lit.onnx.runtime import run_values
-    from lit.onnx.tool_rewrites import float32_twin, low_precision
+    from lit.onnx.prune_file import layer_names, open_onnx, weight_count
 
-    shape = onnx_input_shape(proto, input_shape)
-    try:  # a file ONNX Runtime cannot run is the file's problem; after this, a failure is LIT's
-        run_values(proto, proof_inputs(proto, shape)[:1], [o.name for o in proto.graph.output])
-    except Exception as exc:  # onnxruntime raises its own untyped errors
-        raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)} ({first_line(exc)})") from exc
-    work = normalize(proto, shape)
-    planned = float32_twin(work) if low_precision(work) else work
-    imported = import_onnx(planned, shape)
-    example = torch.from_numpy(proof_inputs(planned, shape)[0])
+    opened = open_onnx(proto, input_shape)
+    imported, example = opened.imported, opened.example
     with evaluating(imported.module):
         gm = trace_for_channels(imported.module, example, onnx_rules())
         costs = layer_costs(imported.module, example, gm)
-    names = layer_names(work, imported)
+    names = layer_names(opened.work, imported)
     return [replace(c, name=names.get(c.name, c.name)) for c in costs], weight_count(proto)
 
 

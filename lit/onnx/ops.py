@@ -47,21 +47,17 @@ class OnnxOp(nn.Module):
 
     def _model(self, dtypes: tuple[np.dtype, ...] | None, leading: tuple[int, ...] = ()):
         import onnx
-        from onnx import helper
+        from onnx import helper, numpy_helper
 
         node = onnx.NodeProto.FromString(self.node_bytes)
         inputs = [helper.make_tensor_value_info(n, helper.np_dtype_to_tensor_dtype(d) if dtypes else 0, None)
                   for n, d in zip(self.variable, dtypes or [None] * len(self.variable))]
         constants = [onnx.TensorProto.FromString(b) for b in self.constant_bytes]
         if leading:  # the followed constant's N and C from this run's input
-            from onnx import numpy_helper
-
             constants = [c if c.name != self.follows else numpy_helper.from_array(
                 np.concatenate([np.array(leading, np.int64), numpy_helper.to_array(c)[len(leading):]]), c.name)
                 for c in constants]
         if dtypes and np.dtype(np.float64) in dtypes:  # the self-check's float64 retry: constants follow
-            from onnx import numpy_helper
-
             constants = [numpy_helper.from_array(numpy_helper.to_array(c).astype(np.float64), c.name)
                          if c.data_type == onnx.TensorProto.FLOAT else c for c in constants]
         graph = helper.make_graph([node], "op", inputs, [onnx.ValueInfoProto(name=n) for n in node.output if n],

@@ -267,6 +267,36 @@ def _layer_tensors(proto, imported: ImportedOnnx) -> set[str]:
     return found
 
 
+@dataclass
+class OpenedOnnx:
+    """An ONNX model opened for LIT to read its graph: what the prune and the cost count both start from."""
+
+    shape: tuple[int, ...]  # the input shape planned at
+    inputs: list[np.ndarray]  # the proof inputs (lit.onnx.prune_file.proof_inputs), in the file's dtype
+    given_outputs: list[list[np.ndarray]]  # the file's own outputs on them, in ONNX Runtime
+    work: object  # the normal form (lit.onnx.normal_form)
+    precision: str | None  # "float16" for a low-precision file, else None
+    planned: object  # what LIT plans on: the normal form, in float32
+    imported: ImportedOnnx  # the planned graph in torch.fx
+    example: torch.Tensor  # the first proof input, in the planned graph's dtype
+
+
+def open_onnx(proto, input_shape: tuple[int, ...] | None) -> OpenedOnnx:
+    """Run the file as given (one that ONNX Runtime cannot run is refused in one line: after this, a failure is
+    LIT's), bring it to the normal form, widen a float16 file to its float32 twin, and import it."""
+    shape = onnx_input_shape(proto, input_shape)
+    inputs = proof_inputs(proto, shape)
+    try:
+        given_outputs = run_values(proto, inputs, [o.name for o in proto.graph.output])
+    except Exception as exc:  # onnxruntime raises its own untyped errors (Fail, InvalidArgument, ...)
+        raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)} ({first_line(exc)})") from exc
+    work = normalize(proto, shape)  # constants folded, computed flattens as Flatten (lit.onnx.rewrites)
+    precision = low_precision(work)
+    planned = float32_twin(work) if precision else work  # what LIT plans on: the file's graph in float32
+    example = torch.from_numpy(inputs[0].astype(np.float32) if inputs[0].dtype == np.float16 else inputs[0])
+    return OpenedOnnx(shape, inputs, given_outputs, work, precision, planned, import_onnx(planned, shape), example)
+
+
 def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, round_to: int = 1,
                target_macs: float | None = None, target_params: float | None = None,
                criterion: str = "a4", budget: Budget | None = None) -> OnnxPruneResult:
@@ -274,23 +304,14 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     if budget is not None and budget.measure == "latency":  # every door to an ONNX file's prune comes here
         raise LitError("a latency budget (--target-ms) prunes torch models for now (the model is timed as "
                        "`lit export` writes it): prune the model this file was exported from, or use --target-macs")
-    shape = onnx_input_shape(proto, input_shape)
-    inputs = proof_inputs(proto, shape)
+    opened = open_onnx(proto, input_shape)
+    inputs, given_outputs, work = opened.inputs, opened.given_outputs, opened.work
+    precision, planned, example = opened.precision, opened.planned, opened.example
     outputs = [o.name for o in proto.graph.output]
-    try:
-        given_outputs = run_values(proto, inputs, outputs)
-    except Exception as exc:  # onnxruntime raises its own untyped errors (Fail, InvalidArgument, ...)
-        raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)} ({first_line(exc)})") from exc
-    work = normalize(proto, shape)  # constants folded, computed flattens as Flatten (lit.onnx.rewrites)
-    precision = low_precision(work)
-    planned = float32_twin(work) if precision else work  # what LIT plans on: the file's graph in float32
-    imported = import_onnx(planned, shape)
-    values = proof_values(planned, _layer_tensors(planned, imported))
-    imported = with_outputs(imported, values)  # its outputs: what the proofs compare
+    values = proof_values(planned, _layer_tensors(planned, opened.imported))
+    imported = with_outputs(opened.imported, values)  # its outputs: what the proofs compare
     original = run_values(proto, inputs, values)
-    planned_inputs = [x.astype(np.float32) if x.dtype == np.float16 else x for x in inputs]  # the twin's input type
-    reference = run_values(planned, planned_inputs[:1], values) if precision else original[:1]
-    example = torch.from_numpy(planned_inputs[0])
+    reference = run_values(planned, [example.numpy()], values) if precision else original[:1]
     # planned and sliced as lit.prune does; the proof is the one below, in ONNX Runtime on the files themselves
     # (a torch self-check of the imported graph first would prove the same plan again, at a third of the cost)
     with evaluating(imported.module):
