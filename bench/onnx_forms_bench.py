@@ -5,11 +5,12 @@ offline optimization at BASIC and EXTENDED, float16 (onnxconverter-common, keep_
 float16 through the exporter, as Ultralytics' export(half=True) writes on a GPU), opsets 11 and 21; each file pruned
 as ONNX at the same threshold (1e-6, round-to 1).
 
-    python bench/onnx_forms_bench.py [--models tv/resnet18 ...] [--yolo yolov8n.yaml ...] [--plant readers|producers]
+    python bench/onnx_forms_bench.py [--models tv/resnet18 ...] [--yolo yolov8n.yaml ...] [--plant readers|producers|constants]
                                      [--forms plain float16 half-export ...]
 
 ``--plant readers`` zeroes readers' columns (as the zoo bench does); ``producers`` zeroes BatchNorm weight and
-bias of 40% of the channels (what network slimming leaves), readers untouched. Prints per model and form: the
+bias of 40% of the channels, readers untouched; ``constants`` zeroes the weight and sets the bias in [0.1, 0.5]
+(what network slimming leaves: a constant channel, removable where its readers fold it into their biases). Prints per model and form: the
 share of weights each prune removes (torch: parameters; ONNX: float weights in the file), the output change
 (ONNX Runtime, the file as given vs pruned), the outcome, and the prune's time against the torch prune's,
 both in this process (machine otherwise idle for the time column to mean anything).
@@ -72,13 +73,23 @@ FORMS = {"plain": None, "onnxslim": _slim, "onnxsim": _simplify, "ort-basic": _o
          "opset21": 21}
 
 
-def plant_producers(model: torch.nn.Module, fraction: float = 0.4, seed: int = 0) -> None:
+def plant_producers(model: torch.nn.Module, fraction: float = 0.4, seed: int = 0, constant: bool = False) -> None:
+    """BatchNorm weight zero on ``fraction`` of each BatchNorm's channels, and bias zero (or, ``constant``, a bias
+    in [0.1, 0.5]: the channel is then a non-zero constant, what network slimming's L1 on the weight leaves)."""
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for m in model.modules():
             if isinstance(m, torch.nn.BatchNorm2d) and m.affine:
                 dead = torch.rand(m.num_features, generator=generator) < fraction
-                m.weight[dead], m.bias[dead] = 0.0, 0.0
+                m.weight[dead] = 0.0
+                m.bias[dead] = 0.1 + 0.4 * torch.rand(int(dead.sum()), generator=generator) if constant else 0.0
+
+
+def plant(model: torch.nn.Module, x: torch.Tensor, how: str, yolo: bool = False) -> None:
+    if how == "readers":
+        yolo_models.plant(model, x.shape) if yolo else plant_dead_channels(model, x)
+    else:
+        plant_producers(model, constant=how == "constants")
 
 
 def export(model, x, path: Path, opset: int = 17) -> None:
@@ -128,7 +139,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", nargs="*", default=DEFAULT)
     parser.add_argument("--yolo", nargs="*", default=[])
-    parser.add_argument("--plant", choices=("readers", "producers"), default="readers")
+    parser.add_argument("--plant", choices=("readers", "producers", "constants"), default="readers")
     parser.add_argument("--forms", nargs="*", default=list(FORMS), choices=list(FORMS))
     args = parser.parse_args()
     print("| model | form | weights removed | output change | outcome | prune time (vs torch) |")
@@ -139,14 +150,14 @@ def main() -> None:
             torch.manual_seed(0)
             model = randomize_norms(builder().eval(), 0)
             x = torch.randn(*shape)
-            plant_dead_channels(model, x) if args.plant == "readers" else plant_producers(model)
+            plant(model, x, args.plant)
             row(name, model, x, Path(folder), args.forms)
         if args.yolo:
             import_vision("torchvision")  # Ultralytics imports it; its compiled ops are not needed here
             for name in args.yolo:
                 model = yolo_models.build(name)
                 x = torch.randn(1, 3, 320, 320)
-                yolo_models.plant(model, x.shape) if args.plant == "readers" else plant_producers(model)
+                plant(model, x, args.plant, yolo=True)
                 row(name, model, x, Path(folder), args.forms)
 
 

@@ -21,9 +21,24 @@ def summary_lines(result: PruneResult, width: int | None = None) -> list[str]:
     lines = [line.rstrip() for line in lines]
     lines.append(f"parameters {units.change(result.params_before, result.params_after)}")
     lines.append(f"MACs per sample {units.change(result.macs_before, result.macs_after)}")
+    lines.extend(constant_lines(result.plan))
     lines.append(f"output change on the example input: {result.max_output_change:.2e} of its largest value")
     lines.append(f"self-check in {result.proved_in} (pruned vs masked original, 2 inputs): "
                  f"{result.self_check_error:.1e} - exact")
+    return lines
+
+
+def constant_lines(plan) -> list[str]:
+    """What the plan did with channels constant for every input that are not zero: folded into their readers'
+    biases, or kept, and why (lit.graph.constants)."""
+    lines = []
+    if plan.folds:
+        channels = sum(len(f) for f in plan.folds.values())
+        lines.append(f"constant channels folded into their readers' biases: {channels} input channel(s) of "
+                     f"{members_text(list(plan.folds))}")
+    if plan.constants_kept:
+        first = next(iter(plan.constants_kept.values()))
+        lines.append(f"constant channels kept: {len(plan.constants_kept)} reader(s) cannot fold them (e.g. {first})")
     return lines
 
 

@@ -189,6 +189,66 @@ def test_channels_dead_at_their_producer_are_removed_whichever_door(tmp_path, do
     assert result.max_output_change < 1e-5
 
 
+class ConstantChannels(nn.Module):
+    """BatchNorm weight 0 with a non-zero bias (what network slimming leaves) on three producers: read by a 1x1
+    conv without a bias (folded: it gains one), by a zero-padded 3x3 conv (not foldable: kept), and through a
+    global mean by a Linear without a bias (folded; a MatMul in the ONNX file, which gains an Add)."""
+
+    def __init__(self):
+        super().__init__()
+        blocks = [nn.Sequential(nn.Conv2d(3, 8, 3, padding=1, bias=False), nn.BatchNorm2d(8), nn.ReLU())
+                  for _ in range(3)]
+        self.a, self.b, self.c = blocks
+        self.a_reader = nn.Conv2d(8, 8, 1, bias=False)
+        self.b_reader = nn.Conv2d(8, 8, 3, padding=1)
+        self.fc = nn.Linear(16, 4, bias=False)
+
+    def forward(self, x):
+        y = self.a_reader(self.a(x)) + self.b_reader(self.b(x))
+        return self.fc(torch.cat([torch.relu(y).mean((2, 3)), self.c(x).mean((2, 3))], 1))
+
+
+def constant_channels_model() -> ConstantChannels:
+    torch.manual_seed(0)
+    model = ConstantChannels().eval()
+    with torch.no_grad():
+        for block, channels, value in ((model.a, [0, 1, 2], 0.7), (model.b, [0, 1], 0.4), (model.c, [5, 6], 0.25)):
+            block[1].running_mean.uniform_(-1, 1)
+            block[1].running_var.uniform_(0.5, 2)
+            block[1].weight[channels], block[1].bias[channels] = 0.0, value
+    return model
+
+
+@pytest.mark.parametrize("door", ["torch", "onnx", "onnxslim"])
+def test_constant_channels_fold_into_their_readers_biases_whichever_door(tmp_path, door):
+    """issue 36: a constant non-zero channel is removed where every reader folds it exactly into its bias; a
+    reader that pads with zeros cannot (the constant is not constant at its borders), and keeps it."""
+    import lit
+
+    model, x = constant_channels_model(), torch.randn(1, 3, 8, 8)
+    if door == "torch":
+        result = lit.prune(model, x, threshold=1e-6, round_to=1)
+        assert (result.model.a[0].out_channels, result.model.b[0].out_channels, result.model.c[0].out_channels) == (5, 8, 6)
+        assert result.model.a_reader.bias is not None and result.model.fc.in_features == 14
+        assert set(result.plan.folds) == {"a_reader", "fc"}
+    else:
+        path = tmp_path / "m.onnx"
+        torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17, input_names=["input"])
+        proto = onnx.load(str(path))
+        proto = onnxslim.slim(proto) if door == "onnxslim" else proto
+        assert "MatMul" in [n.op_type for n in proto.graph.node]  # the Linear without a bias
+        done = prune_onnx(proto, None, threshold=1e-6)
+        result = done.result
+        widths = sorted(len(k) for name, k in result.plan.keep_out.items() if len(result.plan.layers[name].outputs) == 8)
+        assert widths == [5, 6, 8, 8, 8]  # a, c, then b and the two readers
+        assert len(result.plan.folds) == 2
+        feeds = np.random.default_rng(1).standard_normal((1, 3, 8, 8)).astype(np.float32)
+        expected = model(torch.from_numpy(feeds)).detach().numpy()
+        got = run_values(done.proto, [feeds], [done.proto.graph.output[0].name])[0][0]
+        assert np.abs(got - expected).max() < 1e-4 * np.abs(expected).max()
+    assert result.max_output_change < 1e-5  # the fold's float rounding, nothing more
+
+
 @pytest.mark.parametrize("door", ["checkpoint", "onnx"])
 def test_inspect_shows_what_prune_keeps_whichever_door(tmp_path, capsys, door):
     """issue 36: `lit inspect`'s 'prune keeps' per layer is the plan `lit prune` writes, from the checkpoint and

@@ -125,6 +125,23 @@ def test_masked_original_only_zeroes_removed_columns():
     assert self_check(model, result.model, result.plan, [x]).passed
 
 
+def test_the_proof_checks_a_fold_of_constant_channels():
+    """The masked original leaves a folded constant channel as it is, so a wrong fold (here the constant
+    misread) fails the self-check: the proof covers the constant analysis, not only the channel graph."""
+    import copy
+
+    from test_onnx_forms import constant_channels_model
+
+    from lit.apply.surgery import apply
+
+    model, x = constant_channels_model(), torch.randn(1, 3, 8, 8)
+    result = prune(model, x, 1e-6, round_to=1)
+    assert result.plan.folds and self_check(model, result.model, result.plan, [x]).passed
+    wrong = copy.deepcopy(result.plan)
+    wrong.folds["a_reader"] = {p: v * 1.5 for p, v in wrong.folds["a_reader"].items()}
+    assert not self_check(model, apply(model, wrong), wrong, [x]).passed
+
+
 @settings(max_examples=220, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 @given(seed=st.integers(0, 10**6), length=st.integers(3, 12), threshold=st.sampled_from([0.05, 0.1, 0.3]),
        round_to=st.sampled_from([1, 2, 4]))

@@ -9,8 +9,8 @@ import torch
 from torch import fx, nn
 
 import lit
+from lit.graph.constants import zero_channels
 from lit.graph.tracing import trace, untraced_submodules
-from lit.graph.zeros import zero_channels
 
 from helpers import run_lit
 from pattern_models import ConvBN, SplitBlock, WrittenLikeYolo, kill_at_producer, randomize_statistics
@@ -73,12 +73,12 @@ def test_an_unequal_split_along_channels_is_kept():
     assert any(g.frozen and "split along channels" in g.frozen for g in result.plan.groups)
 
 
-def reader_of(activation: nn.Module, bias: float) -> nn.Sequential:
+def reader_of(activation: nn.Module, bias: float, padding: int = 0) -> nn.Sequential:
     """ConvBN(3, 8) with channels 1 and 3 given BatchNorm weight 0 and ``bias``, read by a conv whose
     weights are all one (every channel equally significant by A.4)."""
     block = ConvBN(3, 8)
     block.act = activation
-    model = randomize_statistics(nn.Sequential(block, nn.Conv2d(8, 4, 3)))
+    model = randomize_statistics(nn.Sequential(block, nn.Conv2d(8, 4, 3, padding=padding)))
     with torch.no_grad():
         block.bn.weight[[1, 3]] = 0
         block.bn.bias[[1, 3]] = bias
@@ -86,17 +86,19 @@ def reader_of(activation: nn.Module, bias: float) -> nn.Sequential:
     return model
 
 
-@pytest.mark.parametrize("activation, bias, removed", [
-    (nn.SiLU(), 0.0, True),  # zero for every input: unused whatever the reader's weights
-    (nn.ReLU(), 0.0, True),
-    (nn.SiLU(), 0.5, False),  # a constant channel, not zero: the reader uses it
-    (nn.Sigmoid(), 0.0, False),  # sigmoid(0) = 0.5
+@pytest.mark.parametrize("activation, bias, padding, removed", [
+    (nn.SiLU(), 0.0, 1, True),  # zero for every input: unused whatever the reader's weights
+    (nn.ReLU(), 0.0, 1, True),
+    (nn.SiLU(), 0.5, 0, True),  # a constant channel, not zero: folded into the reader's bias
+    (nn.Sigmoid(), 0.0, 0, True),  # sigmoid(0) = 0.5: folded too
+    (nn.SiLU(), 0.5, 1, False),  # the reader pads with zeros: the constant is not constant at its borders
 ])
-def test_channels_dead_at_their_producer_go_under_the_default_criterion(activation, bias, removed):
-    model = reader_of(activation, bias)
+def test_channels_dead_at_their_producer_go_under_the_default_criterion(activation, bias, padding, removed):
+    model = reader_of(activation, bias, padding)
     result = lit.prune(model, X)
     assert (result.model[0].conv.out_channels == 6) is removed
     assert result.model[1].in_channels == result.model[0].conv.out_channels
+    assert bool(result.plan.folds) is (removed and bool(activation(torch.tensor(bias)) != 0))
     if removed:
         assert result.max_output_change < 1e-6
 

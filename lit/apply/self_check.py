@@ -1,7 +1,8 @@
 """The self-check: translation validation of every prune (docs/design.md, "The self-check").
 
 The pruned model is compared with the *masked original*: the original with every removed
-channel's input columns zeroed in every reader, nothing else changed. If the channel graph and
+channel's input columns zeroed in every reader, nothing else changed (a constant channel a reader folds into
+its bias is left as it is there: the pruned reader's bias must then make up for it exactly). If the channel graph and
 its rules are sound, the two compute the same function; LIT writes nothing when they do not.
 """
 from __future__ import annotations
@@ -32,10 +33,11 @@ class SelfCheck:
 
 
 def masked_original(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
-    """A copy of ``model`` in which every dense layer ignores the channels the plan removes."""
+    """A copy of ``model`` in which every dense layer ignores the channels the plan removes, except those it folds
+    into its bias (constant channels: the layer reads them as the original does, so the proof checks the fold)."""
     masked = copy.deepcopy(model).eval()
     for name, use in the_plan.layers.items():
-        kept = set(the_plan.keep[name])
+        kept = set(the_plan.keep[name]) | set(the_plan.folds.get(name, ()))
         removed = [p for p in range(len(use.inputs)) if p not in kept]
         if use.kind.reads_channels and removed:
             use.kind.zero_inputs(masked.get_submodule(name), removed)

@@ -16,6 +16,9 @@ def apply(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
         rows, cols = the_plan.keep_out[name], the_plan.keep[name]
         if len(rows) == len(use.outputs) and len(cols) == len(use.inputs):
             continue
+        fold = the_plan.folds.get(name)
+        if fold:  # constant inputs the plan removes: what they added goes into the bias first
+            use.kind.fold_inputs(pruned.get_submodule(name), list(fold), list(fold.values()))
         use.kind.slice(pruned.get_submodule(name), rows, cols)
     _set_attributes(pruned, the_plan)
     return pruned

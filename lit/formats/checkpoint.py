@@ -57,6 +57,22 @@ def save_like(source_kind: str, model: nn.Module, path: Path, input_shape, meta:
     save(obj, path)
 
 
+def give_folded_biases(module: nn.Module, state: dict) -> None:
+    """A prune that folds a constant channel into a layer without a bias gives that layer one
+    (lit.graph.constants); LIT's architectures build such layers without one, so each ``<layer>.bias`` the
+    state holds for a layer whose bias is None gets a place to load into."""
+    for key, value in state.items():
+        name, _, attribute = str(key).rpartition(".")
+        try:
+            layer = module.get_submodule(name)
+        except AttributeError:
+            continue
+        weight = getattr(layer, "weight", None)
+        if attribute == "bias" and getattr(layer, "bias", 0) is None and isinstance(weight, torch.Tensor) and \
+                isinstance(value, torch.Tensor) and value.shape == weight.shape[:1]:
+            layer.bias = nn.Parameter(torch.empty_like(value, device=layer.weight.device))
+
+
 def model_checkpoint(model: nn.Module, input_shape, meta: dict | None = None) -> dict:
     """The checkpoint of one of LIT's registered architectures; its ``current_config()`` must rebuild it exactly."""
     from lit import models
@@ -64,6 +80,7 @@ def model_checkpoint(model: nn.Module, input_shape, meta: dict | None = None) ->
     architecture, config = type(model).__name__, model.current_config()
     with torch.device("meta"):
         rebuilt = models.build(architecture, config)
+    give_folded_biases(rebuilt, model.state_dict())
     rebuilt.load_state_dict(model.state_dict(), strict=True, assign=True)  # raises if config and weights disagree
     return make_checkpoint(model, architecture, config, input_shape, meta)
 

@@ -132,6 +132,7 @@ def _from_checkpoint(path: Path, ckpt: dict) -> LoadedModel:
             raise LitError(f"{path}: {key} is stored as {str(value.dtype).removeprefix('torch.')}; weights must be "
                            "floating point")
     try:
+        checkpoint.give_folded_biases(module, state)
         module.load_state_dict(state, strict=True, assign=True)
     except (RuntimeError, TypeError) as exc:
         raise LitError(f"{path}: checkpoint weights do not fit its config ({first_line(exc)})") from exc

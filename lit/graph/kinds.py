@@ -2,13 +2,15 @@
 
 The channel graph records every module the pruner may slice with one of these kinds. A kind
 owns everything that depends on how the module's tensors are laid out: its widths, slicing it
-(the prune), zeroing its input columns (the self-check's masked original), the share of its
+(the prune), zeroing its input columns (the self-check's masked original), folding a constant input
+channel into its bias, the share of its
 MACs and parameters a plan keeps, its A.4 patch activations, and which entries of which
 tensors hold each channel (sparsity training). Adding a kind is one class in this file and
 one line in ``KINDS``; a rule (``lit.rules``) decides which modules are of which kind.
 
 - ``dense``: conv, transposed conv or linear with groups=1: a column per input channel, a row
-  per filter (a reader: its columns decide what the backtrace keeps).
+  per filter (a reader: its columns decide what the backtrace keeps; a conv or linear folds a constant input
+  channel into its bias when the plan removes it).
 - ``dense_in_out``: a linear layer whose weight is stored (in, out), applied by ``torch.addmm`` (GPT-2's Conv1D).
 - ``grouped``: a conv with 1 < groups < channels: the same, block-diagonal, per group.
 - ``depthwise``: groups == in == out channels: channel c in, channel c out.
@@ -33,6 +35,7 @@ import torch
 from torch import nn
 
 from lit.formats.weighted_layers import module_layout
+from lit.graph.constants import add_constant_inputs
 from lit.significance import patch_activation
 
 Side = Literal["in", "out"]
@@ -89,6 +92,11 @@ class LayerKind:
         """Zero, in place, every weight that reads input channels ``positions`` (readers only)."""
         raise NotImplementedError(f"a {self.name} layer has no input columns")
 
+    def fold_inputs(self, module: nn.Module, positions: list[int], values: list[float]) -> None:
+        """Add, in place, to the layer's bias (given one if it has none) what input channels ``positions`` add to
+        every output when each holds its constant of ``values`` (lit.graph.constants; before they are sliced off)."""
+        raise NotImplementedError(f"a {self.name} layer cannot fold a constant input into a bias")
+
     def kept_share(self, kept_in: float, kept_out: float) -> float:
         """The share of the layer's MACs and parameters left when it keeps these shares of its channels."""
         return kept_in * kept_out
@@ -127,6 +135,11 @@ class Dense(LayerKind):
     def zero_inputs(self, module, positions):
         with torch.no_grad():
             module.weight.index_fill_(_weight_axes(module)[1], _long(positions), 0.0)
+
+    def fold_inputs(self, module, positions, values):
+        if module_layout(module) == "transposed":  # refused: its outputs' borders read fewer inputs
+            return super().fold_inputs(module, positions, values)
+        add_constant_inputs(module, positions, values)
 
     def patches(self, module):
         return patch_activation(module.weight, module_layout(module), 1)[0]
@@ -199,6 +212,9 @@ class Grouped(LayerKind):
             by_group = weight.view(groups, weight.shape[0] // groups, *weight.shape[1:])
             for g in sorted({c // per_in for c in positions}):
                 by_group[g].index_fill_(1, _long([c - g * per_in for c in positions if c // per_in == g]), 0.0)
+
+    def fold_inputs(self, module, positions, values):
+        add_constant_inputs(module, positions, values)
 
     def patches(self, module):
         return patch_activation(module.weight, module_layout(module), module.groups)[0]

@@ -98,13 +98,10 @@ class OnnxOp(nn.Module):
 class _ChannelWise(OnnxOp):
     """An ONNX node that computes each channel from that channel alone."""
 
-    def maps_zero_to_zero(self, shape: tuple[int, ...]) -> bool:
-        """Whether a channel that is zero everywhere stays zero (lit.graph.zeros): each channel is computed from
-        itself alone, so running the node on an all-zero input of ``shape`` answers it for every channel."""
-        if len(self.variable) != 1 or self.outputs != 1:
-            return False
-        result = self(torch.zeros(shape))
-        return isinstance(result, torch.Tensor) and result.shape[:2] == shape[:2] and not bool(result.any())
+    def acts_per_channel(self, shape: tuple[int, ...]) -> bool:
+        """Each output channel is computed from the same input channel alone (lit.graph.constants): true of the op
+        for one variable input and one output of that input's channels."""
+        return len(self.variable) == 1 and self.outputs == 1 and len(shape) >= 2
 
 
 class OnnxPointwise(_ChannelWise):
@@ -124,6 +121,9 @@ class ChannelConstant(nn.Module):
         self.op, self.constant_first = op, constant_first
         self.num_features = value.shape[0]
         self.register_buffer("value", torch.from_numpy(value.copy()))
+
+    def acts_per_channel(self, shape: tuple[int, ...]) -> bool:  # lit.graph.constants
+        return True
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         a, b = (self.value, x) if self.constant_first else (x, self.value)

@@ -179,12 +179,15 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
     view = OnnxGraph(proto)
     out = onnx.ModelProto()
     out.CopyFrom(proto)
+    gained = []
     for name, source in imported.sources.items():
         module = model.get_submodule(name)
         if isinstance(module, ChannelPieces):
             _write_pieces(out, out.graph.node[source.node], module, view)
         for role, (value, shape) in source.tensors.items():
             set_constant(out, value, _onnx_layout(module, role, shape))
+        if getattr(module, "bias", None) is not None and "bias" not in source.tensors:
+            gained.append((source.node, module))  # a constant input channel folded into a layer without a bias
         if hasattr(module, "groups"):
             for attr in out.graph.node[source.node].attribute:
                 if attr.name == "group":
@@ -198,8 +201,36 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
         sizes = view.constants[sizes_name].astype(np.int64).copy()
         sizes[1] = shapes[value][1]
         set_constant(out, sizes_name, sizes)
+    for index, module in sorted(gained, key=lambda item: -item[0]):  # last first: the indices before stay valid
+        _give_bias(out, index, module.bias.detach().cpu().numpy())
     del out.graph.value_info[:]  # intermediate shapes changed; ORT infers them again
     return share_equal_copies(remove_unused(out))
+
+
+def _give_bias(proto, index: int, bias: np.ndarray) -> None:
+    """Node ``index`` (a Conv, Gemm or MatMul that had no bias) adds ``bias`` over its output channels: a Conv's
+    B or a Gemm's C input (divided by its beta), an Add after a MatMul; in the element type of the weight."""
+    from onnx import helper, numpy_helper
+
+    node = proto.graph.node[index]
+    weight = next(i for i in proto.graph.initializer if i.name == node.input[1]) if any(
+        i.name == node.input[1] for i in proto.graph.initializer) else None
+    dtype = helper.tensor_dtype_to_np_dtype(weight.data_type) if weight is not None else np.float32
+    if node.op_type == "Gemm":
+        beta = next((a.f for a in node.attribute if a.name == "beta"), 1.0)
+        bias = bias / beta
+    taken = {v for n in proto.graph.node for v in (*n.input, *n.output)} | {i.name for i in proto.graph.initializer}
+    name = next(f"{node.input[1]}.lit_bias{k or ''}" for k in range(len(taken) + 1)
+                if f"{node.input[1]}.lit_bias{k or ''}" not in taken)
+    proto.graph.initializer.append(numpy_helper.from_array(bias.astype(dtype), name))
+    if node.op_type in ("Conv", "Gemm"):
+        del node.input[2:]
+        node.input.append(name)
+        return
+    product = f"{node.output[0]}.lit_unbiased"
+    add = helper.make_node("Add", [product, name], [node.output[0]], name=f"{node.name or node.output[0]}.lit_bias")
+    node.output[0] = product
+    proto.graph.node.insert(index + 1, add)
 
 
 def proof_values(proto, layer_tensors: set[str]) -> list[str]:

@@ -11,29 +11,30 @@ import numpy as np
 from torch import fx
 
 from lit.graph.channels import ChannelGraph
+from lit.graph.constants import ReaderConstants, reader_constants
 from lit.graph.tracing import source_module
-from lit.graph.zeros import zero_reader_inputs
 from lit.plan.criteria import Criterion, criterion_named
 from lit.significance import significance_from_patches
 
 
 class Usage:
     """Per reader: its importance matrix (F, C/groups), computed once. Columns of input channels that are
-    zero for every input (``lit.graph.zeros``: dead at their producer) count as zero: they multiply nothing."""
+    constant for every input (``lit.graph.constants``: dead at their producer) count as zero where the constant
+    is zero (they multiply nothing) or the reader folds it into its bias (``constants``: what a plan folds)."""
 
     def __init__(self, gm: fx.GraphModule, graph: ChannelGraph, criterion: str | Criterion = "a4"):
         self.graph = graph
         criterion = criterion_named(criterion)
         criterion.prepare(gm, graph)
-        zero_inputs = zero_reader_inputs(gm)
+        self.constants: dict[str, ReaderConstants] = reader_constants(gm)
         self.readers = []  # (use, patches (F, C/groups), groups)
         for use in graph.layers.values():
             if use.kind.reads_channels:
                 module = source_module(gm, use.name)
                 patches = criterion.patches(module, graph, use)
-                zero = zero_inputs.get(use.name)
-                if zero is not None and use.dim == 1 and len(zero) == len(use.inputs):
-                    patches = _without_zero_inputs(patches, zero)
+                constant = self.constants.get(use.name)
+                if constant is not None and use.dim == 1 and len(constant.values) == len(use.inputs):
+                    patches = _without_zero_inputs(patches, constant.unused)
                 self.readers.append((use, patches, getattr(module, "groups", 1)))
 
     def scores(self, removed: set[int]) -> dict[int, float]:
@@ -56,7 +57,7 @@ class Usage:
 
 
 def _without_zero_inputs(patches: np.ndarray, zero: np.ndarray) -> np.ndarray:
-    """Zero the patches on input channels that are always zero (channel c is column c % (C/groups) of the
+    """Zero the patches on the input channels ``zero`` (channel c is column c % (C/groups) of the
     filters of group c // (C/groups))."""
     filters, per_group = patches.shape
     groups = len(zero) // per_group

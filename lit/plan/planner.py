@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from functools import cached_property
 
+import numpy as np
 from torch import fx
 
 from lit.errors import LitError
@@ -126,7 +127,26 @@ class Planner:
         keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
         keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
         return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion.name,
-                         self._sized_attributes(removed))
+                         self._sized_attributes(removed), *self._folds(keep_in))
+
+    def _folds(self, keep_in: dict[str, list[int]]) -> tuple[dict[str, dict[int, float]], dict[str, str]]:
+        """Per reader, the removed inputs that hold a non-zero constant it folds into its bias (the only readers
+        whose columns on them counted as zero: ``Usage``); and per reader that keeps a constant input because it
+        cannot fold it, why."""
+        folds, refused = {}, {}
+        for name, constant in self.usage.constants.items():
+            use = self.graph.layers.get(name)
+            if use is None or use.dim != 1 or len(constant.values) != len(use.inputs):
+                continue
+            kept = set(keep_in[name])
+            non_zero = [p for p, v in enumerate(constant.values) if not np.isnan(v) and v != 0]
+            if constant.fold_refused and any(p in kept for p in non_zero):
+                refused[name] = constant.fold_refused
+            elif not constant.fold_refused:
+                fold = {p: float(constant.values[p]) for p in non_zero if p not in kept}
+                if fold:
+                    folds[name] = fold
+        return folds, refused
 
     def _sized_attributes(self, removed: set[int]) -> dict[str, dict[str, int]]:
         """The int attributes the kept widths change (``ChannelGraph.sized_attributes``: each the one attribute

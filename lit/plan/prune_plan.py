@@ -34,6 +34,9 @@ class PrunePlan:
     keep_out: dict[str, list[int]] = field(repr=False, default_factory=dict)  # per layer: kept output positions
     criterion: str = "a4"  # what the threshold was compared with (lit.plan.criteria)
     attributes: dict[str, dict[str, int]] = field(default_factory=dict)  # module -> int attributes to set (part widths)
+    # reader -> removed input position -> the non-zero constant it held, added to the reader's bias (lit.graph.constants)
+    folds: dict[str, dict[int, float]] = field(default_factory=dict)
+    constants_kept: dict[str, str] = field(default_factory=dict)  # reader -> why it keeps a constant input channel
 
     @property
     def removes_anything(self) -> bool:
@@ -61,7 +64,9 @@ class PrunePlan:
         return {"threshold": self.threshold, "round_to": self.round_to, "criterion": self.criterion,
                 "groups": [{"members": g.members, "width_before": g.width_before, "width_after": g.width_after,
                             "kept": g.kept, "frozen": g.frozen} for g in self.groups],
-                "layers": self.layers_json(), "attributes": self.attributes}
+                "layers": self.layers_json(), "attributes": self.attributes,
+                "folds": {name: {str(p): v for p, v in fold.items()} for name, fold in self.folds.items()},
+                "constants_kept": self.constants_kept}
 
     @classmethod
     def from_json(cls, doc: dict) -> PrunePlan:
@@ -76,7 +81,8 @@ class PrunePlan:
                       for g in doc.get("groups", [])]
             attributes = {str(m): {str(a): int(v) for a, v in values.items()}
                           for m, values in (doc.get("attributes") or {}).items()}
+            folds = {str(m): {int(p): float(v) for p, v in fold.items()} for m, fold in (doc.get("folds") or {}).items()}
             return cls(float(doc.get("threshold", 0.0)), int(doc.get("round_to", 1)), groups, layers, keep, keep_out,
-                       str(doc.get("criterion", "a4")), attributes)
+                       str(doc.get("criterion", "a4")), attributes, folds, dict(doc.get("constants_kept") or {}))
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise LitError(f"not a LIT prune plan (missing or bad {exc}); write one with `lit prune --plan`") from exc
