@@ -249,6 +249,36 @@ def test_constant_channels_fold_into_their_readers_biases_whichever_door(tmp_pat
     assert result.max_output_change < 1e-5  # the fold's float rounding, nothing more
 
 
+def test_a_bfloat16_file_prunes_in_bfloat16_proved_on_its_float32_twin(tmp_path):
+    """issue 36: ONNX Runtime has no bfloat16 CPU kernels, so a bfloat16 file is proved on its float32 twin
+    (widening is exact); the pruned file stays bfloat16, and the proof says where it ran and to what tolerance."""
+    model, x = constant_channels_model().to(torch.bfloat16), torch.randn(1, 3, 8, 8)
+    path = tmp_path / "bf16.onnx"
+    torch.onnx.export(model, (x.to(torch.bfloat16),), str(path), dynamo=False, opset_version=17, input_names=["input"])
+    done = prune_onnx(onnx.load(str(path)), None, threshold=1e-6)
+    assert {t.data_type for t in done.proto.graph.initializer} == {onnx.TensorProto.BFLOAT16}
+    assert "float32 twin" in done.result.proved_in and "1e-02" in done.result.proved_in
+    assert 0 < done.weights_after < done.weights_before
+    assert done.result.self_check_error <= 1e-2 and len(done.result.plan.folds) == 2
+
+
+def test_a_plan_with_folds_reshapes_a_fresh_model_so_the_pruned_weights_load():
+    """`lit prune --plan` then `lit.apply_plan(MyNet(), plan)`: the fold gave a bias-less reader a bias, and the
+    fresh model gets one too, so the pruned state_dict loads with strict=True."""
+    import json
+
+    import lit
+    from lit.plan.prune_plan import PrunePlan
+
+    model, x = constant_channels_model(), torch.randn(2, 3, 8, 8)
+    result = lit.prune(model, x[:1], threshold=1e-6, round_to=1)
+    plan = PrunePlan.from_json(json.loads(json.dumps(result.plan.to_json())))
+    assert plan.folds == result.plan.folds
+    fresh = lit.apply_plan(ConstantChannels(), plan).eval()
+    fresh.load_state_dict(result.model.state_dict(), strict=True)
+    torch.testing.assert_close(fresh(x), model(x), rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("door", ["checkpoint", "onnx"])
 def test_inspect_shows_what_prune_keeps_whichever_door(tmp_path, capsys, door):
     """issue 36: `lit inspect`'s 'prune keeps' per layer is the plan `lit prune` writes, from the checkpoint and

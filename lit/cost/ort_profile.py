@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from lit.cost.counting import LayerCost
+from lit.errors import LitError, first_line
 
 _LAYER_OPS = {"Conv", "ConvTranspose", "Gemm", "MatMul"}
 
@@ -131,6 +132,7 @@ def measure_file_time(proto, input_shape: tuple[int, ...] | None = None, threads
     file's layer name for it (``lit inspect``'s), at ``input_shape`` (the file's own, a dynamic batch as 1)."""
     from lit.onnx.access import OnnxGraph
     from lit.onnx.prune_file import onnx_input_shape, proof_inputs
+    from lit.onnx.runtime import run_values
 
     graph = OnnxGraph(proto)
     shape = onnx_input_shape(proto, input_shape)
@@ -139,7 +141,13 @@ def measure_file_time(proto, input_shape: tuple[int, ...] | None = None, threads
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.onnx"
         path.write_bytes(proto.SerializeToString())
-        return _measured(path, {graph.input().name: proof_inputs(proto, shape)[0]}, owners, threads, runs, warmup)
+        feed = {graph.input().name: proof_inputs(proto, shape)[0]}
+        try:
+            run_values(proto, [feed[graph.input().name]], [proto.graph.output[0].name])
+        except Exception as exc:  # onnxruntime's untyped errors: the file as given is what would be timed
+            raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)}, so it cannot be timed "
+                           f"here ({first_line(exc)})") from exc
+        return _measured(path, feed, owners, threads, runs, warmup)
 
 
 def _measured(path: Path, feed: dict, owners: dict[str, str], threads: int | None, runs: int,

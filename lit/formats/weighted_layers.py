@@ -107,7 +107,7 @@ _ONNX_LAYOUTS = {"Conv": "conv", "ConvTranspose": "transposed"}
 def layers_of_onnx(model) -> list[Layer]:
     """The conv/linear layers of an ONNX file (constant subgraphs folded first, so a weight shared or cast
     on its way to the node is still read), named by module path where the file records one."""
-    from lit.onnx.access import OnnxGraph, attributes
+    from lit.onnx.access import OnnxGraph, attributes, is_float
     from lit.onnx.rewrites import fold_constants
 
     graph = OnnxGraph(fold_constants(model))
@@ -118,8 +118,9 @@ def layers_of_onnx(model) -> list[Layer]:
         if weight_name not in constants or node.op_type not in (*_ONNX_LAYOUTS, "Gemm", "MatMul"):
             continue
         name, array = graph.layer_name(node, index), constants[weight_name]
-        if not np.issubdtype(array.dtype, np.floating):
+        if not is_float(array.dtype):
             continue
+        array = array.astype(np.float32) if array.dtype.name == "bfloat16" else array
         bias = constants.get(node.input[2]) if len(node.input) > 2 and node.input[2] in constants else None
         if node.op_type in _ONNX_LAYOUTS and array.ndim >= 3:
             layout, groups, weight = _ONNX_LAYOUTS[node.op_type], int(attributes(node).get("group", 1)), array

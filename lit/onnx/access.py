@@ -18,6 +18,11 @@ from lit.errors import LitError, first_line
 STANDARD_DOMAINS = ("", "ai.onnx")
 
 
+def is_float(dtype: np.dtype) -> bool:
+    """A floating-point element type, bfloat16 (ml_dtypes', not a numpy floating type) included."""
+    return bool(np.issubdtype(dtype, np.floating)) or np.dtype(dtype).name == "bfloat16"
+
+
 def tensor_array(tensor) -> np.ndarray:
     """An ONNX tensor's values; a damaged one (data that does not fill its shape...) is bad input."""
     from onnx import numpy_helper
@@ -153,7 +158,7 @@ class OnnxGraph:
 
     def float_weights(self) -> int:
         """Float entries of every initializer and Constant: the file's weights."""
-        return int(sum(a.size for a in self.constants.values() if np.issubdtype(a.dtype, np.floating)))
+        return int(sum(a.size for a in self.constants.values() if is_float(a.dtype)))
 
     def layer_name(self, node, index: int) -> str:
         """A readable name for a layer node: the module path the exporter recorded (torch.export-based

@@ -36,7 +36,7 @@ from lit.plan.planner import Planner
 IMPORT_TOLERANCE = 1e-4  # the imported torch graph against ONNX Runtime, of the largest output
 # the proof's tolerance (pruned file vs masked original, of the largest value) by the file's float type: removing
 # zero channels changes the order of a sum, which float16 rounds to ~1e-3
-PROOF_TOLERANCE = {None: SELF_CHECK_TOLERANCE, "float16": 1e-2}
+PROOF_TOLERANCE = {None: SELF_CHECK_TOLERANCE, "float16": 1e-2, "bfloat16": 1e-2}
 
 
 @dataclass
@@ -306,19 +306,27 @@ class OpenedOnnx:
     inputs: list[np.ndarray]  # the proof inputs (lit.onnx.prune_file.proof_inputs), in the file's dtype
     given_outputs: list[list[np.ndarray]]  # the file's own outputs on them, in ONNX Runtime
     work: object  # the normal form (lit.onnx.normal_form)
-    precision: str | None  # "float16" for a low-precision file, else None
+    precision: str | None  # "float16" or "bfloat16" for a low-precision file, else None
     planned: object  # what LIT plans on: the normal form, in float32
     imported: ImportedOnnx  # the planned graph in torch.fx
     example: torch.Tensor  # the first proof input, in the planned graph's dtype
+
+
+def runnable_form(proto):
+    """What ONNX Runtime runs for the proofs: the file itself, or for a bfloat16 file (ONNX Runtime has no bfloat16
+    CPU kernels) its float32 twin, which computes the same function without the rounding (widening is exact, and a
+    prune slices tensors: the pruned file is the same function of the twin's in bfloat16)."""
+    return float32_twin(proto) if low_precision(proto) == "bfloat16" else proto
 
 
 def open_onnx(proto, input_shape: tuple[int, ...] | None) -> OpenedOnnx:
     """Run the file as given (one that ONNX Runtime cannot run is refused in one line: after this, a failure is
     LIT's), bring it to the normal form, widen a float16 file to its float32 twin, and import it."""
     shape = onnx_input_shape(proto, input_shape)
-    inputs = proof_inputs(proto, shape)
+    runnable = runnable_form(proto)
+    inputs = proof_inputs(runnable, shape)
     try:
-        given_outputs = run_values(proto, inputs, [o.name for o in proto.graph.output])
+        given_outputs = run_values(runnable, inputs, [o.name for o in proto.graph.output])
     except Exception as exc:  # onnxruntime raises its own untyped errors (Fail, InvalidArgument, ...)
         raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)} ({first_line(exc)})") from exc
     work = normalize(proto, shape)  # constants folded, computed flattens as Flatten (lit.onnx.rewrites)
@@ -341,7 +349,7 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     outputs = [o.name for o in proto.graph.output]
     values = proof_values(planned, _layer_tensors(planned, opened.imported))
     imported = with_outputs(opened.imported, values)  # its outputs: what the proofs compare
-    original = run_values(proto, inputs, values)
+    original = run_values(runnable_form(proto), inputs, values)
     reference = run_values(planned, [example.numpy()], values) if precision else original[:1]
     # planned and sliced as lit.prune does; the proof is the one below, in ONNX Runtime on the files themselves
     # (a torch self-check of the imported graph first would prove the same plan again, at a third of the cost)
@@ -365,11 +373,11 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     masked = write_back(work, imported, masked_original(imported.module, the_plan), example)
     try:
         wanted = list(dict.fromkeys([*values, *outputs]))  # a compared value may be a graph output itself
-        runs = [dict(zip(wanted, run)) for run in run_values(pruned, inputs, wanted)]
+        runs = [dict(zip(wanted, run)) for run in run_values(runnable_form(pruned), inputs, wanted)]
     except Exception as exc:  # onnxruntime's untyped errors: a pruned file it cannot run is LIT's bug
         raise LitBug(f"ONNX Runtime cannot run the pruned file ({first_line(exc)}); nothing written") from exc
     got, pruned_outputs = [[run[v] for v in values] for run in runs], [[run[o] for o in outputs] for run in runs]
-    error = worst_change(run_values(masked, inputs, values), got)
+    error = worst_change(run_values(runnable_form(masked), inputs, values), got)
     tolerance = PROOF_TOLERANCE[precision]
     if not error <= tolerance:
         raise LitBug(f"self-check failed: the pruned ONNX file differs from the masked original by {error:.2e} of "
@@ -378,7 +386,8 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     change = worst_change(original, got)
     if [a.shape for a in given_outputs[1]] != [a.shape for a in pruned_outputs[1]]:
         raise LitBug("the pruned ONNX file's outputs changed shape; nothing written")
-    where = f"ONNX Runtime, {precision} (to {tolerance:.0e})" if precision else "ONNX Runtime"
+    twin = " on the file's float32 twin (no bfloat16 CPU kernels)" if precision == "bfloat16" else ""
+    where = f"ONNX Runtime, {precision}{twin} (to {tolerance:.0e})" if precision else "ONNX Runtime"
     result = counted(planner, imported.module, sliced, the_plan, change, error, where)
     return OnnxPruneResult(pruned, result, weight_count(proto), weight_count(pruned), layer_names(work, imported))
 

@@ -274,36 +274,38 @@ def share_equal_copies(proto):
     return remove_unused(out)
 
 
-LOW_PRECISION = {10: "float16"}  # TensorProto.FLOAT16; bfloat16 has too few ONNX Runtime CPU kernels to prove with
+LOW_PRECISION = {10: "float16", 16: "bfloat16"}  # TensorProto.FLOAT16, BFLOAT16
 
 
 def low_precision(proto) -> str | None:
-    """The file's low-precision float type when any of its constants is stored in it ("float16"), else None."""
+    """The file's low-precision float type when any of its constants is stored in it ("float16", "bfloat16"),
+    else None."""
     types = {t.data_type for t in proto.graph.initializer}
     types |= {a.t.data_type for n in proto.graph.node if n.op_type == "Constant" for a in n.attribute if a.name == "value"}
     return next((name for code, name in LOW_PRECISION.items() if code in types), None)
 
 
 def float32_twin(proto):
-    """Pattern: a graph with float16 tensors (onnxconverter-common's ``convert_float_to_float16``). Rewrite:
-    the same nodes in the same order, every float16 initializer, Constant, Cast target and declared value
-    type widened to float32: the computation the file describes, without its rounding. Node indices and
+    """Pattern: a graph with float16 or bfloat16 tensors (onnxconverter-common's ``convert_float_to_float16``, a
+    model exported in bfloat16). Rewrite: the same nodes in the same order, every such initializer, Constant, Cast
+    target and declared value type widened to float32 (exactly: both are subsets of float32): the computation the
+    file describes, without its rounding. Node indices and
     value names are the file's, so a plan made on the twin writes back into the file."""
     import onnx
     from onnx import numpy_helper
 
-    half, full = onnx.TensorProto.FLOAT16, onnx.TensorProto.FLOAT
+    low, full = (onnx.TensorProto.FLOAT16, onnx.TensorProto.BFLOAT16), onnx.TensorProto.FLOAT
     out = copy_model(proto)
     for k, tensor in enumerate(out.graph.initializer):
-        if tensor.data_type == half:
+        if tensor.data_type in low:
             out.graph.initializer[k].CopyFrom(numpy_helper.from_array(tensor_array(tensor).astype(np.float32), tensor.name))
     for node in out.graph.node:
         for attr in node.attribute:
-            if attr.type == onnx.AttributeProto.TENSOR and attr.t.data_type == half:
+            if attr.type == onnx.AttributeProto.TENSOR and attr.t.data_type in low:
                 attr.t.CopyFrom(numpy_helper.from_array(tensor_array(attr.t).astype(np.float32), attr.t.name))
-            if node.op_type == "Cast" and attr.name == "to" and attr.i == half:
+            if node.op_type == "Cast" and attr.name == "to" and attr.i in low:
                 attr.i = full
     for info in [*out.graph.input, *out.graph.output, *out.graph.value_info]:
-        if info.type.tensor_type.elem_type == half:
+        if info.type.tensor_type.elem_type in low:
             info.type.tensor_type.elem_type = full
     return out
