@@ -50,7 +50,22 @@ def serve(app_args: list[str], host: str, port: int, max_upload_mb: int) -> None
     announce = threading.Thread(target=_announce_when_up, args=(f"http://{shown}:{port}", _probe_url(host, port)),
                                 daemon=True, name="lit-announce")
     announce.start()
+    _quiet_start_line()
     bootstrap.run(str(APP), False, app_args, flags)
+
+
+def _quiet_start_line() -> None:
+    """Streamlit's server announces its own address at INFO ("Uvicorn server started on ...") before LIT prints
+    the URL; LIT's line replaces it (as ``logger_hideWelcomeMessage`` hides the welcome): that one logger says only
+    warnings and errors, every other is as Streamlit sets it."""
+    import importlib
+
+    name = "streamlit.web.server.starlette.starlette_server"
+    try:
+        importlib.import_module(name)
+    except ImportError:  # another Streamlit server: nothing to quiet
+        return
+    logging.getLogger(name).setLevel(logging.WARNING)
 
 
 # What LIT's own warm-up makes Streamlit say: its caches and session code run before the server exists, on

@@ -112,7 +112,7 @@ def test_pick_layer_and_move_threshold(browser, graded_ckpt):
 
 def test_the_url_answers_the_moment_it_is_printed():
     """A browser opened at once on the printed URL gets the page, not "connection refused"; and nothing LIT's own
-    warm-up triggers is printed as a WARNING before it (issue 38)."""
+    warm-up triggers is printed before it (issue 38): the URL is the first line."""
     port = free_port()
     process = subprocess.Popen([sys.executable, "-m", "lit", "view", "--port", str(port)], stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
@@ -121,7 +121,7 @@ def test_the_url_answers_the_moment_it_is_printed():
         while not lines[-1].startswith("LIT viewer:") and lines[-1] and len(lines) < 50:
             lines.append(process.stdout.readline())
         assert lines[-1].startswith(f"LIT viewer: http://127.0.0.1:{port}"), lines
-        assert not [line for line in lines if "WARNING" in line], lines
+        assert len(lines) == 1, lines  # no WARNING, and no second announcement of the address by Streamlit
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/_stcore/health", timeout=5) as response:
             assert response.status == 200  # asked once, at once: no retry
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5) as response:
