@@ -59,9 +59,7 @@ def _example(args, loaded):
 
 def _reporter(args):
     """print, or with --json - (JSON on stdout) print to stderr."""
-    if getattr(args, "json", None) == "-":
-        return lambda *parts: print(*parts, file=sys.stderr)
-    return print
+    return (lambda *parts: print(*parts, file=sys.stderr)) if getattr(args, "json", None) == "-" else print
 
 
 def _write_json(args, document: dict) -> None:
@@ -104,7 +102,7 @@ def run_prune(args) -> int:
         args.budget = Budget.latency_ms(args.target_ms, args.threads, args.regime)
     else:
         args.budget = Budget.from_shares(args.target_macs, args.target_params, ("--target-macs", "--target-params"))
-        args.round_to = DEFAULT_ROUND_TO if args.round_to is None else args.round_to
+        args.round_to_given, args.round_to = args.round_to, DEFAULT_ROUND_TO if args.round_to is None else args.round_to
     if args.round_to is not None:
         check_round_to(args.round_to)
     fmt = _format_of(args)
@@ -141,8 +139,10 @@ def run_prune(args) -> int:
 def _prune_torch_model(args, loaded, fmt, out, say) -> _Pruned:
     from lit.api import prune  # every budget, a latency's included
     from lit.formats.registry import Written
+    from lit.sparsity.record import prune_rounding
 
     loaded, module, example, shape = _open_module(args, "prune", loaded)
+    args.round_to = prune_rounding(module, getattr(args, "round_to_given", args.round_to), args.round_to, say, loaded.meta)
     with units.working("pruning: tracing, planning, the self-check (to a latency: each candidate timed)"):
         result = prune(module, example, args.thresh, args.round_to, criterion=args.criterion, budget=args.budget)
     lines = []

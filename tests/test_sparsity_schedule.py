@@ -73,6 +73,38 @@ def test_the_budget_given_to_training_is_what_the_readme_prune_writes():
     assert zero_only.macs_after == result.macs_after  # every width the rounding keeps is a trained one
 
 
+def test_lit_prune_uses_the_rounding_the_training_recorded(tmp_path):
+    """Issue 40, one budget from training to file: the training records its rounding on the model (and on a copy
+    given to zero_copy, as an EMA), and `lit prune` without --round-to uses it (not its own default 8) and says so,
+    so a 50% training writes at most 50% of the MACs; an --round-to that gives channels back is named."""
+    import copy
+    import json
+
+    from lit.sparsity.record import recorded
+
+    from helpers import run_lit
+
+    torch.manual_seed(0)
+    model = ResNetLike()
+    example = torch.randn(1, 3, 8, 8)
+    sparsity = ChannelSparsity(model, example, target_macs=0.5, total_steps=40)
+    fit(model, sparsity, OPTIMIZERS["adam"](model.parameters()), 40)
+    ema = copy.deepcopy(ResNetLike())
+    sparsity.zero_copy(ema)
+    assert recorded(model)["round_to"] == recorded(ema)["round_to"] == 1
+    assert recorded(ResNetLike()) is None and recorded(ResNetLike(), {"lit_sparsity": {"round_to": 0}}) is None
+    torch.save(model, tmp_path / "trained.pt")
+    shape = ["--trust-pickle", "--input-shape", "1,3,8,8", "--thresh", "1e-9", "--dry-run"]
+    done = run_lit("prune", tmp_path / "trained.pt", *shape, "--json", tmp_path / "a.json")
+    assert done.returncode == 0, done.stderr
+    assert "round-to 1: what the sparsity training toward 50% of the MACs planned with" in done.stdout
+    doc = json.loads((tmp_path / "a.json").read_text())
+    assert doc["round_to"] == 1 and doc["macs_after"] <= 0.5 * doc["macs_before"]
+    done = run_lit("prune", tmp_path / "trained.pt", *shape, "--round-to", "8", "--json", tmp_path / "b.json")
+    assert "planned at round-to 1; round-to 8 gives channels back" in done.stdout
+    assert json.loads((tmp_path / "b.json").read_text())["round_to"] == 8  # the user's word wins, with the note
+
+
 def test_a_parameter_budget_is_met_the_same_way():
     torch.manual_seed(0)
     model = ResNetLike()

@@ -47,6 +47,7 @@ def test_lightning_training_with_the_callback_leaves_a_checkpoint_that_prunes_ex
     trainer.fit(module, torch.utils.data.DataLoader(data, batch_size=8))
     assert callback.sparsity.steps == 6 * 8 // 2  # optimizer steps, not batches
     saved = next((tmp_path / "checkpoints").glob("*.ckpt"))
+    assert lit.load(saved, trust_pickle=True).meta["lit_sparsity"]["round_to"] == 1  # for `lit prune` (issue 40)
     fresh = Regressor()
     fresh.load_state_dict(torch.load(saved, weights_only=False)["state_dict"])
     result = lit.prune(fresh.eval(), images[:1], threshold=1e-9, round_to=1)

@@ -100,7 +100,8 @@ def test_a_pruned_ultralytics_checkpoint_goes_back_into_ultralytics(tmp_path):
 @pytest.mark.slow
 def test_sparsity_inside_ultralytics_training_leaves_exact_zeros_in_the_checkpoint_it_saves(tmp_path):
     """issue 29: `yolo train` with LIT's callbacks; the checkpoint Ultralytics writes (its EMA copy of the
-    weights) prunes to the budget with no output change."""
+    weights) prunes to the budget with no output change, by the README's command (issue 40: at the rounding the
+    training recorded in that copy)."""
     import json
 
     from ultralytics import YOLO
@@ -119,8 +120,9 @@ def test_sparsity_inside_ultralytics_training_leaves_exact_zeros_in_the_checkpoi
     best = tmp_path / "runs" / "sparse" / "weights" / "best.pt"
     report = tmp_path / "prune.json"
     done = run_lit("prune", best, "--trust-pickle", "--input-shape", "1,3,64,64", "--thresh", "1e-9",
-                   "--round-to", "1", "-o", tmp_path / "slim.pt", "--json", report)
+                   "-o", tmp_path / "slim.pt", "--json", report)  # no --round-to: the one training recorded (issue 40)
     assert done.returncode == 0, done.stderr
+    assert "round-to 1: what the sparsity training toward 50% of the MACs planned with" in done.stdout
     result = json.loads(report.read_text())
     assert result["macs_after"] <= 0.5 * result["macs_before"] * 1.01
     assert result["max_output_change"] < 1e-5

@@ -23,6 +23,8 @@ from lit.significance import all_finite
 
 ModelKind = Literal["checkpoint", "pickle", "state_dict", "safetensors", "torchscript", "exported_program", "onnx"]
 
+TRAINING_RECORD = "lit_sparsity"  # what a sparsity training records on the model for the prune (lit.sparsity.record)
+
 
 @dataclass(frozen=True)
 class LoadedModel:

@@ -16,7 +16,7 @@ from torch import nn
 from lit import models
 from lit.errors import LitError, first_line
 from lit.formats import checkpoint
-from lit.formats.loaded import LoadedModel, refuse_non_float_weights
+from lit.formats.loaded import TRAINING_RECORD, LoadedModel, refuse_non_float_weights
 
 TRUST_HINT = "pass --trust-pickle only if you trust the file (unpickling runs code from it)"
 
@@ -61,6 +61,16 @@ def load_torch(path: Path, trust_pickle: bool) -> LoadedModel:
     return _interpret(path, obj)
 
 
+def _trainer_records(obj: dict) -> dict:
+    """What a trainer's callbacks saved beside a state_dict that LIT reads: the sparsity training's record for the
+    prune (Lightning keeps each callback's ``state_dict()`` under "callbacks"; lit.sparsity.record)."""
+    callbacks = obj.get("callbacks")
+    for state in (callbacks.values() if isinstance(callbacks, dict) else ()):
+        if isinstance(state, dict) and isinstance(state.get(TRAINING_RECORD), dict):
+            return {TRAINING_RECORD: dict(state[TRAINING_RECORD])}
+    return {}
+
+
 def _needs_globals(exc: pickle.UnpicklingError) -> bool:
     """Whether the weights-only unpickler stopped at a class or function (a real pickle), not at corruption."""
     text = str(exc).lower()
@@ -90,7 +100,7 @@ def _interpret(path: Path, obj: object) -> LoadedModel:
             return replace(_interpret(path, obj[modules[0]]), container=obj, module_key=modules[0])
         tensors = _largest_state_dict(obj)
         if tensors:
-            return LoadedModel(path, "state_dict", state=tensors)
+            return LoadedModel(path, "state_dict", state=tensors, meta=_trainer_records(obj))
     raise LitError(f"{path}: holds a {type(obj).__name__}, not a model, checkpoint or state_dict")
 
 

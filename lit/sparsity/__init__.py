@@ -13,7 +13,8 @@
 Modules: ``base`` (what both methods share), ``training`` (``ChannelSparsity``: the schedule),
 ``schedule`` (when classes go), ``budget`` (what a prune would leave), ``classes`` (the tensor entries
 of each channel class), ``shrink`` (the slim network and the optimizer moved onto it), ``proximal``
-(``ChannelPenalty``: the fixed-strength expert mode), ``trainers`` (callbacks for the trainers people
+(``ChannelPenalty``: the fixed-strength expert mode), ``record`` (the rounding and budget a training records on
+the model for ``lit prune``), ``trainers`` (callbacks for the trainers people
 use: Ultralytics, Lightning).
 """
 from lit.sparsity.base import SparsitySummary

@@ -17,6 +17,7 @@ from lit.plan.planner import Planner
 from lit.rules import RuleTable
 from lit.significance import DEFAULT_THRESHOLD
 from lit.sparsity.classes import ClassParts
+from lit.sparsity.record import copy_record
 
 
 @dataclass
@@ -97,6 +98,7 @@ class ChannelTraining:
     def zero_copy(self, other: nn.Module) -> None:
         """Set to zero, in another copy of the model (an EMA of its weights, which trainers save), every class
         this one holds at zero: the copy then prunes as exactly as the model. Call it after the copy's update."""
+        copy_record(self.model, other)
         parts = self._copies.get(id(other))
         if parts is None:
             parts = self._copies[id(other)] = ClassParts(self.gm, self.graph, self.position, self.include_producers,

@@ -8,6 +8,7 @@ saves that copy; it may accumulate gradients and use AMP)::
         model.add_callback(event, callback)
     model.train(data="my.yaml", epochs=100)     # best.pt: whole channel classes at exact zeros, EMA included
     # lit prune runs/detect/train/weights/best.pt --trust-pickle --input-shape 1,3,640,640 --thresh 1e-9
+    # (at the rounding the training planned with, recorded in the checkpoint: lit.sparsity.record)
 
 The callbacks read the trainer's attributes by name (``model``, ``optimizer``, ``train_loader``,
 ``accumulate``, ``epochs``, ``ema``, ``args.imgsz``); Ultralytics (AGPL-3.0) is never imported here.
@@ -22,6 +23,7 @@ from collections.abc import Callable
 
 import torch
 
+from lit.sparsity.record import ATTRIBUTE, recorded
 from lit.sparsity.training import ChannelSparsity
 
 
@@ -81,5 +83,9 @@ def lightning_callback(example: torch.Tensor, target_macs: float | None = None, 
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
             self.sparsity.step()  # after the optimizer step (a micro-batch of accumulation is no step)
+
+        def state_dict(self) -> dict:  # saved in the .ckpt: `lit prune` reads the rounding back (lit.sparsity.record)
+            found = recorded(self.sparsity.model) if self.sparsity is not None else None
+            return {ATTRIBUTE: found} if found else {}
 
     return ChannelSparsityCallback()

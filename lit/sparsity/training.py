@@ -30,6 +30,7 @@ from lit.rules import RuleTable
 from lit.significance import DEFAULT_THRESHOLD
 from lit.sparsity.base import ChannelTraining, SparsitySummary
 from lit.sparsity.class_costs import ClassCosts
+from lit.sparsity.record import record
 from lit.sparsity.schedule import Schedule
 from lit.sparsity.shrink import kept_indices, move_optimizer
 
@@ -62,9 +63,10 @@ class ChannelSparsity(ChannelTraining):
         rules: the rule table the channel classes come from (give the prune the same); default ``lit.rules.RULES``.
         round_to: the rounding the prune will use: the budget is met by the plan with widths rounded up to it
             (what the rounding gives back is not trained away), so that a prune at that rounding writes at most
-            the share asked for. Pass ``round_to=8`` for the README's command (``lit prune``'s default): planned
-            at 1, a 50% training pruned at 8 left 54% (issue 40). The default stays 1 until the sparsity bench
-            is rerun with 8: on a toy residual net, 8 let the schedule empty a branch and the settle the rest.
+            the share asked for. It is recorded on the model with the budget (``lit.sparsity.record``), and
+            ``lit prune`` on the checkpoint uses it unless given --round-to (planned at 1, a 50% training pruned
+            at lit prune's default 8 left 54%: issue 40). The default stays 1 until the sparsity bench is rerun
+            with 8: on a toy residual net, 8 let the schedule empty a branch and the settle the rest.
         optimizer: the optimizer training ``model``: its state is cleared when the removals end, so that the
             recovery starts from statistics of the network it trains. Adam's second-moment estimate
             (beta2 = 0.999) otherwise remembers the gradients of the wider network the removals went
@@ -92,6 +94,7 @@ class ChannelSparsity(ChannelTraining):
         self._loss_squares, self._seen = torch.zeros(count, dtype=torch.float64), 0
         self.round_to = round_to
         self.costs = ClassCosts(self.gm, self.graph, self.roots, self.measure, round_to)
+        record(self.model, round_to, self.budget)  # for the prune that follows (lit.sparsity.record)
         floor = self.costs.share_left(set(self.roots))
         if floor > self.target:
             raise LitError(f"the budget, {self.budget}, cannot be reached: with every prunable "
