@@ -39,37 +39,35 @@ def _groups(graph: ChannelGraph) -> list[list[str]]:
     return list(grouped.values())
 
 
-def _round_up(graph: ChannelGraph, members: list[str], removed: set[int], scores: dict[int, float],
-              round_to: int) -> None:
-    """Give back the most significant removed classes until the group width is a multiple of round_to
-    (and at least 1): keeping more is always exact."""
-    classes = sorted({graph.find(i) for m in members for i in graph.spaces[m]})
-    kept = [c for c in classes if c not in removed]
-    target = max(1, math.ceil(len(kept) / round_to) * round_to) if kept else max(1, round_to)
-    target = min(target, len(classes))
+def _round_up(classes: list[int], removed: set[int], scores: dict[int, float], round_to: int) -> None:
+    """Give back the most significant removed classes of a group (``classes``: its class roots) until its width is
+    a multiple of round_to (and at least 1): keeping more is always exact."""
+    kept = sum(c not in removed for c in classes)
+    target = max(1, math.ceil(kept / round_to) * round_to) if kept else max(1, round_to)
+    if min(target, len(classes)) <= kept:  # a multiple already (the common case: nothing to sort)
+        return
     spare = sorted((c for c in classes if c in removed), key=lambda c: -scores.get(c, 0.0))
-    for c in spare[: max(0, target - len(kept))]:
+    for c in spare[: min(target, len(classes)) - kept]:
         removed.discard(c)
 
 
-def _equalize(graph: ChannelGraph, removed: set[int], scores: dict[int, float]) -> None:
-    """Grouped convolutions keep the same width in every group: give back the most significant removed
-    classes of the narrower groups until every constraint holds (keeping more is always exact; it ends,
-    at the latest, with everything kept)."""
-    find = graph.find
+def _equalize(equal: list[list[list[int]]], removed: set[int], scores: dict[int, float]) -> None:
+    """Grouped convolutions keep the same width in every group (``equal``: per constraint, each segment's class
+    roots): give back the most significant removed classes of the narrower groups until every constraint holds
+    (keeping more is always exact; it ends, at the latest, with everything kept)."""
     changed = True
     while changed:
         changed = False
-        for segments in graph.equal:
-            counts = [sum(find(i) not in removed for i in seg) for seg in segments]
+        for segments in equal:
+            counts = [sum(r not in removed for r in seg) for seg in segments]
             target = max(counts)
             for seg, count in zip(segments, counts):
-                spare = sorted({find(i) for i in seg if find(i) in removed}, key=lambda c: -scores.get(c, 0.0))
+                spare = sorted({r for r in seg if r in removed}, key=lambda c: -scores.get(c, 0.0))
                 for cls in spare:
                     if count >= target:
                         break
                     removed.discard(cls)
-                    count += sum(find(i) == cls for i in seg)
+                    count += sum(r == cls for r in seg)
                     changed = True
 
 
@@ -77,6 +75,20 @@ def check_round_to(round_to: int) -> int:
     if round_to < 1:
         raise LitError(f"--round-to must be at least 1, got {round_to}")
     return round_to
+
+
+class _Roots:
+    """A channel graph's class roots as plans read them: per producer space, per layer (inputs, outputs), per group
+    of spaces its sorted classes, per equal-width constraint its segments, and the frozen classes."""
+
+    def __init__(self, graph: ChannelGraph, member_sets: list[list[str]]):
+        find = graph.find
+        self.spaces = {name: [find(i) for i in ids] for name, ids in graph.spaces.items()}
+        self.layers = {name: ([find(i) for i in use.inputs], [find(i) for i in use.outputs])
+                       for name, use in graph.layers.items()}
+        self.group_classes = [sorted({r for m in members for r in self.spaces[m]}) for members in member_sets]
+        self.equal = [[[find(i) for i in seg] for seg in segments] for segments in graph.equal]
+        self.frozen = graph.frozen_classes()
 
 
 class Planner:
@@ -95,6 +107,12 @@ class Planner:
         """Every reader's importance matrix: computed at the first plan (the channel graph alone is cheaper)."""
         return Usage(self.gm, self.graph, self.criterion)
 
+    @cached_property
+    def roots(self) -> _Roots:
+        """The class root of every channel a plan counts, found once (plans are made by the hundred: the sparsity
+        training's controller, the budget search, the viewer's curve)."""
+        return _Roots(self.graph, self.member_sets)
+
     def plan(self, threshold: float, round_to: int = 1) -> PrunePlan:
         check_threshold(threshold)
         check_round_to(round_to)
@@ -105,27 +123,26 @@ class Planner:
         """Of the classes ``removed``, those a plan removes once widths are rounded up to ``round_to`` and grouped
         convolutions equalized (the most significant by ``scores`` are given back)."""
         removed = set(removed)
-        for members in self.member_sets:
-            _round_up(self.graph, members, removed, scores, round_to)
-        _equalize(self.graph, removed, scores)
+        for classes in self.roots.group_classes:
+            _round_up(classes, removed, scores, round_to)
+        _equalize(self.roots.equal, removed, scores)
         return removed
 
     def plan_removing(self, removed: set[int], scores: dict[int, float], round_to: int = 1,
                       threshold: float = 0.0) -> PrunePlan:
         """The plan that removes the classes ``removed`` (class roots), widths rounded up to ``round_to`` and
         grouped convolutions equalized, both by giving back the removed classes with the highest ``scores``."""
-        graph = self.graph
+        graph, roots = self.graph, self.roots
         removed = self.rounded_removal(removed, scores, round_to)
-        frozen = graph.frozen_classes()
-        find = graph.find
+        frozen = roots.frozen
         groups = []
         for members in self.member_sets:
-            space = graph.spaces[members[0]]
-            reasons = sorted({frozen[find(i)] for m in members for i in graph.spaces[m] if find(i) in frozen})
-            kept = {m: [p for p, i in enumerate(graph.spaces[m]) if find(i) not in removed] for m in members}
-            groups.append(Group(members, len(space), len(kept[members[0]]), kept, "; ".join(reasons[:3]) or None))
-        keep_in = {n: [p for p, i in enumerate(u.inputs) if find(i) not in removed] for n, u in graph.layers.items()}
-        keep_out = {n: [p for p, i in enumerate(u.outputs) if find(i) not in removed] for n, u in graph.layers.items()}
+            reasons = sorted({frozen[r] for m in members for r in roots.spaces[m] if r in frozen})
+            kept = {m: [p for p, r in enumerate(roots.spaces[m]) if r not in removed] for m in members}
+            groups.append(Group(members, len(roots.spaces[members[0]]), len(kept[members[0]]), kept,
+                                "; ".join(reasons[:3]) or None))
+        keep_in = {n: [p for p, r in enumerate(ins) if r not in removed] for n, (ins, _) in roots.layers.items()}
+        keep_out = {n: [p for p, r in enumerate(outs) if r not in removed] for n, (_, outs) in roots.layers.items()}
         return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion.name,
                          self._sized_attributes(removed), *self._folds(keep_in))
 

@@ -65,21 +65,32 @@ class ChannelTraining:
         self._fingerprint = self._parameters_now()
 
     def _parameters_now(self) -> list[torch.Tensor]:
-        """A few entries of every trainable parameter: what an optimizer step changes."""
-        return [p.detach().reshape(-1)[:8].clone() for p in self.model.parameters() if p.requires_grad]
+        """A few entries of every trainable parameter, one tensor per device: what an optimizer step changes."""
+        by_device: dict[torch.device, list[torch.Tensor]] = {}
+        for p in self.model.parameters():
+            if p.requires_grad:
+                by_device.setdefault(p.device, []).append(p.detach().reshape(-1)[:8])
+        return [torch.cat(entries).double() for entries in by_device.values()]  # a copy, exact in float64
 
     def _optimizer_stepped(self) -> bool:
         now = self._parameters_now()
-        return any(not torch.equal(a, b) for a, b in zip(now, self._fingerprint))
+        return len(now) != len(self._fingerprint) or any(
+            a.shape != b.shape or not torch.equal(a, b) for a, b in zip(now, self._fingerprint))
 
     def step(self, *args) -> None:
         """Call right after ``optimizer.step()``. A call after which the parameters did not change (a
         gradient-accumulation micro-step, a step GradScaler skipped) is not a step."""
         if not self.roots or self.finished or not self._optimizer_stepped():
             return
-        self.steps += 1
-        self._step(*args)
+        self.after_optimizer_step(*args)
         self._fingerprint = self._parameters_now()
+
+    def after_optimizer_step(self, *args) -> None:
+        """``step`` for a caller that knows an optimizer step was just taken (an optimizer's step post-hook, as the
+        trainer callbacks register): no check that the parameters changed."""
+        if self.roots and not self.finished:
+            self.steps += 1
+            self._step(*args)
 
     def _step(self, *args) -> None:
         raise NotImplementedError

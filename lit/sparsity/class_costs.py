@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections import Counter
 
+import numpy as np
 import torch
 from torch import fx
 
@@ -35,6 +36,13 @@ class ClassCosts:
             self.total = float(count_params(source_model(gm)))
         self.layer_cost = {name: float(cost[name]) for name in graph.layers if cost.get(name)}
         self.saving = self._savings(graph)
+        # per costed layer: its kind, and the class positions of its inputs and outputs (numpy, for share_left)
+        roots = self.planner.roots
+        index = {root: k for k, root in enumerate(sorted({r for ins, outs in roots.layers.values() for r in (*ins, *outs)}))}
+        self._index = index
+        self._layers = [(cost, graph.layers[name].kind, np.array([index[r] for r in roots.layers[name][0]], dtype=np.int64),
+                         np.array([index[r] for r in roots.layers[name][1]], dtype=np.int64))
+                        for name, cost in self.layer_cost.items()]
 
     def _savings(self, graph: ChannelGraph) -> torch.Tensor:
         """Per class (in ``roots`` order), the cost it alone takes out of every layer that holds it."""
@@ -58,6 +66,12 @@ class ClassCosts:
         """The share of the cost a prune of the classes ``removed`` (roots) would leave, at most."""
         if not self.total:
             return 1.0
-        plan = self.planner.plan_removing(removed, scores or {}, self.round_to)
-        saved = sum(cost * (1 - plan.kept_cost_share(name)) for name, cost in self.layer_cost.items())
+        gone = np.zeros(len(self._index), dtype=bool)  # what the plan removing ``removed`` removes, per class
+        rounded = self.planner.rounded_removal(removed, scores or {}, self.round_to)
+        gone[[self._index[r] for r in rounded if r in self._index]] = True
+        saved = 0.0
+        for cost, kind, ins, outs in self._layers:  # Planner.plan_removing's kept shares, counted without the plan
+            kept_in = 1.0 - gone[ins].sum() / len(ins) if len(ins) else 1.0
+            kept_out = 1.0 - gone[outs].sum() / len(outs) if len(outs) else 1.0
+            saved += cost * (1 - kind.kept_share(kept_in, kept_out))
         return (self.total - saved) / self.total

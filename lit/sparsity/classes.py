@@ -40,6 +40,11 @@ class ClassSlice:
             return None
         return self._view(grad.detach().double() * self.param.detach().double()).sum(1)
 
+    def zero(self, positions: torch.Tensor) -> None:
+        """Set the entries at ``positions`` (along the classes' axis; not for grouped columns) to zero."""
+        with torch.no_grad():
+            self.param.index_fill_(self.axis, positions, 0.0)
+
     def scale(self, factors: torch.Tensor) -> None:
         with torch.no_grad():
             if self.groups > 1:
@@ -51,6 +56,9 @@ class ClassSlice:
                 shape = [1] * self.param.dim()
                 shape[self.axis] = -1
                 self.param.mul_(factors.reshape(shape).to(self.param.dtype))
+
+
+FLUSH_EVERY = 256
 
 
 def flush_tiny(param: nn.Parameter) -> None:
@@ -82,6 +90,8 @@ class ClassParts:
             pieces.index_add_(0, part.classes[part.held], torch.ones(int(part.held.sum()), dtype=torch.float64))
         self.sqrt_pieces = pieces.sqrt()
         self.params = list({id(part.param): part.param for part in self.slices}.values())
+        self._scaling: tuple[torch.Tensor, list] | None = None  # the last factors, and what they touch (scale)
+        self._calls = 0
 
     def _per_class(self, values) -> torch.Tensor:
         total = torch.zeros(self.count, dtype=torch.float64)
@@ -111,13 +121,22 @@ class ClassParts:
         return self._per_class(ClassSlice.gradient_dot)
 
     def scale(self, factors: torch.Tensor) -> None:
-        """Multiply every entry of class k by ``factors[k]``, then flush subnormal leftovers."""
-        touched = {}
-        for part in self.slices:
-            column = torch.ones(len(part.classes), dtype=torch.float64)
-            column[part.held] = factors[part.classes[part.held]]
-            if not bool((column == 1).all()):
-                part.scale(column)
-                touched[id(part.param)] = part.param
-        for param in touched.values():  # once each, shared or not
-            flush_tiny(param)
+        """Multiply every entry of class k by ``factors[k]``, then flush subnormal leftovers. A training calls this
+        after every step with factors that change only while classes fade out (the recovery's are all 0 or 1):
+        which tensors to touch, and how, is worked out when they change; the flush runs then too, and every
+        ``FLUSH_EVERY`` calls (weight decay takes millions of steps to make a weight subnormal)."""
+        if self._scaling is None or not torch.equal(self._scaling[0], factors):
+            work = []
+            for part in self.slices:
+                column = torch.ones(len(part.classes), dtype=torch.float64)
+                column[part.held] = factors[part.classes[part.held]]
+                if not bool((column == 1).all()):
+                    only_zeros = part.groups == 1 and bool(((column == 0) | (column == 1)).all())
+                    work.append((part, column, (column == 0).nonzero().flatten() if only_zeros else None))
+            self._scaling, self._calls = (factors.clone(), work), 0
+        self._calls += 1
+        for part, column, zeros in self._scaling[1]:  # zeros alone (the recovery's case): those entries only
+            part.scale(column) if zeros is None else part.zero(zeros)
+        if self._calls == 1 or self._calls % FLUSH_EVERY == 0:
+            for param in {id(part.param): part.param for part, _, _ in self._scaling[1]}.values():  # once each
+                flush_tiny(param)

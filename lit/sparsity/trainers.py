@@ -45,7 +45,8 @@ def ultralytics_callbacks(target_macs: float | None = None, *, target_params: fl
         sparsity = ChannelSparsity(model, example, target_macs, target_params=target_params,
                                    total_steps=max(1, total), optimizer=trainer.optimizer, **options)
         on_train_end.sparsity = sparsity
-        hooks.append(trainer.optimizer.register_step_post_hook(lambda optimizer, args, kwargs: sparsity.step()))
+        hooks.append(trainer.optimizer.register_step_post_hook(
+            lambda optimizer, args, kwargs: sparsity.after_optimizer_step()))  # a step AMP skips runs no hook
 
     def on_train_batch_end(trainer) -> None:
         ema = getattr(getattr(trainer, "ema", None), "ema", None)
@@ -71,7 +72,10 @@ def lightning_callback(example: torch.Tensor, target_macs: float | None = None, 
     from lightning.pytorch import Callback
 
     class ChannelSparsityCallback(Callback):
-        sparsity: ChannelSparsity | None = None
+        def __init__(self):
+            super().__init__()
+            self.sparsity: ChannelSparsity | None = None
+            self.hooks: list = []  # the optimizer post-hook, removed at the end
 
         def on_train_start(self, trainer, pl_module) -> None:
             total = trainer.estimated_stepping_batches
@@ -80,9 +84,16 @@ def lightning_callback(example: torch.Tensor, target_macs: float | None = None, 
                                             target_params=target_params,
                                             total_steps=max(1, int(total)) if math.isfinite(total) else None,
                                             optimizer=optimizers[0] if len(optimizers) == 1 else None, **options)
+            self.hooks = [optimizers[0].register_step_post_hook(  # one step per optimizer step, accumulation or not
+                lambda optimizer, args, kwargs: self.sparsity.after_optimizer_step())] if len(optimizers) == 1 else []
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-            self.sparsity.step()  # after the optimizer step (a micro-batch of accumulation is no step)
+            if not self.hooks:  # several optimizers: a step is a batch after which the parameters changed
+                self.sparsity.step()
+
+        def on_train_end(self, trainer, pl_module) -> None:
+            while self.hooks:
+                self.hooks.pop().remove()
 
         def state_dict(self) -> dict:  # saved in the .ckpt: `lit prune` reads the rounding back (lit.sparsity.record)
             found = recorded(self.sparsity.model) if self.sparsity is not None else None

@@ -34,6 +34,7 @@ from lit.sparsity.record import record
 from lit.sparsity.schedule import Schedule
 from lit.sparsity.shrink import kept_indices, move_optimizer
 
+SAMPLES = 8  # gradient samples per removal interval (the importance estimate)
 SHRINK_TOLERANCE = 1e-5  # of the largest output: only exact zeros go, so float rounding is all there is
 
 
@@ -93,6 +94,9 @@ class ChannelSparsity(ChannelTraining):
         self.importance = torch.zeros(count, dtype=torch.float64)
         self._loss_squares, self._seen = torch.zeros(count, dtype=torch.float64), 0
         self.round_to = round_to
+        # the loss estimate is a mean over steps: SAMPLES of them between two removals are as good as all of them,
+        # and a pass over every gradient is a real share of a small model's step; after the last removal, none
+        self._sample_every = max(1, self.schedule.every // SAMPLES)
         self.costs = ClassCosts(self.gm, self.graph, self.roots, self.measure, round_to)
         record(self.model, round_to, self.budget)  # for the prune that follows (lit.sparsity.record)
         floor = self.costs.share_left(set(self.roots))
@@ -108,8 +112,9 @@ class ChannelSparsity(ChannelTraining):
 
     def _step(self) -> None:
         schedule, steps = self.schedule, self.steps
-        self._loss_squares += self.parts.gradient_dots().pow(2)
-        self._seen += 1
+        if steps <= schedule.last and (steps % self._sample_every == 0 or schedule.removes_at(steps)):
+            self._loss_squares += self.parts.gradient_dots().pow(2)  # the importance: a mean over sampled steps
+            self._seen += 1
         if schedule.removes_at(steps):
             fresh = self._loss_squares / self._seen
             self.importance = fresh if not self.importance.any() else 0.5 * (self.importance + fresh)
@@ -134,7 +139,7 @@ class ChannelSparsity(ChannelTraining):
     def _remove_to(self, share: float) -> None:
         """Start removing the cheapest classes until a prune would leave at most ``share`` of the cost."""
         committed = self.dead | (self.fading > 0)
-        scores = {root: float(value) for root, value in zip(self.roots, self.importance)}
+        scores = dict(zip(self.roots, self.importance.tolist()))
         if self.costs.share_left(self._removed_roots(committed), scores) <= share:
             return
         order = self._cheapest_first((~committed).nonzero().flatten())
