@@ -109,6 +109,50 @@ def test_hugging_face_models_lose_their_unread_mlp_units(arch):
             assert torch.allclose(model(**longer)[0], fresh.eval()(**longer)[0], atol=1e-5)
 
 
+def test_gpt2_heads_go_whole_with_the_split_size_its_forward_reads():
+    """GPT-2 splits c_attn's output with ``split(self.split_size)``, and ``split_size`` equals ``embed_dim``: the
+    tracer notes that forward() read ``split_size`` (ExampleTracer.attribute_reads), so the plan sets that one to the
+    kept width and leaves ``embed_dim``, the residual width, as it is. A head whose c_proj rows are zero goes whole
+    (its query, key and value columns), the pruned model runs at another sequence length, and a fresh GPT2Model
+    reshaped by the plan loads the pruned weights."""
+    transformers = _transformers()
+    torch.manual_seed(0)
+    model, example = tiny_transformer("gpt2")
+    with torch.no_grad():
+        model.h[0].attn.c_proj.weight[8:16] = 0  # head 1 of layer 0 writes nothing (Conv1D stores (in, out))
+        model.h[1].attn.c_proj.weight[:8] = 0
+        model.h[1].attn.c_proj.weight[20] = 0  # one unit of head 2: a part of a head is never removed
+    result = lit.prune(model, example, threshold=1e-6)
+    assert [block.attn.c_attn.nf for block in result.model.h] == [72, 72]
+    assert [block.attn.split_size for block in result.model.h] == [24, 24]
+    assert [block.attn.embed_dim for block in result.model.h] == [32, 32]
+    assert result.plan.attributes["h.0.attn"] == {"split_size": 24}
+    longer = {"input_ids": torch.randint(0, 100, (2, 13))}
+    fresh = lit.apply_plan(transformers.GPT2Model(model.config), result.plan.to_json())
+    fresh.load_state_dict(result.model.state_dict())
+    with torch.no_grad():
+        assert torch.allclose(model(**longer)[0], result.model(**longer)[0], atol=1e-5)
+        assert torch.allclose(model(**longer)[0], fresh.eval()(**longer)[0], atol=1e-5)
+
+
+def test_the_tracer_notes_attribute_reads_and_leaves_the_classes_as_they_were():
+    from lit.graph.tracing import attributes_read, trace
+
+    class Sized(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.width, self.same, self.unread = 4, 4, 4
+            self.conv = nn.Conv2d(8, 8, 1)
+
+        def forward(self, x):
+            a, b = self.conv(x).split(self.width, 1)
+            return a * b
+
+    gm = trace(Sized().eval(), torch.randn(1, 8, 4, 4))
+    assert attributes_read(gm, "") >= {"width"} and not attributes_read(gm, "") & {"same", "unread"}
+    assert "__getattribute__" not in Sized.__dict__ and "__getattribute__" not in nn.Module.__dict__
+
+
 @pytest.mark.parametrize("fused", [False, True])
 def test_an_attention_head_goes_whole_when_its_output_columns_are_zero(fused):
     torch.manual_seed(0)

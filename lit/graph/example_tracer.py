@@ -17,6 +17,10 @@ Plain ``torch.fx`` refuses three everyday patterns; this tracer answers them fro
 What the trace records is then what the model does on inputs of the example's shape; the pruner's
 self-check runs the model's own forward() on two inputs of that shape. Every module attribute a forward
 sets while being traced (an anchor cache) is put back afterwards: tracing leaves the model as it was.
+
+The tracer also notes which int attributes each traced forward() reads (``attribute_reads``): a size written
+as ``self.split_size`` reaches the graph as a plain number, and where two attributes hold that number (GPT-2's
+``split_size`` and ``embed_dim``) the one the forward read is the one it was written with.
 """
 from __future__ import annotations
 
@@ -47,6 +51,31 @@ class ExampleTracer(fx.Tracer):
         self._values: dict[fx.Node, object] = {}
         self._running = False
         self._thread = threading.get_ident()
+        self.attribute_reads: dict[int, set[str]] = {}  # id(module) -> the int attributes its forward() read
+        self._watched: list[type] = []  # classes whose attribute reads are noted (until the trace ends)
+
+    def trace(self, root, concrete_args=None):
+        self._watch_reads(type(root))
+        try:
+            return super().trace(root, concrete_args)
+        finally:  # every class watched for attribute reads is as it was
+            while self._watched:
+                del self._watched.pop().__getattribute__
+
+    def _watch_reads(self, cls: type) -> None:
+        """Note every public int attribute read on instances of ``cls`` until the trace ends (a ``__getattribute__``
+        of its own, removed in ``trace``). A class with its own attribute lookup is left alone."""
+        if cls in self._watched or "__getattribute__" in cls.__dict__:
+            return
+        looked_up, reads = cls.__getattribute__, self.attribute_reads
+
+        def __getattribute__(instance, name):
+            value = looked_up(instance, name)
+            if type(value) is int and not name.startswith("_"):
+                reads.setdefault(id(instance), set()).add(name)
+            return value
+        cls.__getattribute__ = __getattribute__
+        self._watched.append(cls)
 
     def _passing_through(self) -> bool:
         """Whether a module call or attribute read is not the trace's: while it computes a value on the example,
@@ -64,6 +93,8 @@ class ExampleTracer(fx.Tracer):
         if self._passing_through():  # run the module, record nothing
             return forward(*args, **kwargs)
         qualname = self.path_of_module(m)
+        if not self.is_leaf_module(m, qualname):
+            self._watch_reads(type(m))
         try:
             return super().call_module(m, forward, args, kwargs)
         except Exception:  # anything a forward() raises under tracing: this module is the one to keep whole

@@ -55,7 +55,10 @@ def _trace_graph(model: nn.Module, example: ModelInputs, leaf_types: tuple[type,
         tracer = ExampleTracer(example, set(untraced), leaf_types)
         with attributes_restored(model), _ONE_TRACE_AT_A_TIME:
             try:
-                return fx.GraphModule(model, tracer.trace(model)), untraced, list(tracer.inputs.values())
+                gm = fx.GraphModule(model, tracer.trace(model))
+                reads = tracer.attribute_reads
+                gm.meta[_READS] = {name: reads[id(m)] for name, m in model.named_modules() if id(m) in reads}
+                return gm, untraced, list(tracer.inputs.values())
             except LitError:
                 raise
             except Exception as exc:  # whatever a forward() raises under tracing
@@ -67,8 +70,8 @@ def _trace_graph(model: nn.Module, example: ModelInputs, leaf_types: tuple[type,
 
 
 # What a trace knows beside its graph, kept in the GraphModule's meta (fx's own place for it, which fx
-# passes and copies carry along) and read only through source_model() and untraced_submodules().
-_SOURCE, _UNTRACED, _OUTPUT = "lit.source", "lit.untraced", "lit.example_output"
+# passes and copies carry along) and read only through source_model(), untraced_submodules() and attributes_read().
+_SOURCE, _UNTRACED, _OUTPUT, _READS = "lit.source", "lit.untraced", "lit.example_output", "lit.attribute_reads"
 
 
 def trace(model: nn.Module, example, leaf_types: tuple[type, ...] = ()) -> fx.GraphModule:
@@ -128,6 +131,11 @@ def source_model(gm: fx.GraphModule) -> nn.Module:
     their own classes; in ``gm`` a module read only through its tensors (a BatchNorm applied with
     F.batch_norm) is a plain Module holding them."""
     return gm.meta.get(_SOURCE, gm)
+
+
+def attributes_read(gm: fx.GraphModule, name: str) -> set[str]:
+    """The public int attributes the forward() of module ``name`` read while it was traced (ExampleTracer)."""
+    return set(gm.meta.get(_READS, {}).get(name, ()))
 
 
 def untraced_submodules(gm: fx.GraphModule) -> dict[str, str]:

@@ -10,7 +10,7 @@ from torch import fx
 
 from lit.graph.channels import Channels
 from lit.graph.kinds import PIECES
-from lit.graph.tracing import node_arg, output_shape, source_module
+from lit.graph.tracing import attributes_read, node_arg, output_shape, source_module
 from lit.rules.base import norm_dim, one_tensor_call
 
 if TYPE_CHECKING:
@@ -172,7 +172,9 @@ def _split_channels(b: Builder, node: fx.Node, before: tuple, after: tuple, chan
 def _size_attribute(b: Builder, node: fx.Node, value) -> tuple[str, str] | None:
     """The module whose forward() ``node`` is in, and its one int attribute equal to ``value`` (timm's
     ``self.num_heads``, ``self.attn_dim``): the size a reshape was written with, which the plan then sets to
-    the kept count. None when the value is no such attribute, or several (which one is it?)."""
+    the kept count. Where several are equal to it, the one of them that forward() read while it was traced
+    (GPT-2's ``split_size``, not its ``embed_dim``). None when the value is no such attribute, or several were
+    read (which one is it?)."""
     stack = node.meta.get("nn_module_stack") or {}
     if not stack or type(value) is not int or value < 2:
         return None
@@ -182,6 +184,8 @@ def _size_attribute(b: Builder, node: fx.Node, value) -> tuple[str, str] | None:
     except AttributeError:
         return None
     names = [k for k, v in vars(module).items() if type(v) is int and v == value and not k.startswith("_")]
+    if len(names) > 1:
+        names = [k for k in names if k in attributes_read(b.gm, owner)]
     return (owner, names[0]) if len(names) == 1 else None
 
 
@@ -280,8 +284,10 @@ def stack(b: Builder, node: fx.Node) -> Channels | None:
 def split(b: Builder, node: fx.Node) -> Channels | None:
     """split/chunk/unbind/tensor_split along another dim: every part carries the channels. Along them,
     ``chunk(n)`` / ``tensor_split(x, n)`` into equal parts: each part its own channels, all keeping the
-    same count (the pruned forward() cuts the narrower tensor into n equal parts again); split sizes,
-    unbind and unequal parts are numbers in the user's forward() that must keep fitting: keep."""
+    same count (the pruned forward() cuts the narrower tensor into n equal parts again); ``split(self.size)``
+    into equal parts of a width the module holds in an int attribute its forward() read: the same, the attribute
+    set to the kept count. Other split sizes, unbind and unequal parts are numbers in the user's forward() that
+    must keep fitting: keep."""
     x = node.args[0] if node.args else None
     chans, shape = b.chans.get(x), b.shape(x)
     name = node.target if node.op == "call_method" else node.target.__name__
@@ -294,12 +300,16 @@ def split(b: Builder, node: fx.Node) -> Channels | None:
     if dim == chans.dim:
         widths = [piece.shape[dim] for piece in pieces]
         count = node_arg(node, 1, "chunks" if name == "chunk" else "sections")
-        if name in ("chunk", "tensor_split") and isinstance(count, int) and len(set(widths)) == 1 and len(widths) > 1:
-            # equal parts computed from the width: any width works, if every part keeps the same count
+        equal = len(set(widths)) == 1 and len(widths) > 1
+        counted = name in ("chunk", "tensor_split") and isinstance(count, int)
+        size = node_arg(node, 1, "split_size_or_sections" if node.op == "call_function" else "split_size")
+        stored = _size_attribute(b, node, widths[0]) if equal else None  # the part width the module keeps
+        if equal and (counted or name == "split" and size == widths[0] and stored is not None):
+            # equal parts, computed from the width (chunk) or of a width the module keeps in an attribute it
+            # read (GPT-2's split(self.split_size)): any width works if every part keeps the same count
             parts = [chans.ids[i * widths[0]:(i + 1) * widths[0]] for i in range(len(widths))]
             b.graph.equal.append(parts)
-            stored = _size_attribute(b, node, widths[0])  # the part width the module keeps (C2f's self.c)
-            if stored is not None:
+            if stored is not None:  # C2f's self.c, GPT-2's self.split_size: set to the kept count
                 b.graph.sized_attributes.append((*stored, parts[0]))
             b.parts[node] = [Channels(part, dim) for part in parts]
             return None
