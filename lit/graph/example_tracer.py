@@ -74,7 +74,10 @@ class ExampleTracer(fx.Tracer):
             if type(value) is int and not name.startswith("_"):
                 reads.setdefault(id(instance), set()).add(name)
             return value
-        cls.__getattribute__ = __getattribute__
+        try:
+            cls.__getattribute__ = __getattribute__
+        except TypeError:  # a class that takes no attributes (an extension type): its reads are not noted
+            return
         self._watched.append(cls)
 
     def _passing_through(self) -> bool:
