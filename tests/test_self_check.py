@@ -154,8 +154,9 @@ def test_random_architectures_prune_with_the_proof_passing(seed, length, thresho
     with torch.no_grad():  # independently of the self-check: in float64, on the batch of 2
         reference, got = masked(x.double()), result.model.double()(x.double())
     pairs = zip(reference.values(), got.values()) if isinstance(reference, dict) else [(reference, got)]
+    tolerance = 1e-6 if result.plan.folds else 1e-9  # a folded constant's bias is stored in float32
     for a, b in pairs:
-        assert float((a - b).abs().max()) <= 1e-9 * max(float(a.abs().max()), 1e-12)
+        assert float((a - b).abs().max()) <= tolerance * max(float(a.abs().max()), 1e-12)
 
 
 def test_random_architectures_do_prune():

@@ -19,6 +19,9 @@ from lit.plan.prune_plan import PrunePlan
 
 SELF_CHECK_TOLERANCE = 1e-5  # of the largest output; float32 rounding of a sound prune stays far below
 _DOUBLE_TOLERANCE = 1e-9  # the same comparison in float64, to tell rounding from a wrong graph
+# ... where the plan folds constants into biases: those biases are stored in the model's dtype, so the pruned model
+# carries float32's rounding of them even in float64 (a wrong fold or graph is off by far more)
+_FOLDED_DOUBLE_TOLERANCE = 1e-6
 
 
 @dataclass
@@ -103,7 +106,7 @@ def self_check(model: nn.Module, pruned: nn.Module, the_plan: PrunePlan, inputs:
     if error <= tolerance:
         return SelfCheck(error, True)
     double_error = _in_double(masked, pruned, inputs)
-    if double_error is not None and double_error <= _DOUBLE_TOLERANCE:
+    if double_error is not None and double_error <= (_FOLDED_DOUBLE_TOLERANCE if the_plan.folds else _DOUBLE_TOLERANCE):
         return SelfCheck(error, True)  # float32 rounding amplified by the network, not a wrong graph
     return SelfCheck(error, False, first_divergence(masked, pruned, the_plan, inputs[0], tolerance))
 
