@@ -249,6 +249,22 @@ def test_constant_channels_fold_into_their_readers_biases_whichever_door(tmp_pat
     assert result.max_output_change < 1e-5  # the fold's float rounding, nothing more
 
 
+def test_a_constant_channel_through_a_depthwise_conv_goes_with_its_output():
+    """A depthwise conv's input channel goes with its output channel: nothing is left to fold it into (a
+    depthwise reader of a constant channel was an internal error)."""
+    import lit
+
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1), nn.BatchNorm2d(8), nn.ReLU(),
+                          nn.Conv2d(8, 8, 3, groups=8), nn.Conv2d(8, 4, 1)).eval()
+    with torch.no_grad():
+        model[1].weight[:3], model[1].bias[:3] = 0.0, 0.5
+        model[4].weight[:, :3] = 0  # the depthwise outputs of the constant channels are read by nobody
+    result = lit.prune(model, torch.randn(1, 3, 8, 8), threshold=1e-6, round_to=1)
+    assert result.model[3].in_channels == result.model[3].out_channels == 5 and not result.plan.folds
+    assert result.max_output_change < 1e-6
+
+
 def test_a_bfloat16_file_prunes_in_bfloat16_proved_on_its_float32_twin(tmp_path):
     """issue 36: ONNX Runtime has no bfloat16 CPU kernels, so a bfloat16 file is proved on its float32 twin
     (widening is exact); the pruned file stays bfloat16, and the proof says where it ran and to what tolerance."""

@@ -320,8 +320,8 @@ def _fold_refused(gm: fx.GraphModule, node: fx.Node, name: str) -> str | None:
     a conv or linear layer's own forward, or F.conv*/F.linear given the layer's bias, without zero padding)."""
     module = source_module(gm, name)
     if node.op == "call_module":
-        if type(module) not in (*CONVS, nn.Linear):
-            return f"{name} is a {type(module).__name__}, whose forward LIT does not read"
+        if type(module) not in (*CONVS, nn.Linear):  # a transposed conv's borders read fewer inputs; a subclass's
+            return f"{name} is a {type(module).__name__}: LIT folds constants into a Conv or Linear's bias only"
         padded = type(module) in CONVS and module.padding_mode == "zeros" and any(module._reversed_padding_repeated_twice)
     else:
         if LAYER_FUNCTIONS.get(node.target) is not type(module) or node_arg(node, 2, "bias") is None:

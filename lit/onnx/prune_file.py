@@ -201,21 +201,23 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
         sizes = view.constants[sizes_name].astype(np.int64).copy()
         sizes[1] = shapes[value][1]
         set_constant(out, sizes_name, sizes)
+    stored = {t.name: t.data_type for t in out.graph.initializer}  # each constant's element type, Constants too
+    stored.update({n.output[0]: a.t.data_type for n in out.graph.node if n.op_type == "Constant" and n.output
+                   for a in n.attribute if a.name == "value"})
     for index, module in sorted(gained, key=lambda item: -item[0]):  # last first: the indices before stay valid
-        _give_bias(out, index, module.bias.detach().cpu().numpy())
+        _give_bias(out, index, module.bias.detach().cpu().numpy(), stored)
     del out.graph.value_info[:]  # intermediate shapes changed; ORT infers them again
     return share_equal_copies(remove_unused(out))
 
 
-def _give_bias(proto, index: int, bias: np.ndarray) -> None:
+def _give_bias(proto, index: int, bias: np.ndarray, stored: dict[str, int]) -> None:
     """Node ``index`` (a Conv, Gemm or MatMul that had no bias) adds ``bias`` over its output channels: a Conv's
-    B or a Gemm's C input (divided by its beta), an Add after a MatMul; in the element type of the weight."""
-    from onnx import helper, numpy_helper
+    B or a Gemm's C input (divided by its beta), an Add after a MatMul; in the element type ``stored`` gives its
+    weight (float32 where the weight is computed)."""
+    from onnx import TensorProto, helper, numpy_helper
 
     node = proto.graph.node[index]
-    weight = next(i for i in proto.graph.initializer if i.name == node.input[1]) if any(
-        i.name == node.input[1] for i in proto.graph.initializer) else None
-    dtype = helper.tensor_dtype_to_np_dtype(weight.data_type) if weight is not None else np.float32
+    dtype = helper.tensor_dtype_to_np_dtype(stored.get(node.input[1], TensorProto.FLOAT))
     if node.op_type == "Gemm":
         beta = next((a.f for a in node.attribute if a.name == "beta"), 1.0)
         bias = bias / beta

@@ -153,8 +153,8 @@ class Planner:
         folds, refused = {}, {}
         for name, constant in self.usage.constants.items():
             use = self.graph.layers.get(name)
-            if use is None or use.dim != 1 or len(constant.values) != len(use.inputs):
-                continue
+            if use is None or not use.kind.reads_channels or use.dim != 1 or len(constant.values) != len(use.inputs):
+                continue  # a depthwise conv's input goes with its output: nothing is left to fold into
             kept = set(keep_in[name])
             non_zero = [p for p, v in enumerate(constant.values) if not np.isnan(v) and v != 0]
             if constant.fold_refused and any(p in kept for p in non_zero):
