@@ -3,6 +3,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import streamlit as st
 import torch
 from streamlit.testing.v1 import AppTest
 
@@ -405,6 +406,9 @@ def test_the_prune_preview_is_computed_while_the_user_reads_a_layer(monkeypatch,
         made.append(threading.current_thread().name)
         return original(*args, **kwargs)
 
+    for thread in [t for t in threading.enumerate() if t.name == "lit-prefetch"]:
+        thread.join(120)  # an earlier test's prefetch, for a model of the same bytes: let it end ...
+    st.cache_resource.clear()  # ... and forget what it computed, so that this one is computed here
     monkeypatch.setattr(data, "prune_preview", recording)
     monkeypatch.setattr(cache, "PREFETCH_DELAY_S", 0.0)
     app = start(monkeypatch, graded_ckpt)
