@@ -319,6 +319,24 @@ def test_the_layer_page_prefetches_its_neighbours(monkeypatch, small_ckpt):
     assert sorted(drawn) == sorted([names[0], names[1], names[-1], names[2]])  # only the new neighbour
 
 
+def test_the_prune_preview_says_what_it_did_with_constant_channels(monkeypatch, tmp_path):
+    """The viewer says what `lit prune` says of constant channels: folded into which readers' biases, and which
+    reader kept them and why (issue 36: one answer whichever door)."""
+    from test_onnx_forms import constant_channels_model
+
+    path = tmp_path / "constants.onnx"
+    torch.onnx.export(constant_channels_model(), (torch.randn(1, 3, 8, 8),), str(path), dynamo=False,
+                      input_names=["input"])
+    app = start(monkeypatch, path)
+    app.number_input(key="round_to").set_value(1).run()
+    app.session_state["view"] = "Prune preview"
+    app.run()
+    assert not app.exception and not app.error, app.error
+    captions = [c.value for c in app.caption]
+    assert any(c.startswith("constant channels folded into their readers' biases: 5 input channel(s)") for c in captions)
+    assert any("pads with zeros, so a constant input is not constant at its borders" in c for c in captions)
+
+
 def test_an_onnx_file_gets_the_prune_preview_lit_prune_writes(monkeypatch, tmp_path):
     """Issue 36: the prune preview of an ONNX file is the ONNX prune itself, its pruned file to download."""
     import onnx

@@ -6,6 +6,7 @@ import streamlit as st
 
 from lit import units
 from lit.errors import LitBug, LitError
+from lit.presentation import constant_lines
 from lit_app import cache, costs, data, figures
 from lit_app.views import Page, table
 
@@ -44,6 +45,8 @@ def render(page: Page) -> None:
     names = "the file's layer names" if onnx_file else "the slim architecture"
     st.image(profile_png, caption=f"width profile: each channel group before and after ({names})")
     table(preview.groups)
+    for line in constant_lines(preview.plan) if preview.plan is not None else ():  # what `lit prune` says of them
+        st.caption(line)
     if not onnx_file:
         costs.prune_section(opened, preview)
     stem, suffix = opened.loaded.path.stem, ".onnx" if onnx_file else ".pt"
