@@ -276,6 +276,10 @@ def test_a_bfloat16_file_prunes_in_bfloat16_proved_on_its_float32_twin(tmp_path)
     assert "float32 twin" in done.result.proved_in and "1e-02" in done.result.proved_in
     assert 0 < done.weights_after < done.weights_before
     assert done.result.self_check_error <= 1e-2 and len(done.result.plan.folds) == 2
+    from lit.cost.ort_profile import measure_file_time
+
+    with pytest.raises(LitError, match="cannot be timed here"):  # the file as given: ORT cannot run it, one line
+        measure_file_time(onnx.load(str(path)))
 
 
 def test_a_plan_with_folds_reshapes_a_fresh_model_so_the_pruned_weights_load():

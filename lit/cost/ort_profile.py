@@ -132,7 +132,6 @@ def measure_file_time(proto, input_shape: tuple[int, ...] | None = None, threads
     file's layer name for it (``lit inspect``'s), at ``input_shape`` (the file's own, a dynamic batch as 1)."""
     from lit.onnx.access import OnnxGraph
     from lit.onnx.prune_file import onnx_input_shape, proof_inputs
-    from lit.onnx.runtime import run_values
 
     graph = OnnxGraph(proto)
     shape = onnx_input_shape(proto, input_shape)
@@ -143,11 +142,12 @@ def measure_file_time(proto, input_shape: tuple[int, ...] | None = None, threads
         path.write_bytes(proto.SerializeToString())
         feed = {graph.input().name: proof_inputs(proto, shape)[0]}
         try:
-            run_values(proto, [feed[graph.input().name]], [proto.graph.output[0].name])
-        except Exception as exc:  # onnxruntime's untyped errors: the file as given is what would be timed
+            return _measured(path, feed, owners, threads, runs, warmup)
+        except Exception as exc:  # onnxruntime's own errors (InvalidGraph, Fail...) are the file's, as given
+            if not type(exc).__module__.startswith("onnxruntime"):
+                raise
             raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)}, so it cannot be timed "
                            f"here ({first_line(exc)})") from exc
-        return _measured(path, feed, owners, threads, runs, warmup)
 
 
 def _measured(path: Path, feed: dict, owners: dict[str, str], threads: int | None, runs: int,

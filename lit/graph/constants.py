@@ -154,9 +154,10 @@ def _per_channel(node: fx.Node, module: nn.Module | None, found: dict, width: in
     (an argument computed in the graph, a size say), an op with f(0) = 0 still keeps its input's zero channels,
     and where they are its only constants, nothing is run."""
     x = node.args[0] if node.args else None
-    zeros = np.where(_input_values(found, x, width) == 0, 0.0, NOT_CONSTANT) if isinstance(x, fx.Node) else None
+    inputs = _input_values(found, x, width) if isinstance(x, fx.Node) else None
+    zeros = None if inputs is None else np.where(inputs == 0, 0.0, NOT_CONSTANT)
     others = [a for a in (*node.args[1:], *node.kwargs.values()) if isinstance(a, fx.Node)]
-    if zero_at_zero and zeros is not None and not others and np.isnan(_input_values(found, x, width)[np.isnan(zeros)]).all():
+    if zero_at_zero and inputs is not None and not others and np.isnan(inputs[inputs != 0]).all():
         return zeros  # zeros only (a dead channel): nothing to run
     values = _evaluated(node, module, found, width)
     return zeros if values is None and zero_at_zero else values

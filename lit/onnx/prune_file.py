@@ -204,16 +204,17 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
     stored = {t.name: t.data_type for t in out.graph.initializer}  # each constant's element type, Constants too
     stored.update({n.output[0]: a.t.data_type for n in out.graph.node if n.op_type == "Constant" and n.output
                    for a in n.attribute if a.name == "value"})
+    taken = {v for n in out.graph.node for v in (*n.input, *n.output)} | set(stored)  # names in use, once
     for index, module in sorted(gained, key=lambda item: -item[0]):  # last first: the indices before stay valid
-        _give_bias(out, index, module.bias.detach().cpu().numpy(), stored)
+        _give_bias(out, index, module.bias.detach().cpu().numpy(), stored, taken)
     del out.graph.value_info[:]  # intermediate shapes changed; ORT infers them again
     return share_equal_copies(remove_unused(out))
 
 
-def _give_bias(proto, index: int, bias: np.ndarray, stored: dict[str, int]) -> None:
+def _give_bias(proto, index: int, bias: np.ndarray, stored: dict[str, int], taken: set[str]) -> None:
     """Node ``index`` (a Conv, Gemm or MatMul that had no bias) adds ``bias`` over its output channels: a Conv's
     B or a Gemm's C input (divided by its beta), an Add after a MatMul; in the element type ``stored`` gives its
-    weight (float32 where the weight is computed)."""
+    weight (float32 where the weight is computed), under names not in ``taken`` (which gains them)."""
     from onnx import TensorProto, helper, numpy_helper
 
     node = proto.graph.node[index]
@@ -221,15 +222,16 @@ def _give_bias(proto, index: int, bias: np.ndarray, stored: dict[str, int]) -> N
     if node.op_type == "Gemm":
         beta = next((a.f for a in node.attribute if a.name == "beta"), 1.0)
         bias = bias / beta
-    taken = {v for n in proto.graph.node for v in (*n.input, *n.output)} | {i.name for i in proto.graph.initializer}
     name = next(f"{node.input[1]}.lit_bias{k or ''}" for k in range(len(taken) + 1)
                 if f"{node.input[1]}.lit_bias{k or ''}" not in taken)
+    taken.add(name)
     proto.graph.initializer.append(numpy_helper.from_array(bias.astype(dtype), name))
     if node.op_type in ("Conv", "Gemm"):
         del node.input[2:]
         node.input.append(name)
         return
     product = f"{node.output[0]}.lit_unbiased"
+    taken.add(product)
     add = helper.make_node("Add", [product, name], [node.output[0]], name=f"{node.name or node.output[0]}.lit_bias")
     node.output[0] = product
     proto.graph.node.insert(index + 1, add)

@@ -35,22 +35,23 @@ class ClassCosts:
             cost = layer_params(gm)
             self.total = float(count_params(source_model(gm)))
         self.layer_cost = {name: float(cost[name]) for name in graph.layers if cost.get(name)}
-        self.saving = self._savings(graph)
+        roots = self.planner.roots  # each layer's class roots, found once (Planner.roots)
+        self.saving = self._savings(graph, roots.layers)
         # per costed layer: its kind, and the class positions of its inputs and outputs (numpy, for share_left)
-        roots = self.planner.roots
-        index = {root: k for k, root in enumerate(sorted({r for ins, outs in roots.layers.values() for r in (*ins, *outs)}))}
-        self._index = index
-        self._layers = [(cost, graph.layers[name].kind, np.array([index[r] for r in roots.layers[name][0]], dtype=np.int64),
-                         np.array([index[r] for r in roots.layers[name][1]], dtype=np.int64))
+        self._index = {root: k for k, root in enumerate(sorted({r for ins, outs in roots.layers.values()
+                                                                 for r in (*ins, *outs)}))}
+        self._layers = [(cost, graph.layers[name].kind, *(np.array([self._index[r] for r in side], dtype=np.int64)
+                                                           for side in roots.layers[name]))
                         for name, cost in self.layer_cost.items()]
 
-    def _savings(self, graph: ChannelGraph) -> torch.Tensor:
-        """Per class (in ``roots`` order), the cost it alone takes out of every layer that holds it."""
+    def _savings(self, graph: ChannelGraph, layer_roots: dict[str, tuple[list[int], list[int]]]) -> torch.Tensor:
+        """Per class (in ``self.roots`` order), the cost it alone takes out of every layer that holds it
+        (``layer_roots``: per layer, the class roots of its inputs and outputs)."""
         position = {root: k for k, root in enumerate(self.roots)}
         saving = torch.zeros(len(self.roots), dtype=torch.float64)
         for name, cost in self.layer_cost.items():
             use = graph.layers[name]
-            ins, outs = Counter(graph.find(i) for i in use.inputs), Counter(graph.find(i) for i in use.outputs)
+            ins, outs = (Counter(side) for side in layer_roots[name])
             for root in set(ins) | set(outs):
                 if root in position:
                     kept_in = 1 - ins[root] / max(1, len(use.inputs))

@@ -135,8 +135,11 @@ class ClassParts:
                     work.append((part, column, (column == 0).nonzero().flatten() if only_zeros else None))
             self._scaling, self._calls = (factors.clone(), work), 0
         self._calls += 1
-        for part, column, zeros in self._scaling[1]:  # zeros alone (the recovery's case): those entries only
-            part.scale(column) if zeros is None else part.zero(zeros)
+        for part, column, zeros in self._scaling[1]:
+            if zeros is None:
+                part.scale(column)
+            else:  # zeros alone (the recovery's case): those entries only
+                part.zero(zeros)
         if self._calls == 1 or self._calls % FLUSH_EVERY == 0:
             for param in {id(part.param): part.param for part, _, _ in self._scaling[1]}.values():  # once each
                 flush_tiny(param)
