@@ -43,6 +43,14 @@ CASES = {
                                             S=np.array([2, 2], dtype=np.int64)), ChannelPieces),
     "Slice of channels": (lambda: one_op("Y = Slice(X, S, E, A)", "float[1,2,6,6] Y", S=np.array([1]), E=np.array([3]),
                                          A=np.array([1])), ChannelPieces),
+    "InstanceNormalization": (lambda: one_op("Y = InstanceNormalization(X, S, B)", "float[1,4,6,6] Y", S=weights(4),
+                                             B=weights(4)), nn.InstanceNorm2d),
+    "GroupNorm as the exporters write it": (lambda: one_op(
+        "R = Reshape(X, G)\nN = InstanceNormalization(R, S, B)\nP = Shape(X)\nU = Reshape(N, P)\nM = Mul(U, W)\n"
+        "Y = Add(M, C)", "float[1,4,6,6] Y", G=np.array([0, 2, -1]), S=np.ones(2, np.float32),
+        B=np.zeros(2, np.float32), W=weights(4, 1, 1), C=weights(4, 1, 1)), nn.GroupNorm),
+    "DepthToSpace (CRD)": (lambda: one_op("Y = DepthToSpace <blocksize = 2, mode = \"CRD\"> (X)", "float[1,1,12,12] Y"),
+                           None),
     "Relu": (lambda: one_op("Y = Relu(X)", "float[1,4,6,6] Y"), OnnxPointwise),
     "MaxPool": (lambda: one_op("Y = MaxPool <kernel_shape = [2, 2], strides = [2, 2]> (X)", "float[1,4,3,3] Y"),
                 OnnxSpatial),
@@ -56,7 +64,10 @@ def test_an_onnx_op_is_imported_as_what_the_plan_needs_and_computes_the_same(nam
     proto = build()
     imported = import_onnx(proto, X.shape)
     kinds = [type(m) for m in imported.module.modules()]
-    assert expected in kinds, kinds
+    if expected is None:  # a torch function with a rule of its own (torch.pixel_shuffle)
+        assert [n.target for n in imported.module.graph.nodes if n.op == "call_function"] == [torch.pixel_shuffle]
+    else:
+        assert expected in kinds, kinds
     with torch.no_grad():
         mine = imported.module(torch.from_numpy(X))
     mine = mine[0] if isinstance(mine, (tuple, list)) else mine

@@ -43,6 +43,7 @@ class Source:
 
     node: int  # index of the ONNX node
     tensors: dict[str, tuple[str, tuple[int, ...]]] = field(default_factory=dict)
+    taken_in: tuple[int, ...] = ()  # the other nodes the layer stands for (a GroupNorm's reshapes and norm)
 
 
 @dataclass
@@ -105,10 +106,12 @@ class _Importer:
             parent = parent._modules[part]
         parent.add_module(last, module)
 
-    def add_layer(self, index: int, node, module: nn.Module, tensors: dict, inputs: list[str]):
+    def add_layer(self, index: int, node, module: nn.Module, tensors: dict, inputs: list[str],
+                  taken_in: tuple[int, ...] = ()):
         name = self.name_for(index, node, self.onnx.layer_name(node, index))
         self._add(name, module)
-        self.sources[name] = Source(index, {role: (v, tuple(self.constants[v].shape)) for role, v in tensors.items()})
+        self.sources[name] = Source(index, {role: (v, tuple(self.constants[v].shape)) for role, v in tensors.items()},
+                                    taken_in)
         return self.graph.call_module(name, tuple(self.values[i] for i in inputs))
 
     def opaque(self, index: int, node, kind: type[OnnxOp] = OnnxOp, follows: str | None = None):
@@ -192,8 +195,9 @@ class _Importer:
         return all(int(a) % rank >= 2 for a in np.asarray(axes).reshape(-1))
 
     def flattens_to_rows(self, value: str, shape_name: str, allowzero: int) -> bool:
-        """Whether Reshape(value, shape) is flatten(value, 1) at every batch size: shape (0, -1), (-1, F) or
-        (0, F) with F the size of one sample (the written file gets F anew after the prune)."""
+        """Whether Reshape(value, shape) is flatten(value, 1): at every batch size for shape (0, -1), (-1, F) or
+        (0, F) with F the size of one sample, at the one batch size the file runs for (N, F) with N the batch
+        literal (the dynamo exporter's); the written file gets F anew after the prune."""
         target, shape = self.constants.get(shape_name), self.shapes.get(value)
         if target is None or target.shape != (2,) or self.uses.get(shape_name) != 1 or not shape or len(shape) < 2:
             return False
@@ -201,7 +205,8 @@ class _Importer:
             return False
         first, second = (int(v) for v in target)
         per_sample = math.prod(shape[1:])
-        return (first == 0 and not allowzero and second in (-1, per_sample)) or (first == -1 and second == per_sample)
+        return ((first == 0 and not allowzero and second in (-1, per_sample)) or (first == -1 and second == per_sample)
+                or (first == shape[0] and first > 0 and second in (-1, per_sample)))
 
     def shape_op(self, node, variable: list[str]):
         """Flatten, Reshape to (N, -1), GlobalAveragePool, ReduceMean: torch ops with LIT rules."""
@@ -412,7 +417,89 @@ def _prelu(imp: _Importer, index, node, attrs):
     return imp.add_layer(index, node, layer.eval(), {"weight": node.input[1]}, [node.input[0]])
 
 
-LAYERS = {"Conv": _conv, "ConvTranspose": lambda *a: _conv(*a, transposed=True), "Gemm": _linear,
+INSTANCE_NORMS = {3: nn.InstanceNorm1d, 4: nn.InstanceNorm2d, 5: nn.InstanceNorm3d}
+
+
+def _instance_norm(imp: _Importer, index, node, attrs):
+    """InstanceNormalization with its own scale and B: torch's InstanceNorm (affine), sliced per channel."""
+    rank = imp.ranks.get(node.input[0])
+    scale, bias = (imp.weight(n) if n else None for n in [*node.input[1:3], "", ""][:2])
+    if scale is None or bias is None or scale.ndim != 1 or bias.shape != scale.shape or rank not in INSTANCE_NORMS:
+        return None
+    layer = INSTANCE_NORMS[rank](scale.shape[0], eps=attrs.get("epsilon", 1e-5), affine=True)
+    with torch.no_grad():
+        layer.weight.copy_(torch.from_numpy(scale.copy()))
+        layer.bias.copy_(torch.from_numpy(bias.copy()))
+    return imp.add_layer(index, node, layer.eval(), {"weight": node.input[1], "bias": node.input[2]}, [node.input[0]])
+
+
+def _depth_to_space(imp: _Importer, index, node, attrs):
+    """DepthToSpace in CRD order is torch's pixel_shuffle (DCR interleaves the channels otherwise: kept whole)."""
+    if attrs.get("mode", b"DCR") != b"CRD" or imp.ranks.get(node.input[0]) != 4:
+        return None
+    return imp.graph.call_function(torch.pixel_shuffle, (imp.values[node.input[0]], attrs["blocksize"]))
+
+
+def _only_reader(imp: _Importer, value: str, op_type: str):
+    """(index, node) of the one node that reads ``value`` when it is an ``op_type`` and nothing else reads it."""
+    readers = imp.onnx.readers.get(value, [])
+    if len(readers) != 1 or imp.uses.get(value) != 1 or value in imp.outputs:
+        return None
+    found = imp.proto.graph.node[readers[0]]
+    return (readers[0], found) if found.op_type == op_type else None
+
+
+def _group_norm(imp: _Importer, index, node, attrs):
+    """The exporters' GroupNorm: Reshape(x, (N, G, -1)) -> InstanceNormalization(scale 1, B 0) -> Reshape back to
+    x's shape -> Mul by the per-channel weight -> Add the per-channel bias, taken in as one nn.GroupNorm (whole
+    groups go; the written file gets G, the norm's G-long scale and B and a literal shape anew)."""
+    x, shape = node.input[0], imp.shapes.get(node.input[0])
+    target = imp.constants.get(node.input[1]) if len(node.input) > 1 else None
+    if x in imp.constants or target is None or shape is None or len(shape) < 3 or not isinstance(shape[1], int):
+        return None
+    target = [int(v) for v in np.asarray(target).reshape(-1)]
+    if len(target) != 3 or target[0] not in (0, shape[0]) or target[2] != -1 or target[1] < 1 \
+            or shape[1] % target[1] or attrs.get("allowzero", 0) and target[0] == 0:
+        return None
+    groups = target[1]
+    chain, value = [], node.output[0]
+    for op_type in ("InstanceNormalization", "Reshape", "Mul", "Add"):
+        found = _only_reader(imp, value, op_type)
+        if found is None:
+            return None
+        chain.append(found)
+        value = found[1].output[0]
+    (norm_index, norm), (back_index, back), (mul_index, mul), (add_index, add) = chain
+    ones, zeros = (imp.constants.get(n) for n in [*norm.input[1:3], "", ""][:2])
+    if ones is None or zeros is None or ones.shape != (groups,) or not (ones == 1).all() or (zeros != 0).any():
+        return None
+    back_to = imp.constants.get(back.input[1])
+    producer = imp.onnx.producer.get(back.input[1])
+    if not ((producer is not None and producer.op_type == "Shape" and list(producer.input) == [x]
+             and len(attributes(producer)) == 0)
+            or (back_to is not None and [int(v) for v in back_to] == list(shape))):
+        return None
+    rank = len(shape)
+    weight_name, bias_name = (next((n for n in op.input if n != prev), None)
+                              for op, prev in ((mul, back.output[0]), (add, mul.output[0])))
+    weight, bias = (_per_channel_value(imp, n, rank) if n else None for n in (weight_name, bias_name))
+    if weight is None or bias is None or weight.shape[0] != shape[1] or bias.shape[0] != shape[1]:
+        return None
+    layer = nn.GroupNorm(groups, shape[1], eps=attributes(norm).get("epsilon", 1e-5))
+    with torch.no_grad():
+        layer.weight.copy_(torch.from_numpy(weight.reshape(-1).copy()))
+        layer.bias.copy_(torch.from_numpy(bias.reshape(-1).copy()))
+    imp.consumed.update((norm_index, back_index, mul_index, add_index))
+    if producer is not None and producer.op_type == "Shape" and imp.uses.get(back.input[1]) == 1:
+        imp.consumed.add(list(imp.proto.graph.node).index(producer))  # read by the reshape back alone
+    made = imp.add_layer(index, node, layer.eval(), {"weight": weight_name, "bias": bias_name}, [x],
+                         taken_in=(norm_index, back_index))
+    imp.values[add.output[0]] = made
+    return made
+
+
+LAYERS = {"InstanceNormalization": _instance_norm, "DepthToSpace": _depth_to_space, "Reshape": _group_norm,
+          "Conv": _conv, "ConvTranspose": lambda *a: _conv(*a, transposed=True), "Gemm": _linear,
           "MatMul": _linear, "BatchNormalization": _batchnorm, "PRelu": _prelu, "Split": _split, "Slice": _slice,
           **{op: _channel_constant for op in CHANNEL_CONSTANT}}
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from torch import nn
 
 from lit.apply.pruning import PruneResult, counted, plan_for
 from lit.apply.self_check import SELF_CHECK_TOLERANCE, masked_original
@@ -24,7 +25,7 @@ from lit.graph.channel_graph import trace_for_channels
 from lit.graph.tracing import example_output, require_shape
 from lit.modes import evaluating
 from lit.onnx.access import OnnxGraph
-from lit.onnx.importer import ImportedOnnx, import_onnx, with_outputs
+from lit.onnx.importer import ImportedOnnx, Source, import_onnx, with_outputs
 from lit.onnx.normal_form import normalize
 from lit.onnx.ops import ChannelPieces, onnx_rules
 from lit.onnx.rewrites import remove_unused
@@ -138,18 +139,40 @@ def _set_attribute(node, name: str, value) -> None:
         node.attribute.append(helper.make_attribute(name, value))
 
 
+def _fresh_constant(proto, node, role: str, values, like: np.ndarray | None) -> str:
+    """A new initializer for one input of ``node`` (the old one may be shared with other nodes), in the element
+    type of the constant ``like`` it replaces (int64 where there is none)."""
+    from onnx import numpy_helper
+
+    name = f"{node.output[0]}.lit_{role}"
+    dtype = like.dtype if like is not None else np.int64
+    proto.graph.initializer.append(numpy_helper.from_array(np.asarray(values, dtype=dtype), name))
+    return name
+
+
+def _write_group_norm(proto, source: Source, module: nn.GroupNorm, view: OnnxGraph) -> None:
+    """The exporters' GroupNorm after whole groups went: the reshape to (N, G, -1) and the norm's G-long scale and
+    B take the kept group count, a literal shape back to the input's its kept channel count."""
+    reshape, norm, back = (proto.graph.node[k] for k in (source.node, *source.taken_in))
+    target = view.constants[reshape.input[1]].copy()
+    target[1] = module.num_groups
+    reshape.input[1] = _fresh_constant(proto, reshape, "shape", target, target)
+    for k, (role, fill) in enumerate((("scale", 1), ("B", 0)), start=1):
+        like = view.constants[norm.input[k]]
+        norm.input[k] = _fresh_constant(proto, norm, role, np.full(module.num_groups, fill), like)
+    if back.input[1] in view.constants:
+        shape = view.constants[back.input[1]].copy()
+        shape[1] = module.num_channels
+        back.input[1] = _fresh_constant(proto, back, "shape", shape, shape)
+
+
 def _write_pieces(proto, node, module: ChannelPieces, source: OnnxGraph) -> None:
     """A Split's sizes or a Slice's bounds, from the module's pieces after the prune (new initializers:
     the old ones may be shared with other nodes; each keeps the integer type of the one it replaces)."""
-    from onnx import numpy_helper
-
     opset = source.opset
 
     def fresh(role: str, values: list[int], like: str | None) -> str:
-        name = f"{node.output[0]}.lit_{role}"
-        dtype = source.constants[like].dtype if like else np.int64
-        proto.graph.initializer.append(numpy_helper.from_array(np.array(values, dtype=dtype), name))
-        return name
+        return _fresh_constant(proto, node, role, values, source.constants[like] if like else None)
 
     if node.op_type == "Split":
         sizes = [stop - start for start, stop in module.pieces]
@@ -184,6 +207,8 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
         module = model.get_submodule(name)
         if isinstance(module, ChannelPieces):
             _write_pieces(out, out.graph.node[source.node], module, view)
+        if isinstance(module, nn.GroupNorm):
+            _write_group_norm(out, source, module, view)
         for role, (value, shape) in source.tensors.items():
             set_constant(out, value, _onnx_layout(module, role, shape))
         if getattr(module, "bias", None) is not None and "bias" not in source.tensors:

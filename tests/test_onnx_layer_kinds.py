@@ -1,0 +1,91 @@
+"""Issue 39 through the ONNX door: the layer kinds LIT prunes in torch (GroupNorm in whole groups, InstanceNorm,
+pixel_shuffle, a Linear after a flatten) prune the same from either exporter's file and from its onnxslim and ONNX
+Runtime rewrites, proved in ONNX Runtime on the files themselves."""
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from torch import nn
+
+import lit
+from lit.onnx.prune_file import prune_onnx
+from lit.onnx.runtime import run_values
+
+from layer_kind_models import LeNet
+
+
+class NormNet(nn.Module):
+    def __init__(self, norm: nn.Module):
+        super().__init__()
+        self.a, self.norm, self.b = nn.Conv2d(3, 16, 3, padding=1), norm, nn.Conv2d(16, 8, 1)
+
+    def forward(self, x):
+        return self.b(torch.relu(self.norm(self.a(x))))
+
+
+class ShuffleNet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.a, self.b = nn.Conv2d(3, 16, 1), nn.Conv2d(4, 2, 1)
+
+    def forward(self, x):
+        return self.b(torch.pixel_shuffle(self.a(x), 2))
+
+
+def _case(kind: str):
+    """(model, example, a layer whose output width the prune changes) with unread channels planted."""
+    torch.manual_seed(0)
+    if kind == "lenet":
+        model = LeNet().eval()
+        with torch.no_grad():
+            model.f1.weight[:, :16 * 3] = 0  # the 4x4 columns of c2's channels 0, 1, 2
+        return model, torch.randn(1, 1, 28, 28), "c2"
+    if kind == "pixel_shuffle":
+        model = ShuffleNet().eval()
+        with torch.no_grad():
+            model.b.weight[:, 1] = 0  # shuffled channel 1: conv channels 4..7
+        return model, torch.randn(1, 3, 6, 6), "a"
+    norm = nn.GroupNorm(4, 16) if kind == "group_norm" else nn.InstanceNorm2d(16, affine=True)
+    model = NormNet(norm).eval()
+    with torch.no_grad():
+        model.norm.weight.uniform_(0.5, 1.5)
+        model.norm.bias.uniform_(-0.5, 0.5)
+        model.b.weight[:, 4:8] = 0  # group 1 unread
+        model.b.weight[:, 9] = 0  # one channel of group 2 (InstanceNorm: it goes too)
+    return model, torch.randn(1, 3, 8, 8), "a"
+
+
+def _forms(plain, path):
+    import onnxruntime
+    import onnxslim
+
+    def ort(level):
+        options = onnxruntime.SessionOptions()
+        options.graph_optimization_level = level
+        options.optimized_model_filepath = str(path)
+        onnxruntime.InferenceSession(plain.SerializeToString(), options, providers=["CPUExecutionProvider"])
+        return onnx.load(str(path))
+
+    return {"plain": plain, "onnxslim": onnxslim.slim(plain),
+            "ort-extended": ort(onnxruntime.GraphOptimizationLevel.ORT_ENABLE_EXTENDED)}
+
+
+@pytest.mark.parametrize("kind", ["group_norm", "instance_norm", "pixel_shuffle", "lenet"])
+@pytest.mark.parametrize("dynamo", [False, True])
+def test_a_layer_kind_prunes_from_every_onnx_form_as_from_torch(tmp_path, kind, dynamo):
+    pytest.importorskip("onnxslim")
+    model, x, layer = _case(kind)
+    from_torch = lit.prune(model, x, threshold=1e-6)
+    assert getattr(from_torch.model, layer).out_channels < getattr(model, layer).out_channels
+    kept = sorted(m.weight.shape[0] for m in from_torch.model.modules() if isinstance(m, nn.Conv2d))
+    path = tmp_path / "model.onnx"
+    torch.onnx.export(model, (x,), str(path), dynamo=dynamo, opset_version=18 if dynamo else 17)
+    sample = np.random.default_rng(1).standard_normal(tuple(x.shape)).astype(np.float32)
+    for name, form in _forms(onnx.load(str(path)), tmp_path / "optimized.onnx").items():
+        result = prune_onnx(form, None, threshold=1e-6)
+        widths = sorted(t.dims[0] for t in result.proto.graph.initializer if len(t.dims) == 4)
+        assert widths == kept, (name, widths)  # every conv keeps as many filters as torch's prune keeps
+        before, after = (run_values(p, [sample], [p.graph.output[0].name])[0][0] for p in (form, result.proto))
+        assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max()), name
