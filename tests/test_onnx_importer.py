@@ -1,6 +1,8 @@
 """Each ONNX op handler of the importer on its own (issue 28): a one-op graph written as text with
 ``onnx.parser``, imported into torch.fx, checked for what the op became (a torch layer the plan slices,
 channel pieces, an op ONNX Runtime computes) and for computing what ONNX Runtime computes."""
+import operator
+
 import numpy as np
 import onnx.parser
 import pytest
@@ -50,7 +52,16 @@ CASES = {
         "Y = Add(M, C)", "float[1,4,6,6] Y", G=np.array([0, 2, -1]), S=np.ones(2, np.float32),
         B=np.zeros(2, np.float32), W=weights(4, 1, 1), C=weights(4, 1, 1)), nn.GroupNorm),
     "DepthToSpace (CRD)": (lambda: one_op("Y = DepthToSpace <blocksize = 2, mode = \"CRD\"> (X)", "float[1,1,12,12] Y"),
-                           None),
+                           torch.pixel_shuffle),
+    "Reshape to heads": (lambda: one_op("Y = Reshape(X, S)", "float[1,2,2,36] Y", S=np.array([1, 2, 2, 36])),
+                         torch.reshape),
+    "MatMul of two tensors": (lambda: one_op("T = Transpose <perm = [0, 1, 3, 2]> (X)\nY = MatMul(X, T)",
+                                             "float[1,4,6,6] Y"), torch.matmul),
+    "Softmax": (lambda: one_op("Y = Softmax <axis = -1> (X)", "float[1,4,6,6] Y"), torch.softmax),
+    "Gather of one index": (lambda: one_op("Y = Gather <axis = 2> (X, I)", "float[1,4,6] Y", I=np.array(0)),
+                            operator.getitem),
+    "Split off the channels": (lambda: one_op("A, B = Split <axis = 2> (X, S)\nY = Sub(A, B)", "float[1,4,3,6] Y",
+                                              S=np.array([3, 3])), torch.split),
     "Relu": (lambda: one_op("Y = Relu(X)", "float[1,4,6,6] Y"), OnnxPointwise),
     "MaxPool": (lambda: one_op("Y = MaxPool <kernel_shape = [2, 2], strides = [2, 2]> (X)", "float[1,4,3,3] Y"),
                 OnnxSpatial),
@@ -64,8 +75,8 @@ def test_an_onnx_op_is_imported_as_what_the_plan_needs_and_computes_the_same(nam
     proto = build()
     imported = import_onnx(proto, X.shape)
     kinds = [type(m) for m in imported.module.modules()]
-    if expected is None:  # a torch function with a rule of its own (torch.pixel_shuffle)
-        assert [n.target for n in imported.module.graph.nodes if n.op == "call_function"] == [torch.pixel_shuffle]
+    if not isinstance(expected, type):  # a torch function with a rule of its own
+        assert expected in [n.target for n in imported.module.graph.nodes if n.op == "call_function"]
     else:
         assert expected in kinds, kinds
     with torch.no_grad():

@@ -89,3 +89,36 @@ def test_a_layer_kind_prunes_from_every_onnx_form_as_from_torch(tmp_path, kind, 
         assert widths == kept, (name, widths)  # every conv keeps as many filters as torch's prune keeps
         before, after = (run_values(p, [sample], [p.graph.output[0].name])[0][0] for p in (form, result.proto))
         assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max()), name
+
+
+def _matrix_shapes(proto) -> list[tuple[int, ...]]:
+    """The file's constant matrices (q, k, v and the output projection), each shape sorted: a MatMul's (in, out)
+    and a Gemm's (out, in) read alike."""
+    return sorted(tuple(sorted(t.dims)) for t in proto.graph.initializer if len(t.dims) == 2)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+@pytest.mark.parametrize("dynamo", [False, True])
+def test_attention_heads_go_whole_from_the_onnx_file(tmp_path, fused, dynamo):
+    """Heads split by a Reshape with literal sizes, attention's MatMuls and Softmax: a head whose output-projection
+    columns are zero goes with its q, k and v rows, the Reshapes' literals written anew (ONNX Runtime's FusedMatMul
+    too). The dynamo exporter's SDPA folds the heads into the batch dim (Reshape (-1, N, D)) for k: kept whole
+    there, never wrong."""
+    from layer_kind_models import HeadsAttention
+
+    torch.manual_seed(0)
+    model = HeadsAttention(fused=fused).eval()
+    with torch.no_grad():
+        model.o.weight[:, 8:16] = 0  # head 1 of 4 contributes nothing
+        model.o.weight[:, 20] = 0  # one column of head 2: a part of a head never goes
+    x = torch.randn(2, 5, 32)
+    path = tmp_path / "attention.onnx"
+    torch.onnx.export(model, (x,), str(path), dynamo=dynamo, opset_version=18 if dynamo else 17)
+    sample = np.random.default_rng(1).standard_normal(tuple(x.shape)).astype(np.float32)
+    for name, form in _forms(onnx.load(str(path)), tmp_path / "optimized.onnx").items():
+        result = prune_onnx(form, None, threshold=1e-6)
+        before, after = (run_values(p, [sample], [p.graph.output[0].name])[0][0] for p in (form, result.proto))
+        assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max()), name
+        folded = dynamo and fused and name != "ort-extended"  # ORT's rewrite takes the batch fold out again
+        expected = [(32, 32)] * 4 if folded else [(24, 32)] * 4  # q, k, v rows and o columns of head 1
+        assert _matrix_shapes(result.proto) == expected, (name, _matrix_shapes(result.proto))

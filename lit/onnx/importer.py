@@ -54,6 +54,7 @@ class ImportedOnnx:
     values: dict[str, str] = field(default_factory=dict)  # ONNX value name -> fx node name
     flattens: dict[str, str] = field(default_factory=dict)  # Reshape shape constant -> the value it flattens
     resized: dict[str, str] = field(default_factory=dict)  # Resize sizes constant -> the value it resizes
+    reshapes: dict[int, str] = field(default_factory=dict)  # Reshape node -> its output (its shape written anew)
 
 
 class _Importer:
@@ -62,6 +63,7 @@ class _Importer:
         self.ranks = {name: len(shape) for name, shape in shapes.items()}
         self.flattens: dict[str, str] = {}  # Reshape-to-(N, -1) shape constant -> the value it reshapes
         self.resized: dict[str, str] = {}  # Resize output-sizes constant -> the value it resizes
+        self.reshapes: dict[int, str] = {}  # Reshape node -> its output value, whose pruned shape the file gets
         self.outputs = outputs or self.onnx.outputs
         self.constants, self.uses, self.opset = self.onnx.constants, self.onnx.uses, self.onnx.opset
         self.graph, self.root, self.values = fx.Graph(), nn.Module(), {}
@@ -114,6 +116,12 @@ class _Importer:
                                     taken_in)
         return self.graph.call_module(name, tuple(self.values[i] for i in inputs))
 
+    def constant(self, name: str):
+        """A constant of the file as a tensor the imported graph holds (a buffer; LIT's rules keep its channels)."""
+        attribute = f"constant_{len(self.root._buffers)}"
+        self.root.register_buffer(attribute, torch.from_numpy(self.constants[name].copy()))
+        return self.graph.get_attr(attribute)
+
     def opaque(self, index: int, node, kind: type[OnnxOp] = OnnxOp, follows: str | None = None):
         name = self.name_for(index, node)
         needed = [*node.input, *outer_scope(node)]
@@ -130,9 +138,11 @@ class _Importer:
                 continue
             # an op outside the ONNX standard (ONNX Runtime's com.microsoft ops): computed by ONNX Runtime, its
             # channels kept; one ORT has no kernel for fails the import check, and the file is refused
-            result = self.convert(index, node) if node.domain in STANDARD_DOMAINS else self.opaque(index, node)
+            result = (self.convert(index, node) if node.domain in STANDARD_DOMAINS
+                      else self.fused_matmul(node) or self.opaque(index, node))
             module = self._module_of(result)
-            pieces = isinstance(module, ChannelPieces) and not module.single
+            pieces = (isinstance(module, ChannelPieces) and not module.single) or (
+                result.op == "call_function" and result.target is torch.split)
             if sum(1 for n in node.output if n) == 1 and node.output[0] and not pieces:
                 self.values[node.output[0]] = result
                 continue
@@ -144,7 +154,7 @@ class _Importer:
         self.graph.output(results[0] if len(results) == 1 else tuple(results))
         names = {value: node.name for value, node in self.values.items()}
         return ImportedOnnx(fx.GraphModule(self.root, self.graph), self.sources, inputs[0], names, self.flattens,
-                            self.resized)
+                            self.resized, self.reshapes)
 
     def _module_of(self, result) -> nn.Module | None:
         return self.root.get_submodule(result.target) if result.op == "call_module" else None
@@ -158,14 +168,19 @@ class _Importer:
             return made
         if op in BINARY and len(variable) == 2 and len(ins) == 2:
             return self.graph.call_function(BINARY[op], (self.values[ins[0]], self.values[ins[1]]))
-        if op == "Concat" and len(variable) == len(ins):
-            axis = attributes(node)["axis"]
-            return self.graph.call_function(torch.cat, ([self.values[n] for n in ins], axis))
-        shaped = self.shape_op(node, variable)
+        if op == "Concat" and variable and all(n in variable or self.constants[n].dtype.kind == "f" for n in ins):
+            axis = attributes(node)["axis"]  # a constant part (ViT's class token): a tensor of the graph's own
+            return self.graph.call_function(torch.cat, ([self.values[n] if n in variable else self.constant(n)
+                                                         for n in ins], axis))
+        if op == "MatMul" and len(variable) == 2 == len(ins):  # attention's q @ k and attn @ v
+            return self.graph.call_function(torch.matmul, (self.values[ins[0]], self.values[ins[1]]))
+        shaped = self.shape_op(node, variable) or self.dims_op(index, node, variable)
         if shaped is not None:
             return shaped
         scalar_rest = len(variable) == 1 and all(self.constants[n].size == 1 for n in ins if n and n != variable[0])
-        if op in POINTWISE and scalar_rest and len(node.output) == 1 and ins[0] == variable[0]:
+        same_shape = self.shapes.get(node.output[0]) == self.shapes.get(variable[0]) if variable else False
+        if op in POINTWISE and scalar_rest and len(node.output) == 1 and (ins[0] == variable[0] or same_shape):
+            # a scalar first (0.5 * x, 1 - x) is as elementwise, where the output keeps the tensor's shape
             return self.opaque(index, node, OnnxPointwise)
         sized = op == "Resize" and len(ins) > 3 and bool(ins[3])  # output sizes given: N and C among them
         spatial = (op in SPATIAL and (not sized or self.sizes_follow(ins[0], ins[3]))) or (
@@ -231,6 +246,129 @@ class _Importer:
                 axes = tuple(sorted(a % rank for a in axes))
                 return self.graph.call_function(torch.mean, (x, axes), {"keepdim": bool(attrs.get("keepdims", 1))})
         return None
+
+
+    def fused_matmul(self, node):
+        """ONNX Runtime's FusedMatMul (its rewrite of attention's ``q @ k.T * scale``), transposes of the two matrix
+        dims only: torch's matmul of the (transposed) operands times alpha. Others: None (computed by ORT)."""
+        attrs, ins = attributes(node), list(node.input)
+        if (node.op_type != "FusedMatMul" or node.domain != "com.microsoft" or len(ins) != 2
+                or any(n in self.constants for n in ins) or attrs.get("transBatchA", 0) or attrs.get("transBatchB", 0)):
+            return None
+        a, b = (self.values[n] for n in ins)
+        if attrs.get("transA", 0):
+            a = self.graph.call_function(torch.transpose, (a, -2, -1))
+        if attrs.get("transB", 0):
+            b = self.graph.call_function(torch.transpose, (b, -2, -1))
+        product = self.graph.call_function(torch.matmul, (a, b))
+        alpha = float(attrs.get("alpha", 1.0))
+        return product if alpha == 1.0 else self.graph.call_function(torch.mul, (product, alpha))
+
+    def dims_op(self, index: int, node, variable: list[str]):
+        """Reshape to constant sizes, Softmax along one axis, Split / Slice / Squeeze / Unsqueeze off the channels:
+        attention's head split and merge as torch ops with LIT rules. A Reshape's channel-carrying sizes are written
+        computed from its input's shape (each merged dim the product of the dims it merges, a split dim's outer part
+        the rest of it), so the rules let them follow a prune, and the written file gets its constant anew from the
+        pruned graph's shape there (``ImportedOnnx.reshapes``); its -1 and copied 0 entries stay as they were."""
+        op, attrs, ins = node.op_type, attributes(node), list(node.input)
+        if not variable or ins[0] != variable[0] or len(variable) != 1 or sum(1 for o in node.output if o) < 1:
+            return None
+        x, rank, shape = self.values[ins[0]], self.ranks.get(ins[0]), self.shapes.get(ins[0])
+        if not rank or shape is None or any(not isinstance(d, int) for d in shape):
+            return None
+        if op == "Softmax" and len(node.output) == 1:
+            axis = attrs.get("axis", -1 if self.opset >= 13 else 1) % rank
+            if self.opset >= 13 or axis == rank - 1:  # before opset 13 it flattens the dims from axis on
+                return self.graph.call_function(torch.softmax, (x, axis))
+            return None
+        if op == "Reshape" and len(ins) == 2 and ins[1] in self.constants and len(node.output) == 1:
+            after = self.shapes.get(node.output[0])
+            if after is None or any(not isinstance(d, int) for d in after) or not after:
+                return None
+            sizes = _following_sizes(self.graph, x, tuple(shape), tuple(after))
+            self.reshapes[index] = node.output[0]
+            return self.graph.call_function(torch.reshape, (x, sizes))
+        axes = attrs.get("axes")
+        if axes is None and len(ins) > 1 and ins[1] and op in ("Squeeze", "Unsqueeze"):
+            axes = self.constants.get(ins[1])
+            if axes is None:
+                return None
+        if op in ("Squeeze", "Unsqueeze") and axes is not None and len(node.output) == 1:
+            axes = [int(a) for a in np.asarray(axes).reshape(-1)]
+            out_rank = rank + (len(axes) if op == "Unsqueeze" else -len(axes))
+            axes = sorted(a % (out_rank if op == "Unsqueeze" else rank) for a in axes)
+            if op == "Squeeze":
+                return self.graph.call_function(torch.squeeze, (x, tuple(axes)))
+            for a in axes:
+                x = self.graph.call_function(torch.unsqueeze, (x, a))
+            return x
+        if op == "Slice" and self.opset >= 10 and len(node.output) == 1:  # along dim 0 ((3, N, heads, ..) of qkv)
+            names = [*ins[1:], "", "", ""][:4]
+            bounds = [self.constants.get(n) if n else None for n in names]
+            if any(n and b is None for n, b in zip(names, bounds)) or bounds[2] is None:
+                return None
+            starts, ends, axes = ([int(v) for v in np.asarray(b).reshape(-1)] for b in bounds[:3])
+            steps = [1] if bounds[3] is None else [int(v) for v in np.asarray(bounds[3]).reshape(-1)]
+            if [a % rank for a in axes] != [0] or steps != [1]:
+                return None
+            start, end = (min(max(v + shape[0] if v < 0 else v, 0), shape[0]) for v in (starts[0], ends[0]))
+            return self.graph.call_function(operator.getitem, (x, (slice(start, end),))) if start < end else None
+        axis = attrs.get("axis", 0) % rank
+        index_value = self.constants.get(ins[1]) if op == "Gather" and len(ins) == 2 else None
+        if index_value is not None and index_value.ndim == 0 and index_value.dtype.kind == "i" and len(node.output) == 1:
+            picked = int(index_value) % shape[axis]  # x[:, 0]: a ViT's class token
+            return self.graph.call_function(operator.getitem, (x, (*[slice(None)] * axis, picked)))
+        if op == "Split" and axis != 1:
+            sizes = attrs.get("split")
+            if sizes is None and len(ins) > 1 and ins[1]:
+                sizes = self.constants.get(ins[1])
+            if sizes is None:
+                count = attrs.get("num_outputs", len(node.output))
+                part = -(-shape[axis] // count)
+                sizes = [min(part, shape[axis] - k * part) for k in range(count)]
+            sizes = [int(v) for v in np.asarray(sizes).reshape(-1)]
+            if len(sizes) == len(node.output) and sum(sizes) == shape[axis] and min(sizes) > 0:
+                return self.graph.call_function(torch.split, (x, sizes, axis))
+        return None
+
+
+def _following_sizes(graph: fx.Graph, x: fx.Node, before: tuple[int, ...], after: tuple[int, ...]) -> tuple:
+    """Sizes for ``x.reshape`` from ``before`` to ``after`` (row-major), each aligned run of dims written from
+    ``x``'s own shape: a dim kept as it is, a merge as the product of the dims it merges, a split with its
+    second-innermost part (the heads of (heads, head size), of (3, heads, head size)) the rest of the dim and
+    the others literal. Runs that regroup several dims into several stay literal (LIT's reshape rule keeps them)."""
+    shape = graph.call_function(getattr, (x, "shape"))
+
+    def dim(k: int):
+        return graph.call_function(operator.getitem, (shape, k))
+
+    sizes: list = list(after)
+    i = j = 0
+    while i < len(before) or j < len(after):
+        start_i, start_j = i, j
+        left, right = 1, 1
+        if i < len(before):
+            left, i = before[i], i + 1
+        if j < len(after):
+            right, j = after[j], j + 1
+        while left != right and (i < len(before) or j < len(after)):
+            if left < right and i < len(before) or j >= len(after):
+                left, i = left * before[i], i + 1
+            else:
+                right, j = right * after[j], j + 1
+        ins, outs = list(range(start_i, i)), list(range(start_j, j))
+        if left != right or not ins or not outs or (len(ins) > 1 and len(outs) > 1):
+            continue
+        if len(outs) == 1:
+            size = dim(ins[0])
+            for k in ins[1:]:
+                size = graph.call_function(operator.mul, (size, dim(k)))
+            sizes[outs[0]] = size
+        elif after[outs[-1]] > 1 and len(outs) >= 2:
+            carrier = outs[-2]
+            rest = math.prod(after[k] for k in outs if k != carrier)
+            sizes[carrier] = graph.call_function(operator.floordiv, (dim(ins[0]), rest))
+    return tuple(sizes)
 
 
 def _identifier(text: str) -> str:
@@ -520,4 +658,23 @@ def with_outputs(imported: ImportedOnnx, values: list[str]) -> ImportedOnnx:
 def import_onnx(proto, input_shape: tuple[int, ...], outputs: list[str] | None = None) -> ImportedOnnx:
     """The torch.fx graph of ``proto`` at ``input_shape``, with the ONNX origin of every layer's tensors;
     its outputs are the graph's, or the values named in ``outputs`` (the ops after them are left out)."""
-    return _Importer(proto, value_shapes(proto, input_shape), outputs).run()
+    shapes = value_shapes(proto, input_shape)
+    if any(node.domain not in STANDARD_DOMAINS for node in proto.graph.node):
+        shapes = _shapes_past_runtime_ops(proto, shapes, input_shape)
+    return _Importer(proto, shapes, outputs).run()
+
+
+def _shapes_past_runtime_ops(proto, shapes: dict[str, tuple], input_shape: tuple[int, ...]) -> dict[str, tuple]:
+    """ONNX shape inference stops at ONNX Runtime's own ops (FusedMatMul in an ORT-optimized file): the values
+    after them get their shapes from one ONNX Runtime run of the file at ``input_shape``."""
+    from onnx import helper
+
+    from lit.onnx.runtime import run_values
+
+    open_values = [name for node in proto.graph.node for name in node.output
+                   if name and (name not in shapes or None in shapes[name])]
+    dtype = helper.tensor_dtype_to_np_dtype(OnnxGraph(proto).input().type.tensor_type.elem_type)
+    if not open_values or any(not isinstance(d, int) for d in input_shape) or dtype.kind != "f":
+        return shapes
+    arrays = run_values(proto, [np.zeros(input_shape, dtype)], open_values)[0]
+    return {**shapes, **{name: tuple(a.shape) for name, a in zip(open_values, arrays)}}

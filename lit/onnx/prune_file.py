@@ -112,7 +112,8 @@ def _shapes_now(imported: ImportedOnnx, model, example: torch.Tensor) -> dict[st
     sized Resize reads."""
     from torch import fx
 
-    wanted = {imported.values[value]: value for value in [*imported.flattens.values(), *imported.resized.values()]}
+    wanted = {imported.values[value]: value for value in [*imported.flattens.values(), *imported.resized.values(),
+                                                          *imported.reshapes.values()]}
     sizes: dict[str, tuple[int, ...]] = {}
 
     class Recorder(fx.Interpreter):
@@ -164,6 +165,15 @@ def _write_group_norm(proto, source: Source, module: nn.GroupNorm, view: OnnxGra
         shape = view.constants[back.input[1]].copy()
         shape[1] = module.num_channels
         back.input[1] = _fresh_constant(proto, back, "shape", shape, shape)
+
+
+def _write_reshape(proto, node, pruned: tuple[int, ...], view: OnnxGraph) -> None:
+    """A Reshape's constant sizes after the prune: each literal takes the pruned graph's size there; -1 (the rest)
+    and 0 (copy the input's) stay, as they follow by themselves. Unchanged sizes leave the node as it was."""
+    written = view.constants[node.input[1]]
+    sizes = np.array([v if v in (-1, 0) else size for v, size in zip(written.tolist(), pruned)], dtype=written.dtype)
+    if not np.array_equal(sizes, written):
+        node.input[1] = _fresh_constant(proto, node, "shape", sizes, written)
 
 
 def _write_pieces(proto, node, module: ChannelPieces, source: OnnxGraph) -> None:
@@ -222,6 +232,9 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
         first, second = (int(v) for v in view.constants[shape_name])
         per_sample = int(np.prod(shapes[value][1:]))
         set_constant(out, shape_name, np.array([first, -1 if second == -1 else per_sample], dtype=np.int64))
+    for index, value in imported.reshapes.items():
+        if value in shapes:  # a reshape after every proved value is not run: its input did not change
+            _write_reshape(out, out.graph.node[index], shapes[value], view)
     for sizes_name, value in imported.resized.items():
         sizes = view.constants[sizes_name].astype(np.int64).copy()
         sizes[1] = shapes[value][1]

@@ -41,6 +41,11 @@ def _batched(b: Builder, node: fx.Node, operands: list, out_rank: int) -> Channe
             return None
         else:
             b.graph.tie(result.ids, chans.ids)
+    for arg in operands if result is not None else ():  # an operand as wide there without those channels would
+        chans, shape = b.chans.get(arg), b.shape(arg)  # keep its width when heads go: no heads then
+        dim = result.dim - (out_rank - len(shape))
+        if 0 <= dim < len(shape) - 2 and shape[dim] != 1 and (chans is None or chans.dim != dim):
+            return None
     for chans in on_matrix_dims if result is not None else ():  # one operand's matrix, the same for every head
         b.graph.freeze(chans.ids, f"{node.name}: mixed by a product over heads")
     return result
