@@ -10,6 +10,7 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
+from lit.onnx.import_layers import LAYERS
 from lit.onnx.importer import import_onnx
 from lit.onnx.ops import ChannelConstant, ChannelPieces, OnnxOp, OnnxPointwise, OnnxSpatial
 from lit.onnx.runtime import run_values
@@ -41,6 +42,11 @@ CASES = {
     "PRelu": (lambda: one_op("Y = PRelu(X, A)", "float[1,4,6,6] Y", A=weights(4, 1, 1)), nn.PReLU),
     "Mul by a per-channel constant": (lambda: one_op("Y = Mul(X, K)", "float[1,4,6,6] Y", K=weights(1, 4, 1, 1)),
                                       ChannelConstant),
+    **{f"{op} of a per-channel constant": (lambda op=op: one_op(f"Y = {op}(X, K)", "float[1,4,6,6] Y",
+                                                                 K=np.abs(weights(4, 1, 1)) + 0.5), ChannelConstant)
+       for op in ("Add", "Sub", "Div")},
+    "Gemm": (lambda: one_op("F = Flatten(X)\nY = Gemm <transB = 1> (F, W, B)", "float[1,5] Y", W=weights(5, 144),
+                            B=weights(5)), nn.Linear),
     "Split along channels": (lambda: one_op("A, B = Split <axis = 1> (X, S)\nY = Add(A, B)", "float[1,2,6,6] Y",
                                             S=np.array([2, 2], dtype=np.int64)), ChannelPieces),
     "Slice of channels": (lambda: one_op("Y = Slice(X, S, E, A)", "float[1,2,6,6] Y", S=np.array([1]), E=np.array([3]),
@@ -67,6 +73,10 @@ CASES = {
                 OnnxSpatial),
     "LRN (no rule: kept whole)": (lambda: one_op("Y = LRN <size = 3> (X)", "float[1,4,6,6] Y"), OnnxOp),
 }
+
+
+def test_every_maker_of_the_layer_table_has_a_case_here():
+    assert sorted(op for op in LAYERS if not any(name.split()[0] == op for name in CASES)) == []
 
 
 @pytest.mark.parametrize("name", list(CASES))

@@ -1,10 +1,10 @@
 """ONNX -> torch.fx: a graph the pruner already understands (docs/design.md, "ONNX").
 
 Each ONNX node becomes one of:
-- a torch layer holding the node's constant weights (Conv, ConvTranspose, Gemm and MatMul by a
-  constant, BatchNormalization, PRelu, Mul/Add/Sub/Div by a per-channel constant): the layers the
-  plan slices, each remembering which initializer or Constant node its tensors came from;
+- a torch layer holding the node's constant weights (``lit.onnx.import_layers``: Conv, Gemm, the norms, ...):
+  the layers the plan slices, each remembering which initializer or Constant node its tensors came from;
 - ``ChannelPieces``: Split, or a Slice, along the channels (the plan gives each piece its own width);
+- attention's ops (Reshape to constant sizes, MatMul of two tensors, Softmax, Gather, ORT's FusedMatMul);
 - a torch op whose channel rule LIT has (Add/Sub/Mul/Div/Max/Min of two tensors, Concat, Flatten,
   GlobalAveragePool, ReduceMean, Reshape to (N, -1));
 - ``OnnxPointwise`` / ``OnnxSpatial`` (``lit.onnx.ops``): an op that treats every channel alike and on its own
@@ -25,16 +25,15 @@ import numpy as np
 import torch
 from torch import fx, nn
 
-from lit.families import CONVS, TRANSPOSED_CONVS
 from lit.onnx.access import STANDARD_DOMAINS, OnnxGraph, attributes, outer_scope, value_shapes
-from lit.onnx.ops import BINARY, ChannelConstant, ChannelPieces, OnnxOp, OnnxPointwise, OnnxSpatial
+from lit.onnx.import_layers import LAYERS
+from lit.onnx.ops import BINARY, ChannelPieces, OnnxOp, OnnxPointwise, OnnxSpatial
 
 POINTWISE = {"Relu", "Sigmoid", "Tanh", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",
              "Softplus", "Softsign", "Abs", "Neg", "Exp", "Log", "Sqrt", "Reciprocal", "Erf", "Floor", "Ceil",
              "Round", "Sign", "Identity", "Dropout", "Cast", "Mish", "Gelu", "ThresholdedRelu", "Shrink",
              "Add", "Sub", "Mul", "Div", "Pow", "Max", "Min"}  # the last ones with scalar constants only
 SPATIAL = {"MaxPool", "AveragePool", "LpPool", "Resize", "Upsample", "Pad", "GlobalMaxPool", "GlobalLpPool"}
-CHANNEL_CONSTANT = {"Add", "Sub", "Mul", "Div"}
 
 
 @dataclass
@@ -378,268 +377,6 @@ def _identifier(text: str) -> str:
 
 def _item(values, k: int):
     return values[k]
-
-
-def _conv(imp: _Importer, index, node, attrs, transposed: bool = False):
-    weight = imp.weight(node.input[1]) if len(node.input) > 1 else None
-    bias = imp.weight(node.input[2]) if len(node.input) > 2 and node.input[2] else None
-    if weight is None or (len(node.input) > 2 and node.input[2] and bias is None) or weight.ndim not in (3, 4, 5):
-        return None
-    dims = weight.ndim - 2
-    pads = attrs.get("pads", [0] * 2 * dims)
-    if attrs.get("auto_pad", b"NOTSET") not in (b"NOTSET", b"VALID") or pads[:dims] != pads[dims:]:
-        return None
-    if transposed and (attrs.get("output_shape") or attrs.get("auto_pad", b"NOTSET") != b"NOTSET"):
-        return None
-    groups, kernel = attrs.get("group", 1), weight.shape[2:]
-    common = dict(stride=attrs.get("strides", [1] * dims), padding=pads[:dims],
-                  dilation=attrs.get("dilations", [1] * dims), groups=groups, bias=bias is not None)
-    if transposed:
-        layer = TRANSPOSED_CONVS[dims - 1](
-            weight.shape[0], weight.shape[1] * groups, kernel, output_padding=attrs.get("output_padding", [0] * dims),
-            **common)
-    else:
-        layer = CONVS[dims - 1](weight.shape[1] * groups, weight.shape[0], kernel, **common)
-    with torch.no_grad():
-        layer.weight.copy_(torch.from_numpy(weight.copy()))
-        if bias is not None:
-            layer.bias.copy_(torch.from_numpy(bias.copy()))
-    tensors = {"weight": node.input[1], **({"bias": node.input[2]} if bias is not None else {})}
-    return imp.add_layer(index, node, layer.eval(), tensors, [node.input[0]])
-
-
-def _channel_width(imp: _Importer, value: str) -> int | None:
-    shape = imp.shapes.get(value)
-    return shape[1] if shape and len(shape) >= 2 and isinstance(shape[1], int) else None
-
-
-def _split(imp: _Importer, index, node, attrs):
-    """Split along the channels into pieces of known sizes (attribute, input, or equal parts)."""
-    width, rank = _channel_width(imp, node.input[0]), imp.ranks.get(node.input[0])
-    if width is None or node.input[0] in imp.constants or attrs.get("axis", 0) % rank != 1:
-        return None
-    sizes = attrs.get("split")
-    if sizes is None and len(node.input) > 1 and node.input[1]:
-        sizes = imp.constants.get(node.input[1])
-        if sizes is None:
-            return None
-    if sizes is None:  # equal parts (the last one smaller), as ONNX defines it
-        count = attrs.get("num_outputs", len(node.output))
-        size = -(-width // count)
-        sizes = [min(size, width - k * size) for k in range(count)]
-    sizes = [int(s) for s in np.asarray(sizes).reshape(-1)]
-    if len(sizes) != len(node.output) or sum(sizes) != width or min(sizes) < 0:
-        return None
-    starts = np.cumsum([0, *sizes[:-1]]).tolist()
-    module = ChannelPieces(width, [(a, a + n) for a, n in zip(starts, sizes)], single=False)
-    return imp.add_layer(index, node, module, {}, [node.input[0]])
-
-
-def _slice(imp: _Importer, index, node, attrs):
-    """Slice of one contiguous range of the channels, step 1, constant bounds."""
-    width, rank = _channel_width(imp, node.input[0]), imp.ranks.get(node.input[0])
-    if width is None or node.input[0] in imp.constants:
-        return None
-    if imp.opset < 10:
-        bounds = [attrs.get("starts"), attrs.get("ends"), attrs.get("axes"), None]
-    else:
-        names = [*node.input[1:], "", "", ""][:4]
-        if any(n and n not in imp.constants for n in names):
-            return None
-        bounds = [imp.constants[n] if n else None for n in names]
-    starts, ends, axes, steps = (None if b is None else [int(v) for v in np.asarray(b).reshape(-1)] for b in bounds)
-    axes = axes if axes is not None else list(range(len(starts or [])))
-    if starts is None or ends is None or len(starts) != 1 or [a % rank for a in axes] != [1] or (steps or [1]) != [1]:
-        return None
-    start, end = (min(max(v + width if v < 0 else v, 0), width) for v in (starts[0], ends[0]))
-    if start >= end:
-        return None
-    return imp.add_layer(index, node, ChannelPieces(width, [(start, end)], single=True), {}, [node.input[0]])
-
-
-def _linear(imp: _Importer, index, node, attrs):
-    matmul = node.op_type == "MatMul"
-    weight = imp.weight(node.input[1])
-    if weight is None or weight.ndim != 2 or node.input[0] in imp.constants:
-        return None
-    if not matmul and (attrs.get("transA", 0) or attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0):
-        return None
-    bias = imp.weight(node.input[2]) if not matmul and len(node.input) > 2 and node.input[2] else None
-    bias_add = _bias_add(imp, node, weight.shape[1]) if matmul else None
-    if bias_add is not None:
-        bias = imp.weight(bias_add[1])
-    if not matmul and len(node.input) > 2 and node.input[2] and (bias is None or bias.size != (
-            weight.shape[0] if attrs.get("transB", 0) else weight.shape[1]) or bias.ndim > 2):
-        return None
-    rows = weight if (not matmul and attrs.get("transB", 0)) else weight.T  # torch's (out, in)
-    layer = nn.Linear(rows.shape[1], rows.shape[0], bias=bias is not None)
-    with torch.no_grad():
-        layer.weight.copy_(torch.from_numpy(np.ascontiguousarray(rows)))
-        if bias is not None:
-            layer.bias.copy_(torch.from_numpy(bias.reshape(-1)))
-    bias_name = bias_add[1] if bias_add is not None else (node.input[2] if bias is not None else None)
-    tensors = {"weight" if rows is weight else "weight.T": node.input[1], **({"bias": bias_name} if bias_name else {})}
-    made = imp.add_layer(index, node, layer.eval(), tensors, [node.input[0]])
-    if bias_add is not None:  # the Add's output is the layer's: later readers of it read the Linear
-        imp.consumed.add(bias_add[0])
-        imp.values[imp.proto.graph.node[bias_add[0]].output[0]] = made
-    return made
-
-
-def _bias_add(imp: _Importer, node, width: int) -> tuple[int, str] | None:
-    """(index, constant) of the Add of a per-output constant (shape (width,)) that alone reads a MatMul's
-    output: the exporters' Linear on channels-last tensors (ConvNeXt, ViT MLPs) is MatMul + Add."""
-    readers = imp.onnx.readers.get(node.output[0], [])
-    if len(readers) != 1 or imp.uses.get(node.output[0]) != 1 or node.output[0] in imp.outputs:
-        return None
-    add = imp.proto.graph.node[readers[0]]
-    if add.op_type != "Add" or len(add.input) != 2:
-        return None
-    constant = next((name for name in add.input if name != node.output[0]), None)
-    value = imp.weight(constant) if constant else None
-    if value is None or value.shape != (width,) or node.output[0] not in add.input:
-        return None
-    return readers[0], constant
-
-
-def _batchnorm(imp: _Importer, index, node, attrs):
-    arrays = [imp.weight(name) for name in node.input[1:5]]
-    rank = imp.ranks.get(node.input[0])
-    if any(a is None or a.ndim != 1 for a in arrays) or attrs.get("training_mode", 0) or len(node.output) > 1 \
-            or rank not in (2, 3, 4, 5):
-        return None
-    layer = (nn.BatchNorm1d, nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d)[rank - 2](
-        arrays[0].shape[0], eps=attrs.get("epsilon", 1e-5))
-    with torch.no_grad():
-        for tensor, array in zip((layer.weight, layer.bias, layer.running_mean, layer.running_var), arrays):
-            tensor.copy_(torch.from_numpy(array.copy()))
-    tensors = dict(zip(("weight", "bias", "running_mean", "running_var"), node.input[1:5]))
-    return imp.add_layer(index, node, layer.eval(), tensors, [node.input[0]])
-
-
-def _per_channel_value(imp: _Importer, name: str, rank: int | None) -> np.ndarray | None:
-    """A constant of shape (C, 1, ..) or (1, C, 1, ..) that broadcasts one value per channel of an
-    (N, C, ...) tensor, as (C, 1, ..): what PerChannel slices on dim 0."""
-    value = imp.weight(name)
-    if value is None or not rank or rank < 2 or value.size < 2:
-        return None
-    shape = list(value.shape)
-    if len(shape) == rank:
-        shape = shape[1:] if shape[0] == 1 else None
-    if shape is None or len(shape) != rank - 1 or any(s != 1 for s in shape[1:]):
-        return None
-    return value.reshape(shape)
-
-
-def _channel_constant(imp: _Importer, index, node, attrs):
-    ins = list(node.input)
-    if len(ins) != 2:
-        return None
-    first = ins[0] in imp.constants
-    x, c = (ins[1], ins[0]) if first else (ins[0], ins[1])
-    if x in imp.constants:
-        return None
-    value = _per_channel_value(imp, c, imp.ranks.get(x))
-    if value is None:
-        return None
-    return imp.add_layer(index, node, ChannelConstant(node.op_type, value, first), {"value": c}, [x])
-
-
-def _prelu(imp: _Importer, index, node, attrs):
-    value = _per_channel_value(imp, node.input[1], imp.ranks.get(node.input[0]))
-    if value is None or value.ndim < 1:
-        return None
-    layer = nn.PReLU(value.shape[0])
-    with torch.no_grad():
-        layer.weight.copy_(torch.from_numpy(value.reshape(-1)))
-    return imp.add_layer(index, node, layer.eval(), {"weight": node.input[1]}, [node.input[0]])
-
-
-INSTANCE_NORMS = {3: nn.InstanceNorm1d, 4: nn.InstanceNorm2d, 5: nn.InstanceNorm3d}
-
-
-def _instance_norm(imp: _Importer, index, node, attrs):
-    """InstanceNormalization with its own scale and B: torch's InstanceNorm (affine), sliced per channel."""
-    rank = imp.ranks.get(node.input[0])
-    scale, bias = (imp.weight(n) if n else None for n in [*node.input[1:3], "", ""][:2])
-    if scale is None or bias is None or scale.ndim != 1 or bias.shape != scale.shape or rank not in INSTANCE_NORMS:
-        return None
-    layer = INSTANCE_NORMS[rank](scale.shape[0], eps=attrs.get("epsilon", 1e-5), affine=True)
-    with torch.no_grad():
-        layer.weight.copy_(torch.from_numpy(scale.copy()))
-        layer.bias.copy_(torch.from_numpy(bias.copy()))
-    return imp.add_layer(index, node, layer.eval(), {"weight": node.input[1], "bias": node.input[2]}, [node.input[0]])
-
-
-def _depth_to_space(imp: _Importer, index, node, attrs):
-    """DepthToSpace in CRD order is torch's pixel_shuffle (DCR interleaves the channels otherwise: kept whole)."""
-    if attrs.get("mode", b"DCR") != b"CRD" or imp.ranks.get(node.input[0]) != 4:
-        return None
-    return imp.graph.call_function(torch.pixel_shuffle, (imp.values[node.input[0]], attrs["blocksize"]))
-
-
-def _only_reader(imp: _Importer, value: str, op_type: str):
-    """(index, node) of the one node that reads ``value`` when it is an ``op_type`` and nothing else reads it."""
-    readers = imp.onnx.readers.get(value, [])
-    if len(readers) != 1 or imp.uses.get(value) != 1 or value in imp.outputs:
-        return None
-    found = imp.proto.graph.node[readers[0]]
-    return (readers[0], found) if found.op_type == op_type else None
-
-
-def _group_norm(imp: _Importer, index, node, attrs):
-    """The exporters' GroupNorm: Reshape(x, (N, G, -1)) -> InstanceNormalization(scale 1, B 0) -> Reshape back to
-    x's shape -> Mul by the per-channel weight -> Add the per-channel bias, taken in as one nn.GroupNorm (whole
-    groups go; the written file gets G, the norm's G-long scale and B and a literal shape anew)."""
-    x, shape = node.input[0], imp.shapes.get(node.input[0])
-    target = imp.constants.get(node.input[1]) if len(node.input) > 1 else None
-    if x in imp.constants or target is None or shape is None or len(shape) < 3 or not isinstance(shape[1], int):
-        return None
-    target = [int(v) for v in np.asarray(target).reshape(-1)]
-    if len(target) != 3 or target[0] not in (0, shape[0]) or target[2] != -1 or target[1] < 1 \
-            or shape[1] % target[1] or attrs.get("allowzero", 0) and target[0] == 0:
-        return None
-    groups = target[1]
-    chain, value = [], node.output[0]
-    for op_type in ("InstanceNormalization", "Reshape", "Mul", "Add"):
-        found = _only_reader(imp, value, op_type)
-        if found is None:
-            return None
-        chain.append(found)
-        value = found[1].output[0]
-    (norm_index, norm), (back_index, back), (mul_index, mul), (add_index, add) = chain
-    ones, zeros = (imp.constants.get(n) for n in [*norm.input[1:3], "", ""][:2])
-    if ones is None or zeros is None or ones.shape != (groups,) or not (ones == 1).all() or (zeros != 0).any():
-        return None
-    back_to = imp.constants.get(back.input[1])
-    producer = imp.onnx.producer.get(back.input[1])
-    if not ((producer is not None and producer.op_type == "Shape" and list(producer.input) == [x]
-             and len(attributes(producer)) == 0)
-            or (back_to is not None and [int(v) for v in back_to] == list(shape))):
-        return None
-    rank = len(shape)
-    weight_name, bias_name = (next((n for n in op.input if n != prev), None)
-                              for op, prev in ((mul, back.output[0]), (add, mul.output[0])))
-    weight, bias = (_per_channel_value(imp, n, rank) if n else None for n in (weight_name, bias_name))
-    if weight is None or bias is None or weight.shape[0] != shape[1] or bias.shape[0] != shape[1]:
-        return None
-    layer = nn.GroupNorm(groups, shape[1], eps=attributes(norm).get("epsilon", 1e-5))
-    with torch.no_grad():
-        layer.weight.copy_(torch.from_numpy(weight.reshape(-1).copy()))
-        layer.bias.copy_(torch.from_numpy(bias.reshape(-1).copy()))
-    imp.consumed.update((norm_index, back_index, mul_index, add_index))
-    if producer is not None and producer.op_type == "Shape" and imp.uses.get(back.input[1]) == 1:
-        imp.consumed.add(list(imp.proto.graph.node).index(producer))  # read by the reshape back alone
-    made = imp.add_layer(index, node, layer.eval(), {"weight": weight_name, "bias": bias_name}, [x],
-                         taken_in=(norm_index, back_index))
-    imp.values[add.output[0]] = made
-    return made
-
-
-LAYERS = {"InstanceNormalization": _instance_norm, "DepthToSpace": _depth_to_space, "Reshape": _group_norm,
-          "Conv": _conv, "ConvTranspose": lambda *a: _conv(*a, transposed=True), "Gemm": _linear,
-          "MatMul": _linear, "BatchNormalization": _batchnorm, "PRelu": _prelu, "Split": _split, "Slice": _slice,
-          **{op: _channel_constant for op in CHANNEL_CONSTANT}}
 
 
 def with_outputs(imported: ImportedOnnx, values: list[str]) -> ImportedOnnx:
