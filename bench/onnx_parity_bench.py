@@ -4,7 +4,10 @@ and off, torch.export-based as ``lit export --no-merge`` writes it) and pruned a
 
     python bench/onnx_parity_bench.py [--models tv/resnet18 timm/resnet18 ...] [--yolo yolov8n.yaml ...]
 
-Prints, per model and exporter: the share of weights the torch prune and the ONNX prune remove, the output
+Prints, per model and exporter: the share of parameters the torch prune removes, the share of its layers'
+parameters the ONNX prune removes (counted on LIT's import, where every layer's tensors count once for it, as
+torch counts them) and of the file's float weights (an exporter that writes one tensor for equal ones, the
+BatchNorm vectors of a random init, counts it once there), the output
 change (ONNX Runtime, the file as given vs pruned) and the outcome (exact, refused with its reason, or an
 internal error). Ultralytics (AGPL-3.0, a bench extra, never a LIT dependency) plants as issue 26 does:
 40% of the conv+BN blocks with half their channels zero, their readers' columns zeroed where the input
@@ -55,20 +58,21 @@ def row(name: str, model: nn.Module, x: torch.Tensor, folder: Path) -> None:
         try:
             export(model, x, path, how)
         except Exception as exc:  # the exporter's refusal, not LIT's
-            print(f"| {name} | {how} | {torch_text} | export failed: {str(exc)[:60]} | | |")
+            print(f"| {name} | {how} | {torch_text} | export failed: {str(exc)[:60]} | | | |")
             continue
         start = time.perf_counter()
         try:
             result = prune_onnx(onnx.load(str(path)), None, 1e-6, 1)
             outcome = "exact"
-            removed = f"{1 - result.weights_after / result.weights_before:.1%}"
+            layers = f"{1 - result.result.params_after / result.result.params_before:.1%}"
+            removed = f"{layers} | {1 - result.weights_after / result.weights_before:.1%}"
             change = f"{result.result.max_output_change:.1e}"
         except LitBug as exc:
-            outcome, removed, change = f"INTERNAL ERROR ({str(exc)[:80]})", "", ""
+            outcome, removed, change = f"INTERNAL ERROR ({str(exc)[:80]})", " | ", ""
         except LitError as exc:
-            outcome, removed, change = f"refused ({str(exc)[:80]})", "", ""
+            outcome, removed, change = f"refused ({str(exc)[:80]})", " | ", ""
         except Exception as exc:
-            outcome, removed, change = f"INTERNAL ERROR ({type(exc).__name__}: {str(exc)[:80]})", "", ""
+            outcome, removed, change = f"INTERNAL ERROR ({type(exc).__name__}: {str(exc)[:80]})", " | ", ""
         seconds = time.perf_counter() - start
         print(f"| {name} | {how} | {torch_text} | {removed} | {change} | {outcome} | {seconds:.1f} |", flush=True)
 
@@ -78,8 +82,9 @@ def main() -> None:
     parser.add_argument("--models", nargs="*", default=DEFAULT)
     parser.add_argument("--yolo", nargs="*", default=[])
     args = parser.parse_args()
-    print("| model | exporter | torch prune removes | ONNX prune removes | output change | outcome | prune s |")
-    print("|---|---|---|---|---|---|---|")
+    print("| model | exporter | torch prune removes | ONNX prune removes (layers) | (file weights) | output change "
+          "| outcome | prune s |")
+    print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as folder:
         for name in args.models:
             builder, shape = ZOO[name]

@@ -12,7 +12,7 @@ from torch import nn
 
 from lit.onnx.import_layers import LAYERS
 from lit.onnx.importer import import_onnx
-from lit.onnx.ops import ChannelConstant, ChannelPieces, OnnxOp, OnnxPointwise, OnnxSpatial
+from lit.onnx.ops import ChannelConstant, ChannelPieces, OnnxOp, OnnxPointwise, OnnxShape, OnnxSpatial
 from lit.onnx.runtime import run_values
 
 RNG = np.random.default_rng(0)
@@ -68,6 +68,12 @@ CASES = {
                             operator.getitem),
     "Split off the channels": (lambda: one_op("A, B = Split <axis = 2> (X, S)\nY = Sub(A, B)", "float[1,4,3,6] Y",
                                               S=np.array([3, 3])), torch.split),
+    "Shape read for its batch": (lambda: one_op("P = Shape(X)\nB = Gather(P, I)\nS = Concat <axis = 0> (B, M)\n"
+                                                "Y = Reshape(X, S)", "float[1,144] Y", I=np.array([0]),
+                                                M=np.array([-1])), OnnxShape),
+    "Shape read for its channel count": (lambda: one_op("P = Shape(X)\nC = Gather(P, I)\nS = Concat <axis = 0> (C, M)\n"
+                                                        "Y = Reshape(X, S)", "float[4,36] Y", I=np.array([1]),
+                                                        M=np.array([-1])), OnnxOp),
     "Relu": (lambda: one_op("Y = Relu(X)", "float[1,4,6,6] Y"), OnnxPointwise),
     "MaxPool": (lambda: one_op("Y = MaxPool <kernel_shape = [2, 2], strides = [2, 2]> (X)", "float[1,4,3,3] Y"),
                 OnnxSpatial),
@@ -108,3 +114,10 @@ def test_gemm_and_matmul_by_a_constant_become_linear_layers():
             mine = imported.module(torch.from_numpy(x))
         (reference,) = run_values(proto, [x], ["Y"])[0]
         np.testing.assert_allclose(mine.numpy(), reference, rtol=1e-5, atol=1e-5)
+
+
+def test_a_shape_whose_channel_count_is_read_stays_an_op_that_keeps_its_channels():
+    kinds = [type(m) for m in import_onnx(CASES["Shape read for its channel count"][0](), X.shape).module.modules()]
+    assert OnnxShape not in kinds and OnnxOp in kinds
+    batch = [type(m) for m in import_onnx(CASES["Shape read for its batch"][0](), X.shape).module.modules()]
+    assert OnnxShape in batch

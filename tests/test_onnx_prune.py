@@ -270,3 +270,31 @@ def test_an_onnx_input_gives_an_onnx_output(tmp_path, capsys):
         assert "must end in .onnx" in capsys.readouterr().err
     assert main(["prune", str(src), "--dry-run"]) == 0 and not (tmp_path / "bn.pruned.onnx").exists()
     assert main(["merge", str(src)]) == 0 and (tmp_path / "bn.merged.onnx").exists()
+
+
+def test_a_shape_read_for_its_batch_leaves_the_channels_free(tmp_path):
+    """A dynamic-batch file reads x's batch with Shape(x) (Ultralytics' heads: ``x.view(x.shape[0], 64, -1)``):
+    that reads no channel value and no channel count, so x's unread channels still go. A channel count read
+    from a shape is a number of the file as written (the normal form folds it): it stays what it was."""
+    class Net(nn.Module):
+        def __init__(self, dim):
+            super().__init__()
+            self.dim, self.a, self.b = dim, nn.Conv2d(3, 8, 3, padding=1), nn.Conv2d(8, 8, 1)
+
+        def forward(self, x):
+            y = self.a(x)
+            z = self.b(torch.relu(y))
+            return z.reshape(y.shape[0], 8, -1).mean(-1) if self.dim == 0 else z * (y.shape[1] / 8.0)
+
+    for dim in (0, 1):
+        model = Net(dim).eval()
+        with torch.no_grad():
+            model.b.weight[:, :4] = 0.0
+        src, out = tmp_path / f"d{dim}.onnx", tmp_path / f"p{dim}.onnx"
+        torch.onnx.export(model, (torch.randn(2, 3, 8, 8),), str(src), dynamo=False, input_names=["input"],
+                          dynamic_axes={"input": {0: "batch"}})
+        assert any(n.op_type == "Shape" for n in onnx.load(str(src)).graph.node)
+        assert main(["prune", str(src), "--thresh", "1e-6", "--round-to", "1", "-o", str(out)]) == 0
+        assert weights(src) - weights(out) == 4 * 3 * 9 + 4 + 4 * 8, dim  # a's 4 unread filters and b's columns
+        x = np.random.default_rng(0).standard_normal((3, 3, 8, 8)).astype(np.float32)
+        assert np.allclose(run(src, x)[0], run(out, x)[0], atol=1e-5)

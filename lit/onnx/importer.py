@@ -27,7 +27,7 @@ from torch import fx, nn
 
 from lit.onnx.access import STANDARD_DOMAINS, OnnxGraph, attributes, outer_scope, value_shapes
 from lit.onnx.import_layers import LAYERS
-from lit.onnx.ops import BINARY, ChannelPieces, OnnxOp, OnnxPointwise, OnnxSpatial
+from lit.onnx.ops import BINARY, ChannelPieces, OnnxOp, OnnxPointwise, OnnxShape, OnnxSpatial
 
 POINTWISE = {"Relu", "Sigmoid", "Tanh", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",
              "Softplus", "Softsign", "Abs", "Neg", "Exp", "Log", "Sqrt", "Reciprocal", "Erf", "Floor", "Ceil",
@@ -176,6 +176,8 @@ class _Importer:
         shaped = self.shape_op(node, variable) or self.dims_op(index, node, variable)
         if shaped is not None:
             return shaped
+        if op == "Shape" and len(variable) == 1 and self.reads_no_channel_count(node):
+            return self.opaque(index, node, OnnxShape)
         scalar_rest = len(variable) == 1 and all(self.constants[n].size == 1 for n in ins if n and n != variable[0])
         same_shape = self.shapes.get(node.output[0]) == self.shapes.get(variable[0]) if variable else False
         if op in POINTWISE and scalar_rest and len(node.output) == 1 and (ins[0] == variable[0] or same_shape):
@@ -189,6 +191,33 @@ class _Importer:
                 self.resized[ins[3]] = ins[0]
             return self.opaque(index, node, OnnxSpatial, follows=ins[3] if sized else None)  # its rule: N, C stay
         return self.opaque(index, node)
+
+    def reads_no_channel_count(self, node) -> bool:
+        """Whether a Shape node's dims reach nothing but readers of dims other than 1 (``Gather`` of constant
+        indices, ``Slice`` of constant bounds): then no value computed from it changes when channels go."""
+        rank = self.ranks.get(node.input[0])
+        if not rank:
+            return False
+        attrs = attributes(node)
+        start, end = (v % rank if v < 0 else min(v, rank) for v in (attrs.get("start", 0), attrs.get("end", rank)))
+        taken = list(range(start, end))
+        if 1 not in taken:
+            return True
+        for k in self.onnx.readers.get(node.output[0], []):
+            reader = self.proto.graph.node[k]
+            ins = list(reader.input)
+            if node.output[0] in self.outputs or ins[0] != node.output[0] or ins.count(node.output[0]) != 1:
+                return False
+            if reader.op_type == "Gather" and len(ins) == 2 and ins[1] in self.constants:
+                picked = [taken[int(i)] for i in np.asarray(self.constants[ins[1]]).reshape(-1)]
+            elif reader.op_type == "Slice" and all(n in self.constants for n in ins[1:] if n) and len(ins) in (3, 4):
+                first, last = (int(np.asarray(self.constants[n]).reshape(-1)[0]) for n in ins[1:3])
+                picked = taken[first:last]
+            else:
+                return False
+            if 1 in picked:
+                return False
+        return True
 
     def sizes_follow(self, value: str, sizes_name: str) -> bool:
         """Whether a Resize's constant output ``sizes`` (the normal form folds ``Shape(x)[:2]`` into them) begin

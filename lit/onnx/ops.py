@@ -14,7 +14,7 @@ from torch import nn
 
 from lit.onnx.access import STANDARD_DOMAINS, outer_scope
 from lit.onnx.runtime import BoundedCache
-from lit.rules import RULES, RuleTable, keep, per_channel_module, pointwise_module, spatial_module
+from lit.rules import RULES, RuleTable, keep, metadata, per_channel_module, pointwise_module, spatial_module
 from lit.rules.shapes import pieces_module
 
 BINARY = {"Add": torch.add, "Sub": torch.sub, "Mul": torch.mul, "Div": torch.div, "Max": torch.maximum,
@@ -112,6 +112,11 @@ class OnnxSpatial(_ChannelWise):
     """An ONNX node over the dims after the channels (a pool, Resize, Pad of the spatial dims)."""
 
 
+class OnnxShape(OnnxOp):
+    """A Shape node whose readers take only dims other than the channels (the batch, a grid size): it reads no
+    channel values and gives no channel count, so its input's channels are free to go."""
+
+
 class ChannelConstant(nn.Module):
     """x (op) c for a constant c with one value per channel (MobileOne's scale and shift, a mean): sliced
     with the channels like a BatchNorm."""
@@ -144,7 +149,7 @@ class ChannelPieces(nn.Module):
         return parts[0] if self.single else parts
 
 
-ONNX_OP_RULES = ((OnnxOp, keep), (OnnxPointwise, pointwise_module), (OnnxSpatial, spatial_module),
+ONNX_OP_RULES = ((OnnxOp, keep), (OnnxShape, metadata), (OnnxPointwise, pointwise_module), (OnnxSpatial, spatial_module),
                  (ChannelConstant, per_channel_module), (ChannelPieces, pieces_module))
 
 
