@@ -8,6 +8,13 @@ prunes with ``lit.prune(model, example, threshold=1e-6, round_to=1)``, and repor
 - why kept: where fewer went, the reason LIT gives for the unit's class.
 
     python bench/layer_kinds_bench.py [--only NAME ...]      (transformers and timm: the dev extras)
+    python bench/layer_kinds_bench.py --onnx [--only NAME ...]
+
+``--onnx``: each case of one float input exported by both torch exporters (TorchScript-based opset 17,
+torch.export-based opset 18) and pruned as the file (``lit.prune(path)``): the share of parameters the torch
+prune removes beside the share of the file's layer parameters the ONNX prune removes (LIT's import counts
+them as torch does), and the outcome (exact by the ONNX Runtime proof, refused with its reason, or an
+internal error).
 """
 from __future__ import annotations
 
@@ -333,11 +340,51 @@ def run(name: str, case: Case) -> str:
             f"{100 * (result.params_before - result.params_after) / result.params_before:.1f}% | {seconds:.2f} | {why} |")
 
 
+def onnx_rows(name: str, case: Case) -> list[str]:
+    import contextlib
+    import io
+    import tempfile
+
+    try:
+        model, example = case.build()
+    except ImportError as exc:
+        return [f"| {name} | skipped ({exc}) | | | |"]
+    if not isinstance(example, torch.Tensor) or not example.is_floating_point():
+        return []  # the ONNX door takes one float input (an image, a sequence of features)
+    torch_result = lit.prune(model, example, threshold=1e-6, round_to=1)
+    from_torch = 1 - torch_result.params_after / torch_result.params_before
+    rows = []
+    for exporter, dynamo, opset in (("torchscript", False, 17), ("dynamo", True, 18)):
+        with tempfile.TemporaryDirectory() as folder:
+            path = Path(folder) / "model.onnx"
+            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                torch.onnx.export(model, (example,), str(path), dynamo=dynamo, opset_version=opset)
+            try:
+                result = lit.prune(str(path), threshold=1e-6, round_to=1)
+                outcome = "exact"
+                removed = f"{1 - result.params_after / result.params_before:.1%}"
+            except lit.LitError as exc:
+                outcome, removed = f"refused ({str(exc)[:80]})", ""
+            except Exception as exc:  # an internal error is what this bench exists to find
+                outcome, removed = f"**internal error** ({type(exc).__name__}: {str(exc)[:80]})", ""
+        rows.append(f"| {name} | {exporter} | {from_torch:.1%} | {removed} | {outcome} |")
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", nargs="*", default=None)
+    parser.add_argument("--onnx", action="store_true", help="prune each case's ONNX files (both exporters)")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
+    if args.onnx:
+        print("| case | exporter | torch prune removes | ONNX prune removes (layers) | outcome |")
+        print("|---|---|---|---|---|")
+        for name, case in CASES.items():
+            if not args.only or name in args.only:
+                for line in onnx_rows(name, case):
+                    print(line, flush=True)
+        return
     print("| case | outcome | planted units removed | params removed | prune s | why kept |")
     print("|---|---|---|---|---|---|")
     for name, case in CASES.items():

@@ -74,6 +74,11 @@ CASES = {
     "Shape read for its channel count": (lambda: one_op("P = Shape(X)\nC = Gather(P, I)\nS = Concat <axis = 0> (C, M)\n"
                                                         "Y = Reshape(X, S)", "float[4,36] Y", I=np.array([1]),
                                                         M=np.array([-1])), OnnxOp),
+    "LSTM": (lambda: one_op("Z = Reshape(X, S)\nY, H, C = LSTM <hidden_size = 3> (Z, W, R, B)", "float[6,1,6,3] Y",
+                            S=np.array([6, 6, 4]), W=weights(1, 12, 4), R=weights(1, 12, 3), B=weights(1, 24)), nn.LSTM),
+    "GRU": (lambda: one_op("Z = Reshape(X, S)\nY, H = GRU <hidden_size = 3, direction = \"bidirectional\", "
+                           "linear_before_reset = 1> (Z, W, R, B)", "float[6,2,6,3] Y", S=np.array([6, 6, 4]),
+                           W=weights(2, 9, 4), R=weights(2, 9, 3), B=weights(2, 18)), nn.GRU),
     "Relu": (lambda: one_op("Y = Relu(X)", "float[1,4,6,6] Y"), OnnxPointwise),
     "MaxPool": (lambda: one_op("Y = MaxPool <kernel_shape = [2, 2], strides = [2, 2]> (X)", "float[1,4,3,3] Y"),
                 OnnxSpatial),

@@ -122,3 +122,65 @@ def test_attention_heads_go_whole_from_the_onnx_file(tmp_path, fused, dynamo):
         folded = dynamo and fused and name != "ort-extended"  # ORT's rewrite takes the batch fold out again
         expected = [(32, 32)] * 4 if folded else [(24, 32)] * 4  # q, k, v rows and o columns of head 1
         assert _matrix_shapes(result.proto) == expected, (name, _matrix_shapes(result.proto))
+
+
+@pytest.mark.parametrize("cls, bidirectional, layers", [(nn.LSTM, False, 1), (nn.GRU, True, 1), (nn.LSTM, True, 2)])
+@pytest.mark.parametrize("dynamo", [False, True])
+def test_recurrent_hidden_units_go_from_the_onnx_file(tmp_path, cls, bidirectional, layers, dynamo):
+    """ONNX LSTM / GRU nodes (gates in ONNX's order, the TorchScript exporter's zero state expanded to the batch):
+    a hidden unit neither the next layer nor its own recurrence reads goes, W, R, B and hidden_size written anew,
+    as many as the torch prune removes; units still read by the recurrence stay."""
+    from layer_kind_models import Recurrent
+
+    torch.manual_seed(0)
+    model = Recurrent(cls, bidirectional, layers).eval()
+    directions = 2 if bidirectional else 1
+    with torch.no_grad():
+        for d in range(directions):
+            model.out.weight[:, d * 16:d * 16 + 6] = 0  # units 0-5 of each direction: the next layer ignores them
+        for name, weight in model.rnn.named_parameters():
+            if name.startswith("weight_hh"):
+                weight[:, :4] = 0  # units 0-3 are read by no recurrence; 4 and 5 still are
+            if name.startswith("weight_ih") and "_l0" not in name:
+                for d in range(directions):
+                    weight[:, d * 16:d * 16 + 4] = 0  # nor, stacked, by the layer above
+    x = torch.randn(2, 6, 8)
+    assert lit.prune(model, x, threshold=1e-6).model.rnn.hidden_size == 12
+    path = tmp_path / "recurrent.onnx"
+    torch.onnx.export(model, (x,), str(path), dynamo=dynamo, opset_version=18 if dynamo else 17)
+    plain = onnx.load(str(path))
+    assert sum(n.op_type == cls.__name__ for n in plain.graph.node) == layers
+    result = prune_onnx(plain, None, threshold=1e-6)
+    hidden = [a.i for n in result.proto.graph.node if n.op_type == cls.__name__ for a in n.attribute
+              if a.name == "hidden_size"]
+    assert hidden == [12] * layers
+    sample = np.random.default_rng(1).standard_normal(tuple(x.shape)).astype(np.float32)
+    before, after = (run_values(p, [sample], [p.graph.output[0].name])[0][0] for p in (plain, result.proto))
+    assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max())
+
+
+def test_writing_back_an_unpruned_import_gives_the_file_its_own_numbers(tmp_path):
+    """write_back with the imported layers as they are: every tensor and every size it writes (the GroupNorm's
+    reshapes and norm, the LSTM's gates in ONNX's order) comes out as the file had it, input by input (a zero
+    initial state as the op's default), so what changes in a pruned file is the prune alone."""
+    from lit.onnx.access import OnnxGraph
+    from lit.onnx.prune_file import open_onnx
+    from lit.onnx.write_back import write_back
+
+    from layer_kind_models import Recurrent
+
+    cases = (("group_norm", *_case("group_norm")[:2]), ("lstm", Recurrent(nn.LSTM, True).eval(), torch.randn(2, 6, 8)))
+    for name, model, x in cases:
+        path = tmp_path / f"{name}.onnx"
+        torch.onnx.export(model, (x,), str(path), dynamo=True, opset_version=18)
+        opened = open_onnx(onnx.load(str(path)), None)
+        written = write_back(opened.work, opened.imported, opened.imported.module, opened.example)
+        before, after = OnnxGraph(opened.work).constants, OnnxGraph(written).constants
+        old_nodes, new_nodes = list(opened.work.graph.node), list(written.graph.node)
+        assert [n.op_type for n in old_nodes] == [n.op_type for n in new_nodes]
+        for old, new in zip(old_nodes, new_nodes):
+            for a, b in zip(old.input, new.input):
+                if a in before and b == "" and old.op_type in ("LSTM", "GRU"):
+                    assert not before[a].any()  # a zero initial state is left to the op's default (zeros)
+                elif a in before:
+                    np.testing.assert_allclose(after[b], before[a], rtol=1e-6, atol=1e-7, err_msg=f"{name} {old.op_type}")

@@ -7,6 +7,8 @@ the file (``lit.onnx.importer._Importer``: its constants, shapes and ``add_layer
 """
 from __future__ import annotations
 
+import operator
+
 import numpy as np
 import torch
 from torch import nn
@@ -274,7 +276,71 @@ def _group_norm(imp, index, node, attrs):
     return made
 
 
-LAYERS = {"InstanceNormalization": _instance_norm, "DepthToSpace": _depth_to_space, "Reshape": _group_norm,
+# torch's gate blocks, each read from ONNX's: LSTM torch (i, f, g, o) from ONNX (i, o, f, c); GRU torch (r, z, n)
+# from ONNX (z, r, h)
+TORCH_GATES = {"LSTM": [0, 2, 3, 1], "GRU": [1, 0, 2]}
+
+
+def gate_order(array: np.ndarray, hidden: int, order: list[int]) -> np.ndarray:
+    """``array``'s gate blocks (``hidden`` rows each, along dim 0) in ``order``."""
+    return np.concatenate([array[k * hidden:(k + 1) * hidden] for k in order])
+
+
+def _zero_state(imp, name: str) -> bool:
+    """Whether an initial state input is absent or zero: a constant of zeros, or one expanded to the batch (the
+    TorchScript exporter's ``Expand`` of torch's default zero state)."""
+    if not name:
+        return True
+    producer = imp.onnx.producer.get(name)
+    if name not in imp.constants and producer is not None and producer.op_type == "Expand":
+        name = producer.input[0]
+    value = imp.constants.get(name)
+    return value is not None and value.dtype.kind == "f" and not value.any()
+
+
+def _recurrent(imp, index, node, attrs):
+    """LSTM / GRU as torch computes them (one layer, forward or bidirectional, default activations, no peepholes,
+    sequence lengths or clip, a zero initial state; a GRU resetting after its linear map, as torch's does) whose
+    Y alone is read: nn.LSTM / nn.GRU (gates reordered) and Y's (seq, directions, batch, hidden) layout made from
+    torch's output, so the recurrent rule removes hidden units and the written file gets W, R, B and hidden_size
+    anew (``lit.onnx.prune_file``)."""
+    op, ins = node.op_type, [*node.input, "", "", "", "", ""][:7]
+    rank = imp.ranks.get(ins[0])
+    W, R = imp.weight(ins[1]), imp.weight(ins[2])
+    B = imp.weight(ins[3]) if ins[3] else None
+    directions = {b"forward": 1, b"bidirectional": 2}.get(attrs.get("direction", b"forward"))
+    states = [ins[5], ins[6]] if op == "LSTM" else [ins[5]]
+    unread = all(not name or (not imp.onnx.readers.get(name) and name not in imp.outputs) for name in node.output[1:])
+    if (rank != 3 or W is None or R is None or (ins[3] and B is None) or ins[4] or directions is None
+            or W.ndim != 3 or W.shape[0] != directions or attrs.get("layout", 0) or "clip" in attrs
+            or any(k.startswith("activation") for k in attrs) or attrs.get("input_forget", 0) or len(ins) > 7
+            or (op == "LSTM" and len(node.input) > 7) or (op == "GRU" and attrs.get("linear_before_reset", 0) != 1)
+            or not all(_zero_state(imp, n) for n in states) or not unread or not node.output[0]):
+        return None
+    hidden = R.shape[2]
+    gates = len(TORCH_GATES[op])
+    layer = (nn.LSTM if op == "LSTM" else nn.GRU)(W.shape[2], hidden, bias=B is not None,
+                                                   bidirectional=directions == 2)
+    order = TORCH_GATES[op]
+    with torch.no_grad():
+        for d, suffix in enumerate(["", "_reverse"][:directions]):
+            getattr(layer, f"weight_ih_l0{suffix}").copy_(torch.from_numpy(gate_order(W[d], hidden, order)))
+            getattr(layer, f"weight_hh_l0{suffix}").copy_(torch.from_numpy(gate_order(R[d], hidden, order)))
+            if B is not None:
+                getattr(layer, f"bias_ih_l0{suffix}").copy_(torch.from_numpy(gate_order(B[d, :gates * hidden], hidden, order)))
+                getattr(layer, f"bias_hh_l0{suffix}").copy_(torch.from_numpy(gate_order(B[d, gates * hidden:], hidden, order)))
+    made = imp.add_layer(index, node, layer.eval(), {}, [ins[0]])
+    imp.first_output_only.add(index)
+    graph = imp.graph
+    sequence = graph.call_function(operator.getitem, (made, 0))  # (seq, batch, directions * hidden)
+    shape = graph.call_function(getattr, (sequence, "shape"))
+    sizes = (graph.call_function(operator.getitem, (shape, 0)), graph.call_function(operator.getitem, (shape, 1)),
+             directions, -1)
+    split = graph.call_function(torch.reshape, (sequence, sizes))
+    return graph.call_function(torch.permute, (split, (0, 2, 1, 3)))  # ONNX's Y: (seq, directions, batch, hidden)
+
+
+LAYERS = {"LSTM": _recurrent, "GRU": _recurrent, "InstanceNormalization": _instance_norm, "DepthToSpace": _depth_to_space, "Reshape": _group_norm,
           "Conv": _conv, "ConvTranspose": lambda *a: _conv(*a, transposed=True), "Gemm": _linear,
           "MatMul": _linear, "BatchNormalization": _batchnorm, "PRelu": _prelu, "Split": _split, "Slice": _slice,
           **{op: _channel_constant for op in CHANNEL_CONSTANT}}

@@ -68,6 +68,7 @@ class _Importer:
         self.graph, self.root, self.values = fx.Graph(), nn.Module(), {}
         self.sources: dict[str, Source] = {}
         self.consumed: set[int] = set()  # nodes a layer took in (a MatMul's bias Add): their outputs are its
+        self.first_output_only: set[int] = set()  # nodes whose other outputs nothing reads (an LSTM's Y_h, Y_c)
 
     def weight(self, name: str) -> np.ndarray | None:
         """A float32 constant only this node reads (so slicing it changes nothing else)."""
@@ -142,7 +143,8 @@ class _Importer:
             module = self._module_of(result)
             pieces = (isinstance(module, ChannelPieces) and not module.single) or (
                 result.op == "call_function" and result.target is torch.split)
-            if sum(1 for n in node.output if n) == 1 and node.output[0] and not pieces:
+            if (sum(1 for n in node.output if n) == 1 or index in self.first_output_only) and node.output[0] \
+                    and not pieces:
                 self.values[node.output[0]] = result
                 continue
             pick = operator.getitem if pieces else _item

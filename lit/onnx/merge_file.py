@@ -10,9 +10,10 @@ import numpy as np
 from lit.apply.batchnorm_merge import MergeResult
 from lit.errors import LitBug
 from lit.onnx.access import OnnxGraph, attributes
-from lit.onnx.prune_file import onnx_input_shape, proof_inputs, proof_values, set_constant, worst_change
+from lit.onnx.prune_file import onnx_input_shape, proof_inputs, proof_values, worst_change
 from lit.onnx.rewrites import fold_constants
 from lit.onnx.runtime import run_values
+from lit.onnx.write_back import set_constant
 
 MERGE_TOLERANCE = 1e-4  # merged vs original in ONNX Runtime, of the largest compared value
 
