@@ -184,3 +184,31 @@ def test_writing_back_an_unpruned_import_gives_the_file_its_own_numbers(tmp_path
                     assert not before[a].any()  # a zero initial state is left to the op's default (zeros)
                 elif a in before:
                     np.testing.assert_allclose(after[b], before[a], rtol=1e-6, atol=1e-7, err_msg=f"{name} {old.op_type}")
+
+
+@pytest.mark.parametrize("simplify", [False, True])
+def test_heads_go_from_a_dynamic_batch_file_whose_sizes_read_the_batch(tmp_path, simplify):
+    """The TorchScript exporter with a dynamic batch writes each view's sizes as Concat(Shape(x)[0], constants):
+    the constants are rewritten (the batch stays computed), so heads go as from a static file, and from the file
+    onnxslim makes of it."""
+    from layer_kind_models import HeadsAttention
+
+    torch.manual_seed(0)
+    model = HeadsAttention().eval()
+    with torch.no_grad():
+        model.o.weight[:, 8:16] = 0  # head 1 of 4 contributes nothing
+    x = torch.randn(2, 5, 32)
+    path = tmp_path / "attention.onnx"
+    torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17, input_names=["input"],
+                      dynamic_axes={"input": {0: "batch"}})
+    form = onnx.load(str(path))
+    if simplify:
+        import onnxslim
+
+        form = onnxslim.slim(form)
+    result = prune_onnx(form, (2, 5, 32), threshold=1e-6)
+    for batch in (1, 3):  # the written file still takes any batch
+        sample = np.random.default_rng(batch).standard_normal((batch, 5, 32)).astype(np.float32)
+        before, after = (run_values(p, [sample], [p.graph.output[0].name])[0][0] for p in (form, result.proto))
+        assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max())
+    assert _matrix_shapes(result.proto) == [(24, 32)] * 4

@@ -294,6 +294,20 @@ class _Importer:
         alpha = float(attrs.get("alpha", 1.0))
         return product if alpha == 1.0 else self.graph.call_function(torch.mul, (product, alpha))
 
+    def batch_computed_sizes(self, name: str) -> list[int | None] | None:
+        """The sizes a Reshape reads from ``Concat`` of one computed element first (a dynamic batch, from a
+        ``Shape``) and constants after it (the exporters' ``x.view(x.shape[0], ...)``): None for the computed
+        batch, the constants' values, in order; None when the sizes are anything else."""
+        producer = self.onnx.producer.get(name)
+        if producer is None or producer.op_type != "Concat" or attributes(producer).get("axis") != 0 \
+                or name in self.constants or not producer.input or self.uses.get(name) != 1:  # written for one
+            return None
+        first, *rest = producer.input
+        if first in self.constants or self.shapes.get(first) != (1,) or any(n not in self.constants for n in rest):
+            return None
+        values = [int(v) for n in rest for v in np.asarray(self.constants[n]).reshape(-1)]
+        return [None, *values]
+
     def dims_op(self, index: int, node, variable: list[str]):
         """Reshape to constant sizes, Softmax along one axis, Split / Slice / Squeeze / Unsqueeze off the channels:
         attention's head split and merge as torch ops with LIT rules. A Reshape's channel-carrying sizes are written
@@ -301,6 +315,9 @@ class _Importer:
         the rest of it), so the rules let them follow a prune, and the written file gets its constant anew from the
         pruned graph's shape there (``ImportedOnnx.reshapes``); its -1 and copied 0 entries stay as they were."""
         op, attrs, ins = node.op_type, attributes(node), list(node.input)
+        batch_computed = op == "Reshape" and len(ins) == 2 and self.batch_computed_sizes(ins[1]) is not None
+        if batch_computed:  # Concat(the batch, computed; constants): the shape's own nodes are read no further here
+            variable = [ins[0]]
         if not variable or ins[0] != variable[0] or len(variable) != 1 or sum(1 for o in node.output if o) < 1:
             return None
         x, rank, shape = self.values[ins[0]], self.ranks.get(ins[0]), self.shapes.get(ins[0])
@@ -311,9 +328,11 @@ class _Importer:
             if self.opset >= 13 or axis == rank - 1:  # before opset 13 it flattens the dims from axis on
                 return self.graph.call_function(torch.softmax, (x, axis))
             return None
-        if op == "Reshape" and len(ins) == 2 and ins[1] in self.constants and len(node.output) == 1:
-            after = self.shapes.get(node.output[0])
-            if after is None or any(not isinstance(d, int) for d in after) or not after:
+        if op == "Reshape" and len(ins) == 2 and (ins[1] in self.constants or batch_computed) and len(node.output) == 1:
+            after = list(self.shapes.get(node.output[0]) or [])
+            if batch_computed and after and after[0] is None and all(isinstance(d, int) for d in after[1:]):
+                after[0] = math.prod(shape) // max(1, math.prod(after[1:]))  # the batch at the import's shape
+            if not after or any(not isinstance(d, int) for d in after) or math.prod(after) != math.prod(shape):
                 return None
             sizes = _following_sizes(self.graph, x, tuple(shape), tuple(after))
             self.reshapes[index] = node.output[0]

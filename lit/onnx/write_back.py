@@ -140,11 +140,25 @@ def _write_group_norm(proto, source: Source, module: nn.GroupNorm, view: OnnxGra
 
 def _write_reshape(proto, node, pruned: tuple[int, ...], view: OnnxGraph) -> None:
     """A Reshape's constant sizes after the prune: each literal takes the pruned graph's size there; -1 (the rest)
-    and 0 (copy the input's) stay, as they follow by themselves. Unchanged sizes leave the node as it was."""
-    written = view.constants[node.input[1]]
-    sizes = np.array([v if v in (-1, 0) else size for v, size in zip(written.tolist(), pruned)], dtype=written.dtype)
-    if not np.array_equal(sizes, written):
-        node.input[1] = _fresh_constant(proto, node, "shape", sizes, written)
+    and 0 (copy the input's) stay, as they follow by themselves. Sizes given as Concat(a computed batch,
+    constants): each constant piece so. Unchanged sizes leave the nodes as they were."""
+    def anew(written: np.ndarray, sizes: tuple[int, ...]) -> np.ndarray:
+        return np.array([v if v in (-1, 0) else s for v, s in zip(written.reshape(-1).tolist(), sizes)],
+                        dtype=written.dtype).reshape(written.shape)
+
+    if node.input[1] in view.constants:
+        written = view.constants[node.input[1]]
+        if not np.array_equal(anew(written, pruned), written):
+            node.input[1] = _fresh_constant(proto, node, "shape", anew(written, pruned), written)
+        return
+    concat = next(n for n in proto.graph.node if node.input[1] in n.output)  # lit.onnx.importer: batch first
+    at = 1
+    for k, piece in enumerate(concat.input[1:], start=1):
+        written = view.constants[piece]
+        if not np.array_equal(anew(written, pruned[at:at + written.size]), written):
+            concat.input[k] = _fresh_constant(proto, concat, f"shape{k}", anew(written, pruned[at:at + written.size]),
+                                              written)
+        at += written.size
 
 
 def _write_pieces(proto, node, module: ChannelPieces, source: OnnxGraph) -> None:
