@@ -2,9 +2,10 @@
 from its yaml (synthetic detection set, tests/yolo_models.write_dataset), dense and with
 ``lit.sparsity.ultralytics_callbacks(target_macs=0.5)``, the same settings, runs alternating (dense, LIT, dense,
 LIT...) in one process; and a plain loop (the user's own) on the default SHG with ``lit.ChannelSparsity``, dense
-and LIT steps alternating in blocks.
+and LIT steps alternating in blocks; and Lightning's Trainer on the SHG with ``lit.sparsity.lightning_callback``.
 
     python bench/sparsity_overhead_bench.py [--epochs 4] [--pairs 2] [--imgsz 128] [--loop-steps 200]
+    python bench/sparsity_overhead_bench.py --only lightning [--lightning-steps 20]   (Lightning: a bench extra)
 
 Prints, per setting, the median epoch (or step) time of each and their ratio, and where LIT's time went: its
 set-up (the trace and channel graph, once), ``step()`` (the optimizer post-hook: gradient samples, removals,
@@ -135,6 +136,65 @@ def loop_rows(args) -> None:
           f" ms, max {1e3 * max(in_step):.0f} ms |", flush=True)
 
 
+def lightning_rows(args) -> None:
+    """Lightning's Trainer on the default SHG (batch 4, Adam, synthetic heatmap targets), dense and with
+    ``lit.sparsity.lightning_callback(target_macs=0.5)``, runs alternating; epoch medians without each run's first."""
+    import_vision("torchvision")  # Lightning's torchmetrics imports it
+    import lightning.pytorch as pl
+    import torch.nn.functional as F
+
+    from lit.models.hourglass import DEFAULT_INPUT_SHAPE, StackedHourglass
+
+    class Heatmaps(pl.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.net = StackedHourglass()
+
+        def forward(self, x):
+            return self.net(x)
+
+        def training_step(self, batch, batch_idx):
+            x, y = batch
+            out = self(x)
+            return F.mse_loss(out, y.expand_as(out))
+
+        def configure_optimizers(self):
+            return torch.optim.Adam(self.parameters(), lr=1e-3)
+
+    class EpochClock(pl.Callback):
+        def __init__(self):
+            self.times: list[float] = []
+
+        def on_train_epoch_start(self, trainer, pl_module):
+            self.start = time.perf_counter()
+
+        def on_train_epoch_end(self, trainer, pl_module):
+            self.times.append(time.perf_counter() - self.start)
+
+    generator = torch.Generator().manual_seed(0)
+    images = torch.randn(4 * args.lightning_steps, *DEFAULT_INPUT_SHAPE[1:], generator=generator)
+    with torch.no_grad():
+        target = torch.rand(1, *StackedHourglass()(images[:1]).shape[1:], generator=generator)
+    data = torch.utils.data.TensorDataset(images, target.expand(len(images), *target.shape[1:]).clone())
+    epochs: dict[str, list[float]] = {"dense": [], "LIT": []}
+    for _ in range(args.pairs):
+        for name in epochs:
+            torch.manual_seed(0)
+            clock = EpochClock()
+            callbacks = [clock] + ([lit.sparsity.lightning_callback(images[:1], target_macs=0.5)] if name == "LIT"
+                                   else [])
+            with tempfile.TemporaryDirectory() as folder:
+                trainer = pl.Trainer(max_epochs=args.epochs, callbacks=callbacks, default_root_dir=folder, logger=False,
+                                     enable_progress_bar=False, enable_model_summary=False, enable_checkpointing=False,
+                                     accelerator="cpu")
+                trainer.fit(Heatmaps(), torch.utils.data.DataLoader(data, batch_size=4))
+            epochs[name].extend(clock.times[1:])
+    d, s = statistics.median(epochs["dense"]), statistics.median(epochs["LIT"])
+    print(f"| Lightning Trainer, default SHG, batch 4, Adam, {args.lightning_steps} steps/epoch, {args.epochs} epochs "
+          f"x {args.pairs} | {d:.2f} s/epoch | {s:.2f} s/epoch | {s / d:.3f}x | epoch medians without each run's "
+          f"first |", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--epochs", type=int, default=4)
@@ -142,7 +202,8 @@ def main() -> None:
     parser.add_argument("--imgsz", type=int, default=128)
     parser.add_argument("--images", type=int, default=64)
     parser.add_argument("--loop-steps", type=int, default=200)
-    parser.add_argument("--only", choices=("ultralytics", "loop"), default=None)
+    parser.add_argument("--lightning-steps", type=int, default=20)
+    parser.add_argument("--only", choices=("ultralytics", "loop", "lightning"), default=None)
     args = parser.parse_args()
     torch.set_num_threads(2)
     hooked = "after_optimizer_step" if hasattr(ChannelTraining, "after_optimizer_step") else "step"  # (older LIT)
@@ -151,6 +212,8 @@ def main() -> None:
     print("|---|---|---|---|---|")
     if args.only in (None, "loop"):
         loop_rows(args)
+    if args.only in (None, "lightning"):
+        lightning_rows(args)
     if args.only in (None, "ultralytics"):
         ultralytics_rows(args)
 
