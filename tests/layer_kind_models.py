@@ -40,9 +40,9 @@ class HeadsAttention(nn.Module):
 
 
 class MultiheadAttentionNet(nn.Module):
-    def __init__(self):
+    def __init__(self, batch_first=True):
         super().__init__()
-        self.attn, self.out = nn.MultiheadAttention(32, 4, batch_first=True), nn.Linear(32, 4)
+        self.attn, self.out = nn.MultiheadAttention(32, 4, batch_first=batch_first), nn.Linear(32, 4)
 
     def forward(self, x):
         return self.out(self.attn(x, x, x, need_weights=False)[0])

@@ -265,12 +265,49 @@ def test_a_recurrent_unit_read_through_the_final_state_is_kept():
     assert result.model.rnn.hidden_size == 16
 
 
-def test_multihead_attention_is_kept_with_its_reason():
+@pytest.mark.parametrize("batch_first", [True, False])
+def test_multihead_attention_heads_go_whole_and_the_module_runs_with_fewer(tmp_path, batch_first):
+    """nn.MultiheadAttention (torchvision's ViT attention): a head whose output-projection columns are zero goes
+    with its q, k and v rows; the module becomes a HeadsMultiheadAttention (fewer heads than embed_dim holds),
+    computes what the original does at any sequence length, and survives torch.save / torch.load."""
+    from lit.models.attention import HeadsMultiheadAttention
+
     torch.manual_seed(0)
-    model = MultiheadAttentionNet().eval()
+    model = MultiheadAttentionNet(batch_first=batch_first).eval()
     with torch.no_grad():
-        model.attn.out_proj.weight[:, 8:16] = 0
+        model.attn.out_proj.weight[:, 8:16] = 0  # head 1 of 4 contributes nothing
+        model.attn.out_proj.weight[:, 20] = 0  # one column of head 2: a part of a head never goes
+    x = torch.randn(2, 5, 32) if batch_first else torch.randn(5, 2, 32)
+    result = lit.prune(model, x, threshold=1e-6)
+    attn = result.model.attn
+    assert type(attn) is HeadsMultiheadAttention and isinstance(attn, nn.MultiheadAttention)
+    assert (attn.num_heads, attn.embed_dim, attn.in_proj_weight.shape, attn.out_proj.in_features) == (3, 32, (72, 32), 24)
+    longer = torch.randn(2, 9, 32) if batch_first else torch.randn(9, 2, 32)
+    torch.save(result.model, tmp_path / "pruned.pt")
+    loaded = torch.load(tmp_path / "pruned.pt", weights_only=False)
+    with torch.no_grad():
+        assert torch.allclose(loaded(longer), model(longer), atol=1e-5)
+
+
+def test_multihead_attention_read_for_its_weights_or_given_a_mask_is_kept_with_its_reason():
+    class Reads(nn.Module):
+        def __init__(self, masked):
+            super().__init__()
+            self.masked, self.attn = masked, nn.MultiheadAttention(32, 4, batch_first=True)
+            self.register_buffer("causal", torch.ones(5, 5, dtype=torch.bool).triu(1))
+
+        def forward(self, x):
+            if self.masked:
+                return self.attn(x, x, x, attn_mask=self.causal)[0]
+            out, weights = self.attn(x, x, x)
+            return out.sum(-1) + weights.sum(-1)
+
     x = torch.randn(2, 5, 32)
-    assert not lit.prune(model, x, threshold=1e-6).plan.removes_anything
-    reasons = set(lit.explain(model, x).graph.frozen_classes().values())
-    assert any("heads cannot be removed" in why for why in reasons), reasons
+    for masked, why in ((False, "its attention weights are read"), (True, "masks")):
+        torch.manual_seed(0)
+        model = Reads(masked).eval()
+        with torch.no_grad():
+            model.attn.out_proj.weight[:, 8:16] = 0
+        assert not lit.prune(model, x, threshold=1e-6).plan.removes_anything
+        reasons = set(lit.explain(model, x).graph.frozen_classes().values())
+        assert any(why in reason for reason in reasons), reasons

@@ -2,6 +2,7 @@
 only through others: each test here calls the module directly and asserts what it promises."""
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
@@ -266,3 +267,36 @@ def test_onnx_merge_folds_batchnormalization_into_the_conv_before_it(tmp_path):
     x = np.random.default_rng(0).standard_normal((2, 3, 8, 8)).astype(np.float32)
     names = [o.name for o in proto.graph.output]
     assert np.allclose(run_values(proto, [x], names)[0][0], run_values(result.model, [x], names)[0][0], atol=1e-5)
+
+
+@pytest.mark.parametrize("batch_first", [True, False])
+def test_heads_multihead_attention_computes_what_the_original_computes_with_masks_too(batch_first):
+    """lit.models.attention: an nn.MultiheadAttention cut to 3 of its 4 heads by its layer kind (q, k, v rows and
+    the output projection's columns of head 1) computes what the original computes with head 1's output columns
+    zero: batched or not, with a 2-D attention mask (bool or additive) and a key padding mask."""
+    from lit.graph.kind_base import LayerKind
+    from lit.graph.kinds import DENSE, KINDS, MULTIHEAD
+    from lit.graph.sequence_kinds import MultiheadHeads
+    from lit.models.attention import HeadsMultiheadAttention
+
+    assert isinstance(MULTIHEAD, MultiheadHeads) and isinstance(MULTIHEAD, LayerKind) and KINDS["multihead"] is MULTIHEAD
+
+    torch.manual_seed(0)
+    original = nn.MultiheadAttention(16, 4, batch_first=batch_first).eval()
+    with torch.no_grad():
+        original.out_proj.weight[:, 4:8] = 0
+    pruned = copy.deepcopy(original)
+    kept = [u for u in range(16) if not 4 <= u < 8]
+    MULTIHEAD.slice(pruned, kept, list(range(16)))
+    DENSE.slice(pruned.out_proj, list(range(16)), kept)
+    assert type(pruned) is HeadsMultiheadAttention and pruned.num_heads == 3
+    x = torch.randn(2, 6, 16) if batch_first else torch.randn(6, 2, 16)
+    causal = torch.ones(6, 6, dtype=torch.bool).triu(1)
+    padding = torch.tensor([[False] * 5 + [True], [False] * 6])
+    calls = [dict(), dict(attn_mask=causal), dict(attn_mask=causal.float() * -1e4), dict(key_padding_mask=padding),
+             dict(attn_mask=causal, key_padding_mask=padding)]
+    with torch.no_grad():
+        for kwargs in calls:
+            assert torch.allclose(pruned(x, x, x, **kwargs)[0], original(x, x, x, **kwargs)[0], atol=1e-5), kwargs
+        alone = x[0] if batch_first else x[:, 0]
+        assert torch.allclose(pruned(alone, alone, alone)[0], original(alone, alone, alone)[0], atol=1e-5)

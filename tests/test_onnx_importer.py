@@ -11,6 +11,7 @@ from onnx import numpy_helper
 from torch import nn
 
 from lit.onnx.import_layers import LAYERS
+from lit.onnx.import_shapes import _following_sizes
 from lit.onnx.importer import import_onnx
 from lit.onnx.ops import ChannelConstant, ChannelPieces, OnnxOp, OnnxPointwise, OnnxShape, OnnxSpatial
 from lit.onnx.runtime import run_values
@@ -84,6 +85,21 @@ CASES = {
                 OnnxSpatial),
     "LRN (no rule: kept whole)": (lambda: one_op("Y = LRN <size = 3> (X)", "float[1,4,6,6] Y"), OnnxOp),
 }
+
+
+def test_a_reshape_written_from_its_input_follows_a_narrower_input():
+    """The sizes the importer gives an ONNX Reshape (``import_shapes._following_sizes``) read the input's own shape:
+    the head split (B, N, 32) -> (B, N, 4, 8) made at one shape splits a tensor of 6 heads and another batch into
+    (B, N, 6, 8), and the merge back follows as well, so the pruned graph computes its own sizes."""
+    from torch import fx
+
+    graph = fx.Graph()
+    x = graph.placeholder("x")
+    split = graph.call_function(torch.reshape, (x, _following_sizes(graph, x, (2, 5, 32), (2, 5, 4, 8))))
+    merged = graph.call_function(torch.reshape, (split, _following_sizes(graph, split, (2, 5, 4, 8), (2, 5, 32))))
+    graph.output((split, merged))
+    heads, back = fx.GraphModule(nn.Module(), graph)(torch.randn(3, 5, 48))
+    assert tuple(heads.shape) == (3, 5, 6, 8) and tuple(back.shape) == (3, 5, 48)
 
 
 def test_every_maker_of_the_layer_table_has_a_case_here():

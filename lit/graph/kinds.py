@@ -22,99 +22,22 @@ one line in ``KINDS``; a rule (``lit.rules``) decides which modules are of which
   (the recurrent columns, and every later layer's input columns: a unit goes only when nobody reads it in any
   layer, its own gates included), its outputs the hidden units of each direction; a unit's rows go in every
   gate of every layer.
+- ``multihead``: nn.MultiheadAttention's q, k, v projections: outputs the heads' units (a head one class);
+  its output projection is a dense layer of its own.
 - ``pieces``: no tensors, but bounds: a split or slice along the channels (ONNX Split/Slice) whose
   sizes follow the channels each piece keeps.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import ClassVar, Literal
-
-import numpy as np
 import torch
 from torch import nn
 
 from lit.formats.weighted_layers import module_layout
 from lit.graph.constants import add_constant_inputs
+from lit.graph.kind_base import KINDS, ChannelEntries, LayerKind, _long, _parameter
+from lit.graph.kind_base import kind_named as kind_named  # where a saved plan's kinds are read back
+from lit.graph.sequence_kinds import MultiheadHeads, Recurrent
 from lit.significance import patch_activation
-
-Side = Literal["in", "out"]
-
-
-@dataclass(frozen=True)
-class ChannelEntries:
-    """The entries of one tensor that hold channels: position p of ``side``'s channels is index p of
-    ``axis`` (for a grouped conv's columns: input channel c is column c % (C/g) of group c // (C/g))."""
-
-    tensor: torch.Tensor
-    axis: int
-    side: Side
-    groups: int = 1
-
-
-def _parameter(t: torch.Tensor | None, *index: tuple[int, list[int]]) -> nn.Parameter | None:
-    if t is None:
-        return None
-    for axis, positions in index:
-        t = t.index_select(axis, torch.tensor(positions, dtype=torch.long))
-    return nn.Parameter(t.detach().clone(), requires_grad=True)
-
-
-def _long(positions: list[int]) -> torch.Tensor:
-    return torch.tensor(positions, dtype=torch.long)
-
-
-class LayerKind:
-    """The base: a kind's name (what plans record), whether it reads channels through a weight column
-    (the backtrace's readers), and the operations every kind provides."""
-
-    name: ClassVar[str]
-    reads_channels: ClassVar[bool] = False  # a column per input channel, compared by the criterion
-    conv_or_linear: ClassVar[bool] = True  # one of the layers the analyzer reports (not a per-channel op)
-
-    def widths(self, module: nn.Module) -> tuple[int, int]:
-        """(input channels, output channels) of ``module`` as it is now."""
-        if module_layout(module) == "linear":
-            return module.in_features, module.out_features
-        return module.in_channels, module.out_channels
-
-    def _set_widths(self, module: nn.Module, inputs: int, outputs: int) -> None:
-        if module_layout(module) == "linear":
-            module.in_features, module.out_features = inputs, outputs
-        else:
-            module.in_channels, module.out_channels = inputs, outputs
-
-    def slice(self, module: nn.Module, rows: list[int], cols: list[int]) -> None:
-        """Cut ``module`` down, in place, to the kept output positions (rows) and input positions (cols)."""
-        raise NotImplementedError
-
-    def zero_inputs(self, module: nn.Module, positions: list[int]) -> None:
-        """Zero, in place, every weight that reads input channels ``positions`` (readers only)."""
-        raise NotImplementedError(f"a {self.name} layer has no input columns")
-
-    def fold_inputs(self, module: nn.Module, positions: list[int], values: list[float]) -> None:
-        """Add, in place, to the layer's bias (given one if it has none) what input channels ``positions`` add to
-        every output when each holds its constant of ``values`` (lit.graph.constants; before they are sliced off)."""
-        raise NotImplementedError(f"a {self.name} layer cannot fold a constant input into a bias")
-
-    def kept_share(self, kept_in: float, kept_out: float) -> float:
-        """The share of the layer's MACs and parameters left when it keeps these shares of its channels."""
-        return kept_in * kept_out
-
-    def patches(self, module: nn.Module) -> np.ndarray:
-        """A.4 patch activation (F, C/groups) of a reader's weight."""
-        raise NotImplementedError(f"a {self.name} layer has no input columns")
-
-    def entries(self, module: nn.Module, producers: bool) -> list[ChannelEntries]:
-        """Where the module's tensors hold channels: what reads a channel, and with ``producers`` also
-        what makes one (filter rows, biases, per-channel scales) — the groups of sparsity training."""
-        raise NotImplementedError
-
-    def __repr__(self) -> str:
-        return f"<layer kind {self.name}>"
-
-    def __reduce__(self):  # a kind pickles as its name, so a copied plan still holds the one instance
-        return kind_named, (self.name,)
 
 
 def _weight_axes(module: nn.Module) -> tuple[int, int]:
@@ -305,96 +228,6 @@ class GroupNormKind(PerChannel):
         module.num_groups = len(rows) // size
 
 
-class Recurrent(LayerKind):
-    """nn.LSTM / nn.GRU (any layer count, either direction count, no projection). Positions: inputs are the
-    ``input_size`` features, then each direction's hidden units (what the recurrent weights, and every layer
-    after the first, read); outputs are each direction's hidden units. One position is unit j of its direction
-    in *every* layer (a module has one ``hidden_size``), so a unit goes only when no layer reads it: the next
-    layer's input columns, its own recurrent columns, and the module's readers for the last layer. Every
-    direction keeps the same count (the channel graph says so)."""
-
-    name = "recurrent"
-    reads_channels = True
-    conv_or_linear = False
-
-    @staticmethod
-    def _directions(module) -> list[str]:
-        return ["", "_reverse"] if module.bidirectional else [""]
-
-    @staticmethod
-    def _gates(module) -> int:
-        return module.weight_ih_l0.shape[0] // module.hidden_size
-
-    def widths(self, module):
-        hidden = module.hidden_size * len(self._directions(module))
-        return module.input_size + hidden, hidden
-
-    def _combined(self, module) -> torch.Tensor:
-        """|weight| of every gate row (layer-major, then direction) against every input position: layer 0's input
-        weights read the features, a later layer's read the units of every direction, the recurrent weights
-        their own direction's units. Magnitudes, so two weights on one position (a later layer's input and
-        recurrent columns of the same unit) never cancel."""
-        size, directions = module.hidden_size, self._directions(module)
-        blocks = []
-        for layer in range(module.num_layers):
-            for d, suffix in enumerate(directions):
-                ih = getattr(module, f"weight_ih_l{layer}{suffix}").detach().abs()
-                hh = getattr(module, f"weight_hh_l{layer}{suffix}").detach().abs()
-                row = torch.zeros(ih.shape[0], module.input_size + size * len(directions))
-                if layer == 0:
-                    row[:, :module.input_size] = ih
-                else:
-                    row[:, module.input_size:] = ih
-                own = module.input_size + d * size
-                row[:, own:own + size] += hh
-                blocks.append(row)
-        return torch.cat(blocks)
-
-    def slice(self, module, rows, cols):
-        size, directions, gates = module.hidden_size, self._directions(module), self._gates(module)
-        features = [c for c in cols if c < module.input_size]
-        for layer in range(module.num_layers):
-            for d, suffix in enumerate(directions):
-                units = [r - d * size for r in rows if d * size <= r < (d + 1) * size]
-                gate_rows = [g * size + u for g in range(gates) for u in units]
-                for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
-                    tensor = getattr(module, f"{kind}_l{layer}{suffix}", None)
-                    if tensor is None:
-                        continue
-                    index = [(0, gate_rows)]
-                    if kind == "weight_ih":
-                        index.append((1, features if layer == 0 else rows))  # a later layer reads every kept unit
-                    elif kind == "weight_hh":
-                        index.append((1, units))
-                    setattr(module, f"{kind}_l{layer}{suffix}", _parameter(tensor, *index))
-        module.hidden_size = len(rows) // len(directions)
-        module.input_size = len(features)
-        module._init_flat_weights()  # the parameter list the RNN kernel reads
-
-    def zero_inputs(self, module, positions):
-        size, directions = module.hidden_size, self._directions(module)
-        features = [p for p in positions if p < module.input_size]
-        units = [p - module.input_size for p in positions if p >= module.input_size]  # (direction, unit) positions
-        with torch.no_grad():
-            for layer in range(module.num_layers):
-                for d, suffix in enumerate(directions):
-                    ih = getattr(module, f"weight_ih_l{layer}{suffix}")
-                    ih.index_fill_(1, _long(features if layer == 0 else units), 0.0)
-                    own = [u - d * size for u in units if d * size <= u < (d + 1) * size]
-                    getattr(module, f"weight_hh_l{layer}{suffix}").index_fill_(1, _long(own), 0.0)
-
-    def patches(self, module):
-        """A.4 per (unit, input position): the unit's gate rows in every layer are its patch, as a kernel is a
-        filter's."""
-        directions, gates, size = len(self._directions(module)), self._gates(module), module.hidden_size
-        combined = self._combined(module)  # (layers * directions * gates * size, inputs)
-        per_unit = combined.reshape(module.num_layers, directions, gates, size, -1).permute(1, 3, 4, 0, 2)
-        return patch_activation(per_unit.reshape(directions * size, combined.shape[1], -1), "conv", 1)[0]
-
-    def entries(self, module, producers):
-        return []  # several tensors per position: sparsity training does not drive recurrent units
-
-
 class Pieces(LayerKind):
     """A module that cuts its input's channels into contiguous pieces (``module.pieces``: (start, stop)
     per output): its inputs are every channel, its outputs the channels the pieces hold, in order.
@@ -421,13 +254,6 @@ class Pieces(LayerKind):
 
 
 DENSE, GROUPED, DEPTHWISE, PER_CHANNEL, PIECES = Dense(), Grouped(), Depthwise(), PerChannel(), Pieces()
-GROUP_NORM, RECURRENT, DENSE_IN_OUT = GroupNormKind(), Recurrent(), DenseInOut()
-KINDS: dict[str, LayerKind] = {kind.name: kind for kind in (DENSE, DENSE_IN_OUT, GROUPED, DEPTHWISE, PER_CHANNEL,
-                                                            GROUP_NORM, RECURRENT, PIECES)}
-
-
-def kind_named(name: str) -> LayerKind:
-    """The kind a saved plan names."""
-    if name not in KINDS:
-        raise KeyError(f"layer kind {name!r} (known: {', '.join(KINDS)})")
-    return KINDS[name]
+GROUP_NORM, RECURRENT, DENSE_IN_OUT, MULTIHEAD = GroupNormKind(), Recurrent(), DenseInOut(), MultiheadHeads()
+KINDS.update({kind.name: kind for kind in (DENSE, DENSE_IN_OUT, GROUPED, DEPTHWISE, PER_CHANNEL, GROUP_NORM, RECURRENT,
+                                           PIECES, MULTIHEAD)})

@@ -27,6 +27,7 @@ from torch import fx, nn
 
 from lit.onnx.access import STANDARD_DOMAINS, OnnxGraph, attributes, outer_scope, value_shapes
 from lit.onnx.import_layers import LAYERS
+from lit.onnx.import_shapes import dims_op, fused_matmul
 from lit.onnx.ops import BINARY, ChannelPieces, OnnxOp, OnnxPointwise, OnnxShape, OnnxSpatial
 
 POINTWISE = {"Relu", "Sigmoid", "Tanh", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",
@@ -139,7 +140,7 @@ class _Importer:
             # an op outside the ONNX standard (ONNX Runtime's com.microsoft ops): computed by ONNX Runtime, its
             # channels kept; one ORT has no kernel for fails the import check, and the file is refused
             result = (self.convert(index, node) if node.domain in STANDARD_DOMAINS
-                      else self.fused_matmul(node) or self.opaque(index, node))
+                      else fused_matmul(self, node) or self.opaque(index, node))
             module = self._module_of(result)
             pieces = (isinstance(module, ChannelPieces) and not module.single) or (
                 result.op == "call_function" and result.target is torch.split)
@@ -175,7 +176,7 @@ class _Importer:
                                                          for n in ins], axis))
         if op == "MatMul" and len(variable) == 2 == len(ins):  # attention's q @ k and attn @ v
             return self.graph.call_function(torch.matmul, (self.values[ins[0]], self.values[ins[1]]))
-        shaped = self.shape_op(node, variable) or self.dims_op(index, node, variable)
+        shaped = self.shape_op(node, variable) or dims_op(self, index, node, variable)
         if shaped is not None:
             return shaped
         if op == "Shape" and len(variable) == 1 and self.reads_no_channel_count(node):
@@ -276,148 +277,6 @@ class _Importer:
                 axes = tuple(sorted(a % rank for a in axes))
                 return self.graph.call_function(torch.mean, (x, axes), {"keepdim": bool(attrs.get("keepdims", 1))})
         return None
-
-
-    def fused_matmul(self, node):
-        """ONNX Runtime's FusedMatMul (its rewrite of attention's ``q @ k.T * scale``), transposes of the two matrix
-        dims only: torch's matmul of the (transposed) operands times alpha. Others: None (computed by ORT)."""
-        attrs, ins = attributes(node), list(node.input)
-        if (node.op_type != "FusedMatMul" or node.domain != "com.microsoft" or len(ins) != 2
-                or any(n in self.constants for n in ins) or attrs.get("transBatchA", 0) or attrs.get("transBatchB", 0)):
-            return None
-        a, b = (self.values[n] for n in ins)
-        if attrs.get("transA", 0):
-            a = self.graph.call_function(torch.transpose, (a, -2, -1))
-        if attrs.get("transB", 0):
-            b = self.graph.call_function(torch.transpose, (b, -2, -1))
-        product = self.graph.call_function(torch.matmul, (a, b))
-        alpha = float(attrs.get("alpha", 1.0))
-        return product if alpha == 1.0 else self.graph.call_function(torch.mul, (product, alpha))
-
-    def batch_computed_sizes(self, name: str) -> list[int | None] | None:
-        """The sizes a Reshape reads from ``Concat`` of one computed element first (a dynamic batch, from a
-        ``Shape``) and constants after it (the exporters' ``x.view(x.shape[0], ...)``): None for the computed
-        batch, the constants' values, in order; None when the sizes are anything else."""
-        producer = self.onnx.producer.get(name)
-        if producer is None or producer.op_type != "Concat" or attributes(producer).get("axis") != 0 \
-                or name in self.constants or not producer.input or self.uses.get(name) != 1:  # written for one
-            return None
-        first, *rest = producer.input
-        if first in self.constants or self.shapes.get(first) != (1,) or any(n not in self.constants for n in rest):
-            return None
-        values = [int(v) for n in rest for v in np.asarray(self.constants[n]).reshape(-1)]
-        return [None, *values]
-
-    def dims_op(self, index: int, node, variable: list[str]):
-        """Reshape to constant sizes, Softmax along one axis, Split / Slice / Squeeze / Unsqueeze off the channels:
-        attention's head split and merge as torch ops with LIT rules. A Reshape's channel-carrying sizes are written
-        computed from its input's shape (each merged dim the product of the dims it merges, a split dim's outer part
-        the rest of it), so the rules let them follow a prune, and the written file gets its constant anew from the
-        pruned graph's shape there (``ImportedOnnx.reshapes``); its -1 and copied 0 entries stay as they were."""
-        op, attrs, ins = node.op_type, attributes(node), list(node.input)
-        batch_computed = op == "Reshape" and len(ins) == 2 and self.batch_computed_sizes(ins[1]) is not None
-        if batch_computed:  # Concat(the batch, computed; constants): the shape's own nodes are read no further here
-            variable = [ins[0]]
-        if not variable or ins[0] != variable[0] or len(variable) != 1 or sum(1 for o in node.output if o) < 1:
-            return None
-        x, rank, shape = self.values[ins[0]], self.ranks.get(ins[0]), self.shapes.get(ins[0])
-        if not rank or shape is None or any(not isinstance(d, int) for d in shape):
-            return None
-        if op == "Softmax" and len(node.output) == 1:
-            axis = attrs.get("axis", -1 if self.opset >= 13 else 1) % rank
-            if self.opset >= 13 or axis == rank - 1:  # before opset 13 it flattens the dims from axis on
-                return self.graph.call_function(torch.softmax, (x, axis))
-            return None
-        if op == "Reshape" and len(ins) == 2 and (ins[1] in self.constants or batch_computed) and len(node.output) == 1:
-            after = list(self.shapes.get(node.output[0]) or [])
-            if batch_computed and after and after[0] is None and all(isinstance(d, int) for d in after[1:]):
-                after[0] = math.prod(shape) // max(1, math.prod(after[1:]))  # the batch at the import's shape
-            if not after or any(not isinstance(d, int) for d in after) or math.prod(after) != math.prod(shape):
-                return None
-            sizes = _following_sizes(self.graph, x, tuple(shape), tuple(after))
-            self.reshapes[index] = node.output[0]
-            return self.graph.call_function(torch.reshape, (x, sizes))
-        axes = attrs.get("axes")
-        if axes is None and len(ins) > 1 and ins[1] and op in ("Squeeze", "Unsqueeze"):
-            axes = self.constants.get(ins[1])
-            if axes is None:
-                return None
-        if op in ("Squeeze", "Unsqueeze") and axes is not None and len(node.output) == 1:
-            axes = [int(a) for a in np.asarray(axes).reshape(-1)]
-            out_rank = rank + (len(axes) if op == "Unsqueeze" else -len(axes))
-            axes = sorted(a % (out_rank if op == "Unsqueeze" else rank) for a in axes)
-            if op == "Squeeze":
-                return self.graph.call_function(torch.squeeze, (x, tuple(axes)))
-            for a in axes:
-                x = self.graph.call_function(torch.unsqueeze, (x, a))
-            return x
-        if op == "Slice" and self.opset >= 10 and len(node.output) == 1:  # along dim 0 ((3, N, heads, ..) of qkv)
-            names = [*ins[1:], "", "", ""][:4]
-            bounds = [self.constants.get(n) if n else None for n in names]
-            if any(n and b is None for n, b in zip(names, bounds)) or bounds[2] is None:
-                return None
-            starts, ends, axes = ([int(v) for v in np.asarray(b).reshape(-1)] for b in bounds[:3])
-            steps = [1] if bounds[3] is None else [int(v) for v in np.asarray(bounds[3]).reshape(-1)]
-            if [a % rank for a in axes] != [0] or steps != [1]:
-                return None
-            start, end = (min(max(v + shape[0] if v < 0 else v, 0), shape[0]) for v in (starts[0], ends[0]))
-            return self.graph.call_function(operator.getitem, (x, (slice(start, end),))) if start < end else None
-        axis = attrs.get("axis", 0) % rank
-        index_value = self.constants.get(ins[1]) if op == "Gather" and len(ins) == 2 else None
-        if index_value is not None and index_value.ndim == 0 and index_value.dtype.kind == "i" and len(node.output) == 1:
-            picked = int(index_value) % shape[axis]  # x[:, 0]: a ViT's class token
-            return self.graph.call_function(operator.getitem, (x, (*[slice(None)] * axis, picked)))
-        if op == "Split" and axis != 1:
-            sizes = attrs.get("split")
-            if sizes is None and len(ins) > 1 and ins[1]:
-                sizes = self.constants.get(ins[1])
-            if sizes is None:
-                count = attrs.get("num_outputs", len(node.output))
-                part = -(-shape[axis] // count)
-                sizes = [min(part, shape[axis] - k * part) for k in range(count)]
-            sizes = [int(v) for v in np.asarray(sizes).reshape(-1)]
-            if len(sizes) == len(node.output) and sum(sizes) == shape[axis] and min(sizes) > 0:
-                return self.graph.call_function(torch.split, (x, sizes, axis))
-        return None
-
-
-def _following_sizes(graph: fx.Graph, x: fx.Node, before: tuple[int, ...], after: tuple[int, ...]) -> tuple:
-    """Sizes for ``x.reshape`` from ``before`` to ``after`` (row-major), each aligned run of dims written from
-    ``x``'s own shape: a dim kept as it is, a merge as the product of the dims it merges, a split with its
-    second-innermost part (the heads of (heads, head size), of (3, heads, head size)) the rest of the dim and
-    the others literal. Runs that regroup several dims into several stay literal (LIT's reshape rule keeps them)."""
-    shape = graph.call_function(getattr, (x, "shape"))
-
-    def dim(k: int):
-        return graph.call_function(operator.getitem, (shape, k))
-
-    sizes: list = list(after)
-    i = j = 0
-    while i < len(before) or j < len(after):
-        start_i, start_j = i, j
-        left, right = 1, 1
-        if i < len(before):
-            left, i = before[i], i + 1
-        if j < len(after):
-            right, j = after[j], j + 1
-        while left != right and (i < len(before) or j < len(after)):
-            if left < right and i < len(before) or j >= len(after):
-                left, i = left * before[i], i + 1
-            else:
-                right, j = right * after[j], j + 1
-        ins, outs = list(range(start_i, i)), list(range(start_j, j))
-        if left != right or not ins or not outs or (len(ins) > 1 and len(outs) > 1):
-            continue
-        if len(outs) == 1:
-            size = dim(ins[0])
-            for k in ins[1:]:
-                size = graph.call_function(operator.mul, (size, dim(k)))
-            sizes[outs[0]] = size
-        elif after[outs[-1]] > 1 and len(outs) >= 2:
-            carrier = outs[-2]
-            rest = math.prod(after[k] for k in outs if k != carrier)
-            sizes[carrier] = graph.call_function(operator.floordiv, (dim(ins[0]), rest))
-    return tuple(sizes)
 
 
 def _identifier(text: str) -> str:

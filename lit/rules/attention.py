@@ -10,11 +10,13 @@ operand) or columns (of the second); on the contracted dim they are summed over:
 """
 from __future__ import annotations
 
+import operator
 from typing import TYPE_CHECKING
 
 from torch import fx
 
 from lit.graph.channels import Channels
+from lit.graph.kinds import DENSE, MULTIHEAD
 from lit.graph.tracing import node_arg
 
 if TYPE_CHECKING:
@@ -94,14 +96,49 @@ def scaled_dot_product_attention(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def multihead_attention_module(b: Builder, node: fx.Node) -> Channels | None:
-    """nn.MultiheadAttention: kept whole, and saying why — its ``embed_dim`` is both its input width and its
-    heads' total width, so a copy with fewer heads and the same input cannot be written as one (attention
-    written with Linear layers, as timm and Hugging Face write it, prunes heads)."""
-    why = (f"{node.target}: nn.MultiheadAttention's embed_dim is its input width and its heads' width at once, "
-           "so its heads cannot be removed")
-    b.keep(node, why)
-    query = b.shape(node.args[0]) if node.args else None  # (L, N, E), (N, L, E) or unbatched (L, E)
-    output = Channels(b.graph.fresh(b.module(node.target).embed_dim), len(query) - 1 if query else 2)
-    b.graph.freeze(output.ids, why)
-    b.parts[node] = [output, None]  # (attention output, weights): what reads the output sees the reason
+    """nn.MultiheadAttention called on batched (query, key, value) with packed projections, no masks, no bias_k /
+    add_zero_attn, and only its attention output read (not the weights): its heads are classes (a head's q, k and v
+    units one class, ``multihead``) read by the output projection (a dense layer), so a head whose columns there
+    are unused goes; its inputs and its output width stay (``embed_dim`` is both). Anything else: kept whole, saying
+    why."""
+    module = b.module(node.target)
+    args = [node_arg(node, i, name) for i, name in enumerate(
+        ("query", "key", "value", "key_padding_mask", "need_weights", "attn_mask", "average_attn_weights",
+         "is_causal"))]
+    query, key, value, padding, _, mask, _, causal = args
+    shapes = [b.shape(t) for t in (query, key, value)]
+    weights_read = any(not (u.op == "call_function" and u.target is operator.getitem and (u.args[1] == 0 or not u.users))
+                       for u in node.users)
+    why = None
+    if not module._qkv_same_embed_dim or module.bias_k is not None or module.add_zero_attn:
+        why = "separate q/k/v projections, bias_k or add_zero_attn"
+    elif padding is not None or mask is not None or causal not in (None, False):
+        why = "masks"
+    elif weights_read:
+        why = "its attention weights are read"
+    elif any(s is None or len(s) != 3 for s in shapes):
+        why = "unbatched or unknown inputs"
+    if why is not None:
+        why = f"{node.target}: nn.MultiheadAttention with {why}: its heads are kept"
+        b.keep(node, why)
+        output = Channels(b.graph.fresh(module.embed_dim), len(shapes[0]) - 1 if shapes[0] else 2)
+        b.graph.freeze(output.ids, why)
+        b.parts[node] = [output, None]  # (attention output, weights): what reads the output sees the reason
+        return None
+    kept = f"{node.target}: nn.MultiheadAttention's embed_dim is its input and output width"
+    for t in {query, key, value}:
+        if b.chans.get(t) is not None:
+            b.graph.freeze(b.chans[t].ids, kept)
+    width = module.in_proj_weight.shape[0] // 3
+    units = b.graph.fresh(width)
+    for head in range(width // module.head_dim):
+        b.graph.tie_all(units[head * module.head_dim:(head + 1) * module.head_dim])
+    inputs = b.chans[query].ids if b.chans.get(query) is not None and len(b.chans[query].ids) == module.embed_dim \
+        else b.graph.fresh(module.embed_dim)
+    b.graph.freeze(inputs, kept)
+    b.record(node.target, MULTIHEAD, inputs, units)
+    output = b.graph.fresh(module.embed_dim)
+    b.graph.freeze(output, kept)
+    b.record(f"{node.target}.out_proj", DENSE, units, output, dim=2)
+    b.parts[node] = [Channels(output, 2), None]
     return None
