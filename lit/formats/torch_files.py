@@ -6,6 +6,7 @@ Nothing from a file runs unless the user passed ``--trust-pickle``: every torch 
 from __future__ import annotations
 
 import pickle
+import warnings
 import zipfile
 from dataclasses import replace
 from pathlib import Path
@@ -49,7 +50,9 @@ def load_torch(path: Path, trust_pickle: bool) -> LoadedModel:
             raise LitError(f"{path}: not a readable TorchScript archive ({first_line(exc)})") from exc
         return LoadedModel(path, "torchscript", module=module.eval())
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # a damaged file's odd protocol number is torch's warning, not the user's
+            warnings.simplefilter("ignore", UserWarning)
+            obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         if not _needs_globals(exc):
             raise LitError(f"{path}: not a readable PyTorch file ({first_line(exc)})") from exc
