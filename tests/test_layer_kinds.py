@@ -167,7 +167,10 @@ def test_an_attention_head_goes_whole_when_its_output_columns_are_zero(fused):
         assert torch.allclose(result.model(x), model(x), atol=1e-5)
 
 
-def test_timm_attention_heads_go_with_num_heads_rewritten():
+@pytest.mark.parametrize("heads", [4, 3])
+def test_timm_attention_heads_go_with_num_heads_rewritten(heads):
+    """timm's qkv.reshape(B, N, 3, self.num_heads, self.head_dim): with 3 heads the literal 3 and num_heads are
+    equal; the tracer's ReadInt says which size was the attribute, so the heads still go."""
     from model_zoo import import_vision
 
     timm = import_vision("timm")
@@ -175,16 +178,18 @@ def test_timm_attention_heads_go_with_num_heads_rewritten():
         pytest.skip("timm is not installed")
     torch.manual_seed(0)
     model = timm.create_model("vit_small_patch16_224", pretrained=False, img_size=32, patch_size=8, depth=1,
-                              embed_dim=64, num_heads=4, num_classes=3).eval()
+                              embed_dim=16 * heads, num_heads=heads, num_classes=3).eval()
     attention = model.blocks[0].attn  # qkv.reshape(B, N, 3, self.num_heads, self.head_dim), reshape(.., self.attn_dim)
     with torch.no_grad():
-        attention.proj.weight[:, 16:32] = 0  # head 1 of 4 (head_dim 16)
+        attention.proj.weight[:, 16:32] = 0  # head 1 (head_dim 16)
     x = torch.randn(1, 3, 32, 32)
     result = lit.prune(model, x, threshold=1e-6)
-    pruned = result.model.blocks[0].attn
-    assert (pruned.num_heads, pruned.attn_dim, pruned.qkv.out_features, pruned.proj.in_features) == (3, 48, 144, 48)
-    assert result.plan.attributes["blocks.0.attn"] == {"num_heads": 3, "attn_dim": 48}
-    assert attention.num_heads == 4  # the caller's model as it was
+    pruned, kept = result.model.blocks[0].attn, 16 * (heads - 1)
+    assert (pruned.num_heads, pruned.attn_dim, pruned.qkv.out_features, pruned.proj.in_features) == (
+        heads - 1, kept, 3 * kept, kept)
+    assert result.plan.attributes["blocks.0.attn"] == {"num_heads": heads - 1, "attn_dim": kept}
+    assert attention.num_heads == heads  # the caller's model as it was
+    assert type(attention.num_heads) is int and type(result.model.blocks[0].attn.num_heads) is int
     with torch.no_grad():
         assert torch.allclose(result.model(x), model(x), atol=1e-5)
 

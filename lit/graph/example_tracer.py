@@ -39,6 +39,25 @@ _SHAPE_ATTRIBUTES = frozenset({"shape", "ndim", "dtype", "device", "is_cuda", "l
 _SHAPE_METHODS = frozenset({"size", "dim", "numel", "ndimension", "nelement", "get_device"})
 
 
+class ReadInt(int):
+    """An int attribute's value as a traced forward() read it (``self.num_heads``): an int in every way, that also
+    says which attribute it came from, so a size written with it in the graph is known to be that attribute
+    (``reshape(B, N, 3, self.num_heads, self.head_dim)`` with 3 heads: which 3 is num_heads)."""
+
+    attribute: str
+
+    def __new__(cls, value: int, attribute: str):
+        made = super().__new__(cls, value)
+        made.attribute = attribute
+        return made
+
+    def __repr__(self) -> str:  # the generated code writes the number
+        return int.__repr__(self)
+
+    def __reduce__(self):  # a copied graph holds the number
+        return int, (int(self),)
+
+
 class ExampleTracer(fx.Tracer):
     """torch.fx's tracer with some submodules kept whole (leaves), control flow on shapes and item counts
     answered from ``example``, and a note of the innermost module whose forward() failed to trace."""
@@ -73,6 +92,7 @@ class ExampleTracer(fx.Tracer):
             value = looked_up(instance, name)
             if type(value) is int and not name.startswith("_"):
                 reads.setdefault(id(instance), set()).add(name)
+                return ReadInt(value, name)
             return value
         try:
             cls.__getattribute__ = __getattribute__

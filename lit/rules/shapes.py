@@ -151,8 +151,9 @@ def _split_channels(b: Builder, node: fx.Node, before: tuple, after: tuple, chan
     sized_by = None
     if not free:  # every size written as a number: the outermost that is one attribute of the module (num_heads)
         written = list(sizes[start:end])
-        backed = [(j, found) for j in range(start, end) if written.count(sizes[j]) == 1
-                  and (found := _size_attribute(b, node, sizes[j])) is not None]  # (3, 3, 64): which is num_heads?
+        backed = [(j, found) for j in range(start, end)
+                  if (written.count(sizes[j]) == 1 or getattr(sizes[j], "attribute", None))  # (3, 3, 64): the
+                  and (found := _size_attribute(b, node, sizes[j])) is not None]  # num_heads the forward read
         free, sized_by = ([backed[0][0]], backed[0][1]) if backed else ([], None)
     if len(free) != 1 or not all(isinstance(sizes[j], int) for j in range(start, end) if j != free[0]):
         return b.keep(node, f"{node.name}: reshape splits the channels into literal sizes")
@@ -176,13 +177,16 @@ def _size_attribute(b: Builder, node: fx.Node, value) -> tuple[str, str] | None:
     (GPT-2's ``split_size``, not its ``embed_dim``). None when the value is no such attribute, or several were
     read (which one is it?)."""
     stack = node.meta.get("nn_module_stack") or {}
-    if not stack or type(value) is not int or value < 2:
+    if not stack or not isinstance(value, int) or isinstance(value, bool) or value < 2:
         return None
     owner = list(stack.values())[-1][0]
     try:
         module = source_module(b.gm, owner)
     except AttributeError:
         return None
+    read = getattr(value, "attribute", None)  # the tracer's ReadInt: the attribute this size was read from
+    if read is not None and type(vars(module).get(read)) is int and vars(module)[read] == value:
+        return owner, read
     names = [k for k, v in vars(module).items() if type(v) is int and v == value and not k.startswith("_")]
     if len(names) > 1:
         names = [k for k in names if k in attributes_read(b.gm, owner)]
