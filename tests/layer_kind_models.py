@@ -60,6 +60,22 @@ class Recurrent(nn.Module):
         return self.out(self.rnn(x)[0])
 
 
+def plant_recurrent(model: Recurrent) -> Recurrent:
+    """Units 0-5 of each direction unread by the next layer, units 0-3 also by their own recurrence and (stacked)
+    by every layer above: 0-3 can go, 4 and 5 are still read. The 16-unit ``Recurrent`` above, in place."""
+    directions = 2 if model.rnn.bidirectional else 1
+    with torch.no_grad():
+        for d in range(directions):
+            model.out.weight[:, d * 16:d * 16 + 6] = 0
+        for name, weight in model.rnn.named_parameters():
+            if name.startswith("weight_hh"):
+                weight[:, :4] = 0
+            if name.startswith("weight_ih") and "_l0" not in name:
+                for d in range(directions):
+                    weight[:, d * 16:d * 16 + 4] = 0
+    return model
+
+
 def transformers_module():
     """transformers, imported as the tests and benches can (it imports torchvision when installed); None if absent."""
     from model_zoo import import_vision

@@ -12,6 +12,7 @@ from layer_kind_models import (
     LeNet,
     MultiheadAttentionNet,
     Recurrent,
+    plant_recurrent,
     tiny_transformer,
     transformers_module,
 )
@@ -215,14 +216,8 @@ def test_hugging_face_attention_heads_go_whole(arch):
 @pytest.mark.parametrize("cls, bidirectional", [(nn.LSTM, False), (nn.GRU, False), (nn.LSTM, True)])
 def test_recurrent_units_go_when_neither_the_next_layer_nor_their_own_gates_read_them(cls, bidirectional):
     torch.manual_seed(0)
-    model = Recurrent(cls, bidirectional).eval()
+    model = plant_recurrent(Recurrent(cls, bidirectional).eval())  # units 0-3 unread; 4 and 5 read by the recurrence
     directions = 2 if bidirectional else 1
-    with torch.no_grad():
-        for d in range(directions):
-            model.out.weight[:, d * 16:d * 16 + 6] = 0  # units 0-5 of each direction: the next layer ignores them
-        for name, weight in model.rnn.named_parameters():
-            if name.startswith("weight_hh"):
-                weight[:, :4] = 0  # units 0-3 are not read by the recurrence either; 4 and 5 still are
     x = torch.randn(2, 6, 8)
     result = lit.prune(model, x, threshold=1e-6)
     assert result.model.rnn.hidden_size == 12 and result.model.out.in_features == 12 * directions

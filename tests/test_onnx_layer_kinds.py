@@ -130,20 +130,10 @@ def test_recurrent_hidden_units_go_from_the_onnx_file(tmp_path, cls, bidirection
     """ONNX LSTM / GRU nodes (gates in ONNX's order, the TorchScript exporter's zero state expanded to the batch):
     a hidden unit neither the next layer nor its own recurrence reads goes, W, R, B and hidden_size written anew,
     as many as the torch prune removes; units still read by the recurrence stay."""
-    from layer_kind_models import Recurrent
+    from layer_kind_models import Recurrent, plant_recurrent
 
     torch.manual_seed(0)
-    model = Recurrent(cls, bidirectional, layers).eval()
-    directions = 2 if bidirectional else 1
-    with torch.no_grad():
-        for d in range(directions):
-            model.out.weight[:, d * 16:d * 16 + 6] = 0  # units 0-5 of each direction: the next layer ignores them
-        for name, weight in model.rnn.named_parameters():
-            if name.startswith("weight_hh"):
-                weight[:, :4] = 0  # units 0-3 are read by no recurrence; 4 and 5 still are
-            if name.startswith("weight_ih") and "_l0" not in name:
-                for d in range(directions):
-                    weight[:, d * 16:d * 16 + 4] = 0  # nor, stacked, by the layer above
+    model = plant_recurrent(Recurrent(cls, bidirectional, layers).eval())
     x = torch.randn(2, 6, 8)
     assert lit.prune(model, x, threshold=1e-6).model.rnn.hidden_size == 12
     path = tmp_path / "recurrent.onnx"
