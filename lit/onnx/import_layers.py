@@ -202,7 +202,8 @@ def _instance_norm(imp, index, node, attrs):
     """InstanceNormalization with its own scale and B: torch's InstanceNorm (affine), sliced per channel."""
     rank = imp.ranks.get(node.input[0])
     scale, bias = (imp.weight(n) if n else None for n in [*node.input[1:3], "", ""][:2])
-    if scale is None or bias is None or scale.ndim != 1 or bias.shape != scale.shape or rank not in INSTANCE_NORMS:
+    if scale is None or bias is None or scale.ndim != 1 or bias.shape != scale.shape or rank not in INSTANCE_NORMS \
+            or _channel_width(imp, node.input[0]) != scale.shape[0]:
         return None
     layer = INSTANCE_NORMS[rank](scale.shape[0], eps=attrs.get("epsilon", 1e-5), affine=True)
     with torch.no_grad():
@@ -303,7 +304,7 @@ def _recurrent(imp, index, node, attrs):
     sequence lengths or clip, a zero initial state; a GRU resetting after its linear map, as torch's does) whose
     Y alone is read: nn.LSTM / nn.GRU (gates reordered) and Y's (seq, directions, batch, hidden) layout made from
     torch's output, so the recurrent rule removes hidden units and the written file gets W, R, B and hidden_size
-    anew (``lit.onnx.prune_file``)."""
+    anew (``lit.onnx.write_back``)."""
     op, ins = node.op_type, [*node.input, "", "", "", "", ""][:7]
     rank = imp.ranks.get(ins[0])
     W, R = imp.weight(ins[1]), imp.weight(ins[2])
@@ -313,12 +314,14 @@ def _recurrent(imp, index, node, attrs):
     unread = all(not name or (not imp.onnx.readers.get(name) and name not in imp.outputs) for name in node.output[1:])
     if (rank != 3 or W is None or R is None or (ins[3] and B is None) or ins[4] or directions is None
             or W.ndim != 3 or W.shape[0] != directions or attrs.get("layout", 0) or "clip" in attrs
-            or any(k.startswith("activation") for k in attrs) or attrs.get("input_forget", 0) or len(ins) > 7
+            or any(k.startswith("activation") for k in attrs) or attrs.get("input_forget", 0)
             or (op == "LSTM" and len(node.input) > 7) or (op == "GRU" and attrs.get("linear_before_reset", 0) != 1)
             or not all(_zero_state(imp, n) for n in states) or not unread or not node.output[0]):
         return None
-    hidden = R.shape[2]
-    gates = len(TORCH_GATES[op])
+    hidden, gates = R.shape[2], len(TORCH_GATES[op])
+    if (W.shape[1] != gates * hidden or R.shape != (directions, gates * hidden, hidden)
+            or attrs.get("hidden_size", hidden) != hidden or (B is not None and B.shape != (directions, 2 * gates * hidden))):
+        return None  # shapes that do not fit each other: computed by ONNX Runtime as the file says, kept
     layer = (nn.LSTM if op == "LSTM" else nn.GRU)(W.shape[2], hidden, bias=B is not None,
                                                    bidirectional=directions == 2)
     order = TORCH_GATES[op]

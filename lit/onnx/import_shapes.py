@@ -32,6 +32,7 @@ def fused_matmul(imp, node):
     alpha = float(attrs.get("alpha", 1.0))
     return product if alpha == 1.0 else imp.graph.call_function(torch.mul, (product, alpha))
 
+
 def batch_computed_sizes(imp, name: str) -> list[int | None] | None:
     """The sizes a Reshape reads from ``Concat`` of one computed element first (a dynamic batch, from a
     ``Shape``) and constants after it (the exporters' ``x.view(x.shape[0], ...)``): None for the computed
@@ -45,6 +46,7 @@ def batch_computed_sizes(imp, name: str) -> list[int | None] | None:
         return None
     values = [int(v) for n in rest for v in np.asarray(imp.constants[n]).reshape(-1)]
     return [None, *values]
+
 
 def dims_op(imp, index: int, node, variable: list[str]):
     """Reshape to constant sizes, Softmax along one axis, Split / Slice / Squeeze / Unsqueeze off the channels:
