@@ -146,3 +146,17 @@ def test_the_loader_names_integer_weights_and_bad_shapes(tmp_path, capsys):
     (tmp_path / "huge.onnx").write_bytes(_onnx_mutant("huge_dim", random.Random(0)))
     code, err = _run(["prune", str(tmp_path / "huge.onnx")], capsys)
     assert code == 2 and "at most" in err
+
+
+def test_a_file_onnx_runtime_fails_to_run_is_one_line_on_the_terminal_too(tmp_path, capfd):
+    """ONNX Runtime logs a failing node to the process's stderr itself (its C++ logger, not Python's sys.stderr);
+    LIT's sessions log from its FATAL level only, so the terminal shows LIT's one line (with ORT's reason)."""
+    model = onnx.load_from_string(_onnx_bytes())
+    conv = next(n for n in model.graph.node if n.op_type == "Conv")
+    bias = next(t for t in model.graph.initializer if t.name == conv.input[2])
+    bias.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(bias)[:5].copy(), bias.name))  # 5 biases, 8 filters
+    path = tmp_path / "bias.onnx"
+    onnx.save(model, str(path))
+    assert main(["prune", str(path), "--input-shape", "1,3,8,8", "-o", str(tmp_path / "out.onnx")]) == 2
+    err = capfd.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "bias" in err, err

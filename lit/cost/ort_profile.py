@@ -70,7 +70,7 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
     "extended" (fusions, node names kept) or "all" (plus the NCHWc layout pass: deployment)."""
     import onnxruntime as ort
 
-    from lit.onnx.runtime import HOT
+    from lit.onnx.runtime import HOT, LOG_SEVERITY
 
     levels = {"extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
               "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}
@@ -78,7 +78,7 @@ def profile_onnx(path: Path, feed: dict, threads: int, runs: int, warmup: int = 
     options.graph_optimization_level = levels[optimize]
     HOT.apply(options, threads)
     options.enable_profiling, options.profile_file_prefix = True, str(Path(path).with_suffix("")) + "_profile"
-    options.log_severity_level = 3
+    options.log_severity_level = LOG_SEVERITY
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     start = time.perf_counter()  # over the same runs the profile holds (warm-up included), so that the
     for _ in range(warmup + runs):  # layers' shares of a run add up to at most 100% even on a busy machine

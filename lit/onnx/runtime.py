@@ -53,6 +53,11 @@ HOT, NOSPIN = Regime("hot", True), Regime("nospin", False)
 REGIMES = {r.name: r for r in (HOT, NOSPIN)}
 
 
+# ONNX Runtime's own log, from its FATAL level only: its errors come back as Python exceptions, which LIT reports in
+# its one line (an ERROR level would print them to stderr first, a second line)
+LOG_SEVERITY = 4
+
+
 def ort_session(path, optimize: bool = False, threads: int | None = None, regime: Regime = HOT):
     """ONNX Runtime on the CPU. By default every graph optimization is off: the parity check must not
     let ORT repair what we exported. ``optimize=True`` is the deployment setting, for timing."""
@@ -61,7 +66,7 @@ def ort_session(path, optimize: bool = False, threads: int | None = None, regime
     options = ort.SessionOptions()
     options.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimize
                                         else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
-    options.log_severity_level = 3
+    options.log_severity_level = LOG_SEVERITY
     if threads:
         regime.apply(options, threads)
     source = path if isinstance(path, bytes) else str(path)  # a file, or a serialized model
@@ -76,7 +81,7 @@ def optimized_copy(path, out):
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.optimized_model_filepath = str(out)
-    options.log_severity_level = 3
+    options.log_severity_level = LOG_SEVERITY
     ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     return out
 
