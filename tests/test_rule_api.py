@@ -197,7 +197,7 @@ def test_an_unknown_op_keeps_every_channel_it_touches():
 
 def test_every_kind_is_named_in_plans_and_found_again():
     assert set(KINDS) == {"dense", "dense_in_out", "grouped", "depthwise", "per_channel", "group_norm", "recurrent",
-                          "pieces"}
+                          "multihead", "pieces"}
     bn = nn.BatchNorm2d(8)
     PER_CHANNEL.slice(bn, [0, 3, 5], [0, 3, 5])
     assert bn.num_features == 3 and tuple(bn.running_var.shape) == (3,) and tuple(bn.weight.shape) == (3,)
