@@ -34,7 +34,11 @@ class GroupNormNet(nn.Module):
         return self.b(torch.relu(self.gn(self.a(x))))
 
 
-@pytest.mark.parametrize("norm", [nn.GroupNorm, TimmStyleGroupNorm])
+def _plain_group_norm(groups, channels):
+    return nn.GroupNorm(groups, channels, affine=False)  # no tensors: only num_groups follows
+
+
+@pytest.mark.parametrize("norm", [nn.GroupNorm, TimmStyleGroupNorm, _plain_group_norm])
 def test_group_norm_loses_whole_groups_only(norm):
     torch.manual_seed(0)
     model = GroupNormNet(norm).eval()

@@ -47,11 +47,12 @@ def _case(kind: str):
         with torch.no_grad():
             model.b.weight[:, 1] = 0  # shuffled channel 1: conv channels 4..7
         return model, torch.randn(1, 3, 6, 6), "a"
-    norm = nn.GroupNorm(4, 16) if kind == "group_norm" else nn.InstanceNorm2d(16, affine=True)
+    norm = nn.GroupNorm(4, 16) if kind.startswith("group_norm") else nn.InstanceNorm2d(16, affine=True)
     model = NormNet(norm).eval()
     with torch.no_grad():
-        model.norm.weight.uniform_(0.5, 1.5)
-        model.norm.bias.uniform_(-0.5, 0.5)
+        if kind != "group_norm_as_initialized":  # weight 1, bias 0: onnxslim drops GroupNorm's Mul and Add
+            model.norm.weight.uniform_(0.5, 1.5)
+            model.norm.bias.uniform_(-0.5, 0.5)
         model.b.weight[:, 4:8] = 0  # group 1 unread
         model.b.weight[:, 9] = 0  # one channel of group 2 (InstanceNorm: it goes too)
     return model, torch.randn(1, 3, 8, 8), "a"
@@ -72,7 +73,7 @@ def _forms(plain, path):
             "ort-extended": ort(onnxruntime.GraphOptimizationLevel.ORT_ENABLE_EXTENDED)}
 
 
-@pytest.mark.parametrize("kind", ["group_norm", "instance_norm", "pixel_shuffle", "lenet"])
+@pytest.mark.parametrize("kind", ["group_norm", "group_norm_as_initialized", "instance_norm", "pixel_shuffle", "lenet"])
 @pytest.mark.parametrize("dynamo", [False, True])
 def test_a_layer_kind_prunes_from_every_onnx_form_as_from_torch(tmp_path, kind, dynamo):
     pytest.importorskip("onnxslim")
@@ -202,3 +203,40 @@ def test_heads_go_from_a_dynamic_batch_file_whose_sizes_read_the_batch(tmp_path,
         before, after = (run_values(p, [sample], [p.graph.output[0].name])[0][0] for p in (form, result.proto))
         assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max())
     assert _matrix_shapes(result.proto) == [(24, 32)] * 4
+
+
+def test_two_linears_sharing_one_bias_tensor_after_ort_prune_from_its_rewrite(tmp_path):
+    """ONNX Runtime's BASIC rewrite shares equal initializers (two MLPs' zero biases, timm's init) and writes each
+    channels-last Linear as Reshape -> Gemm -> Reshape; LIT reads that back as MatMul + Add with one bias row for
+    both (it wrote the row twice under one name, and the pruned file failed ORT's load: an internal error)."""
+    import onnxruntime
+
+    class TwoMlps(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.f1, self.f2, self.g1, self.g2 = nn.Linear(8, 16), nn.Linear(16, 8), nn.Linear(8, 16), nn.Linear(16, 8)
+
+        def forward(self, x):
+            x = x + self.f2(torch.relu(self.f1(x)))
+            return x + self.g2(torch.relu(self.g1(x)))
+
+    torch.manual_seed(0)
+    model = TwoMlps().eval()
+    with torch.no_grad():
+        for layer in (model.f1, model.g1):
+            layer.bias.zero_()  # equal: ORT keeps one of them
+        model.f2.weight[:, :4] = 0  # 4 hidden units of the first MLP read by nobody
+        model.g2.weight[:, 4:8] = 0
+    x = torch.randn(1, 5, 8)
+    path, optimized = tmp_path / "mlps.onnx", tmp_path / "basic.onnx"
+    torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17)
+    options = onnxruntime.SessionOptions()
+    options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    options.optimized_model_filepath = str(optimized)
+    onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    form = onnx.load(str(optimized))
+    result = prune_onnx(form, None, threshold=1e-6)
+    assert _matrix_shapes(result.proto) == [(8, 12)] * 4  # each MLP keeps 12 of its 16 hidden units
+    sample = np.random.default_rng(1).standard_normal((1, 5, 8)).astype(np.float32)
+    before, after = (run_values(p, [sample], [p.graph.output[0].name])[0][0] for p in (form, result.proto))
+    assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max())

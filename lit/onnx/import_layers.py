@@ -230,8 +230,9 @@ def _only_reader(imp, value: str, op_type: str):
 
 def _group_norm(imp, index, node, attrs):
     """The exporters' GroupNorm: Reshape(x, (N, G, -1)) -> InstanceNormalization(scale 1, B 0) -> Reshape back to
-    x's shape -> Mul by the per-channel weight -> Add the per-channel bias, taken in as one nn.GroupNorm (whole
-    groups go; the written file gets G, the norm's G-long scale and B and a literal shape anew)."""
+    x's shape -> Mul by the per-channel weight -> Add the per-channel bias (or neither, a simplifier having folded
+    them into the next Conv), taken in as one nn.GroupNorm (whole groups go; the written file gets G, the norm's
+    G-long scale and B and a literal shape anew)."""
     x, shape = node.input[0], imp.shapes.get(node.input[0])
     target = imp.constants.get(node.input[1]) if len(node.input) > 1 else None
     if x in imp.constants or target is None or shape is None or len(shape) < 3 or not isinstance(shape[1], int):
@@ -244,11 +245,15 @@ def _group_norm(imp, index, node, attrs):
     chain, value = [], node.output[0]
     for op_type in ("InstanceNormalization", "Reshape", "Mul", "Add"):
         found = _only_reader(imp, value, op_type)
-        if found is None:
+        if found is None and op_type in ("InstanceNormalization", "Reshape"):
             return None
+        if found is None:  # no affine after it (onnxslim folds GroupNorm's Mul and Add into the next Conv)
+            break
         chain.append(found)
         value = found[1].output[0]
-    (norm_index, norm), (back_index, back), (mul_index, mul), (add_index, add) = chain
+    if len(chain) == 3:  # a Mul without its Add: not the pattern
+        return None
+    (norm_index, norm), (back_index, back) = chain[:2]
     ones, zeros = (imp.constants.get(n) for n in [*norm.input[1:3], "", ""][:2])
     if ones is None or zeros is None or ones.shape != (groups,) or not (ones == 1).all() or (zeros != 0).any():
         return None
@@ -258,22 +263,24 @@ def _group_norm(imp, index, node, attrs):
              and len(attributes(producer)) == 0)
             or (back_to is not None and [int(v) for v in back_to] == list(shape))):
         return None
-    rank = len(shape)
-    weight_name, bias_name = (next((n for n in op.input if n != prev), None)
-                              for op, prev in ((mul, back.output[0]), (add, mul.output[0])))
-    weight, bias = (_per_channel_value(imp, n, rank) if n else None for n in (weight_name, bias_name))
-    if weight is None or bias is None or weight.shape[0] != shape[1] or bias.shape[0] != shape[1]:
-        return None
-    layer = nn.GroupNorm(groups, shape[1], eps=attributes(norm).get("epsilon", 1e-5))
-    with torch.no_grad():
-        layer.weight.copy_(torch.from_numpy(weight.reshape(-1).copy()))
-        layer.bias.copy_(torch.from_numpy(bias.reshape(-1).copy()))
-    imp.consumed.update((norm_index, back_index, mul_index, add_index))
+    eps, tensors = attributes(norm).get("epsilon", 1e-5), {}
+    layer = nn.GroupNorm(groups, shape[1], eps=eps, affine=len(chain) == 4)
+    if len(chain) == 4:
+        (mul_index, mul), (add_index, add) = chain[2:]
+        weight_name, bias_name = (next((n for n in op.input if n != prev), None)
+                                  for op, prev in ((mul, back.output[0]), (add, mul.output[0])))
+        weight, bias = (_per_channel_value(imp, n, len(shape)) if n else None for n in (weight_name, bias_name))
+        if weight is None or bias is None or weight.shape[0] != shape[1] or bias.shape[0] != shape[1]:
+            return None
+        with torch.no_grad():
+            layer.weight.copy_(torch.from_numpy(weight.reshape(-1).copy()))
+            layer.bias.copy_(torch.from_numpy(bias.reshape(-1).copy()))
+        tensors = {"weight": weight_name, "bias": bias_name}
+    imp.consumed.update(k for k, _ in chain)
     if producer is not None and producer.op_type == "Shape" and imp.uses.get(back.input[1]) == 1:
         imp.consumed.add(list(imp.proto.graph.node).index(producer))  # read by the reshape back alone
-    made = imp.add_layer(index, node, layer.eval(), {"weight": weight_name, "bias": bias_name}, [x],
-                         taken_in=(norm_index, back_index))
-    imp.values[add.output[0]] = made
+    made = imp.add_layer(index, node, layer.eval(), tensors, [x], taken_in=(norm_index, back_index))
+    imp.values[chain[-1][1].output[0]] = made
     return made
 
 

@@ -171,14 +171,15 @@ def gemm_over_last_axis(proto):
             continue
         product = after[0].output[0] if bias is None else f"{gemm.output[0]}.lit_product"
         b_name = weight if not attrs.get("transB", 0) else f"{weight}.lit_transposed"
-        if b_name != weight:
+        if b_name != weight and b_name not in {t.name for t in added}:  # a shared weight: transposed once
             added.append(numpy_helper.from_array(np.ascontiguousarray(b), b_name))
         matmul = helper.make_node("MatMul", [x, b_name], [product], name=gemm.name)
         matmul.metadata_props.extend(gemm.metadata_props)
         nodes = [matmul]
         if bias is not None:
             bias_name = f"{gemm.input[2]}.lit_row"
-            added.append(numpy_helper.from_array(bias.reshape(-1), bias_name))
+            if bias_name not in {t.name for t in added}:  # one bias shared by several Gemms: one row, read by each
+                added.append(numpy_helper.from_array(bias.reshape(-1), bias_name))
             nodes.append(helper.make_node("Add", [product, bias_name], [after[0].output[0]]))
         rewritten[k] = nodes
         dropped.update({id(before), id(after[0])})

@@ -47,7 +47,7 @@ def per_channel_module(b: Builder, node: fx.Node) -> Channels | None:
 def group_norm(b: Builder, node: fx.Node) -> Channels | None:
     """GroupNorm (the module, or F.group_norm on one GroupNorm's own weight and bias): a channel changes its
     group's mean and variance, so each group's channels are tied into one class and go only together; the
-    groups are independent of each other. A GroupNorm without affine tensors (nothing to slice), or one read
+    groups are independent of each other (a module without affine tensors too: only ``num_groups`` follows). One read
     any other way: keep."""
     x = node.args[0] if node.args else None
     if node.op == "call_module":
@@ -59,7 +59,7 @@ def group_norm(b: Builder, node: fx.Node) -> Channels | None:
             owner = None
     module = b.module(owner) if owner is not None else None
     chans = b.chans.get(x)
-    if (module is None or not module.affine or chans is None or chans.dim != 1
+    if (module is None or (not module.affine and node.op != "call_module") or chans is None or chans.dim != 1
             or len(chans.ids) != module.num_channels or b.shape(node) != b.shape(x)):
         return keep_norm(b, node)
     size = module.num_channels // module.num_groups
