@@ -8,13 +8,14 @@ prunes with ``lit.prune(model, example, threshold=1e-6, round_to=1)``, and repor
 - why kept: where fewer went, the reason LIT gives for the unit's class.
 
     python bench/layer_kinds_bench.py [--only NAME ...]      (transformers and timm: the dev extras)
-    python bench/layer_kinds_bench.py --onnx [--only NAME ...]
+    python bench/layer_kinds_bench.py --onnx [--forms] [--only NAME ...]
 
 ``--onnx``: each case of one float input exported by both torch exporters (TorchScript-based opset 17,
 torch.export-based opset 18) and pruned as the file (``lit.prune(path)``): the share of parameters the torch
 prune removes beside the share of the file's layer parameters the ONNX prune removes (LIT's import counts
-them as torch does), and the outcome (exact by the ONNX Runtime proof, refused with its reason, or an
-internal error).
+them as torch does; every pruned file exact by the ONNX Runtime proof), or "refused" with its reason, or an
+internal error. ``--forms``: the same for the file after onnx-simplifier, onnxslim, ORT BASIC and EXTENDED and
+onnxconverter-common's float16 (the tools of bench/onnx_forms_bench.py).
 """
 from __future__ import annotations
 
@@ -340,10 +341,17 @@ def run(name: str, case: Case) -> str:
             f"{100 * (result.params_before - result.params_after) / result.params_before:.1f}% | {seconds:.2f} | {why} |")
 
 
-def onnx_rows(name: str, case: Case) -> list[str]:
+TOOL_FORMS = ("onnxsim", "onnxslim", "ort-basic", "ort-extended", "float16")  # bench/onnx_forms_bench.FORMS
+
+
+def onnx_rows(name: str, case: Case, forms: bool = False) -> list[str]:
+    """One row per exporter: the torch prune's share against the file's; with ``forms``, also the file after each
+    tool users run on it (onnx_forms_bench's onnx-simplifier, onnxslim, ORT BASIC/EXTENDED, float16)."""
     import contextlib
     import io
     import tempfile
+
+    from onnx_forms_bench import FORMS
 
     try:
         model, example = case.build()
@@ -359,30 +367,48 @@ def onnx_rows(name: str, case: Case) -> list[str]:
             path = Path(folder) / "model.onnx"
             with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
                 torch.onnx.export(model, (example,), str(path), dynamo=dynamo, opset_version=opset)
-            try:
-                result = lit.prune(str(path), threshold=1e-6, round_to=1)
-                outcome = "exact"
-                removed = f"{1 - result.params_after / result.params_before:.1%}"
-            except lit.LitError as exc:
-                outcome, removed = f"refused ({str(exc)[:80]})", ""
-            except Exception as exc:  # an internal error is what this bench exists to find
-                outcome, removed = f"**internal error** ({type(exc).__name__}: {str(exc)[:80]})", ""
-        rows.append(f"| {name} | {exporter} | {from_torch:.1%} | {removed} | {outcome} |")
+            cells = [_pruned_share(path)]
+            for form in TOOL_FORMS if forms else ():
+                made = Path(folder) / f"{form}.onnx"
+                try:
+                    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                        FORMS[form](path, made)
+                except Exception as exc:  # the tool's own failure, not LIT's
+                    cells.append(f"tool failed ({type(exc).__name__})")
+                    continue
+                cells.append(_pruned_share(made))
+        rows.append(f"| {name} | {exporter} | {from_torch:.1%} | " + " | ".join(cells) + " |")
     return rows
+
+
+def _pruned_share(path: Path) -> str:
+    """The share of the file's layer parameters the ONNX prune removes (exact by its proof), or why not."""
+    try:
+        result = lit.prune(str(path), threshold=1e-6, round_to=1)
+    except lit.LitError as exc:
+        return f"refused ({str(exc)[:60]})"
+    except Exception as exc:  # an internal error is what this bench exists to find
+        return f"**internal error** ({type(exc).__name__}: {str(exc)[:60]})"
+    if not result.params_before:
+        return "no layers read (exact)"
+    return f"{1 - result.params_after / result.params_before:.1%}"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", nargs="*", default=None)
     parser.add_argument("--onnx", action="store_true", help="prune each case's ONNX files (both exporters)")
+    parser.add_argument("--forms", action="store_true", help="with --onnx: also each file after the tools")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     if args.onnx:
-        print("| case | exporter | torch prune removes | ONNX prune removes (layers) | outcome |")
-        print("|---|---|---|---|---|")
+        columns = ["torch prune removes", "the file (layers, exact)", *(TOOL_FORMS if args.forms else ())]
+        print("| case | exporter | " + " | ".join(columns) + " |")
+        print("|---|---|" + "---|" * len(columns))
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
         for name, case in CASES.items():
             if not args.only or name in args.only:
-                for line in onnx_rows(name, case):
+                for line in onnx_rows(name, case, args.forms):
                     print(line, flush=True)
         return
     print("| case | outcome | planted units removed | params removed | prune s | why kept |")
