@@ -186,12 +186,13 @@ def test_a_shared_weight_is_pruned_for_one_reader_without_changing_the_other():
 
 def test_fused_conv_and_gemm_of_onnx_runtime_become_standard_ops():
     text = '''<ir_version: 8, opset_import: ["" : 17, "com.microsoft" : 1]> g (float[N, 4, 6, 6] x, float[N, 4, 6, 6] z)
-        => (float[N, 4, 6, 6] y, float[N, 4, 6, 6] c, float[N, 3] g, float[N, 3] q) {
+        => (float[N, 4, 6, 6] y, float[N, 4, 6, 6] c, float[N, 3] g, float[N, 3] q, float[N, 3] e) {
         y = com.microsoft.FusedConv <activation = "Relu", pads = [1, 1, 1, 1]> (x, w, b, z)
         c = com.microsoft.FusedConv <activation = "Clip", activation_params = [0.0, 6.0], pads = [1, 1, 1, 1]> (x, w, b)
         f = Flatten(c) p = ReduceMean <axes = [1], keepdims = 0> (c)
         g = com.microsoft.FusedGemm <activation = "LeakyRelu", activation_alpha = 0.1, transB = 1> (f, m, mb)
-        q = com.microsoft.BiasGelu (g, mb) }'''
+        q = com.microsoft.BiasGelu (g, mb)
+        e = com.microsoft.Gelu (q) }'''
     model = onnx.parser.parse_model(text)
     model.graph.initializer.extend(numpy_helper.from_array(v, k) for k, v in {
         "w": rng.standard_normal((4, 4, 3, 3)).astype(np.float32), "b": np.ones(4, np.float32),

@@ -4,7 +4,7 @@ equal tensors and fuse ops, converters store float16. Each is a pattern, a check
 
 - ``plain_fused_ops``: ONNX Runtime's offline-optimized files hold ``com.microsoft.FusedConv`` and
   ``FusedGemm``, a Conv or Gemm with an activation (and FusedConv's optional sum) in one node, and
-  ``QuickGelu`` and ``BiasGelu``; each is written back as the standard ops it stands for;
+  ``QuickGelu``, ``BiasGelu`` and ``Gelu``; each is written back as the standard ops it stands for;
 - ``gemm_over_last_axis``: onnx-simplifier writes a Linear over the last axis of a rank-3+ tensor as Reshape to
   rows, Gemm, Reshape back, with the channel counts as literals; it is written back as the MatMul (+ Add) the
   exporters write;
@@ -63,14 +63,18 @@ def _quick_gelu_nodes(node) -> list:
 
 
 def _bias_gelu_nodes(node, opset: int) -> list:
-    """com.microsoft.BiasGelu(x, b) = Gelu(x + b), the exact (erf) Gelu: x * 0.5 * (1 + erf(x / sqrt(2)))."""
+    """com.microsoft.BiasGelu(x, b) = Gelu(x + b), and com.microsoft.Gelu(x) (ONNX Runtime's EXTENDED rewrite of a
+    ViT's MLP activation): the exact (erf) Gelu x * 0.5 * (1 + erf(x / sqrt(2))), in standard ops."""
     from onnx import helper, numpy_helper
 
     y = node.output[0]
-    summed = f"{y}.lit_sum"
-    nodes = [helper.make_node("Add", list(node.input[:2]), [summed], name=node.name)]
+    if node.op_type == "Gelu":
+        summed, nodes = node.input[0], []
+    else:
+        summed = f"{y}.lit_sum"
+        nodes = [helper.make_node("Add", list(node.input[:2]), [summed], name=node.name)]
     if opset >= 20:
-        return nodes + [helper.make_node("Gelu", [summed], [y])]
+        return nodes + [helper.make_node("Gelu", [summed], [y], name=node.name)]
     constants = {"root2": np.sqrt(2.0), "one": 1.0, "half": 0.5}
     made = [helper.make_node("Constant", [], [f"{y}.lit_{k}"], value=numpy_helper.from_array(np.array(v, np.float32)))
             for k, v in constants.items()]
@@ -83,19 +87,20 @@ def _bias_gelu_nodes(node, opset: int) -> list:
 
 def plain_fused_ops(proto):
     """Pattern: ``com.microsoft.FusedConv`` (y = act(Conv(x, w, b) + z)), ``FusedGemm`` (y = act(Gemm(a, b,
-    c))) or ``QuickGelu`` (y = x * Sigmoid(alpha * x)). Check: the activation is one of ONNX's own (Relu, Tanh, Sigmoid, LeakyRelu, HardSigmoid, Clip) or
+    c))), ``QuickGelu`` (y = x * Sigmoid(alpha * x)), ``BiasGelu`` or ``Gelu`` (the erf Gelu). Check: the activation is one of ONNX's own (Relu, Tanh, Sigmoid, LeakyRelu, HardSigmoid, Clip) or
     none. Rewrite: the standard Conv or Gemm with the node's other attributes, an Add of z, the activation."""
     from onnx import helper
 
     fused = [k for k, n in enumerate(proto.graph.node)
-             if n.domain == "com.microsoft" and (n.op_type in FUSED_OPS or n.op_type in ("QuickGelu", "BiasGelu"))]
+             if n.domain == "com.microsoft" and (n.op_type in FUSED_OPS or n.op_type in ("QuickGelu", "BiasGelu")
+                                                 or (n.op_type == "Gelu" and len(n.input) == 1))]
     if not fused:
         return proto
     opset = OnnxGraph(proto).opset
     out, rewritten = copy_model(proto), {}
     for k in fused:
         node = out.graph.node[k]
-        if node.op_type in ("QuickGelu", "BiasGelu"):
+        if node.op_type in ("QuickGelu", "BiasGelu", "Gelu"):
             rewritten[k] = _quick_gelu_nodes(node) if node.op_type == "QuickGelu" else _bias_gelu_nodes(node, opset)
             continue
         y, inner = node.output[0], f"{node.output[0]}.lit_linear"
