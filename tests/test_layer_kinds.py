@@ -286,6 +286,11 @@ def test_multihead_attention_heads_go_whole_and_the_module_runs_with_fewer(tmp_p
     attn = result.model.attn
     assert type(attn) is HeadsMultiheadAttention and isinstance(attn, nn.MultiheadAttention)
     assert (attn.num_heads, attn.embed_dim, attn.in_proj_weight.shape, attn.out_proj.in_features) == (3, 32, (72, 32), 24)
+    assert result.plan.removes_anything  # the heads are a group of the report (`lit prune` writes the pruned model)
+    assert [g.width_after for g in result.plan.groups if "attn" in g.members] == [24]
+    again = lit.inspect(result.model, x, threshold=1e-6)  # the written module is one call, read as it was written
+    assert [r.layer.name for r in again.reports][0] == "attn.out_proj"
+    assert lit.prune(result.model, x, threshold=1e-6).params_after == result.params_after
     longer = torch.randn(2, 9, 32) if batch_first else torch.randn(9, 2, 32)
     torch.save(result.model, tmp_path / "pruned.pt")
     loaded = torch.load(tmp_path / "pruned.pt", weights_only=False)

@@ -262,8 +262,8 @@ def _parts(node: fx.Node, found: dict) -> list[np.ndarray]:
     pieces = node.meta.get("tensor_meta")
     x, dim = node.args[0], node_arg(node, 2, "dim", 0)
     shape = output_shape(x) if isinstance(x, fx.Node) else None
-    if not isinstance(pieces, (list, tuple)) or shape is None or not isinstance(dim, int):
-        return []
+    if not isinstance(pieces, (list, tuple)) or shape is None or len(shape) < 2 or not isinstance(dim, int):
+        return []  # a split of a 1-D tensor (a packed bias) has no channels
     values = _input_values(found, x, shape[1])
     if dim % len(shape) != 1:
         return [values] * len(pieces)

@@ -110,7 +110,9 @@ class ExampleTracer(fx.Tracer):
         return attr_val if self._passing_through() else super().getattr(attr, attr_val, parameter_proxy_cache)
 
     def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
-        return qualname in self.leaves or type(m) in self.leaf_types or super().is_leaf_module(m, qualname)
+        # an nn.MultiheadAttention LIT wrote with fewer heads stays one call, as torch's own class does
+        return (qualname in self.leaves or type(m) in self.leaf_types or isinstance(m, nn.MultiheadAttention)
+                or super().is_leaf_module(m, qualname))
 
     def call_module(self, m, forward, args, kwargs):
         if self._passing_through():  # run the module, record nothing

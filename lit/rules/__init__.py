@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from lit.families import BATCH_NORMS, DENSE_LAYERS, INSTANCE_NORMS, LAYER_FUNCTIONS
+from lit.models.attention import HeadsMultiheadAttention
 from lit.rules.attention import matmul, multihead_attention_module, scaled_dot_product_attention
 from lit.rules.base import Rule
 from lit.rules.pointwise import (
@@ -107,7 +108,7 @@ def _builtin_table() -> RuleTable:
         (nn.Softmax, softmax_module), (nn.LogSoftmax, softmax_module), (nn.Flatten, flatten_module),
         (nn.PixelShuffle, pixel_shuffle_module), (nn.PixelUnshuffle, pixel_shuffle_module),
         (nn.LayerNorm, keep_norm), (nn.GroupNorm, group_norm), (nn.LSTM, recurrent_module), (nn.GRU, recurrent_module),
-        (nn.MultiheadAttention, multihead_attention_module),
+        (nn.MultiheadAttention, multihead_attention_module), (HeadsMultiheadAttention, multihead_attention_module),
         *[(fn, elementwise) for fn in _POINTWISE_FUNCTIONS],
         *[(fn, spatial) for fn in _SPATIAL_FUNCTIONS],
         (getattr, metadata), (operator.getitem, getitem), (F.pad, pad),

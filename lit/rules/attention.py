@@ -130,15 +130,18 @@ def multihead_attention_module(b: Builder, node: fx.Node) -> Channels | None:
         if b.chans.get(t) is not None:
             b.graph.freeze(b.chans[t].ids, kept)
     width = module.in_proj_weight.shape[0] // 3
-    units = b.graph.fresh(width)
+    units = b.graph.spaces.get(node.target) or b.graph.fresh(width)  # the heads' units: a producer's space
+    b.graph.spaces[node.target] = units
     for head in range(width // module.head_dim):
         b.graph.tie_all(units[head * module.head_dim:(head + 1) * module.head_dim])
     inputs = b.chans[query].ids if b.chans.get(query) is not None and len(b.chans[query].ids) == module.embed_dim \
         else b.graph.fresh(module.embed_dim)
     b.graph.freeze(inputs, kept)
     b.record(node.target, MULTIHEAD, inputs, units)
-    output = b.graph.fresh(module.embed_dim)
+    projection = f"{node.target}.out_proj"
+    output = b.graph.spaces.get(projection) or b.graph.fresh(module.embed_dim)
+    b.graph.spaces[projection] = output
     b.graph.freeze(output, kept)
-    b.record(f"{node.target}.out_proj", DENSE, units, output, dim=2)
+    b.record(projection, DENSE, units, output, dim=2)
     b.parts[node] = [Channels(output, 2), None]
     return None
