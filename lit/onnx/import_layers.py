@@ -53,22 +53,41 @@ def _channel_width(imp, value: str) -> int | None:
     return shape[1] if shape and len(shape) >= 2 and isinstance(shape[1], int) else None
 
 
-def _split(imp, index, node, attrs):
-    """Split along the channels into pieces of known sizes (attribute, input, or equal parts)."""
-    width, rank = _channel_width(imp, node.input[0]), imp.ranks.get(node.input[0])
-    if width is None or node.input[0] in imp.constants or attrs.get("axis", 0) % rank != 1:
-        return None
+def split_sizes(imp, node, attrs, width: int) -> list[int] | None:
+    """A Split's part sizes over a dim of ``width``: its ``split`` attribute, its constant second input, or equal
+    parts (the last one smaller) as ONNX defines them; None where the sizes are computed."""
     sizes = attrs.get("split")
     if sizes is None and len(node.input) > 1 and node.input[1]:
         sizes = imp.constants.get(node.input[1])
         if sizes is None:
             return None
-    if sizes is None:  # equal parts (the last one smaller), as ONNX defines it
+    if sizes is None:
         count = attrs.get("num_outputs", len(node.output))
         size = -(-width // count)
         sizes = [min(size, width - k * size) for k in range(count)]
-    sizes = [int(s) for s in np.asarray(sizes).reshape(-1)]
-    if len(sizes) != len(node.output) or sum(sizes) != width or min(sizes) < 0:
+    return [int(s) for s in np.asarray(sizes).reshape(-1)]
+
+
+def slice_bounds(imp, node, attrs) -> list[list[int] | None] | None:
+    """A Slice's (starts, ends, axes, steps) as written, each a list of ints or None where not given; None where
+    a bound is computed."""
+    if imp.opset < 10:
+        bounds = [attrs.get("starts"), attrs.get("ends"), attrs.get("axes"), None]
+    else:
+        names = [*node.input[1:], "", "", ""][:4]
+        if any(n and n not in imp.constants for n in names):
+            return None
+        bounds = [imp.constants[n] if n else None for n in names]
+    return [None if b is None else [int(v) for v in np.asarray(b).reshape(-1)] for b in bounds]
+
+
+def _split(imp, index, node, attrs):
+    """Split along the channels into pieces of known sizes (attribute, input, or equal parts)."""
+    width, rank = _channel_width(imp, node.input[0]), imp.ranks.get(node.input[0])
+    if width is None or node.input[0] in imp.constants or attrs.get("axis", 0) % rank != 1:
+        return None
+    sizes = split_sizes(imp, node, attrs, width)
+    if sizes is None or len(sizes) != len(node.output) or sum(sizes) != width or min(sizes) < 0:
         return None
     starts = np.cumsum([0, *sizes[:-1]]).tolist()
     module = ChannelPieces(width, [(a, a + n) for a, n in zip(starts, sizes)], single=False)
@@ -80,14 +99,10 @@ def _slice(imp, index, node, attrs):
     width, rank = _channel_width(imp, node.input[0]), imp.ranks.get(node.input[0])
     if width is None or node.input[0] in imp.constants:
         return None
-    if imp.opset < 10:
-        bounds = [attrs.get("starts"), attrs.get("ends"), attrs.get("axes"), None]
-    else:
-        names = [*node.input[1:], "", "", ""][:4]
-        if any(n and n not in imp.constants for n in names):
-            return None
-        bounds = [imp.constants[n] if n else None for n in names]
-    starts, ends, axes, steps = (None if b is None else [int(v) for v in np.asarray(b).reshape(-1)] for b in bounds)
+    bounds = slice_bounds(imp, node, attrs)
+    if bounds is None:
+        return None
+    starts, ends, axes, steps = bounds
     axes = axes if axes is not None else list(range(len(starts or [])))
     if starts is None or ends is None or len(starts) != 1 or [a % rank for a in axes] != [1] or (steps or [1]) != [1]:
         return None
@@ -126,20 +141,27 @@ def _linear(imp, index, node, attrs):
     return made
 
 
+def _only_reader(imp, value: str, op_type: str):
+    """(index, node) of the one node that reads ``value`` when it is an ``op_type`` and nothing else reads it."""
+    readers = imp.onnx.readers.get(value, [])
+    if len(readers) != 1 or imp.uses.get(value) != 1 or value in imp.outputs:
+        return None
+    found = imp.proto.graph.node[readers[0]]
+    return (readers[0], found) if found.op_type == op_type else None
+
+
 def _bias_add(imp, node, width: int) -> tuple[int, str] | None:
     """(index, constant) of the Add of a per-output constant (shape (width,)) that alone reads a MatMul's
     output: the exporters' Linear on channels-last tensors (ConvNeXt, ViT MLPs) is MatMul + Add."""
-    readers = imp.onnx.readers.get(node.output[0], [])
-    if len(readers) != 1 or imp.uses.get(node.output[0]) != 1 or node.output[0] in imp.outputs:
+    found = _only_reader(imp, node.output[0], "Add")
+    if found is None or len(found[1].input) != 2:
         return None
-    add = imp.proto.graph.node[readers[0]]
-    if add.op_type != "Add" or len(add.input) != 2:
-        return None
+    index, add = found
     constant = next((name for name in add.input if name != node.output[0]), None)
     value = imp.weight(constant) if constant else None
     if value is None or value.shape != (width,) or node.output[0] not in add.input:
         return None
-    return readers[0], constant
+    return index, constant
 
 
 def _batchnorm(imp, index, node, attrs):
@@ -219,15 +241,6 @@ def _depth_to_space(imp, index, node, attrs):
     return imp.graph.call_function(torch.pixel_shuffle, (imp.values[node.input[0]], attrs["blocksize"]))
 
 
-def _only_reader(imp, value: str, op_type: str):
-    """(index, node) of the one node that reads ``value`` when it is an ``op_type`` and nothing else reads it."""
-    readers = imp.onnx.readers.get(value, [])
-    if len(readers) != 1 or imp.uses.get(value) != 1 or value in imp.outputs:
-        return None
-    found = imp.proto.graph.node[readers[0]]
-    return (readers[0], found) if found.op_type == op_type else None
-
-
 def _group_norm(imp, index, node, attrs):
     """The exporters' GroupNorm: Reshape(x, (N, G, -1)) -> InstanceNormalization(scale 1, B 0) -> Reshape back to
     x's shape -> Mul by the per-channel weight -> Add the per-channel bias (or neither, a simplifier having folded
@@ -266,7 +279,7 @@ def _group_norm(imp, index, node, attrs):
     eps, tensors = attributes(norm).get("epsilon", 1e-5), {}
     layer = nn.GroupNorm(groups, shape[1], eps=eps, affine=len(chain) == 4)
     if len(chain) == 4:
-        (mul_index, mul), (add_index, add) = chain[2:]
+        (_, mul), (_, add) = chain[2:]
         weight_name, bias_name = (next((n for n in op.input if n != prev), None)
                                   for op, prev in ((mul, back.output[0]), (add, mul.output[0])))
         weight, bias = (_per_channel_value(imp, n, len(shape)) if n else None for n in (weight_name, bias_name))

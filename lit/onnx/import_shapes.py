@@ -14,6 +14,7 @@ import torch
 from torch import fx
 
 from lit.onnx.access import attributes
+from lit.onnx.import_layers import slice_bounds, split_sizes
 
 
 def fused_matmul(imp, node):
@@ -33,19 +34,16 @@ def fused_matmul(imp, node):
     return product if alpha == 1.0 else imp.graph.call_function(torch.mul, (product, alpha))
 
 
-def batch_computed_sizes(imp, name: str) -> list[int | None] | None:
-    """The sizes a Reshape reads from ``Concat`` of one computed element first (a dynamic batch, from a
-    ``Shape``) and constants after it (the exporters' ``x.view(x.shape[0], ...)``): None for the computed
-    batch, the constants' values, in order; None when the sizes are anything else."""
+def batch_then_constants(imp, name: str) -> bool:
+    """Whether a Reshape's sizes ``name`` are ``Concat`` of one computed element first (a dynamic batch, from a
+    ``Shape``) and constants after it (the exporters' ``x.view(x.shape[0], ...)``), read by that Reshape alone:
+    the written file gets the constants anew (``lit.onnx.write_back``), the batch stays computed."""
     producer = imp.onnx.producer.get(name)
     if producer is None or producer.op_type != "Concat" or attributes(producer).get("axis") != 0 \
-            or name in imp.constants or not producer.input or imp.uses.get(name) != 1:  # written for one
-        return None
+            or name in imp.constants or not producer.input or imp.uses.get(name) != 1:
+        return False
     first, *rest = producer.input
-    if first in imp.constants or imp.shapes.get(first) != (1,) or any(n not in imp.constants for n in rest):
-        return None
-    values = [int(v) for n in rest for v in np.asarray(imp.constants[n]).reshape(-1)]
-    return [None, *values]
+    return first not in imp.constants and imp.shapes.get(first) == (1,) and all(n in imp.constants for n in rest)
 
 
 def dims_op(imp, index: int, node, variable: list[str]):
@@ -55,7 +53,7 @@ def dims_op(imp, index: int, node, variable: list[str]):
     the rest of it), so the rules let them follow a prune, and the written file gets its constant anew from the
     pruned graph's shape there (``ImportedOnnx.reshapes``); its -1 and copied 0 entries stay as they were."""
     op, attrs, ins = node.op_type, attributes(node), list(node.input)
-    batch_computed = op == "Reshape" and len(ins) == 2 and batch_computed_sizes(imp, ins[1]) is not None
+    batch_computed = op == "Reshape" and len(ins) == 2 and batch_then_constants(imp, ins[1])
     if batch_computed:  # Concat(the batch, computed; constants): the shape's own nodes are read no further here
         variable = [ins[0]]
     if not variable or ins[0] != variable[0] or len(variable) != 1 or sum(1 for o in node.output if o) < 1:
@@ -92,13 +90,11 @@ def dims_op(imp, index: int, node, variable: list[str]):
             x = imp.graph.call_function(torch.unsqueeze, (x, a))
         return x
     if op == "Slice" and imp.opset >= 10 and len(node.output) == 1:  # along dim 0 ((3, N, heads, ..) of qkv)
-        names = [*ins[1:], "", "", ""][:4]
-        bounds = [imp.constants.get(n) if n else None for n in names]
-        if any(n and b is None for n, b in zip(names, bounds)) or bounds[2] is None:
+        bounds = slice_bounds(imp, node, attrs)
+        if bounds is None or any(b is None for b in bounds[:3]):
             return None
-        starts, ends, axes = ([int(v) for v in np.asarray(b).reshape(-1)] for b in bounds[:3])
-        steps = [1] if bounds[3] is None else [int(v) for v in np.asarray(bounds[3]).reshape(-1)]
-        if [a % rank for a in axes] != [0] or steps != [1]:
+        starts, ends, axes, steps = bounds
+        if [a % rank for a in axes] != [0] or (steps if steps is not None else [1]) != [1]:
             return None
         start, end = (min(max(v + shape[0] if v < 0 else v, 0), shape[0]) for v in (starts[0], ends[0]))
         return imp.graph.call_function(operator.getitem, (x, (slice(start, end),))) if start < end else None
@@ -108,15 +104,8 @@ def dims_op(imp, index: int, node, variable: list[str]):
         picked = int(index_value) % shape[axis]  # x[:, 0]: a ViT's class token
         return imp.graph.call_function(operator.getitem, (x, (*[slice(None)] * axis, picked)))
     if op == "Split" and axis != 1:
-        sizes = attrs.get("split")
-        if sizes is None and len(ins) > 1 and ins[1]:
-            sizes = imp.constants.get(ins[1])
-        if sizes is None:
-            count = attrs.get("num_outputs", len(node.output))
-            part = -(-shape[axis] // count)
-            sizes = [min(part, shape[axis] - k * part) for k in range(count)]
-        sizes = [int(v) for v in np.asarray(sizes).reshape(-1)]
-        if len(sizes) == len(node.output) and sum(sizes) == shape[axis] and min(sizes) > 0:
+        sizes = split_sizes(imp, node, attrs, shape[axis])
+        if sizes is not None and len(sizes) == len(node.output) and sum(sizes) == shape[axis] and min(sizes) > 0:
             return imp.graph.call_function(torch.split, (x, sizes, axis))
     return None
 

@@ -148,16 +148,17 @@ def _write_reshape(proto, node, pruned: tuple[int, ...], view: OnnxGraph) -> Non
 
     if node.input[1] in view.constants:
         written = view.constants[node.input[1]]
-        if not np.array_equal(anew(written, pruned), written):
-            node.input[1] = _fresh_constant(proto, node, "shape", anew(written, pruned), written)
+        sizes = anew(written, pruned)
+        if not np.array_equal(sizes, written):
+            node.input[1] = _fresh_constant(proto, node, "shape", sizes, written)
         return
     concat = next(n for n in proto.graph.node if node.input[1] in n.output)  # lit.onnx.importer: batch first
     at = 1
     for k, piece in enumerate(concat.input[1:], start=1):
         written = view.constants[piece]
-        if not np.array_equal(anew(written, pruned[at:at + written.size]), written):
-            concat.input[k] = _fresh_constant(proto, concat, f"shape{k}", anew(written, pruned[at:at + written.size]),
-                                              written)
+        sizes = anew(written, pruned[at:at + written.size])
+        if not np.array_equal(sizes, written):
+            concat.input[k] = _fresh_constant(proto, concat, f"shape{k}", sizes, written)
         at += written.size
 
 
