@@ -52,16 +52,14 @@ class ImportedOnnx:
     sources: dict[str, Source]  # torch layer name -> its ONNX tensors
     input_name: str
     values: dict[str, str] = field(default_factory=dict)  # ONNX value name -> fx node name
-    flattens: dict[str, str] = field(default_factory=dict)  # Reshape shape constant -> the value it flattens
     resized: dict[str, str] = field(default_factory=dict)  # Resize sizes constant -> the value it resizes
-    reshapes: dict[int, str] = field(default_factory=dict)  # Reshape node -> its output (its shape written anew)
+    reshapes: dict[int, str] = field(default_factory=dict)  # Reshape node -> its output (its sizes written anew)
 
 
 class _Importer:
     def __init__(self, proto, shapes: dict[str, tuple], outputs: list[str] | None):
         self.proto, self.shapes, self.onnx = proto, shapes, OnnxGraph(proto)
         self.ranks = {name: len(shape) for name, shape in shapes.items()}
-        self.flattens: dict[str, str] = {}  # Reshape-to-(N, -1) shape constant -> the value it reshapes
         self.resized: dict[str, str] = {}  # Resize output-sizes constant -> the value it resizes
         self.reshapes: dict[int, str] = {}  # Reshape node -> its output value, whose pruned shape the file gets
         self.outputs = outputs or self.onnx.outputs
@@ -155,8 +153,8 @@ class _Importer:
         results = [self.values[name] for name in self.outputs]
         self.graph.output(results[0] if len(results) == 1 else tuple(results))
         names = {value: node.name for value, node in self.values.items()}
-        return ImportedOnnx(fx.GraphModule(self.root, self.graph), self.sources, inputs[0], names, self.flattens,
-                            self.resized, self.reshapes)
+        return ImportedOnnx(fx.GraphModule(self.root, self.graph), self.sources, inputs[0], names, self.resized,
+                            self.reshapes)
 
     def _module_of(self, result) -> nn.Module | None:
         return self.root.get_submodule(result.target) if result.op == "call_module" else None
@@ -176,7 +174,7 @@ class _Importer:
                                                          for n in ins], axis))
         if op == "MatMul" and len(variable) == 2 == len(ins):  # attention's q @ k and attn @ v
             return self.graph.call_function(torch.matmul, (self.values[ins[0]], self.values[ins[1]]))
-        shaped = self.shape_op(node, variable) or dims_op(self, index, node, variable)
+        shaped = self.shape_op(index, node, variable) or dims_op(self, index, node, variable)
         if shaped is not None:
             return shaped
         if op == "Shape" and len(variable) == 1 and self.reads_no_channel_count(node):
@@ -254,7 +252,7 @@ class _Importer:
         return ((first == 0 and not allowzero and second in (-1, per_sample)) or (first == -1 and second == per_sample)
                 or (first == shape[0] and first > 0 and second in (-1, per_sample)))
 
-    def shape_op(self, node, variable: list[str]):
+    def shape_op(self, index: int, node, variable: list[str]):
         """Flatten, Reshape to (N, -1), GlobalAveragePool, ReduceMean: torch ops with LIT rules."""
         op, attrs = node.op_type, attributes(node)
         if len(variable) != 1 or node.input[0] != variable[0]:
@@ -265,7 +263,7 @@ class _Importer:
         if op == "Transpose" and rank and "perm" in attrs:  # channels-last blocks (ConvNeXt, ViT MLPs)
             return self.graph.call_method("permute", (x, *attrs["perm"]))
         if op == "Reshape" and self.flattens_to_rows(variable[0], node.input[1], attrs.get("allowzero", 0)):
-            self.flattens[node.input[1]] = variable[0]
+            self.reshapes[index] = node.output[0]  # its sample size written anew, as any Reshape's sizes
             return self.graph.call_function(torch.flatten, (x, 1))
         if op == "GlobalAveragePool" and rank and rank >= 3:
             return self.graph.call_function(torch.mean, (x, tuple(range(2, rank))), {"keepdim": True})

@@ -54,12 +54,11 @@ def _onnx_layout(module, role: str, original: tuple[int, ...]) -> np.ndarray:
 
 
 def _shapes_now(imported: ImportedOnnx, model, example: torch.Tensor) -> dict[str, tuple[int, ...]]:
-    """The shape in ``model`` (the pruned graph has fewer channels) of each value a flattening Reshape or a
+    """The shape in ``model`` (the pruned graph has fewer channels) of each Reshape's output and of each value a
     sized Resize reads."""
     from torch import fx
 
-    wanted = {imported.values[value]: value for value in [*imported.flattens.values(), *imported.resized.values(),
-                                                          *imported.reshapes.values()]}
+    wanted = {imported.values[value]: value for value in [*imported.resized.values(), *imported.reshapes.values()]}
     sizes: dict[str, tuple[int, ...]] = {}
 
     class Recorder(fx.Interpreter):
@@ -192,7 +191,8 @@ def _write_pieces(proto, node, module: ChannelPieces, source: OnnxGraph) -> None
 
 def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> object:
     """A copy of ``proto`` with every imported layer's tensors taken from ``model`` (same layer names), each
-    flattening Reshape's sample size and each sized Resize's channel count computed anew."""
+    Reshape's literal sizes (a flatten's sample size, a head split's heads) and each sized Resize's channel count
+    computed anew."""
     import onnx
 
     view = OnnxGraph(proto)
@@ -216,10 +216,6 @@ def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> o
                 if attr.name == "group":
                     attr.i = int(module.groups)
     shapes = _shapes_now(imported, model, example)
-    for shape_name, value in imported.flattens.items():
-        first, second = (int(v) for v in view.constants[shape_name])
-        per_sample = int(np.prod(shapes[value][1:]))
-        set_constant(out, shape_name, np.array([first, -1 if second == -1 else per_sample], dtype=np.int64))
     for index, value in imported.reshapes.items():
         if value in shapes:  # a reshape after every proved value is not run: its input did not change
             _write_reshape(out, out.graph.node[index], shapes[value], view)
