@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from lit.cost.timing import blocked  # noqa: E402
 from lit.onnx.io import ort_session  # noqa: E402
-from lit.onnx.prune_file import onnx_input_shape, prune_onnx, weight_count  # noqa: E402
+from lit.onnx.prune_file import onnx_input_shapes, prune_onnx, weight_count  # noqa: E402
 
 import model_zoo  # noqa: E402
 
@@ -114,7 +114,7 @@ def main() -> None:
             start = time.perf_counter()
             done = prune_onnx(proto, shape, threshold, round_to=8)  # lit prune's default
             seconds = time.perf_counter() - start
-            shape = onnx_input_shape(proto, shape)
+            (shape,) = onnx_input_shapes(proto, shape)
             times = blocked({"before": latency(proto, shape),
                             "after": latency(done.proto, shape)}, args.repeats)
             w0, w1, c0, c1 = weight_count(proto), weight_count(done.proto), channels(proto), channels(done.proto)

@@ -36,13 +36,23 @@ def _common(parser: argparse.ArgumentParser, shape: bool = False) -> None:
     parser.add_argument("--trust-pickle", action="store_true",
                         help="allow unpickling a full nn.Module (runs code from the file)")
     if shape:
-        parser.add_argument("--input-shape", type=parse_shape, default=None,
-                            help="example input shape, e.g. 1,2,256,256 (default: the shape the checkpoint records)")
+        parser.add_argument("--input-shape", type=parse_shape, default=None, action=_Shapes,
+                            help="example input shape, e.g. 1,2,256,256 (default: the shape the checkpoint records); "
+                                 "an ONNX file of several inputs takes it once per input, in the file's order")
         parser.add_argument("--example", metavar="MODULE:CALLABLE", default=None,
                             help="your code returns the model's example input instead: a tensor, a tuple of "
                                  "positional inputs or a dict of keyword inputs (token ids, masks, several "
                                  "images), e.g. my_inputs.py:batch")
         _arch_flags(parser)
+
+
+class _Shapes(argparse.Action):
+    """``--input-shape``: one shape, or given again, one per input of an ONNX file (a list of shapes)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        before = getattr(namespace, self.dest)
+        setattr(namespace, self.dest, values if before is None else
+                [*(before if isinstance(before, list) else [before]), values])
 
 
 def _arch_flags(parser: argparse.ArgumentParser) -> None:

@@ -274,9 +274,9 @@ def run_check(args) -> int:
         raise LitError(f"{args.onnx}: no such file")
     loaded = _load(args)
     if loaded.onnx_model is not None:  # two ONNX files: the first is the reference
-        from lit.onnx.prune_file import onnx_input_shape
+        from lit.onnx.prune_file import onnx_input_shapes
 
-        module, shape = loaded.onnx_model, args.input_shape or onnx_input_shape(loaded.onnx_model, None)
+        module, shape = loaded.onnx_model, args.input_shape or onnx_input_shapes(loaded.onnx_model)[0]
     else:
         _, module, _, shape = _open_module(args, "check", loaded, need_example=False)
     if args.inputs is not None:

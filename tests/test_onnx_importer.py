@@ -110,7 +110,7 @@ def test_every_maker_of_the_layer_table_has_a_case_here():
 def test_an_onnx_op_is_imported_as_what_the_plan_needs_and_computes_the_same(name):
     build, expected = CASES[name]
     proto = build()
-    imported = import_onnx(proto, X.shape)
+    imported = import_onnx(proto, [X.shape])
     kinds = [type(m) for m in imported.module.modules()]
     if not isinstance(expected, type):  # a torch function with a rule of its own
         assert expected in [n.target for n in imported.module.graph.nodes if n.op == "call_function"]
@@ -129,7 +129,7 @@ def test_gemm_and_matmul_by_a_constant_become_linear_layers():
                         ("Y = MatMul(X, W)", dict(W=weights(4, 3)))):
         proto = one_op(body, "float[2,3] Y", inputs, **extra)
         x = RNG.standard_normal((2, 4)).astype(np.float32)
-        imported = import_onnx(proto, x.shape)
+        imported = import_onnx(proto, [x.shape])
         assert nn.Linear in [type(m) for m in imported.module.modules()]
         with torch.no_grad():
             mine = imported.module(torch.from_numpy(x))
@@ -138,7 +138,7 @@ def test_gemm_and_matmul_by_a_constant_become_linear_layers():
 
 
 def test_a_shape_whose_channel_count_is_read_stays_an_op_that_keeps_its_channels():
-    kinds = [type(m) for m in import_onnx(CASES["Shape read for its channel count"][0](), X.shape).module.modules()]
+    kinds = [type(m) for m in import_onnx(CASES["Shape read for its channel count"][0](), [X.shape]).module.modules()]
     assert OnnxShape not in kinds and OnnxOp in kinds
-    batch = [type(m) for m in import_onnx(CASES["Shape read for its batch"][0](), X.shape).module.modules()]
+    batch = [type(m) for m in import_onnx(CASES["Shape read for its batch"][0](), [X.shape]).module.modules()]
     assert OnnxShape in batch

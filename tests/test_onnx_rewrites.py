@@ -130,7 +130,7 @@ def test_computed_flatten_becomes_flatten_and_other_reshapes_stay():
         s = Shape <start = 0, end = 1> (x) flat = Concat <axis = 0> (s, minus) y = Reshape(x, flat)
         split = Concat <axis = 0> (s, two_minus) z = Reshape(x, split) }}'''
     model = parse(text, minus=np.array([-1], np.int64), two_minus=np.array([2, -1], np.int64))
-    rewritten = flatten_computed_reshapes(model, (1, 4, 6, 6))
+    rewritten = flatten_computed_reshapes(model, [(1, 4, 6, 6)])
     assert ops(rewritten).count("Flatten") == 1 and ops(rewritten).count("Reshape") == 1
     for a, b in zip(outputs(model, X), outputs(rewritten, X)):
         assert np.array_equal(a, b)
@@ -357,7 +357,7 @@ def test_onnx_prune_removes_what_the_torch_prune_removes_whichever_exporter(tmp_
 def test_normalize_leaves_the_exported_file_equal(tmp_path):
     model, x = parity_net()
     proto = _export(model, x, tmp_path / "net.onnx", "dynamo")
-    normal = normalize(proto, (1, 3, 8, 8))
+    normal = normalize(proto, [(1, 3, 8, 8)])
     assert {"Shape", "Expand", "CastLike", "Constant", "SplitToSequence"}.isdisjoint(ops(normal))
     sample = np.random.default_rng(1).standard_normal((2, 3, 8, 8)).astype(np.float32)
     assert np.array_equal(outputs(proto, sample)[0], outputs(normal, sample)[0])

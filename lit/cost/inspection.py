@@ -84,7 +84,7 @@ class ModelCost:
 
     layers: list[LayerCost]
     params: int  # the whole model's
-    input_shape: tuple[int, ...]
+    input_shape: tuple  # the input's shape; for an ONNX file of several inputs, one shape per input
     time: TimeProfile | None = None
     ceiling: NarrowingCeiling | None = None  # with the time: how fast the narrowest prune of it runs
 
@@ -123,10 +123,11 @@ def file_cost(proto, input_shape: tuple[int, ...] | None, timed: bool) -> ModelC
     file's layer names), and with ``timed`` ONNX Runtime's time of the file as given."""
     from lit.cost.counting import onnx_costs
     from lit.cost.ort_profile import measure_file_time
-    from lit.onnx.prune_file import onnx_input_shape
+    from lit.onnx.prune_file import onnx_input_shapes
 
     costs, weights = onnx_costs(proto, input_shape)
-    return ModelCost(costs, weights, onnx_input_shape(proto, input_shape),
+    shapes = onnx_input_shapes(proto, input_shape)
+    return ModelCost(costs, weights, shapes[0] if len(shapes) == 1 else tuple(shapes),
                      measure_file_time(proto, input_shape) if timed else None)
 
 

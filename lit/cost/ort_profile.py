@@ -131,22 +131,23 @@ def measure_file_time(proto, input_shape: tuple[int, ...] | None = None, threads
     """``measure_time`` of an ONNX model as given (no export): each conv/matmul node's kernel time under the
     file's layer name for it (``lit inspect``'s), at ``input_shape`` (the file's own, a dynamic batch as 1)."""
     from lit.onnx.access import OnnxGraph
-    from lit.onnx.prune_file import onnx_input_shape, proof_inputs
+    from lit.onnx.file_inputs import feeds, file_inputs
+    from lit.onnx.prune_file import onnx_input_shapes, shape_words
 
     graph = OnnxGraph(proto)
-    shape = onnx_input_shape(proto, input_shape)
+    shapes = onnx_input_shapes(proto, input_shape)
     owners = {node.name: graph.layer_name(node, k) for k, node in enumerate(proto.graph.node)
               if node.op_type in _LAYER_OPS and node.name}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.onnx"
         path.write_bytes(proto.SerializeToString())
-        feed = {graph.input().name: proof_inputs(proto, shape)[0]}
+        feed = dict(zip([i.name for i in file_inputs(proto)], feeds(proto, shapes)[0]))
         try:
             return _measured(path, feed, owners, threads, runs, warmup)
         except Exception as exc:  # onnxruntime's own errors (InvalidGraph, Fail...) are the file's, as given
             if not type(exc).__module__.startswith("onnxruntime"):
                 raise
-            raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)}, so it cannot be timed "
+            raise LitError(f"ONNX Runtime cannot run this file at input shape {shape_words(shapes)}, so it cannot be timed "
                            f"here ({first_line(exc)})") from exc
 
 

@@ -23,6 +23,9 @@ def require_shape(shape: tuple[int, ...] | None, source: str) -> tuple[int, ...]
     """The example input's shape, checked before anything is allocated: positive whole sizes, a sane total."""
     if shape is None:
         raise LitError(f"{source} records no input shape; pass --input-shape, e.g. --input-shape 1,3,224,224")
+    if isinstance(shape, list):
+        raise LitError(f"--input-shape given {len(shape)} times: that is for an ONNX file of several inputs; give "
+                       "a torch model its several inputs with --example")
     if not shape or any(isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in shape):
         raise LitError(f"input shape {list(shape)} of {source} must be positive whole sizes, e.g. 1,3,224,224")
     elements = 1

@@ -2,8 +2,8 @@
 
 ``OnnxGraph`` answers what the importer, the pruner, the merger and the inspector ask of a file:
 its constants (initializers and Constant nodes in every attribute form), which node makes a value,
-how often each value is read (subgraphs' outer-scope reads and graph outputs count), the one graph
-input, the opset. ``value_shapes`` runs ONNX shape inference at a fixed input shape. ``onnx`` is
+how often each value is read (subgraphs' outer-scope reads and graph outputs count), the graph
+inputs, the opset. ``value_shapes`` runs ONNX shape inference at a fixed input shape. ``onnx`` is
 imported where it is used (it costs a second at start-up).
 """
 from __future__ import annotations
@@ -147,14 +147,10 @@ class OnnxGraph:
     def outputs(self) -> list[str]:
         return [o.name for o in self.graph.output]
 
-    def input(self):
-        """The one graph input that is not an initializer (bad input otherwise)."""
+    def inputs(self) -> list:
+        """The graph inputs that are not initializers (lit.onnx.file_inputs says what each one is)."""
         initial = {t.name for t in self.graph.initializer}
-        inputs = [i for i in self.graph.input if i.name not in initial]
-        if len(inputs) != 1:
-            names = ", ".join(i.name for i in inputs) or "none"
-            raise LitError(f"LIT works on ONNX files with one input; this one has {len(inputs)}: {names}")
-        return inputs[0]
+        return [i for i in self.graph.input if i.name not in initial]
 
     def float_weights(self) -> int:
         """Float entries of every initializer and Constant: the file's weights."""
@@ -215,20 +211,22 @@ def _scope_path(scopes: list[str]) -> str:
     return path
 
 
-def value_shapes(proto, input_shape: tuple[int, ...] | None = None) -> dict[str, tuple[int | None, ...]]:
-    """Every value's shape (None for a dim inference leaves open), from ONNX shape inference with the input
-    fixed to ``input_shape`` (or as the file declares it, a dynamic batch staying open)."""
+def value_shapes(proto, input_shapes: list[tuple[int, ...]] | None = None) -> dict[str, tuple[int | None, ...]]:
+    """Every value's shape (None for a dim inference leaves open), from ONNX shape inference with the inputs
+    fixed to ``input_shapes`` (one per graph input, in order; or as the file declares them, a dynamic batch
+    staying open)."""
     import onnx
 
     model = onnx.ModelProto()
     model.CopyFrom(proto)
-    if input_shape is not None:
-        dims = OnnxGraph(model).input().type.tensor_type.shape.dim
-        for dim, size in zip(dims, input_shape):
-            dim.Clear()
-            dim.dim_value = size
+    if input_shapes is not None:
+        for graph_input, shape in zip(OnnxGraph(model).inputs(), input_shapes):
+            dims = graph_input.type.tensor_type.shape.dim
+            for dim, size in zip(dims, shape):
+                dim.Clear()
+                dim.dim_value = size
         del model.graph.value_info[:]
-    inferred = onnx.shape_inference.infer_shapes(model, data_prop=input_shape is not None)
+    inferred = onnx.shape_inference.infer_shapes(model, data_prop=input_shapes is not None)
     shapes = {}
     for info in [*inferred.graph.input, *inferred.graph.value_info, *inferred.graph.output]:
         if info.type.tensor_type.HasField("shape"):

@@ -53,6 +53,19 @@ def _channel_width(imp, value: str) -> int | None:
     return shape[1] if shape and len(shape) >= 2 and isinstance(shape[1], int) else None
 
 
+def _pieces_axis(imp, value: str, axis: int) -> tuple[int, int] | None:
+    """(axis, width) where a Split or Slice of ``value`` along ``axis`` may cut the channels: dim 1 (N, C, ...), or
+    the last dim of a tensor of rank 3 or more (a transformer's (N, tokens, C)); None for the batch or a dim of
+    unknown size."""
+    shape = imp.shapes.get(value)
+    if not shape or len(shape) < 2:
+        return None
+    axis %= len(shape)
+    if not (axis == 1 or (axis == len(shape) - 1 and len(shape) >= 3)) or not isinstance(shape[axis], int):
+        return None
+    return axis, shape[axis]
+
+
 def split_sizes(imp, node, attrs, width: int) -> list[int] | None:
     """A Split's part sizes over a dim of ``width``: its ``split`` attribute, its constant second input, or equal
     parts (the last one smaller) as ONNX defines them; None where the sizes are computed."""
@@ -83,33 +96,36 @@ def slice_bounds(imp, node, attrs) -> list[list[int] | None] | None:
 
 def _split(imp, index, node, attrs):
     """Split along the channels into pieces of known sizes (attribute, input, or equal parts)."""
-    width, rank = _channel_width(imp, node.input[0]), imp.ranks.get(node.input[0])
-    if width is None or node.input[0] in imp.constants or attrs.get("axis", 0) % rank != 1:
+    found = _pieces_axis(imp, node.input[0], attrs.get("axis", 0))
+    if found is None or node.input[0] in imp.constants:
         return None
+    axis, width = found
     sizes = split_sizes(imp, node, attrs, width)
     if sizes is None or len(sizes) != len(node.output) or sum(sizes) != width or min(sizes) < 0:
         return None
     starts = np.cumsum([0, *sizes[:-1]]).tolist()
-    module = ChannelPieces(width, [(a, a + n) for a, n in zip(starts, sizes)], single=False)
+    module = ChannelPieces(width, [(a, a + n) for a, n in zip(starts, sizes)], single=False, axis=axis)
     return imp.add_layer(index, node, module, {}, [node.input[0]])
 
 
 def _slice(imp, index, node, attrs):
     """Slice of one contiguous range of the channels, step 1, constant bounds."""
-    width, rank = _channel_width(imp, node.input[0]), imp.ranks.get(node.input[0])
-    if width is None or node.input[0] in imp.constants:
+    if node.input[0] in imp.constants:
         return None
     bounds = slice_bounds(imp, node, attrs)
     if bounds is None:
         return None
     starts, ends, axes, steps = bounds
     axes = axes if axes is not None else list(range(len(starts or [])))
-    if starts is None or ends is None or len(starts) != 1 or [a % rank for a in axes] != [1] or (steps or [1]) != [1]:
+    found = _pieces_axis(imp, node.input[0], axes[0]) if len(axes) == 1 else None
+    if found is None or starts is None or ends is None or len(starts) != 1 or (steps or [1]) != [1]:
         return None
+    axis, width = found
     start, end = (min(max(v + width if v < 0 else v, 0), width) for v in (starts[0], ends[0]))
     if start >= end:
         return None
-    return imp.add_layer(index, node, ChannelPieces(width, [(start, end)], single=True), {}, [node.input[0]])
+    return imp.add_layer(index, node, ChannelPieces(width, [(start, end)], single=True, axis=axis), {},
+                         [node.input[0]])
 
 
 def _linear(imp, index, node, attrs):

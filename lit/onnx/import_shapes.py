@@ -113,8 +113,8 @@ def dims_op(imp, index: int, node, variable: list[str]):
 def _following_sizes(graph: fx.Graph, x: fx.Node, before: tuple[int, ...], after: tuple[int, ...]) -> tuple:
     """Sizes for ``x.reshape`` from ``before`` to ``after`` (row-major), each aligned run of dims written from
     ``x``'s own shape: a dim kept as it is, a merge as the product of the dims it merges, a split with its
-    second-innermost part (the heads of (heads, head size), of (3, heads, head size)) the rest of the dim and
-    the others literal. Runs that regroup several dims into several stay literal (LIT's reshape rule keeps them)."""
+    second-innermost part (the heads of (heads, head size), of (3, heads, head size); of a leading dim split in
+    two, its second part: the heads a batch had folded in) the rest of the dim and the others literal. Runs that regroup several dims into several stay literal (LIT's reshape rule keeps them)."""
     shape = graph.call_function(getattr, (x, "shape"))
 
     def dim(k: int):
@@ -143,7 +143,9 @@ def _following_sizes(graph: fx.Graph, x: fx.Node, before: tuple[int, ...], after
                 size = graph.call_function(operator.mul, (size, dim(k)))
             sizes[outs[0]] = size
         elif after[outs[-1]] > 1 and len(outs) >= 2:
-            carrier = outs[-2]
+            # the leading dim split in two is a batch the heads were folded into ((N*heads, ..) -> (N, heads, ..),
+            # the dynamo exporter's attention): the heads are its second part; else (heads, head size)
+            carrier = outs[1] if ins == [0] and len(outs) == 2 else outs[-2]
             rest = math.prod(after[k] for k in outs if k != carrier)
             sizes[carrier] = graph.call_function(operator.floordiv, (dim(ins[0]), rest))
     return tuple(sizes)

@@ -32,7 +32,7 @@ from lit.onnx.ops import BINARY, ChannelPieces, OnnxOp, OnnxPointwise, OnnxShape
 
 POINTWISE = {"Relu", "Sigmoid", "Tanh", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",
              "Softplus", "Softsign", "Abs", "Neg", "Exp", "Log", "Sqrt", "Reciprocal", "Erf", "Floor", "Ceil",
-             "Round", "Sign", "Identity", "Dropout", "Cast", "Mish", "Gelu", "ThresholdedRelu", "Shrink",
+             "Round", "Sign", "Identity", "Dropout", "Cast", "Mish", "Gelu", "ThresholdedRelu", "Shrink", "IsNaN", "IsInf", "Not",
              "Add", "Sub", "Mul", "Div", "Pow", "Max", "Min"}  # the last ones with scalar constants only
 SPATIAL = {"MaxPool", "AveragePool", "LpPool", "Resize", "Upsample", "Pad", "GlobalMaxPool", "GlobalLpPool"}
 
@@ -50,7 +50,7 @@ class Source:
 class ImportedOnnx:
     module: fx.GraphModule
     sources: dict[str, Source]  # torch layer name -> its ONNX tensors
-    input_name: str
+    input_names: list[str]  # the file's inputs, in order: the graph module's positional inputs
     values: dict[str, str] = field(default_factory=dict)  # ONNX value name -> fx node name
     resized: dict[str, str] = field(default_factory=dict)  # Resize sizes constant -> the value it resizes
     reshapes: dict[int, str] = field(default_factory=dict)  # Reshape node -> its output (its sizes written anew)
@@ -130,8 +130,9 @@ class _Importer:
         return self.graph.call_module(name, tuple(self.values[n] for n in module.variable))
 
     def run(self) -> ImportedOnnx:
-        inputs = [self.onnx.input().name]
-        self.values[inputs[0]] = self.graph.placeholder(re.sub(r"\W", "_", inputs[0]) or "input")
+        inputs = [value.name for value in self.onnx.inputs()]
+        for k, name in enumerate(inputs):
+            self.values[name] = self.graph.placeholder(re.sub(r"\W", "_", name) or f"input_{k}")
         for index, node in enumerate(self.proto.graph.node):
             if node.op_type == "Constant" and node.output[0] in self.constants or index in self.consumed:
                 continue
@@ -153,7 +154,7 @@ class _Importer:
         results = [self.values[name] for name in self.outputs]
         self.graph.output(results[0] if len(results) == 1 else tuple(results))
         names = {value: node.name for value, node in self.values.items()}
-        return ImportedOnnx(fx.GraphModule(self.root, self.graph), self.sources, inputs[0], names, self.resized,
+        return ImportedOnnx(fx.GraphModule(self.root, self.graph), self.sources, inputs, names, self.resized,
                             self.reshapes)
 
     def _module_of(self, result) -> nn.Module | None:
@@ -168,10 +169,18 @@ class _Importer:
             return made
         if op in BINARY and len(variable) == 2 and len(ins) == 2:
             return self.graph.call_function(BINARY[op], (self.values[ins[0]], self.values[ins[1]]))
+        if op in BINARY and len(variable) == 1 == len(ins) - 1 and self.constants[_other(ins, variable)].size > 1:
+            # a constant that is not one per channel (the layer table takes those): a causal mask added to the
+            # scores; LIT's rule keeps the channels it would have to slice
+            return self.graph.call_function(BINARY[op], tuple(self.values[n] if n in variable else self.constant(n)
+                                                              for n in ins))
         if op == "Concat" and variable and all(n in variable or self.constants[n].dtype.kind == "f" for n in ins):
             axis = attributes(node)["axis"]  # a constant part (ViT's class token): a tensor of the graph's own
             return self.graph.call_function(torch.cat, ([self.values[n] if n in variable else self.constant(n)
                                                          for n in ins], axis))
+        if op == "Where" and variable and len(ins) == 3:  # masked attention scores; a constant branch is a buffer
+            return self.graph.call_function(torch.where, tuple(self.values[n] if n in variable else self.constant(n)
+                                                               for n in ins))
         if op == "MatMul" and len(variable) == 2 == len(ins):  # attention's q @ k and attn @ v
             return self.graph.call_function(torch.matmul, (self.values[ins[0]], self.values[ins[1]]))
         shaped = self.shape_op(index, node, variable) or dims_op(self, index, node, variable)
@@ -277,6 +286,10 @@ class _Importer:
         return None
 
 
+def _other(ins: list[str], variable: list[str]) -> str:
+    return next(n for n in ins if n not in variable)
+
+
 def _identifier(text: str) -> str:
     part = re.sub(r"\W", "_", text).strip("_")
     return part if not part or part[0].isalpha() or part.isdigit() else f"n{part}"
@@ -299,26 +312,25 @@ def with_outputs(imported: ImportedOnnx, values: list[str]) -> ImportedOnnx:
     return imported
 
 
-def import_onnx(proto, input_shape: tuple[int, ...], outputs: list[str] | None = None) -> ImportedOnnx:
-    """The torch.fx graph of ``proto`` at ``input_shape``, with the ONNX origin of every layer's tensors;
-    its outputs are the graph's, or the values named in ``outputs`` (the ops after them are left out)."""
-    shapes = value_shapes(proto, input_shape)
+def import_onnx(proto, input_shapes: list[tuple[int, ...]], outputs: list[str] | None = None) -> ImportedOnnx:
+    """The torch.fx graph of ``proto`` at ``input_shapes`` (one per graph input), with the ONNX origin of every
+    layer's tensors; its outputs are the graph's, or the values named in ``outputs`` (the ops after them are left
+    out)."""
+    shapes = value_shapes(proto, input_shapes)
     if any(node.domain not in STANDARD_DOMAINS for node in proto.graph.node):
-        shapes = _shapes_past_runtime_ops(proto, shapes, input_shape)
+        shapes = _shapes_past_runtime_ops(proto, shapes, input_shapes)
     return _Importer(proto, shapes, outputs).run()
 
 
-def _shapes_past_runtime_ops(proto, shapes: dict[str, tuple], input_shape: tuple[int, ...]) -> dict[str, tuple]:
+def _shapes_past_runtime_ops(proto, shapes: dict[str, tuple], input_shapes: list[tuple[int, ...]]) -> dict[str, tuple]:
     """ONNX shape inference stops at ONNX Runtime's own ops (FusedMatMul in an ORT-optimized file): the values
-    after them get their shapes from one ONNX Runtime run of the file at ``input_shape``."""
-    from onnx import helper
-
+    after them get their shapes from one ONNX Runtime run of the file at ``input_shapes``."""
+    from lit.onnx.file_inputs import zeros_feed
     from lit.onnx.runtime import run_values
 
     open_values = [name for node in proto.graph.node for name in node.output
                    if name and (name not in shapes or None in shapes[name])]
-    dtype = helper.tensor_dtype_to_np_dtype(OnnxGraph(proto).input().type.tensor_type.elem_type)
-    if not open_values or any(not isinstance(d, int) for d in input_shape) or dtype.kind != "f":
+    if not open_values or any(not isinstance(d, int) for shape in input_shapes for d in shape):
         return shapes
-    arrays = run_values(proto, [np.zeros(input_shape, dtype)], open_values)[0]
+    arrays = run_values(proto, [zeros_feed(proto, input_shapes)], open_values)[0]
     return {**shapes, **{name: tuple(a.shape) for name, a in zip(open_values, arrays)}}

@@ -10,7 +10,8 @@ import numpy as np
 from lit.apply.batchnorm_merge import MergeResult
 from lit.errors import LitBug
 from lit.onnx.access import OnnxGraph, attributes
-from lit.onnx.prune_file import onnx_input_shape, proof_inputs, proof_values, worst_change
+from lit.onnx.file_inputs import feeds
+from lit.onnx.prune_file import onnx_input_shapes, proof_values, worst_change
 from lit.onnx.rewrites import fold_constants
 from lit.onnx.runtime import run_values
 from lit.onnx.write_back import set_constant
@@ -82,8 +83,7 @@ def merge_onnx(proto, input_shape: tuple[int, ...] | None = None) -> MergeResult
     for node in dropped:
         graph.node.remove(node)
     del graph.value_info[:]
-    shape = onnx_input_shape(proto, input_shape)
-    inputs = proof_inputs(proto, shape)
+    inputs = feeds(proto, onnx_input_shapes(proto, input_shape))
     touched = {n for node in proto.graph.node if node.op_type in ("Conv", "ConvTranspose", "BatchNormalization")
                for n in node.input[1:]}
     values = proof_values(proto, touched)

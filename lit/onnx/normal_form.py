@@ -6,8 +6,8 @@ from lit.onnx.rewrites import flatten_computed_reshapes, fold_constants, sequenc
 from lit.onnx.tool_rewrites import gemm_over_last_axis, plain_fused_ops, unshare_constants
 
 
-def normalize(proto, input_shape: tuple[int, ...]):
+def normalize(proto, input_shapes: list[tuple[int, ...]]):
     """The file in LIT's normal form (see the module's docstring); the input proto is not changed."""
     plain = plain_fused_ops(proto)
     folded = sequence_splits(fold_constants(static_shapes(plain)))
-    return unshare_constants(gemm_over_last_axis(flatten_computed_reshapes(folded, input_shape)))
+    return unshare_constants(gemm_over_last_axis(flatten_computed_reshapes(folded, input_shapes)))

@@ -136,16 +136,16 @@ class ChannelConstant(nn.Module):
 
 
 class ChannelPieces(nn.Module):
-    """ONNX Split or Slice along the channels: contiguous pieces (start, stop) of dim 1 (one piece and
-    ``single``: a Slice's one output). The ``pieces`` kind recomputes the bounds after a prune, and the
-    written file gets them as the node's split sizes or slice bounds."""
+    """ONNX Split or Slice along the channels: contiguous pieces (start, stop) of dim ``axis`` (1, or the last of
+    a channels-last tensor; one piece and ``single``: a Slice's one output). The ``pieces`` kind recomputes the
+    bounds after a prune, and the written file gets them as the node's split sizes or slice bounds."""
 
-    def __init__(self, width: int, pieces: list[tuple[int, int]], single: bool):
+    def __init__(self, width: int, pieces: list[tuple[int, int]], single: bool, axis: int = 1):
         super().__init__()
-        self.width, self.pieces, self.single = width, list(pieces), single
+        self.width, self.pieces, self.single, self.axis = width, list(pieces), single, axis
 
     def forward(self, x: torch.Tensor):
-        parts = tuple(x[:, start:stop] for start, stop in self.pieces)
+        parts = tuple(x.narrow(self.axis, start, stop - start) for start, stop in self.pieces)
         return parts[0] if self.single else parts
 
 

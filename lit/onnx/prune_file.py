@@ -22,8 +22,10 @@ from lit.apply.surgery import apply
 from lit.errors import LitBug, LitError, first_line
 from lit.graph.channel_graph import trace_for_channels
 from lit.graph.tracing import example_output, require_shape
+from lit.inputs import ModelInputs
 from lit.modes import evaluating
 from lit.onnx.access import OnnxGraph
+from lit.onnx.file_inputs import FileInput, feeds, file_inputs
 from lit.onnx.importer import ImportedOnnx, import_onnx, with_outputs
 from lit.onnx.normal_form import normalize
 from lit.onnx.ops import ChannelPieces, onnx_rules
@@ -50,22 +52,33 @@ class OnnxPruneResult:
     layer_names: dict[str, str] = field(default_factory=dict)  # plan layer -> the file's name for its node
 
 
-def onnx_input_shape(proto, given: tuple[int, ...] | None) -> tuple[int, ...]:
-    """The shape to plan at: ``given``, or the file's own with a dynamic batch taken as 1."""
-    graph_input = OnnxGraph(proto).input()
-    dims = graph_input.type.tensor_type.shape.dim
+def onnx_input_shapes(proto, given=None) -> list[tuple[int, ...]]:
+    """The shapes to plan at, one per file input: ``given`` (one shape for a file of one input, else a list of one
+    per input, in the file's order), or the file's own, a dynamic batch taken as 1."""
+    inputs = file_inputs(proto)
+    if not inputs:
+        raise LitError("this ONNX file takes no input (every graph input is an initializer): nothing to prune at")
     if given is not None:
-        if len(given) != len(dims):
-            raise LitError(f"input {graph_input.name!r} has {len(dims)} dims; --input-shape gives {len(given)}")
-        return require_shape(tuple(given), f"ONNX input {graph_input.name!r}")
-    shape = [d.dim_value if d.HasField("dim_value") and d.dim_value > 0 else None for d in dims]
+        shapes = [tuple(given)] if all(isinstance(d, int) for d in given) else [tuple(s) for s in given]
+        if len(shapes) != len(inputs):
+            raise LitError(f"the file takes {len(inputs)} inputs ({', '.join(i.name for i in inputs)}); "
+                           f"--input-shape gives {len(shapes)} (give it once per input, in that order)")
+        for each, shape in zip(inputs, shapes):
+            if len(shape) != len(each.dims):
+                raise LitError(f"input {each.name!r} has {len(each.dims)} dims; --input-shape gives {len(shape)}")
+        return [require_shape(shape, f"ONNX input {each.name!r}") for each, shape in zip(inputs, shapes)]
+    return [_declared_shape(each) for each in inputs]
+
+
+def _declared_shape(given: FileInput) -> tuple[int, ...]:
+    shape = [d if isinstance(d, int) else None for d in given.dims]
     if shape and shape[0] is None:
         shape[0] = 1
     if None in shape:
         named = ["?" if s is None else str(s) for s in shape]
-        raise LitError(f"input {graph_input.name!r} has dynamic dims ({'x'.join(named)}); pass --input-shape, "
+        raise LitError(f"input {given.name!r} has dynamic dims ({'x'.join(named)}); pass --input-shape, "
                        f"e.g. --input-shape {','.join('64' if s is None else str(s) for s in shape)}")
-    return require_shape(tuple(shape), f"ONNX input {graph_input.name!r}")
+    return require_shape(tuple(shape), f"ONNX input {given.name!r}")
 
 
 def weight_count(proto) -> int:
@@ -117,17 +130,6 @@ def worst_change(references: list[list[np.ndarray]], candidates: list[list[np.nd
     return worst
 
 
-def proof_inputs(proto, shape: tuple[int, ...]) -> list[np.ndarray]:
-    from onnx import helper
-
-    graph_input = OnnxGraph(proto).input()
-    dtype = helper.tensor_dtype_to_np_dtype(graph_input.type.tensor_type.elem_type)
-    first = graph_input.type.tensor_type.shape.dim[0] if graph_input.type.tensor_type.shape.dim else None
-    second = (2, *shape[1:]) if first is not None and not first.HasField("dim_value") else shape
-    generator = np.random.default_rng(0)
-    return [generator.standard_normal(s).astype(dtype) for s in (shape, second)]
-
-
 def _layer_tensors(proto, imported: ImportedOnnx) -> set[str]:
     """Every value the written file may change: the layers' tensors, the pieces' bounds."""
     found = {value for source in imported.sources.values() for value, _ in source.tensors.values()}
@@ -141,14 +143,14 @@ def _layer_tensors(proto, imported: ImportedOnnx) -> set[str]:
 class OpenedOnnx:
     """An ONNX model opened for LIT to read its graph: what the prune and the cost count both start from."""
 
-    shape: tuple[int, ...]  # the input shape planned at
-    inputs: list[np.ndarray]  # the proof inputs (lit.onnx.prune_file.proof_inputs), in the file's dtype
+    shapes: list[tuple[int, ...]]  # the input shapes planned at, one per file input
+    inputs: list[list[np.ndarray]]  # the two proof runs (lit.onnx.file_inputs.feeds), in the file's dtypes
     given_outputs: list[list[np.ndarray]]  # the file's own outputs on them, in ONNX Runtime
     work: object  # the normal form (lit.onnx.normal_form)
     precision: str | None  # "float16" or "bfloat16" for a low-precision file, else None
     planned: object  # what LIT plans on: the normal form, in float32
     imported: ImportedOnnx  # the planned graph in torch.fx
-    example: torch.Tensor  # the first proof input, in the planned graph's dtype
+    example: ModelInputs  # the first proof run, in the planned graph's dtypes
 
 
 def runnable_form(proto):
@@ -161,18 +163,25 @@ def runnable_form(proto):
 def open_onnx(proto, input_shape: tuple[int, ...] | None) -> OpenedOnnx:
     """Run the file as given (one that ONNX Runtime cannot run is refused in one line: after this, a failure is
     LIT's), bring it to the normal form, widen a float16 file to its float32 twin, and import it."""
-    shape = onnx_input_shape(proto, input_shape)
+    shapes = onnx_input_shapes(proto, input_shape)
     runnable = runnable_form(proto)
-    inputs = proof_inputs(runnable, shape)
+    inputs = feeds(runnable, shapes)
     try:
         given_outputs = run_values(runnable, inputs, [o.name for o in proto.graph.output])
     except Exception as exc:  # onnxruntime raises its own untyped errors (Fail, InvalidArgument, ...)
-        raise LitError(f"ONNX Runtime cannot run this file at input shape {list(shape)} ({first_line(exc)})") from exc
-    work = normalize(proto, shape)  # constants folded, computed flattens as Flatten (lit.onnx.rewrites)
+        raise LitError(f"ONNX Runtime cannot run this file at input shape {shape_words(shapes)} "
+                       f"({first_line(exc)})") from exc
+    work = normalize(proto, shapes)  # constants folded, computed flattens as Flatten (lit.onnx.rewrites)
     precision = low_precision(work)
     planned = float32_twin(work) if precision else work  # what LIT plans on: the file's graph in float32
-    example = torch.from_numpy(inputs[0].astype(np.float32) if inputs[0].dtype == np.float16 else inputs[0])
-    return OpenedOnnx(shape, inputs, given_outputs, work, precision, planned, import_onnx(planned, shape), example)
+    example = ModelInputs(tuple(torch.from_numpy(x.astype(np.float32) if x.dtype == np.float16 else x)
+                                for x in inputs[0]))
+    return OpenedOnnx(shapes, inputs, given_outputs, work, precision, planned, import_onnx(planned, shapes), example)
+
+
+def shape_words(shapes: list[tuple[int, ...]]) -> str:
+    """``[1, 3, 64, 64]`` for one input, ``[1, 8] and [1, 8]`` for several."""
+    return " and ".join(str(list(s)) for s in shapes)
 
 
 def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, round_to: int = 1,
@@ -189,7 +198,7 @@ def prune_onnx(proto, input_shape: tuple[int, ...] | None, threshold: float, rou
     values = proof_values(planned, _layer_tensors(planned, opened.imported))
     imported = with_outputs(opened.imported, values)  # its outputs: what the proofs compare
     original = run_values(runnable_form(proto), inputs, values)
-    reference = run_values(planned, [example.numpy()], values) if precision else original[:1]
+    reference = run_values(planned, [[x.numpy() for x in example.values()]], values) if precision else original[:1]
     # planned and sliced as lit.prune does; the proof is the one below, in ONNX Runtime on the files themselves
     # (a torch self-check of the imported graph first would prove the same plan again, at a third of the cost)
     with evaluating(imported.module):

@@ -213,12 +213,13 @@ def sequence_splits(proto):
     return remove_unused(out) if removed else proto
 
 
-def flatten_computed_reshapes(proto, input_shape: tuple[int, ...]):
+def flatten_computed_reshapes(proto, input_shapes: list[tuple[int, ...]]):
     """Pattern: ``Reshape(x, s)`` with ``s`` computed in the graph. Check: run at two batch sizes (one
     where the file fixes the batch), its output is (N, prod(x's other dims)) for both. Rewrite:
     ``Flatten(x, axis=1)``; the nodes that computed ``s`` go when nothing else reads them."""
     from onnx import helper
 
+    from lit.onnx.file_inputs import file_inputs, zeros_feed
     from lit.onnx.runtime import run_values
 
     graph = OnnxGraph(proto)
@@ -226,17 +227,15 @@ def flatten_computed_reshapes(proto, input_shape: tuple[int, ...]):
                   and len(node.input) > 1 and node.input[1] not in graph.constants]
     if not candidates:
         return proto
-    graph_input = graph.input().type.tensor_type
-    dynamic = bool(graph_input.shape.dim) and not graph_input.shape.dim[0].HasField("dim_value")
-    dtype = helper.tensor_dtype_to_np_dtype(graph_input.elem_type)
-    inputs = [np.zeros((b, *input_shape[1:]), dtype) for b in ((2, 3) if dynamic else (input_shape[0],))]
+    dynamic = all(given.dynamic_batch for given in file_inputs(proto))
+    batches = (2, 3) if dynamic else (input_shapes[0][0],)
     names = [name for k in candidates for name in (proto.graph.node[k].input[0], proto.graph.node[k].output[0])]
     try:
-        runs = run_values(proto, inputs, names)
+        runs = run_values(proto, [zeros_feed(proto, input_shapes, b) for b in batches], names)
     except Exception:  # a file ORT cannot run at this shape is refused later, with the reason
         return proto
     flattened = [k for j, k in enumerate(candidates)
-                 if all(_is_flatten(run[2 * j].shape, run[2 * j + 1].shape, x.shape[0]) for x, run in zip(inputs, runs))]
+                 if all(_is_flatten(run[2 * j].shape, run[2 * j + 1].shape, b) for b, run in zip(batches, runs))]
     if not flattened:
         return proto
     out = copy_model(proto)

@@ -97,8 +97,9 @@ def _session(proto, values: list[str]):
     return ort_session(extended.SerializeToString())
 
 
-def run_values(proto, inputs: list[np.ndarray], values: list[str]) -> list[list[np.ndarray]]:
-    """Per input, the arrays of ``values`` in ONNX Runtime (every optimization off)."""
+def run_values(proto, runs: list, values: list[str]) -> list[list[np.ndarray]]:
+    """Per run, the arrays of ``values`` in ONNX Runtime (every optimization off). A run is one array per graph
+    input, in the file's order (lit.onnx.file_inputs.feeds), or one array for a file of one input."""
     session = _session(proto, values)
-    name = session.get_inputs()[0].name
-    return [session.run(values, {name: x}) for x in inputs]
+    names = [i.name for i in session.get_inputs()]
+    return [session.run(values, dict(zip(names, [run] if isinstance(run, np.ndarray) else run))) for run in runs]

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from lit.errors import LitBug
+from lit.inputs import ModelInputs
 from lit.onnx.access import OnnxGraph
 from lit.onnx.importer import ImportedOnnx, Source
 from lit.onnx.ops import ChannelPieces
@@ -53,7 +54,7 @@ def _onnx_layout(module, role: str, original: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(tensor.reshape(shape))
 
 
-def _shapes_now(imported: ImportedOnnx, model, example: torch.Tensor) -> dict[str, tuple[int, ...]]:
+def _shapes_now(imported: ImportedOnnx, model, example: ModelInputs) -> dict[str, tuple[int, ...]]:
     """The shape in ``model`` (the pruned graph has fewer channels) of each Reshape's output and of each value a
     sized Resize reads."""
     from torch import fx
@@ -70,7 +71,7 @@ def _shapes_now(imported: ImportedOnnx, model, example: torch.Tensor) -> dict[st
 
     if wanted:
         with torch.no_grad():
-            Recorder(model).run(example)
+            Recorder(model).run(*example.values())
     return sizes
 
 
@@ -189,7 +190,7 @@ def _write_pieces(proto, node, module: ChannelPieces, source: OnnxGraph) -> None
     node.input[2] = fresh("ends", [stop], node.input[2])
 
 
-def write_back(proto, imported: ImportedOnnx, model, example: torch.Tensor) -> object:
+def write_back(proto, imported: ImportedOnnx, model, example: ModelInputs) -> object:
     """A copy of ``proto`` with every imported layer's tensors taken from ``model`` (same layer names), each
     Reshape's literal sizes (a flatten's sample size, a head split's heads) and each sized Resize's channel count
     computed anew."""

@@ -66,11 +66,12 @@ def movedim(b: Builder, node: fx.Node) -> Channels | None:
 def _reshaped_ids(before: tuple, after: tuple, chans: Channels) -> tuple[list[int], int] | None:
     """Where a row-major reshape puts the channels: the output dim that holds a contiguous block of
     input dims containing the channel dim (same outer size before it), and each of its positions' id.
-    The batch dim is never part of the block, so the answer holds for every batch size."""
+    The batch dim is never part of the block, so the answer holds for every batch size; channels on dim 0 (heads a
+    batch was folded into, ``_folds_into_batch``) are that block themselves."""
     d = chans.dim
-    for out_dim in range(1, len(after)):
+    for out_dim in range(0 if d == 0 else 1, len(after)):
         outer = math.prod(after[:out_dim])
-        for start in range(1, d + 1):
+        for start in range(0 if d == 0 else 1, d + 1):
             if math.prod(before[:start]) != outer:
                 continue
             for end in range(d + 1, len(before) + 1):
@@ -92,6 +93,8 @@ def reshape(b: Builder, node: fx.Node) -> Channels | None:
         return b.keep(node, f"{node.name}: reshape not understood")
     mapped = _reshaped_ids(before, after, chans)
     sizes = _literal_sizes(node)
+    if mapped is None and _folds_into_batch(node, before, after, chans, sizes):
+        return Channels(chans.ids, 0)
     if mapped is None:
         return _split_channels(b, node, before, after, chans, sizes)
     ids, out_dim = mapped
@@ -105,6 +108,37 @@ def reshape(b: Builder, node: fx.Node) -> Channels | None:
             return b.keep(node, f"{node.name}: reshape to a literal channel count")
         b.graph.sized_attributes.append((*sized_by, ids))
     return Channels(ids, out_dim)
+
+
+def _folds_into_batch(node: fx.Node, before: tuple, after: tuple, chans: Channels, sizes) -> bool:
+    """(N, heads, ...) -> (N*heads, ...), the batch of one product per head (the dynamo exporter's attention): the
+    channels land on dim 0 where every dim before them is 1 at the example and the merged size is written -1 or as
+    the product of exactly those dims of the input's own shape, so it holds at every batch size (the ids then
+    repeat once per sample, as a flatten's repeat once per position). A literal there (N * 4) would not follow."""
+    d = chans.dim
+    if d < 1 or math.prod(before[:d]) != 1 or tuple(after) != (before[d], *before[d + 1:]) or sizes is None \
+            or len(sizes) != len(after):
+        return False
+    return sizes[0] == -1 or _dims_product(sizes[0], node.args[0], len(before)) == set(range(d + 1))
+
+
+def _dims_product(size, x: fx.Node, rank: int) -> set[int] | None:
+    """The dims of ``x`` whose sizes multiply to ``size`` (``x.shape[0] * x.shape[1]``, ``x.size(0)``), each once;
+    None for anything else (a literal factor, another tensor's shape)."""
+    if not isinstance(size, fx.Node):
+        return None
+    if size.op == "call_function" and size.target is operator.mul and len(size.args) == 2:
+        left, right = (_dims_product(a, x, rank) for a in size.args)
+        return None if left is None or right is None or left & right else left | right
+    if size.op == "call_function" and size.target is operator.getitem and isinstance(size.args[1], int):
+        shape = size.args[0]
+        if isinstance(shape, fx.Node) and shape.op == "call_function" and shape.target is getattr \
+                and shape.args == (x, "shape"):
+            return {norm_dim(size.args[1], rank)}
+    if size.op == "call_method" and size.target == "size" and size.args[:1] == (x,) and len(size.args) == 2 \
+            and isinstance(size.args[1], int):
+        return {norm_dim(size.args[1], rank)}
+    return None
 
 
 _SHAPE_ARITHMETIC = ("add", "sub", "mul", "floordiv", "truediv", "getitem", "neg")
@@ -328,14 +362,20 @@ def split(b: Builder, node: fx.Node) -> Channels | None:
 
 
 def pieces_module(b: Builder, node: fx.Node) -> Channels | None:
-    """A module that cuts its input's channels (dim 1) into pieces (``module.pieces``: (start, stop) each,
-    ``module.width`` the input's channel count; ``module.single``: it returns its one piece, not a
-    tuple): each output carries its piece's channels, and the bounds follow the channels the plan keeps."""
+    """A module that cuts its input's channels (dim ``module.axis``) into pieces (``module.pieces``: (start, stop)
+    each, ``module.width`` the input's channel count; ``module.single``: it returns its one piece, not a
+    tuple): each output carries its piece's channels, and the bounds follow the channels the plan keeps. Pieces
+    of another dim (a channels-last layout's guess that did not hold) each carry the channels as they are."""
     module = b.module(node.target)
     chans = b.chans.get(node.args[0]) if node.args else None
-    if not one_tensor_call(b, node) or chans.dim != 1 or len(chans.ids) != module.width:
+    if one_tensor_call(b, node) and chans.dim != module.axis:
+        if module.single:
+            return chans
+        b.parts[node] = [chans] * len(module.pieces)
+        return None
+    if not one_tensor_call(b, node) or len(chans.ids) != module.width:
         return b.keep(node, f"{node.target}: pieces of a tensor that does not hold these channels")
-    parts = [Channels(chans.ids[start:stop], 1) for start, stop in module.pieces]
+    parts = [Channels(chans.ids[start:stop], chans.dim) for start, stop in module.pieces]
     b.record(node.target, PIECES, chans.ids, [i for part in parts for i in part.ids])
     if module.single:
         return parts[0]
