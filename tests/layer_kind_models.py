@@ -110,3 +110,30 @@ def tiny_transformer(arch: str):
     else:
         raise ValueError(f"unknown arch {arch!r}")
     return model.eval(), example
+
+
+def plant_dead_mlp_units(model, dead: int) -> int:
+    """Zero the first ``dead`` input columns of every MLP's second Linear (the hidden units nobody reads);
+    returns how many units that makes."""
+    count = 0
+    with torch.no_grad():
+        for name, module in model.named_modules():
+            if isinstance(module, nn.Linear) and (name.endswith("mlp.fc2") or
+                                                   (name.endswith("output.dense") and "attention" not in name)):
+                module.weight[:, :dead] = 0
+                count += dead
+            elif name.endswith("mlp.c_proj"):  # GPT-2's Conv1D stores its weight (in, out)
+                module.weight[:dead] = 0
+                count += dead
+    return count
+
+
+def plant_dead_heads(model) -> None:
+    """Heads 0 and 1 (of 4, head size 8) of every attention write nothing: their output projection's rows or
+    columns are zero (HF's Linear stores (out, in), GPT-2's Conv1D (in, out))."""
+    with torch.no_grad():
+        for name, module in model.named_modules():
+            if name.endswith(("attention.output.dense", "attention.o_proj")):
+                module.weight[:, :16] = 0
+            elif name.endswith("attn.c_proj"):
+                module.weight[:16] = 0

@@ -49,3 +49,29 @@ def test_inspect_table(small_ckpt):
     result = run_lit("inspect", small_ckpt)
     assert result.returncode == 0
     assert "stem_conv.conv" in result.stdout and "total (" in result.stdout
+
+
+class _TwoImages(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.a, self.b, self.head = nn.Conv2d(3, 8, 3, padding=1), nn.Conv2d(1, 8, 3, padding=1), nn.Conv2d(8, 4, 1)
+
+    def forward(self, rgb, depth):
+        return self.head(torch.relu(self.a(rgb) + self.b(depth)))
+
+
+def test_an_onnx_file_of_two_inputs_takes_an_input_shape_for_each(tmp_path):
+    """Dynamic sizes in both inputs: --input-shape once per input, in the file's order; once is one line, exit 2."""
+    torch.manual_seed(0)
+    model = _TwoImages().eval()
+    with torch.no_grad():
+        model.head.weight[:, :3] = 0  # 3 summed channels nobody reads
+    path, out = tmp_path / "two.onnx", tmp_path / "slim.onnx"
+    axes = {"rgb": {0: "n", 2: "h", 3: "w"}, "depth": {0: "n", 2: "h", 3: "w"}}
+    torch.onnx.export(model, (torch.randn(1, 3, 16, 16), torch.randn(1, 1, 16, 16)), str(path), dynamo=False,
+                      input_names=["rgb", "depth"], dynamic_axes=axes)
+    assert_one_line_error(run_lit("prune", path, "--input-shape", "1,3,16,16", "-o", out), "2 inputs (rgb, depth)")
+    done = run_lit("prune", path, "--thresh", "1e-6", "--round-to", "1", "--input-shape", "1,3,16,16", "--input-shape",
+                   "1,1,16,16", "-o", out)
+    assert done.returncode == 0, done.stderr
+    assert "8 -> 5" in done.stdout and out.exists()

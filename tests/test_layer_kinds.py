@@ -14,6 +14,7 @@ from layer_kind_models import (
     Recurrent,
     plant_recurrent,
     tiny_transformer,
+    plant_dead_mlp_units,
     transformers_module,
 )
 
@@ -73,22 +74,6 @@ def _transformers():
     return transformers
 
 
-def _plant_dead_mlp_units(model, dead: int) -> int:
-    """Zero the first ``dead`` input columns of every MLP's second Linear (the hidden units nobody reads);
-    returns how many units that makes."""
-    count = 0
-    with torch.no_grad():
-        for name, module in model.named_modules():
-            if isinstance(module, nn.Linear) and (name.endswith("mlp.fc2") or
-                                                   (name.endswith("output.dense") and "attention" not in name)):
-                module.weight[:, :dead] = 0
-                count += dead
-            elif name.endswith("mlp.c_proj"):  # GPT-2's Conv1D stores its weight (in, out)
-                module.weight[:dead] = 0
-                count += dead
-    return count
-
-
 @pytest.mark.parametrize("arch", ["bert", "vit", "gpt2"])
 def test_hugging_face_models_lose_their_unread_mlp_units(arch):
     """GPT-2's MLP is two HF Conv1D (torch.addmm on an (in, out) weight, the output width read from ``self.nf``):
@@ -97,7 +82,7 @@ def test_hugging_face_models_lose_their_unread_mlp_units(arch):
     transformers = _transformers()
     torch.manual_seed(0)
     model, example = tiny_transformer(arch)
-    units = _plant_dead_mlp_units(model, 16)
+    units = plant_dead_mlp_units(model, 16)
     result = lit.prune(model, example, threshold=1e-6)
     assert result.params_before - result.params_after == units * (2 * 32 + 1)  # a row + bias in, a column out
     assert result.self_check_error < 1e-5
@@ -197,6 +182,48 @@ def test_timm_attention_heads_go_with_num_heads_rewritten(heads):
     assert type(attention.num_heads) is int and type(result.model.blocks[0].attn.num_heads) is int
     with torch.no_grad():
         assert torch.allclose(result.model(x), model(x), atol=1e-5)
+
+
+class FoldedHeadsAttention(nn.Module):
+    """Attention computed with bmm over a batch of B * heads products: the heads folded into the batch dim by
+    ``reshape(-1, N, head_dim)`` (or by ``reshape(B * self.num_heads, ...)``, a size that does not follow)."""
+
+    def __init__(self, written_batch: bool):
+        super().__init__()
+        self.num_heads, self.head_dim, self.written_batch = 4, 8, written_batch
+        self.qkv, self.proj = nn.Linear(32, 96), nn.Linear(32, 32)
+
+    def forward(self, x):
+        B, N, _ = x.shape
+        folded = B * self.num_heads if self.written_batch else -1
+
+        def heads(t):
+            return t.reshape(B, N, self.num_heads, self.head_dim).permute(0, 2, 1, 3).reshape(folded, N, self.head_dim)
+
+        q, k, v = (heads(t) for t in self.qkv(x).chunk(3, dim=-1))
+        out = torch.bmm(torch.bmm(q, k.transpose(1, 2)).softmax(-1), v)
+        return self.proj(out.reshape(B, self.num_heads, N, self.head_dim).permute(0, 2, 1, 3).reshape(B, N, -1))
+
+
+@pytest.mark.parametrize("written_batch", [False, True])
+def test_heads_folded_into_the_batch_dim_go_whole_where_the_folded_size_follows(written_batch):
+    """(B, heads, N, d) -> (B*heads, N, d), one bmm per head: the heads land on dim 0 and follow when the folded
+    size is -1 (a product of the input's own dims would do too); written as B * self.num_heads it would not
+    follow once heads go, and the heads are kept with that reason."""
+    torch.manual_seed(0)
+    model = nn.Sequential(FoldedHeadsAttention(written_batch)).eval()  # a block of a model, as attention is
+    with torch.no_grad():
+        model[0].proj.weight[:, 8:16] = 0  # head 1 writes nothing
+    x = torch.randn(1, 5, 32)
+    result = lit.prune(model, x, threshold=1e-6)
+    pruned = result.model[0]
+    if written_batch:
+        assert (pruned.num_heads, pruned.qkv.out_features) == (4, 96)
+        return
+    assert (pruned.num_heads, pruned.qkv.out_features, pruned.proj.in_features) == (3, 72, 24)
+    longer = torch.randn(3, 7, 32)  # another batch and length: the folded size follows
+    with torch.no_grad():
+        assert torch.allclose(result.model(longer), model(longer), atol=1e-5)
 
 
 @pytest.mark.parametrize("arch", ["bert", "vit"])

@@ -13,7 +13,7 @@ import lit
 from lit.onnx.prune_file import prune_onnx
 from lit.onnx.runtime import run_values
 
-from layer_kind_models import LeNet
+from layer_kind_models import LeNet, plant_dead_heads, plant_dead_mlp_units, tiny_transformer, transformers_module
 
 
 class NormNet(nn.Module):
@@ -240,3 +240,76 @@ def test_two_linears_sharing_one_bias_tensor_after_ort_prune_from_its_rewrite(tm
     sample = np.random.default_rng(1).standard_normal((1, 5, 8)).astype(np.float32)
     before, after = (run_values(p, [sample], [p.graph.output[0].name])[0][0] for p in (form, result.proto))
     assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max())
+
+
+class _Positional(nn.Module):
+    """A Hugging Face model called with its inputs by position, as torch.onnx.export calls it; its first output."""
+
+    def __init__(self, model: nn.Module, names: list[str]):
+        super().__init__()
+        self.model, self.names = model, names
+
+    def forward(self, *inputs):
+        return self.model(**dict(zip(self.names, inputs)))[0]
+
+
+@pytest.mark.parametrize("arch, dynamo", [("bert", False), ("gpt2", True), ("vit", True)])
+def test_a_hugging_face_file_loses_the_heads_and_units_its_torch_model_loses(tmp_path, arch, dynamo):
+    """BERT's file takes two integer inputs (token ids, a 0/1 mask; the proofs draw ids below the embedding's size)
+    and masks its scores with Where; the dynamo exporter's attention folds the heads into the batch dim
+    ((N, heads, ..) -> (N*heads, ..) and back), GPT-2's adds a constant causal mask and splits q, k, v on the last
+    dim. Each file's layers lose the parameters the torch prune removes (two dead heads and 16 MLP units per layer),
+    exact."""
+    if transformers_module() is None:
+        pytest.skip("transformers is not installed")
+    torch.manual_seed(0)
+    model, example = tiny_transformer(arch)
+    with torch.no_grad():  # HF's zero biases would be shared (TorchScript) or dropped (dynamo) by the exporters
+        for name, value in model.named_parameters():
+            if name.endswith("bias"):
+                value.uniform_(-0.5, 0.5)
+    plant_dead_mlp_units(model, 16)
+    plant_dead_heads(model)
+    removed_in_torch = (lambda r: r.params_before - r.params_after)(lit.prune(model, example, threshold=1e-6))
+    path = tmp_path / f"{arch}.onnx"
+    torch.onnx.export(_Positional(model, list(example)).eval(), tuple(example.values()), str(path),
+                      input_names=list(example), dynamo=dynamo)
+    given = onnx.load(str(path))
+    done = prune_onnx(given, None, threshold=1e-6)
+    assert done.result.params_before - done.result.params_after == removed_in_torch
+    assert done.result.self_check_error < 1e-5
+    assert [i.type.tensor_type.elem_type for i in done.proto.graph.input] == \
+        [i.type.tensor_type.elem_type for i in given.graph.input]
+    fresh = [(v.to(torch.long) if not v.is_floating_point() else torch.randn_like(v)) for v in example.values()]
+    fresh = [torch.randint(0, 100, v.shape) if name == "input_ids" else v for name, v in zip(example, fresh)]
+    feed = [v.numpy() for v in fresh]
+    names = [o.name for o in given.graph.output]
+    before, after = (run_values(p, [feed], names)[0][0] for p in (given, done.proto))
+    assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max())
+
+
+def test_an_integer_input_is_drawn_within_the_table_it_indexes():
+    """The proofs' draws (lit.onnx.file_inputs.feeds): token ids read by a Gather on a 50-row table, through a
+    Cast, stay below 50; an integer input no Gather reads (a mask) is 0/1; a float input is a normal draw."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    from lit.onnx.file_inputs import feeds, index_bound
+
+    table = numpy_helper.from_array(np.ones((50, 4), np.float32), "table")
+    nodes = [helper.make_node("Cast", ["ids"], ["ids64"], to=TensorProto.INT64),
+             helper.make_node("Gather", ["table", "ids64"], ["emb"]),
+             helper.make_node("Cast", ["mask"], ["maskf"], to=TensorProto.FLOAT),
+             helper.make_node("Unsqueeze", ["maskf", "axes"], ["mask3"]),
+             helper.make_node("Mul", ["emb", "mask3"], ["masked"]),
+             helper.make_node("Add", ["masked", "x"], ["y"])]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("ids", TensorProto.INT32, [2, 7]),
+                                           helper.make_tensor_value_info("mask", TensorProto.INT64, [2, 7]),
+                                           helper.make_tensor_value_info("x", TensorProto.FLOAT, [2, 7, 4])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+                              [table, numpy_helper.from_array(np.array([2], np.int64), "axes")])
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    assert index_bound(proto, "ids") == 50 and index_bound(proto, "mask") is None
+    for ids, mask, x in feeds(proto, [(2, 7), (2, 7), (2, 7, 4)]):
+        assert ids.dtype == np.int32 and 0 <= ids.min() and ids.max() < 50 and len(np.unique(ids)) > 2
+        assert mask.dtype == np.int64 and set(np.unique(mask)) <= {0, 1}
+        assert x.dtype == np.float32 and x.std() > 0.5
