@@ -12,9 +12,9 @@ from layer_kind_models import (
     LeNet,
     MultiheadAttentionNet,
     Recurrent,
+    plant_dead_mlp_units,
     plant_recurrent,
     tiny_transformer,
-    plant_dead_mlp_units,
     transformers_module,
 )
 
