@@ -205,16 +205,16 @@ class FoldedHeadsAttention(nn.Module):
         return self.proj(out.reshape(B, self.num_heads, N, self.head_dim).permute(0, 2, 1, 3).reshape(B, N, -1))
 
 
-@pytest.mark.parametrize("written_batch", [False, True])
-def test_heads_folded_into_the_batch_dim_go_whole_where_the_folded_size_follows(written_batch):
-    """(B, heads, N, d) -> (B*heads, N, d), one bmm per head: the heads land on dim 0 and follow when the folded
-    size is -1 (a product of the input's own dims would do too); written as B * self.num_heads it would not
-    follow once heads go, and the heads are kept with that reason."""
+@pytest.mark.parametrize("written_batch, batch", [(False, 1), (False, 2), (True, 1)])
+def test_heads_folded_into_the_batch_dim_go_whole_where_the_folded_size_follows(written_batch, batch):
+    """(B, heads, N, d) -> (B*heads, N, d), one bmm per head: the heads land on dim 0, once per sample, and follow
+    when the folded size is -1 (a product of the input's own dims would do too); written as B * self.num_heads it
+    would not follow once heads go, and the heads are kept."""
     torch.manual_seed(0)
     model = nn.Sequential(FoldedHeadsAttention(written_batch)).eval()  # a block of a model, as attention is
     with torch.no_grad():
         model[0].proj.weight[:, 8:16] = 0  # head 1 writes nothing
-    x = torch.randn(1, 5, 32)
+    x = torch.randn(batch, 5, 32)
     result = lit.prune(model, x, threshold=1e-6)
     pruned = result.model[0]
     if written_batch:

@@ -94,7 +94,9 @@ def reshape(b: Builder, node: fx.Node) -> Channels | None:
     mapped = _reshaped_ids(before, after, chans)
     sizes = _literal_sizes(node)
     if mapped is None and _folds_into_batch(node, before, after, chans, sizes):
-        return Channels(chans.ids, 0)
+        return Channels(chans.ids * math.prod(before[:chans.dim]), 0)  # the heads once per sample
+    if mapped is None and chans.dim == 0:
+        mapped = _unfolded_from_batch(before, after, chans)
     if mapped is None:
         return _split_channels(b, node, before, after, chans, sizes)
     ids, out_dim = mapped
@@ -112,14 +114,24 @@ def reshape(b: Builder, node: fx.Node) -> Channels | None:
 
 def _folds_into_batch(node: fx.Node, before: tuple, after: tuple, chans: Channels, sizes) -> bool:
     """(N, heads, ...) -> (N*heads, ...), the batch of one product per head (the dynamo exporter's attention): the
-    channels land on dim 0 where every dim before them is 1 at the example and the merged size is written -1 or as
-    the product of exactly those dims of the input's own shape, so it holds at every batch size (the ids then
-    repeat once per sample, as a flatten's repeat once per position). A literal there (N * 4) would not follow."""
+    channels land on dim 0, once per sample (as a flatten's repeat once per position), where the merged size is
+    written -1 or as the product of exactly those dims of the input's own shape, so it follows at every batch
+    size. A literal factor there (N * 4) would not follow once heads go."""
     d = chans.dim
-    if d < 1 or math.prod(before[:d]) != 1 or tuple(after) != (before[d], *before[d + 1:]) or sizes is None \
+    if d < 1 or tuple(after) != (math.prod(before[:d + 1]), *before[d + 1:]) or sizes is None \
             or len(sizes) != len(after):
         return False
     return sizes[0] == -1 or _dims_product(sizes[0], node.args[0], len(before)) == set(range(d + 1))
+
+
+def _unfolded_from_batch(before: tuple, after: tuple, chans: Channels) -> tuple[list[int], int] | None:
+    """The way back, (N*heads, ...) -> (N, heads, ...): channels on dim 0 that repeat once per sample land on dim 1."""
+    if len(after) != len(before) + 1 or tuple(after[2:]) != tuple(before[1:]) or after[0] * after[1] != before[0]:
+        return None
+    width = after[1]
+    if any(channel != chans.ids[i % width] for i, channel in enumerate(chans.ids)):
+        return None
+    return chans.ids[:width], 1
 
 
 def _dims_product(size, x: fx.Node, rank: int) -> set[int] | None:
