@@ -315,6 +315,10 @@ def test_multihead_attention_heads_go_whole_and_the_module_runs_with_fewer(tmp_p
     assert (attn.num_heads, attn.embed_dim, attn.in_proj_weight.shape, attn.out_proj.in_features) == (3, 32, (72, 32), 24)
     assert result.plan.removes_anything  # the heads are a group of the report (`lit prune` writes the pruned model)
     assert [g.width_after for g in result.plan.groups if "attn" in g.members] == [24]
+    positions = 5 if batch_first else 2  # a Linear on (L, N, E) counts its dims after the first, as it does here
+    head = 4 * positions * 32  # the out Linear's MACs are the same before and after
+    assert (result.macs_before, result.macs_after) == (positions * 32 * (3 * 32 + 32) + head,
+                                                        positions * 32 * (3 * 24 + 24) + head)
     again = lit.inspect(result.model, x, threshold=1e-6)  # the written module is one call, read as it was written
     assert [r.layer.name for r in again.reports][0] == "attn.out_proj"
     assert lit.prune(result.model, x, threshold=1e-6).params_after == result.params_after

@@ -8,9 +8,9 @@ from dataclasses import dataclass, replace
 import torch
 from torch import fx, nn
 
-from lit.graph.tracing import layer_owner, source_module, trace
+from lit.graph.tracing import source_module, trace
 from lit.modes import evaluating
-from lit.plan.macs import count_params, node_macs, own_params
+from lit.plan.macs import count_params, layer_calls, own_params
 from lit.plan.prune_plan import PrunePlan
 
 
@@ -31,14 +31,14 @@ def layer_costs(model: nn.Module, example: torch.Tensor, gm: fx.GraphModule | No
             gm = trace(model, example)
     costs: dict[str, LayerCost] = {}
     for node in gm.graph.nodes:
-        owner = layer_owner(gm, node)
-        if owner is None:
-            continue
-        if owner not in costs:
-            module = source_module(gm, owner)
-            costs[owner] = LayerCost(owner, 0, own_params(module), 0)
-        costs[owner].macs += node_macs(gm, node)
-        costs[owner].activation_bytes += _output_bytes(node)
+        calls = layer_calls(gm, node)
+        for k, (owner, macs) in enumerate(calls):
+            if owner is None:
+                continue
+            if owner not in costs:
+                costs[owner] = LayerCost(owner, 0, own_params(source_module(gm, owner)), 0)
+            costs[owner].macs += macs
+            costs[owner].activation_bytes += _output_bytes(node) if k == len(calls) - 1 else 0
     return list(costs.values())
 
 

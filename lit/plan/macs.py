@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import fx, nn
 
 from lit.formats.weighted_layers import module_layout
-from lit.graph.tracing import layer_owner, output_shape, source_model
+from lit.graph.tracing import layer_owner, node_arg, output_shape, source_model
 from lit.plan.prune_plan import PrunePlan
 
 _FUNCTIONAL_LAYOUTS = {F.linear: "linear", F.conv1d: "conv", F.conv2d: "conv", F.conv3d: "conv",
@@ -35,6 +35,39 @@ def count_macs(gm: fx.GraphModule) -> int:
 
 def node_macs(gm: fx.GraphModule, node: fx.Node) -> int:
     """The MACs of one conv/linear call for one sample (0 for every other node)."""
+    return sum(macs for _, macs in layer_calls(gm, node))
+
+
+def layer_calls(gm: fx.GraphModule, node: fx.Node) -> list[tuple[str | None, int]]:
+    """The conv/linear layers one node applies, each with the MACs it does for one sample: a conv/linear call is
+    one (its owning module; None for a weight no module owns); an nn.MultiheadAttention call is two, its q/k/v
+    projections under the module's own name (as the plan names that layer) and ``<name>.out_proj``. Nothing for
+    every other node."""
+    if node.op == "call_module" and isinstance(gm.get_submodule(node.target), nn.MultiheadAttention):
+        return _multihead_calls(node, gm.get_submodule(node.target))
+    macs = _layer_call_macs(gm, node)
+    return [(layer_owner(gm, node), macs)] if macs else []
+
+
+def _multihead_calls(node: fx.Node, module: nn.MultiheadAttention) -> list[tuple[str, int]]:
+    """q, k and v each projected at its own length, the output at the query's (positions per sample: every dim
+    but the first and the features, as a Linear on the same tensor counts them); its attention products are not a
+    layer's and are not counted, as nowhere else."""
+    shapes = [output_shape(a) if isinstance(a, fx.Node) else None
+              for a in (node_arg(node, i, n) for i, n in enumerate(("query", "key", "value")))]
+    if any(s is None or len(s) < 2 for s in shapes):
+        return []
+    if module._qkv_same_embed_dim:
+        weights = [w.shape for w in module.in_proj_weight.chunk(3)]
+    else:
+        weights = [module.q_proj_weight.shape, module.k_proj_weight.shape, module.v_proj_weight.shape]
+    positions = [math.prod(s[1:-1]) for s in shapes]
+    projected = sum(p * w[0] * w[1] for p, w in zip(positions, weights))
+    out = module.out_proj.weight.shape
+    return [(node.target, projected), (f"{node.target}.out_proj", positions[0] * out[0] * out[1])]
+
+
+def _layer_call_macs(gm: fx.GraphModule, node: fx.Node) -> int:
     weight, layout = _layer_weight(gm, node)
     if weight is None:
         return 0
@@ -64,9 +97,7 @@ def layer_macs(gm: fx.GraphModule) -> dict[str | None, int]:
     """MACs per sample of every conv/linear call, summed per owning module (None: a call no module owns)."""
     found: dict[str | None, int] = {}
     for node in gm.graph.nodes:
-        macs = node_macs(gm, node)
-        if macs:
-            owner = layer_owner(gm, node)
+        for owner, macs in layer_calls(gm, node):
             found[owner] = found.get(owner, 0) + macs
     return found
 
