@@ -258,7 +258,8 @@ def run_export(args) -> int:
     if names.fallback_reason:
         print(f"note: the torch.export-based exporter refused this model ({names.fallback_reason}); "
               "exported with the TorchScript-based one")
-    print(f"wrote {out} (exporter {names.exporter}; input 'input', outputs {', '.join(names)}, dynamic batch)")
+    print(f"wrote {out} (exporter {names.exporter}; input 'input', outputs {', '.join(names)}, dynamic batch"
+          f"{names.branches_note})")
     return 0
 
 

@@ -196,3 +196,44 @@ def test_export_falls_back_to_torchscript_where_torch_export_refuses(tmp_path, c
     (y,) = session.run(None, {"input": x.numpy()})
     with torch.no_grad():
         np.testing.assert_allclose(y, model(x).numpy(), rtol=1e-5, atol=1e-5)
+
+
+class _Residual(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.stem = nn.Conv2d(3, 8, 3, padding=1)
+        self.conv1, self.bn1 = nn.Conv2d(8, 8, 3, padding=1, bias=False), nn.BatchNorm2d(8)
+        self.conv2, self.bn2 = nn.Conv2d(8, 8, 3, padding=1, bias=False), nn.BatchNorm2d(8)
+        self.head = nn.Conv2d(8, 2, 1)
+
+    def forward(self, x):
+        x = torch.relu(self.stem(x))
+        return self.head(torch.relu(x + self.bn2(self.conv2(torch.relu(self.bn1(self.conv1(x)))))))
+
+
+def test_a_branch_with_every_channel_unused_is_exported_as_a_constant(tmp_path):
+    """issue 40, depth: the branch's inner channels are all unused (BatchNorm's scale and shift zero, as sparsity
+    training leaves them), so the prune keeps one as a stub its reader reads as zeros (``PrunePlan.silent``: a
+    layer cannot be 0 wide), proved against the masked original; `lit export` then computes the branch no more
+    (its bias, bn2's shift, is added to the skip) and the file passes `lit check` against the pruned model."""
+    import lit
+    from lit.onnx.io import export_deployed
+
+    torch.manual_seed(0)
+    model = _Residual().eval()
+    randomize_bn(model)
+    with torch.no_grad():
+        model.bn1.weight.zero_()
+        model.bn1.bias.zero_()
+    x = torch.randn(1, 3, 12, 12)
+    result = lit.prune(model, x, threshold=0.05, round_to=8)
+    assert (result.model.conv1.out_channels, result.plan.silent) == (1, {"conv2": [0]})
+    assert not result.model.conv2.weight.any() and result.self_check_error == 0.0
+    with torch.no_grad():
+        assert torch.allclose(result.model(x), model(x), atol=1e-5)  # its channels were constant zeros
+    path = tmp_path / "slim.onnx"
+    _, exported = export_deployed(result.model, x, path)
+    assert exported.constant_branches == 1 and exported.branches_note == "; 1 constant branch dropped"
+    assert [n.op_type for n in onnx.load(str(path)).graph.node].count("Conv") == 2  # stem and head
+    comparisons = lit.check_onnx(result.model, path, torch.randn(3, 3, 12, 12))
+    assert all(c.passed for c in comparisons)

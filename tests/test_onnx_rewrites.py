@@ -387,3 +387,47 @@ def test_random_networks_exported_both_ways_prune_as_onnx_exactly_or_are_refused
             codes.append(code)
     assert cases >= 12 and set(codes) <= {0, 2}, codes
     assert codes.count(0) >= cases // 2, codes
+
+
+def _residual_branch(end: str, w2: np.ndarray, scale: np.ndarray | None = None):
+    """x -> Conv (the skip); a branch Conv (w2, bias b2) -> Relu [-> Mul by ``scale``] -> ``end`` with the skip."""
+    scaled = "r = Relu(c2) s = Mul(r, scale)" if scale is not None else "r = Relu(c2) s = Identity(r)"
+    joined = {"add": "y = Add(skip, s)", "concat": "y = Concat <axis = 1> (skip, s)"}[end]
+    text = (f"{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 4, 6, 6] y) {{ skip = Conv <pads = [1, 1, 1, 1]> "
+            f"(x, w1, b1) c2 = Conv <pads = [1, 1, 1, 1]> (skip, w2, b2) {scaled} {joined} }}")
+    if end == "concat":
+        text = text.replace("=> (float[N, 4, 6, 6] y)", "=> (float[N, 8, 6, 6] y)")
+    given = {"w1": rng.standard_normal((4, 4, 3, 3)).astype(np.float32), "b1": rng.standard_normal(4).astype(np.float32),
+             "w2": w2, "b2": np.array([0.5, -1.0, 2.0, 0.0], np.float32)}
+    if scale is not None:
+        given["scale"] = scale
+    return parse(text, **given)
+
+
+@pytest.mark.parametrize("scale", [None, np.array([2.0, 1.0, 3.0, 1.0], np.float32).reshape(4, 1, 1)])
+def test_a_branch_of_zero_weights_is_its_bias_added_to_the_skip(scale):
+    """Pattern: a Conv whose weights are all zero (a silent stub's reader, BatchNorm folded), through a Relu (and a
+    per-channel Mul), into an Add beside the skip. Rewrite: the Add reads the constant relu(b2) [* scale], shape
+    (1, 4, 1, 1); the branch's Conv goes. Checked in ONNX Runtime at two batch sizes."""
+    from lit.onnx.constant_branches import drop_constant_branches
+
+    model = _residual_branch("add", np.zeros((4, 4, 3, 3), np.float32), scale)
+    rewritten, count = drop_constant_branches(model)
+    assert count == 1 and ops(rewritten) == ["Conv", "Add"]
+    constant = OnnxGraph(rewritten).constants[rewritten.graph.node[1].input[1]]
+    expected = np.maximum([0.5, -1.0, 2.0, 0.0], 0) * (1 if scale is None else scale.reshape(-1))
+    assert constant.shape == (1, 4, 1, 1) and np.allclose(constant.reshape(-1), expected)
+    for x in (X, X[:1]):
+        assert np.allclose(outputs(model, x)[0], outputs(rewritten, x)[0], atol=1e-6)
+
+
+def test_a_branch_is_kept_where_its_weights_are_not_zero_or_its_constant_is_concatenated():
+    """Check: a live weight computes something; a constant that a Concat reads would need its full shape."""
+    from lit.onnx.constant_branches import drop_constant_branches
+
+    live = _residual_branch("add", rng.standard_normal((4, 4, 3, 3)).astype(np.float32))
+    concatenated = _residual_branch("concat", np.zeros((4, 4, 3, 3), np.float32))
+    spatial = _residual_branch("add", np.zeros((4, 4, 3, 3), np.float32),
+                               rng.standard_normal((4, 6, 6)).astype(np.float32))  # varies along H, W too
+    for model in (live, concatenated, spatial):
+        assert drop_constant_branches(model) == (model, 0)

@@ -40,7 +40,7 @@ def masked_original(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
     into its bias (constant channels: the layer reads them as the original does, so the proof checks the fold)."""
     masked = copy.deepcopy(model).eval()
     for name, use in the_plan.layers.items():
-        kept = set(the_plan.keep[name]) | set(the_plan.folds.get(name, ()))
+        kept = (set(the_plan.keep[name]) - set(the_plan.silent.get(name, ()))) | set(the_plan.folds.get(name, ()))
         removed = [p for p in range(len(use.inputs)) if p not in kept]
         if use.kind.reads_channels and removed:
             use.kind.zero_inputs(masked.get_submodule(name), removed)

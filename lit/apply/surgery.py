@@ -20,6 +20,9 @@ def apply(model: nn.Module, the_plan: PrunePlan) -> nn.Module:
         if fold:  # constant inputs the plan removes: what they added goes into the bias first
             use.kind.fold_inputs(pruned.get_submodule(name), list(fold), list(fold.values()))
         use.kind.slice(pruned.get_submodule(name), rows, cols)
+        silent = the_plan.silent.get(name)
+        if silent:  # an emptied group's stub: read as the zeros its unused channels are taken to be
+            use.kind.zero_inputs(pruned.get_submodule(name), [cols.index(p) for p in silent])
     _set_attributes(pruned, the_plan)
     return pruned
 

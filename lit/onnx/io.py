@@ -71,9 +71,16 @@ class Exported(list):
     """The output names (a list, as ``export`` always returned), which exporter wrote the file, and why
     the torch.export-based one was not used (None when it was)."""
 
-    def __init__(self, names: list[str], exporter: str, fallback_reason: str | None = None):
+    def __init__(self, names: list[str], exporter: str, fallback_reason: str | None = None, branches: int = 0):
         super().__init__(names)
         self.exporter, self.fallback_reason = exporter, fallback_reason
+        self.constant_branches = branches  # ops that read a branch's constant instead (lit.onnx.constant_branches)
+
+    @property
+    def branches_note(self) -> str:
+        """"; 2 constant branches dropped" where the folded export dropped any, else nothing."""
+        count = self.constant_branches
+        return f"; {count} constant branch{'es' if count != 1 else ''} dropped" if count else ""
 
 
 def export(model, example: torch.Tensor, path, opset: int | None = None, exporter: str = "dynamo",
@@ -136,7 +143,7 @@ def _torch_export(model, example, tmp: Path, outputs: list[str], opset, dynamo: 
 def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporter: str, fold: bool,
             tidy: bool) -> Exported:
     outputs = output_names(model, example)
-    used = {"exporter": exporter, "reason": None}
+    used = {"exporter": exporter, "reason": None, "branches": 0}
 
     def write(tmp: Path) -> None:
         import onnx
@@ -157,6 +164,11 @@ def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporte
             _torch_export(model, example, tmp, outputs, opset, False, fold)
         proto = onnx.load(str(tmp))
         changed = drop_identity_batchnorms(proto)
+        if fold:  # the deployed graph: a branch a prune left constant (a silent stub's) is computed no more
+            from lit.onnx.constant_branches import drop_constant_branches
+
+            proto, used["branches"] = drop_constant_branches(proto)
+            changed = changed or bool(used["branches"])
         if tidy and not fold:
             from lit.onnx.rewrites import fold_constants, remove_unused
 
@@ -171,7 +183,7 @@ def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporte
         raise
     except Exception as exc:  # the exporters raise errors of every type (torch, onnxscript, onnx)
         raise LitError(f"ONNX export failed ({first_line(exc)})") from exc
-    return Exported(outputs, used["exporter"], used["reason"])
+    return Exported(outputs, used["exporter"], used["reason"], used["branches"])
 
 
 # --- the parity check --------------------------------------------------------------------

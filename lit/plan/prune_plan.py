@@ -37,6 +37,9 @@ class PrunePlan:
     # reader -> removed input position -> the non-zero constant it held, added to the reader's bias (lit.graph.constants)
     folds: dict[str, dict[int, float]] = field(default_factory=dict)
     constants_kept: dict[str, str] = field(default_factory=dict)  # reader -> why it keeps a constant input channel
+    # reader -> the kept input positions it reads as zeros: the one stub of a group with every channel unused (a
+    # layer cannot be 0 wide), so the stub's whole branch computes a constant, which `lit export` drops
+    silent: dict[str, list[int]] = field(default_factory=dict)
 
     @property
     def removes_anything(self) -> bool:
@@ -66,7 +69,7 @@ class PrunePlan:
                             "kept": g.kept, "frozen": g.frozen} for g in self.groups],
                 "layers": self.layers_json(), "attributes": self.attributes,
                 "folds": {name: {str(p): v for p, v in fold.items()} for name, fold in self.folds.items()},
-                "constants_kept": self.constants_kept}
+                "constants_kept": self.constants_kept, "silent": self.silent}
 
     @classmethod
     def from_json(cls, doc: dict) -> PrunePlan:
@@ -82,7 +85,9 @@ class PrunePlan:
             attributes = {str(m): {str(a): int(v) for a, v in values.items()}
                           for m, values in (doc.get("attributes") or {}).items()}
             folds = {str(m): {int(p): float(v) for p, v in fold.items()} for m, fold in (doc.get("folds") or {}).items()}
+            silent = {str(m): [int(p) for p in positions] for m, positions in (doc.get("silent") or {}).items()}
             return cls(float(doc.get("threshold", 0.0)), int(doc.get("round_to", 1)), groups, layers, keep, keep_out,
-                       str(doc.get("criterion", "a4")), attributes, folds, dict(doc.get("constants_kept") or {}))
+                       str(doc.get("criterion", "a4")), attributes, folds, dict(doc.get("constants_kept") or {}),
+                       silent)
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise LitError(f"not a LIT prune plan (missing or bad {exc}); write one with `lit prune --plan`") from exc
