@@ -53,17 +53,21 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=100)
     args = parser.parse_args()
     torch.set_num_threads(2)
-    print("| model | model ms | narrowest ms | ceiling | fastest rounding | its MACs | seconds |")
-    print("|---|---|---|---|---|---|---|")
+    print("| model | model ms | narrowest ms | ceiling | fastest rounding | its MACs | with depth ms | depth ceiling "
+          "| seconds |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name in args.models:
         start = time.perf_counter()
         model, example = build(name)
-        ceiling = narrowing_ceiling(model, example, threads=2, repeats=args.repeats)
+        ceiling = narrowing_ceiling(model, example, threads=2, repeats=args.repeats, depth=True)
         if ceiling is None:
             print(f"| {name} | no narrowest network could be exported | | | | | |", flush=True)
             continue
+        deep = (f"{ceiling.depth_ms:.2f} | {ceiling.model_ms / ceiling.depth_ms:.1f}x" if ceiling.depth_ms
+                else "not exported | ")
         print(f"| {name} | {ceiling.model_ms:.2f} | {ceiling.narrowest_ms:.2f} | {ceiling.speedup:.1f}x | "
-              f"{ceiling.round_to} | {ceiling.macs_share:.1%} | {time.perf_counter() - start:.0f} |", flush=True)
+              f"{ceiling.round_to} | {ceiling.macs_share:.1%} | {deep} | {time.perf_counter() - start:.0f} |",
+              flush=True)
 
 
 if __name__ == "__main__":

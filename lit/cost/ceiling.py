@@ -27,6 +27,7 @@ class NarrowingCeiling:
     round_to: int  # the rounding whose narrowest network ran fastest
     macs_share: float  # its MACs, a share of the model's
     timing: str = ""  # how both were timed (lit.cost.timing.Timing.describe)
+    depth_ms: float | None = None  # the narrowest with its emptied branches dropped (``narrowing_ceiling(depth=)``)
 
     @property
     def speedup(self) -> float:
@@ -40,14 +41,17 @@ class NarrowingCeiling:
 
 
 def _narrowest_plans(model: nn.Module, example: torch.Tensor,
-                     roundings: tuple[int, ...]) -> tuple[fx.GraphModule, dict[int, PrunePlan]]:
-    """One trace of ``model`` and, per rounding, the plan that removes every prunable channel class."""
+                     roundings: tuple[int, ...]) -> tuple[fx.GraphModule, dict[int, PrunePlan], PrunePlan]:
+    """One trace of ``model``; per rounding, the plan that removes every prunable channel class, each emptied group's
+    stub read as it is (narrowing only: every operator stays); and that plan at rounding 1 with the stubs silent
+    (``PrunePlan.silent``: what depth adds, `lit export` dropping the branches they leave constant)."""
     from lit.graph.channel_graph import trace_for_channels
     from lit.plan.planner import Planner
 
     planner = Planner(trace_for_channels(model, example))
     every_class = set(planner.graph.prunable_classes())
-    return planner.gm, {r: planner.plan_removing(every_class, {}, r) for r in roundings}
+    plans = {r: planner.plan_removing(every_class, {}, r, stubs=False) for r in roundings}
+    return planner.gm, plans, planner.plan_removing(every_class, {}, 1)
 
 
 def narrowest(model: nn.Module, example: torch.Tensor, round_to: int = 1) -> nn.Module:
@@ -56,15 +60,16 @@ def narrowest(model: nn.Module, example: torch.Tensor, round_to: int = 1) -> nn.
     from lit.apply.surgery import apply
 
     with evaluating(model):
-        _, plans = _narrowest_plans(model, example, (round_to,))
+        _, plans, _ = _narrowest_plans(model, example, (round_to,))
         return apply(model, plans[round_to]).eval()
 
 
 def narrowing_ceiling(model: nn.Module, example: torch.Tensor, threads: int | None = None,
-                      repeats: int = 100) -> NarrowingCeiling | None:
+                      repeats: int = 100, depth: bool = False) -> NarrowingCeiling | None:
     """The model and its narrowest networks (``CEILING_ROUNDINGS``) deployed and timed in alternating blocks in ONNX Runtime:
     narrowing the widths cannot make the model much faster than the fastest of them, which keeps every
-    operator; past it, only removing operators can. None when no narrowest network can be exported."""
+    operator; past it, only removing operators can. None when no narrowest network can be exported. ``depth``:
+    also time the narrowest with the stubs silent, as `lit export` writes it (every branch left constant dropped)."""
     from lit.apply.surgery import apply
     from lit.cost.timing import Timing, file_latencies
     from lit.errors import LitBug, LitError
@@ -73,10 +78,10 @@ def narrowing_ceiling(model: nn.Module, example: torch.Tensor, threads: int | No
 
     threads = timing_threads(threads)
     with evaluating(model), tempfile.TemporaryDirectory() as tmp:
-        gm, plans = _narrowest_plans(model, example, CEILING_ROUNDINGS)
+        gm, plans, deepest = _narrowest_plans(model, example, CEILING_ROUNDINGS)
         paths = {"model": Path(tmp) / "model.onnx"}
         export_deployed(model, example, paths["model"])
-        for round_to, the_plan in plans.items():
+        for round_to, the_plan in [*plans.items(), *([("depth", deepest)] if depth else [])]:
             path = Path(tmp) / f"{round_to}.onnx"
             try:  # a network a few channels wide, its weights meaningless, can fail the merge's own check
                 export_deployed(apply(model, the_plan).eval(), example, path)
@@ -86,7 +91,11 @@ def narrowing_ceiling(model: nn.Module, example: torch.Tensor, threads: int | No
         if len(paths) == 1:
             return None
         times = file_latencies(paths, example, repeats, threads)
-    best = min((r for r in paths if r != "model"), key=times.get)
+    widths = [r for r in paths if r not in ("model", "depth")]
+    if not widths:
+        return None
+    best = min(widths, key=times.get)
     share = plan_macs(gm, plans[best]) / max(1, count_macs(gm))
     timing = Timing(HOT, threads, int(example.shape[0]), repeats).describe()
-    return NarrowingCeiling(times["model"] * 1e3, times[best] * 1e3, best, share, timing)
+    depth_ms = times["depth"] * 1e3 if "depth" in times else None
+    return NarrowingCeiling(times["model"] * 1e3, times[best] * 1e3, best, share, timing, depth_ms)

@@ -39,16 +39,17 @@ def _groups(graph: ChannelGraph) -> list[list[str]]:
     return list(grouped.values())
 
 
-def _round_up(classes: list[int], removed: set[int], scores: dict[int, float], round_to: int) -> int | None:
+def _round_up(classes: list[int], removed: set[int], scores: dict[int, float], round_to: int,
+              stubs: bool = True) -> int | None:
     """Give back the most significant removed classes of a group (``classes``: its class roots) until its width is
-    a multiple of round_to (and at least 1): keeping more is always exact. A group with every class removed keeps
-    one, its stub, returned (its readers read it as zeros: ``PrunePlan.silent``)."""
+    a multiple of round_to (and at least 1): keeping more is always exact. With ``stubs``, a group with every class
+    removed keeps one, its stub, returned (its readers read it as zeros: ``PrunePlan.silent``)."""
     kept = sum(c not in removed for c in classes)
-    if not kept and classes:
+    if not kept and classes and stubs:
         stub = max(classes, key=lambda c: scores.get(c, 0.0))
         removed.discard(stub)
         return stub
-    target = max(1, math.ceil(kept / round_to) * round_to)
+    target = max(1, math.ceil(kept / round_to) * round_to) if kept else max(1, round_to)
     if min(target, len(classes)) <= kept:  # a multiple already (the common case: nothing to sort)
         return None
     spare = sorted((c for c in classes if c in removed), key=lambda c: -scores.get(c, 0.0))
@@ -130,22 +131,24 @@ class Planner:
         convolutions equalized (the most significant by ``scores`` are given back)."""
         return self._rounded(removed, scores, round_to)[0]
 
-    def _rounded(self, removed: set[int], scores: dict[int, float], round_to: int) -> tuple[set[int], set[int]]:
+    def _rounded(self, removed: set[int], scores: dict[int, float], round_to: int,
+                 stubs: bool = True) -> tuple[set[int], set[int]]:
         """``rounded_removal`` and the stubs of the groups it empties (each keeps its most significant class)."""
-        removed, stubs = set(removed), set()
+        removed, found = set(removed), set()
         for classes in self.roots.group_classes:
-            stub = _round_up(classes, removed, scores, round_to)
+            stub = _round_up(classes, removed, scores, round_to, stubs)
             if stub is not None:
-                stubs.add(stub)
+                found.add(stub)
         _equalize(self.roots.equal, removed, scores)
-        return removed, stubs
+        return removed, found
 
     def plan_removing(self, removed: set[int], scores: dict[int, float], round_to: int = 1,
-                      threshold: float = 0.0) -> PrunePlan:
+                      threshold: float = 0.0, stubs: bool = True) -> PrunePlan:
         """The plan that removes the classes ``removed`` (class roots), widths rounded up to ``round_to`` and
-        grouped convolutions equalized, both by giving back the removed classes with the highest ``scores``."""
+        grouped convolutions equalized, both by giving back the removed classes with the highest ``scores``; a group
+        it empties keeps a silent stub (``stubs=False``: its round_to most significant classes, read as they are)."""
         graph, roots = self.graph, self.roots
-        removed, stubs = self._rounded(removed, scores, round_to)
+        removed, stub_classes = self._rounded(removed, scores, round_to, stubs)
         frozen = roots.frozen
         groups = []
         for members in self.member_sets:
@@ -156,7 +159,7 @@ class Planner:
         keep_in = {n: [p for p, r in enumerate(ins) if r not in removed] for n, (ins, _) in roots.layers.items()}
         keep_out = {n: [p for p, r in enumerate(outs) if r not in removed] for n, (_, outs) in roots.layers.items()}
         silent = {n: found for n, (ins, _) in roots.layers.items() if graph.layers[n].kind.reads_channels
-                  and (found := [p for p, r in enumerate(ins) if r in stubs])}
+                  and (found := [p for p, r in enumerate(ins) if r in stub_classes])}
         read = {n: [p for p in kept if p not in silent.get(n, ())] for n, kept in keep_in.items()}  # a stub's
         return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion.name,
                          self._sized_attributes(removed), *self._folds(read), silent)  # constant folds as removed
