@@ -103,8 +103,8 @@ def _matrix_shapes(proto) -> list[tuple[int, ...]]:
 def test_attention_heads_go_whole_from_the_onnx_file(tmp_path, fused, dynamo):
     """Heads split by a Reshape with literal sizes, attention's MatMuls and Softmax: a head whose output-projection
     columns are zero goes with its q, k and v rows, the Reshapes' literals written anew (ONNX Runtime's FusedMatMul
-    too). The dynamo exporter's SDPA folds the heads into the batch dim (Reshape (-1, N, D)) for k: kept whole
-    there, never wrong."""
+    too). The dynamo exporter's SDPA folds the heads into the batch dim for k ((N, heads, ..) -> (N*heads, ..) and
+    back, here at batch 2): the heads follow there too, once per sample."""
     from layer_kind_models import HeadsAttention
 
     torch.manual_seed(0)
@@ -120,8 +120,7 @@ def test_attention_heads_go_whole_from_the_onnx_file(tmp_path, fused, dynamo):
         result = prune_onnx(form, None, threshold=1e-6)
         before, after = (run_values(p, [sample], [p.graph.output[0].name])[0][0] for p in (form, result.proto))
         assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max()), name
-        folded = dynamo and fused and name != "ort-extended"  # ORT's rewrite takes the batch fold out again
-        expected = [(32, 32)] * 4 if folded else [(24, 32)] * 4  # q, k, v rows and o columns of head 1
+        expected = [(24, 32)] * 4  # q, k, v rows and o columns of head 1
         assert _matrix_shapes(result.proto) == expected, (name, _matrix_shapes(result.proto))
 
 
@@ -313,3 +312,28 @@ def test_an_integer_input_is_drawn_within_the_table_it_indexes():
         assert ids.dtype == np.int32 and 0 <= ids.min() and ids.max() < 50 and len(np.unique(ids)) > 2
         assert mask.dtype == np.int64 and set(np.unique(mask)) <= {0, 1}
         assert x.dtype == np.float32 and x.std() > 0.5
+
+
+@pytest.mark.parametrize("batch_first", [True, False])
+@pytest.mark.parametrize("dynamo", [False, True])
+def test_multihead_attention_exported_at_batch_one_loses_a_dead_head(tmp_path, batch_first, dynamo):
+    """nn.MultiheadAttention's exports split the packed projection into (3, E) and pick q, k and v from it, then
+    split each into (heads, head size): the parts are tied position by position (the head a part's units fall in
+    is the same in q, k and v), the heads follow, and the written file's sizes are computed anew. Exported at
+    batch 1, as a model is deployed; at a larger fixed batch the exports merge the batch with the heads in one
+    reshape, and the heads are kept (docs/layer-kinds.md)."""
+    from layer_kind_models import MultiheadAttentionNet
+
+    torch.manual_seed(0)
+    model = MultiheadAttentionNet(batch_first=batch_first).eval()
+    with torch.no_grad():
+        model.attn.out_proj.weight[:, 8:16] = 0  # head 1 of 4 writes nothing
+    x = torch.randn(1, 5, 32) if batch_first else torch.randn(5, 1, 32)
+    path = tmp_path / "mha.onnx"
+    torch.onnx.export(model, (x,), str(path), dynamo=dynamo)
+    given = onnx.load(str(path))
+    done = prune_onnx(given, None, threshold=1e-6)
+    assert [g.width_after for g in done.result.plan.groups if g.width_before == 96] == [72]
+    sample = np.random.default_rng(1).standard_normal(tuple(x.shape)).astype(np.float32)
+    before, after = (run_values(p, [sample], [p.graph.output[0].name])[0][0] for p in (given, done.proto))
+    assert np.abs(before - after).max() <= 1e-4 * max(1.0, np.abs(before).max())

@@ -72,7 +72,7 @@ def dims_op(imp, index: int, node, variable: list[str]):
             after[0] = math.prod(shape) // max(1, math.prod(after[1:]))  # the batch at the import's shape
         if not after or any(not isinstance(d, int) for d in after) or math.prod(after) != math.prod(shape):
             return None
-        sizes = _following_sizes(imp.graph, x, tuple(shape), tuple(after))
+        sizes = _following_sizes(imp.graph, x, tuple(shape), tuple(after), _selected_axis(imp, node.output[0]))
         imp.reshapes[index] = node.output[0]
         return imp.graph.call_function(torch.reshape, (x, sizes))
     axes = attrs.get("axes")
@@ -110,11 +110,55 @@ def dims_op(imp, index: int, node, variable: list[str]):
     return None
 
 
-def _following_sizes(graph: fx.Graph, x: fx.Node, before: tuple[int, ...], after: tuple[int, ...]) -> tuple:
+_AXIS_KEEPING = {"Identity", "Cast"}
+
+
+def _selected_axis(imp, value: str, depth: int = 0) -> int | None:
+    """The axis of ``value`` whose entries its readers pick one by one (a Gather of one constant index, a Split
+    into ones), followed through Unsqueeze, Transpose and Squeeze: nn.MultiheadAttention's exports select q, k and v
+    so from (.., 3, E). None where no reader does."""
+    if depth > 6:
+        return None
+    rank = imp.ranks.get(value)
+    for k in imp.onnx.readers.get(value, []):
+        node = imp.proto.graph.node[k]
+        if not node.input or node.input[0] != value or not node.output:
+            continue
+        attrs, op = attributes(node), node.op_type
+        if op == "Gather" and len(node.input) > 1 and getattr(imp.constants.get(node.input[1]), "ndim", 1) == 0:
+            return attrs.get("axis", 0) % rank if rank else None
+        axes = attrs.get("axes")
+        if axes is None and len(node.input) > 1 and op in ("Squeeze", "Unsqueeze"):
+            axes = imp.constants.get(node.input[1])
+        axes = None if axes is None else [int(a) for a in np.asarray(axes).reshape(-1)]
+        found = _selected_axis(imp, node.output[0], depth + 1)
+        if found is None or not rank:
+            continue
+        if op in _AXIS_KEEPING:
+            return found
+        if op == "Transpose" and attrs.get("perm") is not None:
+            return list(attrs["perm"])[found]
+        if op == "Unsqueeze" and axes is not None:
+            added = sorted(a % (rank + len(axes)) for a in axes)
+            if found in added:
+                continue
+            return found - sum(a < found for a in added)
+        if op == "Squeeze" and axes is not None:
+            removed = sorted(a % rank for a in axes)
+            return next((d for d in range(rank) if d not in removed and d - sum(a < d for a in removed) == found), None)
+    return None
+
+
+def _following_sizes(graph: fx.Graph, x: fx.Node, before: tuple[int, ...], after: tuple[int, ...],
+                     parts_axis: int | None = None) -> tuple:
     """Sizes for ``x.reshape`` from ``before`` to ``after`` (row-major), each aligned run of dims written from
     ``x``'s own shape: a dim kept as it is, a merge as the product of the dims it merges, a split with its
     second-innermost part (the heads of (heads, head size), of (3, heads, head size); of a leading dim split in
-    two, its second part: the heads a batch had folded in) the rest of the dim and the others literal. Runs that regroup several dims into several stay literal (LIT's reshape rule keeps them)."""
+    two, its second part: the heads a batch had folded in) the rest of the dim and the others literal; where the
+    output dim ``parts_axis`` is a selector of parts (nn.MultiheadAttention's packed (3, E): q, k and v are picked
+    from it), the innermost part. A dim of size 1 at the start of a run of several into several (a batch of 1) is
+    no part of it. Runs that
+    regroup several dims into several stay literal (LIT's reshape rule keeps them)."""
     shape = graph.call_function(getattr, (x, "shape"))
 
     def dim(k: int):
@@ -135,6 +179,10 @@ def _following_sizes(graph: fx.Graph, x: fx.Node, before: tuple[int, ...], after
             else:
                 right, j = right * after[j], j + 1
         ins, outs = list(range(start_i, i)), list(range(start_j, j))
+        while len(ins) > 1 and len(outs) > 1 and before[ins[0]] == 1:  # not in a merge: the fold rule reads its
+            ins.pop(0)  # product of every dim it merges
+        while len(outs) > 1 and len(ins) > 1 and after[outs[0]] == 1:
+            outs.pop(0)
         if left != right or not ins or not outs or (len(ins) > 1 and len(outs) > 1):
             continue
         if len(outs) == 1:
@@ -146,6 +194,8 @@ def _following_sizes(graph: fx.Graph, x: fx.Node, before: tuple[int, ...], after
             # the leading dim split in two is a batch the heads were folded into ((N*heads, ..) -> (N, heads, ..),
             # the dynamo exporter's attention): the heads are its second part; else (heads, head size)
             carrier = outs[1] if ins == [0] and len(outs) == 2 else outs[-2]
+            if parts_axis in outs[:-1]:
+                carrier = outs[-1]
             rest = math.prod(after[k] for k in outs if k != carrier)
             sizes[carrier] = graph.call_function(operator.floordiv, (dim(ins[0]), rest))
     return tuple(sizes)

@@ -188,7 +188,8 @@ def _split_channels(b: Builder, node: fx.Node, before: tuple, after: tuple, chan
     channels: every channel with the same coordinate there is tied into one class (a head is removed whole),
     and the dims written as literal numbers (the head size) never change. Anything else: keep."""
     d, x = chans.dim, node.args[0]
-    start = next((s for s in range(1, len(after)) if math.prod(after[:s]) == math.prod(before[:d])), None)
+    starts = [s for s in range(1, len(after)) if math.prod(after[:s]) == math.prod(before[:d])]
+    start = starts[-1] if starts else None  # after any dims of size 1 (a batch of 1 beside the channels)
     end = None if start is None else next((e for e in range(start + 2, len(after) + 1)
                                            if math.prod(after[start:e]) == before[d]), None)
     if end is None or sizes is None or len(sizes) != len(after) or math.prod(after[end:]) != math.prod(before[d + 1:]):
