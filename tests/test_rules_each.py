@@ -177,11 +177,12 @@ def test_group_norm_on_other_tensors_keeps_its_channels():
 
 
 def test_the_default_table_maps_each_op_to_its_rule_module():
-    """The default table (lit.rules.table.RuleTable) hands ops to the rules of lit.rules.pointwise, .shapes and
-    .weighted; a class it does not know (a subclass) gets no rule, so its channels are kept."""
+    """The default table (lit.rules.table.RuleTable) hands ops to the rules of lit.rules.pointwise, .shapes,
+    .reshape and .weighted; a class it does not know (a subclass) gets no rule, so its channels are kept."""
     from lit.rules import RULES
     from lit.rules.base import Rule
     from lit.rules.pointwise import elementwise, pointwise_module
+    from lit.rules.reshape import reshape
     from lit.rules.shapes import concat, permute
     from lit.rules.table import RuleTable
     from lit.rules.weighted import dense_module
@@ -190,6 +191,8 @@ def test_the_default_table_maps_each_op_to_its_rule_module():
     assert RULES.modules[nn.Conv2d] is dense_module and RULES.modules[nn.ReLU] is pointwise_module
     assert RULES.functions[torch.cat] is concat and RULES.methods["permute"] is permute
     assert RULES.methods["add"] is elementwise and callable(Rule)
+    assert RULES.methods["view"] is reshape and RULES.functions[torch.reshape] is reshape
+    assert RULES.functions[torch.where] is elementwise
 
     class MyConv(nn.Conv2d):
         pass

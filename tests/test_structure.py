@@ -110,11 +110,13 @@ def test_loading_does_not_depend_on_pruning():
 
 
 def test_the_onnx_graph_layer_is_below_everything_else_onnx():
-    """lit.onnx.access reads files and imports no other LIT ONNX module; rewrites use only it (and ONNX Runtime through lit.onnx.runtime)."""
+    """lit.onnx.access reads files and imports no other LIT ONNX module; rewrites use only it and the file's inputs
+    (lit.onnx.file_inputs, itself on access only), and ONNX Runtime through lit.onnx.runtime."""
     graph = _graph()
     assert not {name for name in graph["lit.onnx.access"] if name.startswith("lit.onnx")}
-    assert {name for name in graph["lit.onnx.rewrites"] if name.startswith("lit.onnx")} <= {"lit.onnx.access",
-                                                                                            "lit.onnx.runtime"}
+    assert {name for name in graph["lit.onnx.rewrites"] if name.startswith("lit.onnx")} <= {
+        "lit.onnx.access", "lit.onnx.file_inputs", "lit.onnx.runtime"}
+    assert {name for name in graph["lit.onnx.file_inputs"] if name.startswith("lit.onnx")} == {"lit.onnx.access"}
 
 
 # modules a test drives through another door instead of importing them: the module, and the door

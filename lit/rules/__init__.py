@@ -38,6 +38,7 @@ from lit.rules.pointwise import (
     spatial,
     spatial_module,
 )
+from lit.rules.reshape import reshape
 from lit.rules.shapes import (
     concat,
     flatten_module,
@@ -47,7 +48,6 @@ from lit.rules.shapes import (
     pixel_shuffle,
     pixel_shuffle_module,
     reduction,
-    reshape,
     split,
     stack,
     transpose,
