@@ -252,12 +252,15 @@ class _Positional(nn.Module):
         return self.model(**dict(zip(self.names, inputs)))[0]
 
 
-@pytest.mark.parametrize("arch, dynamo", [("bert", False), ("gpt2", True), ("vit", True)])
-def test_a_hugging_face_file_loses_the_heads_and_units_its_torch_model_loses(tmp_path, arch, dynamo):
+@pytest.mark.parametrize("arch, dynamo, dynamic", [("bert", False, False), ("bert", False, True), ("gpt2", True, False),
+                                                   ("vit", True, False)])
+def test_a_hugging_face_file_loses_the_heads_and_units_its_torch_model_loses(tmp_path, arch, dynamo, dynamic):
     """BERT's file takes two integer inputs (token ids, a 0/1 mask; the proofs draw ids below the embedding's size)
-    and masks its scores with Where; the dynamo exporter's attention folds the heads into the batch dim
-    ((N, heads, ..) -> (N*heads, ..) and back), GPT-2's adds a constant causal mask and splits q, k, v on the last
-    dim. Each file's layers lose the parameters the torch prune removes (two dead heads and 16 MLP units per layer),
+    and masks its scores with Where; exported with a dynamic batch and length its views are computed from the
+    inputs' shapes (read as constant sizes that copy those dims) and its position ids' length is left open by ONNX
+    shape inference (completed by one ONNX Runtime run). The dynamo exporter's attention folds the heads into the
+    batch dim ((N, heads, ..) -> (N*heads, ..) and back), GPT-2's adds a constant causal mask and splits q, k, v on
+    the last dim. Each file's layers lose the parameters the torch prune removes (two dead heads and 16 MLP units per layer),
     exact."""
     if transformers_module() is None:
         pytest.skip("transformers is not installed")
@@ -271,16 +274,19 @@ def test_a_hugging_face_file_loses_the_heads_and_units_its_torch_model_loses(tmp
     plant_dead_heads(model)
     removed_in_torch = (lambda r: r.params_before - r.params_after)(lit.prune(model, example, threshold=1e-6))
     path = tmp_path / f"{arch}.onnx"
+    axes = {name: {0: "batch", 1: "length"} for name in example} if dynamic else None
     torch.onnx.export(_Positional(model, list(example)).eval(), tuple(example.values()), str(path),
-                      input_names=list(example), dynamo=dynamo)
+                      input_names=list(example), dynamo=dynamo, dynamic_axes=axes)
     given = onnx.load(str(path))
-    done = prune_onnx(given, None, threshold=1e-6)
+    done = prune_onnx(given, [tuple(v.shape) for v in example.values()] if dynamic else None, threshold=1e-6)
     assert done.result.params_before - done.result.params_after == removed_in_torch
     assert done.result.self_check_error < 1e-5
     assert [i.type.tensor_type.elem_type for i in done.proto.graph.input] == \
         [i.type.tensor_type.elem_type for i in given.graph.input]
+    shape = (3, 11) if dynamic else None  # another batch and length where the file takes them
     fresh = [(v.to(torch.long) if not v.is_floating_point() else torch.randn_like(v)) for v in example.values()]
-    fresh = [torch.randint(0, 100, v.shape) if name == "input_ids" else v for name, v in zip(example, fresh)]
+    fresh = [torch.randint(0, 100, shape or v.shape) if name == "input_ids" else
+             (torch.ones(shape, dtype=v.dtype) if shape else v) for name, v in zip(example, fresh)]
     feed = [v.numpy() for v in fresh]
     names = [o.name for o in given.graph.output]
     before, after = (run_values(p, [feed], names)[0][0] for p in (given, done.proto))
@@ -321,7 +327,8 @@ def test_multihead_attention_exported_at_batch_one_loses_a_dead_head(tmp_path, b
     split each into (heads, head size): the parts are tied position by position (the head a part's units fall in
     is the same in q, k and v), the heads follow, and the written file's sizes are computed anew. Exported at
     batch 1, as a model is deployed; at a larger fixed batch the exports merge the batch with the heads in one
-    reshape, and the heads are kept (docs/layer-kinds.md)."""
+    reshape, and the heads are kept (docs/layer-kinds.md). With a dynamic batch (the TorchScript exporter's file,
+    batch-first) the views' computed sizes become constant ones that copy the batch or hold -1."""
     from layer_kind_models import MultiheadAttentionNet
 
     torch.manual_seed(0)
@@ -330,7 +337,8 @@ def test_multihead_attention_exported_at_batch_one_loses_a_dead_head(tmp_path, b
         model.attn.out_proj.weight[:, 8:16] = 0  # head 1 of 4 writes nothing
     x = torch.randn(1, 5, 32) if batch_first else torch.randn(5, 1, 32)
     path = tmp_path / "mha.onnx"
-    torch.onnx.export(model, (x,), str(path), dynamo=dynamo)
+    torch.onnx.export(model, (x,), str(path), dynamo=dynamo, input_names=["x"],
+                      dynamic_axes=None if dynamo or not batch_first else {"x": {0: "batch"}})
     given = onnx.load(str(path))
     done = prune_onnx(given, None, threshold=1e-6)
     assert [g.width_after for g in done.result.plan.groups if g.width_before == 96] == [72]

@@ -431,3 +431,32 @@ def test_a_branch_is_kept_where_its_weights_are_not_zero_or_its_constant_is_conc
                                rng.standard_normal((4, 6, 6)).astype(np.float32))  # varies along H, W too
     for model in (live, concatenated, spatial):
         assert drop_constant_branches(model) == (model, 0)
+
+
+def _computed_view(sizes: str):
+    """Reshape(x, Concat(...)) with x (N, S, 32), N and S dynamic, its sizes computed from Shape(x) as ``sizes``."""
+    text = (f"{HEADER} g (float[N, S, 32] x) => (float[A, B, C, D] y) {{ s = Shape(x) "
+            "n = Slice(s, zero, one) l = Slice(s, one, two) four = Constant <value_ints = [4]> () "
+            f"eight = Constant <value_ints = [8]> () {sizes} y = Reshape(x, shape) }}")
+    return parse(text, zero=np.array([0], np.int64), one=np.array([1], np.int64), two=np.array([2], np.int64))
+
+
+def test_a_view_computed_from_the_dynamic_dims_becomes_constant_sizes():
+    """Pattern: Reshape(x, Concat(Shape(x)[0], Shape(x)[1], 4, 8)), x's batch and length dynamic (an attention's
+    view). Check: at the planned sizes and with each dynamic dim one larger, the sizes are x's own dims 0 and 1 and
+    the literals. Rewrite: the constant [0, 0, 4, 8] (and the computing nodes go); the same outputs at other
+    sizes. Two entries that follow neither (N*4, S*4) stay computed."""
+    from lit.onnx.rewrites import batch_following_reshapes
+
+    model = _computed_view("shape = Concat <axis = 0> (n, l, four, eight)")
+    rewritten = batch_following_reshapes(model, [(1, 5, 32)])
+    assert ops(rewritten) == ["Reshape"]
+    assert OnnxGraph(rewritten).constants[rewritten.graph.node[0].input[1]].tolist() == [0, 0, 4, 8]
+    for shape in ((1, 5, 32), (3, 7, 32)):
+        x = rng.standard_normal(shape).astype(np.float32)
+        assert np.array_equal(outputs(model, x)[0], outputs(rewritten, x)[0])
+    both = _computed_view("n4 = Mul(n, four) l4 = Mul(l, four) unit = Constant <value_ints = [1]> () "
+                          "pair = Constant <value_ints = [2]> () shape = Concat <axis = 0> (n4, l4, unit, pair)")
+    x = rng.standard_normal((3, 7, 32)).astype(np.float32)
+    assert outputs(both, x)[0].shape == (12, 28, 1, 2)  # a valid view, whose sizes follow neither dim
+    assert batch_following_reshapes(both, [(1, 5, 32)]) is both

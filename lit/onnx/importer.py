@@ -316,15 +316,14 @@ def import_onnx(proto, input_shapes: list[tuple[int, ...]], outputs: list[str] |
     """The torch.fx graph of ``proto`` at ``input_shapes`` (one per graph input), with the ONNX origin of every
     layer's tensors; its outputs are the graph's, or the values named in ``outputs`` (the ops after them are left
     out)."""
-    shapes = value_shapes(proto, input_shapes)
-    if any(node.domain not in STANDARD_DOMAINS for node in proto.graph.node):
-        shapes = _shapes_past_runtime_ops(proto, shapes, input_shapes)
-    return _Importer(proto, shapes, outputs).run()
+    return _Importer(proto, _shapes_past_inference(proto, value_shapes(proto, input_shapes), input_shapes),
+                     outputs).run()
 
 
-def _shapes_past_runtime_ops(proto, shapes: dict[str, tuple], input_shapes: list[tuple[int, ...]]) -> dict[str, tuple]:
-    """ONNX shape inference stops at ONNX Runtime's own ops (FusedMatMul in an ORT-optimized file): the values
-    after them get their shapes from one ONNX Runtime run of the file at ``input_shapes``."""
+def _shapes_past_inference(proto, shapes: dict[str, tuple], input_shapes: list[tuple[int, ...]]) -> dict[str, tuple]:
+    """ONNX shape inference stops at ONNX Runtime's own ops (FusedMatMul in an ORT-optimized file) and at sizes it
+    cannot compute (a Slice to a length read from the input's shape: BERT's position ids at a dynamic length): the
+    values it leaves open get their shapes from one ONNX Runtime run of the file at ``input_shapes``."""
     from lit.onnx.file_inputs import zeros_feed
     from lit.onnx.runtime import run_values
 

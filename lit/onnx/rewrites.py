@@ -20,6 +20,8 @@ compares against the file as given.
   torch.export-based exporter's ``x.chunk(2, 1)``) is a plain ``Split`` with those outputs;
 - ``flatten_computed_reshapes``: ``Reshape(x, s)`` whose output is (N, everything else) at two batch
   sizes is ``Flatten(x, 1)``, which stays right when the channels of x change.
+- ``batch_following_reshapes``: ``Reshape(x, s)`` with ``s`` computed from the dynamic dims: ``s`` as constants,
+  copied dims (0) and one -1, where that gives the same shapes at every size (an attention's ``(L, N*heads, D)``).
 - ``remove_unused``: nodes and initializers nothing reads any more.
 """
 from __future__ import annotations
@@ -31,6 +33,7 @@ import numpy as np
 from lit.onnx.access import (
     STANDARD_DOMAINS,
     OnnxGraph,
+    attributes,
     reads,
     subgraphs,
     value_shapes,
@@ -245,6 +248,89 @@ def flatten_computed_reshapes(proto, input_shapes: list[tuple[int, ...]]):
         flatten.metadata_props.extend(node.metadata_props)
         out.graph.node[k].CopyFrom(flatten)
     return remove_unused(out)
+
+
+def batch_following_reshapes(proto, input_shapes: list[tuple[int, ...]]):
+    """Pattern: ``Reshape(x, s)`` with ``s`` computed from the file's dynamic dims (its batch, a sequence length).
+    Check: run once at every dynamic dim's planned size (at least 2) and once more with each dynamic dim (those of
+    one name together) one larger: each entry of ``s`` is the same number every time (a literal), or x's own dim at
+    that position every time (0: copy it), and at most one entry is neither. Rewrite: ``s`` as that constant, the
+    one other entry -1: what the file computes at every size (the TorchScript exporter's attention views, its
+    ``(L, N*heads, D)``), and sizes LIT's importer can follow and write anew."""
+    from onnx import numpy_helper
+
+    from lit.onnx.runtime import run_values
+
+    graph = OnnxGraph(proto)
+    candidates = [k for k, node in enumerate(proto.graph.node) if node.op_type == "Reshape" and len(node.input) > 1
+                  and node.input[1] not in graph.constants and not attributes(node).get("allowzero", 0)]
+    feeds = _dynamic_dim_feeds(proto, input_shapes) if candidates else []
+    if len(feeds) < 2:
+        return proto
+    names = [name for k in candidates for name in (proto.graph.node[k].input[0], proto.graph.node[k].output[0])]
+    try:
+        runs = run_values(proto, feeds, names)
+    except Exception:  # a file ORT cannot run at these shapes is refused later, with the reason
+        return proto
+    sizes: dict[int, list[int]] = {}
+    for j, k in enumerate(candidates):
+        found = _batch_following(*[(run[2 * j].shape, run[2 * j + 1].shape) for run in runs])
+        if found is not None:
+            sizes[k] = found
+    if not sizes:
+        return proto
+    out = copy_model(proto)
+    for k, found in sizes.items():
+        node = out.graph.node[k]
+        name = f"{node.output[0]}.sizes"
+        out.graph.initializer.append(numpy_helper.from_array(np.array(found, np.int64), name))
+        node.input[1] = name
+    return remove_unused(out)
+
+
+def _dynamic_dim_feeds(proto, input_shapes: list[tuple[int, ...]]) -> list[list[np.ndarray]]:
+    """Zeros at every dynamic dim's planned size (at least 2), then one run per dynamic dim (a name's dims
+    together) one larger; nothing for a file without dynamic dims."""
+    from lit.onnx.file_inputs import file_inputs
+
+    inputs = file_inputs(proto)
+    groups: dict[object, list[tuple[int, int]]] = {}
+    for i, given in enumerate(inputs):
+        for d, dim in enumerate(given.dims):
+            if not isinstance(dim, int):
+                groups.setdefault(dim if dim is not None else (i, d), []).append((i, d))
+    if not groups or len(input_shapes) != len(inputs):
+        return []
+    base = [list(shape) for shape in input_shapes]
+    for members in groups.values():
+        for i, d in members:
+            base[i][d] = max(2, base[i][d])
+    variants = [base]
+    for members in groups.values():
+        grown = [list(shape) for shape in base]
+        for i, d in members:
+            grown[i][d] += 1
+        variants.append(grown)
+    return [[np.zeros(shape, given.dtype) for given, shape in zip(inputs, shapes)] for shapes in variants]
+
+
+def _batch_following(*runs: tuple[tuple, tuple]) -> list[int] | None:
+    """The sizes (literals, 0 for a dim copied from the input, one -1) that give each run's output shape from its
+    input shape; None where more than one entry is neither."""
+    after, others = runs[0][1], runs[1:]
+    if any(len(a) != len(after) for _, a in others):
+        return None
+    found: list[int] = []
+    for j, size in enumerate(after):
+        if all(a[j] == size for _, a in others):
+            if size == 0:  # a literal 0 would copy the input's dim
+                return None
+            found.append(int(size))
+        elif all(j < len(b) and a[j] == b[j] for b, a in runs):
+            found.append(0)
+        else:
+            found.append(-1)
+    return found if found.count(-1) <= 1 else None
 
 
 def _is_flatten(before: tuple, after: tuple, batch: int) -> bool:
