@@ -185,3 +185,23 @@ def test_budget_mode_cli_on_a_full_pickle(tmp_path):
     assert "budget 60% of the parameters: threshold" in result.stdout
     doc = json.loads((tmp_path / "plan.json").read_text())
     assert doc["params_after"] <= 0.6 * doc["params_before"]
+
+
+def test_an_emptied_group_is_trained_away_whole_its_stub_included():
+    """What sparsity training drives to zero is what the prune ignores: removing every class of the residual
+    branch's inner group leaves the prune a stub its readers read as zeros (PrunePlan.silent), so the trainer
+    zeroes the stub too (ClassCosts.removed_when_rounded) and `lit export` then drops the branch; a group left
+    with live classes gets back what rounding keeps, as before."""
+    from lit.graph.channel_graph import build_channel_graph, trace_for_channels
+    from lit.sparsity.class_costs import ClassCosts
+
+    torch.manual_seed(0)
+    model = ResNetLike().eval()
+    x = torch.randn(1, 3, 8, 8)
+    gm = trace_for_channels(model, x)
+    graph = build_channel_graph(gm)
+    inner = {graph.find(i) for i in graph.layers["a.0"].outputs}
+    costs = ClassCosts(gm, graph, graph.prunable_classes(), round_to=8)
+    assert costs.removed_when_rounded(set(inner), {}) == inner  # emptied: all of it, the stub too
+    some = set(sorted(inner)[:5])
+    assert costs.removed_when_rounded(some, {}) == set()  # 27 live: rounded up to 32, nothing goes

@@ -131,6 +131,12 @@ class Planner:
         convolutions equalized (the most significant by ``scores`` are given back)."""
         return self._rounded(removed, scores, round_to)[0]
 
+    def read_as_removed(self, removed: set[int], scores: dict[int, float], round_to: int = 1) -> set[int]:
+        """``rounded_removal`` and the stubs of the groups it empties: every class the prune's readers ignore (a
+        stub stays, but read as zeros), so what sparsity training drives to zero (an emptied branch whole)."""
+        kept_removed, stubs = self._rounded(removed, scores, round_to)
+        return kept_removed | stubs
+
     def _rounded(self, removed: set[int], scores: dict[int, float], round_to: int,
                  stubs: bool = True) -> tuple[set[int], set[int]]:
         """``rounded_removal`` and the stubs of the groups it empties (each keeps its most significant class)."""

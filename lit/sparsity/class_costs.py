@@ -60,8 +60,9 @@ class ClassCosts:
         return saving
 
     def removed_when_rounded(self, removed: set[int], scores: dict[int, float]) -> set[int]:
-        """Of the classes ``removed``, those the prune removes at ``round_to`` (rounding gives the others back)."""
-        return self.planner.rounded_removal(removed, scores, self.round_to)
+        """Of the classes ``removed``, those the prune removes at ``round_to`` (rounding gives the others back) or
+        reads as zeros (the stub of a group it empties: trained away too, so `lit export` drops the branch)."""
+        return self.planner.read_as_removed(removed, scores, self.round_to)
 
     def share_left(self, removed: set[int], scores: dict[int, float] | None = None) -> float:
         """The share of the cost a prune of the classes ``removed`` (roots) would leave, at most."""
