@@ -259,7 +259,7 @@ def run_export(args) -> int:
         print(f"note: the torch.export-based exporter refused this model ({names.fallback_reason}); "
               "exported with the TorchScript-based one")
     print(f"wrote {out} (exporter {names.exporter}; input 'input', outputs {', '.join(names)}, dynamic batch"
-          f"{names.branches_note})")
+          f"{names.rewrites_note})")
     return 0
 
 

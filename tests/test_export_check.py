@@ -233,7 +233,7 @@ def test_a_branch_with_every_channel_unused_is_exported_as_a_constant(tmp_path):
         assert torch.allclose(result.model(x), model(x), atol=1e-5)  # its channels were constant zeros
     path = tmp_path / "slim.onnx"
     _, exported = export_deployed(result.model, x, path)
-    assert exported.constant_branches == 1 and exported.branches_note == "; 1 constant branch dropped"
+    assert exported.constant_branches == 1 and exported.rewrites_note == "; 1 constant branch dropped"
     assert [n.op_type for n in onnx.load(str(path)).graph.node].count("Conv") == 2  # stem and head
     comparisons = lit.check_onnx(result.model, path, torch.randn(3, 3, 12, 12))
     assert all(c.passed for c in comparisons)

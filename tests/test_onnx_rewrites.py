@@ -460,3 +460,33 @@ def test_a_view_computed_from_the_dynamic_dims_becomes_constant_sizes():
     x = rng.standard_normal((3, 7, 32)).astype(np.float32)
     assert outputs(both, x)[0].shape == (12, 28, 1, 2)  # a valid view, whose sizes follow neither dim
     assert batch_following_reshapes(both, [(1, 5, 32)]) is both
+
+
+def test_a_per_channel_scale_after_a_layer_is_folded_into_it():
+    """Pattern: Mul by a per-channel constant after a Conv, and after a channels-last MatMul, its bias Add and the
+    Transpose back (ConvNeXt's layer scale). Rewrite: the layer's rows (columns) and bias scaled, the Mul gone.
+    Check: a scale that varies along the spatial dims, or on an axis that is not the layer's channels, or a
+    layer output read twice, is left as it is. Same outputs in ONNX Runtime."""
+    from lit.onnx.fusion import fold_channel_scales
+
+    w, b = rng.standard_normal((4, 4, 3, 3)).astype(np.float32), rng.standard_normal(4).astype(np.float32)
+    conv = (f"{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 4, 6, 6] y) {{ c = Conv <pads = [1, 1, 1, 1]> (x, w, b) "
+            "m = Mul(c, s) y = Relu(m) }")
+    scaled = parse(conv, w=w, b=b, s=np.array([2.0, -1.0, 0.5, 3.0], np.float32).reshape(4, 1, 1))
+    folded, count = fold_channel_scales(scaled)
+    assert count == 1 and ops(folded) == ["Conv", "Relu"]
+    assert np.allclose(outputs(scaled, X)[0], outputs(folded, X)[0], atol=1e-5)
+    spatial = parse(conv, w=w, b=b, s=rng.standard_normal((4, 6, 6)).astype(np.float32))
+    twice = parse(conv.replace("y = Relu(m) }", "y = Add(m, c) }"), w=w, b=b,
+                  s=np.array([2.0, -1.0, 0.5, 3.0], np.float32).reshape(4, 1, 1))
+    for model in (spatial, twice):
+        assert fold_channel_scales(model) == (model, 0)
+    linear = (f"{HEADER} g (float[N, 4, 6, 6] x) => (float[N, 5, 6, 6] y) {{ t = Transpose <perm = [0, 2, 3, 1]> (x) "
+              "m = MatMul(t, w) a = Add(m, b) back = Transpose <perm = [0, 3, 1, 2]> (a) l = Mul(back, s) y = Relu(l) }")
+    given = dict(w=rng.standard_normal((4, 5)).astype(np.float32), b=rng.standard_normal(5).astype(np.float32))
+    layer_scale = parse(linear, **given, s=rng.standard_normal((5, 1, 1)).astype(np.float32))
+    folded, count = fold_channel_scales(layer_scale)
+    assert count == 1 and "Mul" not in ops(folded)
+    assert np.allclose(outputs(layer_scale, X)[0], outputs(folded, X)[0], atol=1e-5)
+    wrong_axis = parse(linear, **given, s=rng.standard_normal((6, 1)).astype(np.float32))  # along H
+    assert fold_channel_scales(wrong_axis) == (wrong_axis, 0)

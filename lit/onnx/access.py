@@ -120,6 +120,11 @@ class OnnxGraph:
         return {name: node for node in self.graph.node for name in node.output if name}
 
     @cached_property
+    def node_index(self) -> dict[str, int]:
+        """Value name -> the index of the node that makes it."""
+        return {name: k for k, node in enumerate(self.graph.node) for name in node.output if name}
+
+    @cached_property
     def readers(self) -> dict[str, list[int]]:
         """Value name -> indices of the nodes that read it (inputs and subgraphs' outer-scope reads)."""
         found: dict[str, list[int]] = {}

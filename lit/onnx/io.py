@@ -71,20 +71,25 @@ class Exported(list):
     """The output names (a list, as ``export`` always returned), which exporter wrote the file, and why
     the torch.export-based one was not used (None when it was)."""
 
-    def __init__(self, names: list[str], exporter: str, fallback_reason: str | None = None, branches: int = 0):
+    def __init__(self, names: list[str], exporter: str, fallback_reason: str | None = None, branches: int = 0,
+                 scales: int = 0):
         super().__init__(names)
         self.exporter, self.fallback_reason = exporter, fallback_reason
         self.constant_branches = branches  # ops that read a branch's constant instead (lit.onnx.constant_branches)
+        self.scales_folded = scales  # per-channel scales folded into the layer before them (lit.onnx.fusion)
 
     @property
-    def branches_note(self) -> str:
-        """"; 2 constant branches dropped" where the folded export dropped any, else nothing."""
-        count = self.constant_branches
-        return f"; {count} constant branch{'es' if count != 1 else ''} dropped" if count else ""
+    def rewrites_note(self) -> str:
+        """"; 2 constant branches dropped; 18 channel scales folded" for what the folded export did, else nothing."""
+        parts = [f"{self.constant_branches} constant branch{'es' if self.constant_branches != 1 else ''} dropped"
+                 if self.constant_branches else "",
+                 f"{self.scales_folded} channel scale{'s' if self.scales_folded != 1 else ''} folded"
+                 if self.scales_folded else ""]
+        return "".join(f"; {p}" for p in parts if p)
 
 
 def export(model, example: torch.Tensor, path, opset: int | None = None, exporter: str = "dynamo",
-           fold: bool = False, tidy: bool = False) -> Exported:
+           fold: bool = False, tidy: bool = False, exact_rewrites: bool = True) -> Exported:
     """Export to ONNX in eval mode (the model's own mode is restored afterwards), dynamic batch dimension.
 
     ``exporter="dynamo"``: torch's torch.export-based exporter, falling back to the TorchScript-based one
@@ -94,20 +99,24 @@ def export(model, example: torch.Tensor, path, opset: int | None = None, exporte
     export`` folds (onnxscript's optimizer) only after LIT's own merge, for a clean deployed graph.
     ``tidy``: with ``fold=False``, the exporter's constant scaffolding (a BatchNorm's bias computed by
     ``Expand(CastLike(0, x), Shape(w))``) is computed into constants, every BatchNormalization kept: a plain
-    standard file (``lit export --no-merge``), not one slowed by ops ONNX Runtime cannot fuse."""
+    standard file (``lit export --no-merge``), not one slowed by ops ONNX Runtime cannot fuse.
+    ``exact_rewrites`` (with ``fold``): LIT's depth and fusion rewrites too (a branch left constant dropped, a
+    per-channel scale folded into its layer); off only to measure what they give (bench/fusion_bench.py)."""
     if exporter not in EXPORTERS:
         raise LitError(f"unknown exporter {exporter!r} (known: {', '.join(EXPORTERS)})")
     with evaluating(model):
-        return _export(model, example, Path(path), opset, exporter, fold, tidy)
+        return _export(model, example, Path(path), opset, exporter, fold and exact_rewrites, fold, tidy)
 
 
-def export_deployed(model, example: torch.Tensor, path, opset: int | None = None, exporter: str = "dynamo"):
+def export_deployed(model, example: torch.Tensor, path, opset: int | None = None, exporter: str = "dynamo",
+                    exact_rewrites: bool = True):
     """What ``lit export`` writes, as a model is deployed: BatchNorm merged by LIT (``lit.merge``), then
-    exported with the exporter's folding on. Returns (the merge's result, the export's)."""
+    exported with the exporter's folding on and LIT's exact rewrites (``export``). Returns (the merge's result,
+    the export's)."""
     from lit.apply.batchnorm_merge import merge_batchnorm
 
     merged = merge_batchnorm(model, example)
-    return merged, export(merged.model, example, path, opset, exporter, fold=True)
+    return merged, export(merged.model, example, path, opset, exporter, fold=True, exact_rewrites=exact_rewrites)
 
 
 @contextlib.contextmanager
@@ -140,10 +149,10 @@ def _torch_export(model, example, tmp: Path, outputs: list[str], opset, dynamo: 
                               input_names=["input"], output_names=outputs, dynamic_axes=axes, opset_version=opset)
 
 
-def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporter: str, fold: bool,
+def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporter: str, rewrites: bool, fold: bool,
             tidy: bool) -> Exported:
     outputs = output_names(model, example)
-    used = {"exporter": exporter, "reason": None, "branches": 0}
+    used = {"exporter": exporter, "reason": None, "branches": 0, "scales": 0}
 
     def write(tmp: Path) -> None:
         import onnx
@@ -164,11 +173,13 @@ def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporte
             _torch_export(model, example, tmp, outputs, opset, False, fold)
         proto = onnx.load(str(tmp))
         changed = drop_identity_batchnorms(proto)
-        if fold:  # the deployed graph: a branch a prune left constant (a silent stub's) is computed no more
+        if rewrites:  # the deployed graph: a branch a prune left constant (a silent stub's) is computed no more
             from lit.onnx.constant_branches import drop_constant_branches
+            from lit.onnx.fusion import fold_channel_scales
 
             proto, used["branches"] = drop_constant_branches(proto)
-            changed = changed or bool(used["branches"])
+            proto, used["scales"] = fold_channel_scales(proto)  # exact fusion: a layer scale into its layer
+            changed = changed or bool(used["branches"] or used["scales"])
         if tidy and not fold:
             from lit.onnx.rewrites import fold_constants, remove_unused
 
@@ -183,7 +194,7 @@ def _export(model, example: torch.Tensor, path: Path, opset: int | None, exporte
         raise
     except Exception as exc:  # the exporters raise errors of every type (torch, onnxscript, onnx)
         raise LitError(f"ONNX export failed ({first_line(exc)})") from exc
-    return Exported(outputs, used["exporter"], used["reason"], used["branches"])
+    return Exported(outputs, used["exporter"], used["reason"], used["branches"], used["scales"])
 
 
 # --- the parity check --------------------------------------------------------------------
