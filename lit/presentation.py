@@ -23,7 +23,7 @@ def summary_lines(result: PruneResult, width: int | None = None) -> list[str]:
     lines.append(f"MACs per sample {units.change(result.macs_before, result.macs_after)}")
     lines.extend(constant_lines(result.plan))
     lines.append(f"output change on the example input: {result.max_output_change:.2e} of its largest value")
-    lines.append(f"self-check in {result.proved_in} (pruned vs masked original, 2 inputs): "
+    lines.append(f"self-check in {result.proved_in} (pruned vs masked original, 2 runs): "
                  f"{result.self_check_error:.1e} - exact")
     return lines
 
