@@ -331,5 +331,8 @@ def _shapes_past_inference(proto, shapes: dict[str, tuple], input_shapes: list[t
                    if name and (name not in shapes or None in shapes[name])]
     if not open_values or any(not isinstance(d, int) for shape in input_shapes for d in shape):
         return shapes
-    arrays = run_values(proto, [zeros_feed(proto, input_shapes)], open_values)[0]
+    try:
+        arrays = run_values(proto, [zeros_feed(proto, input_shapes)], open_values)[0]
+    except Exception:  # onnxruntime's untyped errors: the shapes stay open, and what needs them is kept
+        return shapes
     return {**shapes, **{name: tuple(a.shape) for name, a in zip(open_values, arrays)}}
