@@ -490,3 +490,21 @@ def test_a_per_channel_scale_after_a_layer_is_folded_into_it():
     assert np.allclose(outputs(layer_scale, X)[0], outputs(folded, X)[0], atol=1e-5)
     wrong_axis = parse(linear, **given, s=rng.standard_normal((6, 1)).astype(np.float32))  # along H
     assert fold_channel_scales(wrong_axis) == (wrong_axis, 0)
+
+
+def test_a_bias_that_is_not_per_channel_keeps_the_scale_out_of_the_layer():
+    """Check: Conv -> Add of a (1, 1, 4) constant (as many numbers as channels, but along W) -> Mul by a per-channel
+    scale: folding would scale the wrong axis, so nothing is folded; a (4, 1, 1) bias folds with the scale."""
+    from lit.onnx.fusion import fold_channel_scales
+
+    text = (f"{HEADER} g (float[N, 4, 4, 4] x) => (float[N, 4, 4, 4] y) {{ c = Conv <pads = [1, 1, 1, 1]> (x, w) "
+            "a = Add(c, b) m = Mul(a, s) y = Relu(m) }")
+    given = dict(w=rng.standard_normal((4, 4, 3, 3)).astype(np.float32),
+                 s=np.array([2.0, -1.0, 0.5, 3.0], np.float32).reshape(4, 1, 1))
+    along_w = parse(text, **given, b=rng.standard_normal((1, 1, 4)).astype(np.float32))
+    assert fold_channel_scales(along_w) == (along_w, 0)
+    per_channel = parse(text, **given, b=rng.standard_normal((4, 1, 1)).astype(np.float32))
+    folded, count = fold_channel_scales(per_channel)
+    assert count == 1 and ops(folded) == ["Conv", "Add", "Relu"]
+    x = rng.standard_normal((2, 4, 4, 4)).astype(np.float32)
+    assert np.allclose(outputs(per_channel, x)[0], outputs(folded, x)[0], atol=1e-5)

@@ -80,10 +80,10 @@ def _fold(graph: OnnxGraph, mul) -> tuple[list[tuple[str, int]], np.ndarray, str
     out_rank = constants[node.input[1]].ndim if not last else None
     if not _scales_channels(scale, width, out_rank, last, perm):
         return None
-    if bias is not None:
-        if constants[bias[2]].size != width:
+    if bias is not None:  # added before any Transpose: it must hold the layer's channels where they are
+        if not _scales_channels(constants[bias[2]], width, out_rank, last, None):
             return None
-        tensors = [*tensors, (bias[0], bias[1], -1)]
+        tensors = [*tensors, (bias[0], bias[1], None)]
     return tensors, scale.reshape(-1), value
 
 
@@ -111,7 +111,7 @@ def _layer_tensors(graph: OnnxGraph, node) -> tuple[list[tuple[str, int]], int, 
     if len(ins) > 2 and ins[2]:
         if ins[2] not in constants or constants[ins[2]].size != width:
             return None
-        tensors.append((at, 2, -1))
+        tensors.append((at, 2, None))
     return tensors, width, last
 
 
@@ -137,14 +137,15 @@ def _scales_channels(scale: np.ndarray, width: int, out_rank: int | None, last: 
     return source == (out_rank - 1 if last else 1)
 
 
-def _scaled_copy(proto, name: str, array: np.ndarray, scale: np.ndarray, axis: int) -> str:
-    """A new initializer: ``array`` multiplied by ``scale`` along ``axis`` (its output channels), in float64, in its
-    own dtype; returns its name."""
+def _scaled_copy(proto, name: str, array: np.ndarray, scale: np.ndarray, axis: int | None) -> str:
+    """A new initializer: ``array`` multiplied by ``scale`` along ``axis`` (its output channels; None for a bias:
+    its one axis that holds them all), in float64, in its own dtype; returns its name."""
     from onnx import numpy_helper
 
+    if axis is None:
+        axis = next(a for a, size in enumerate(array.shape) if size == array.size)
     shape = [1] * array.ndim
-    if array.ndim:
-        shape[axis] = array.shape[axis]
+    shape[axis] = array.shape[axis]
     scaled = (array.astype(np.float64) * scale.astype(np.float64).reshape(shape)).astype(array.dtype)
     fresh = f"{name}.scaled"
     while any(t.name == fresh for t in proto.graph.initializer):
