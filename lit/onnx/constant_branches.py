@@ -17,7 +17,7 @@ import numpy as np
 
 from lit.onnx.access import STANDARD_DOMAINS, OnnxGraph, attributes, value_shapes
 from lit.onnx.file_inputs import file_inputs
-from lit.onnx.rewrites import copy_model, remove_unused
+from lit.onnx.rewrites import bypass, copy_model, remove_unused
 
 # ops that compute each channel alone from their one variable input and constants (lit.onnx.importer's POINTWISE)
 _PER_CHANNEL = {"Relu", "Sigmoid", "Tanh", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",
@@ -162,11 +162,5 @@ def _rewritten(proto, sinks: list[tuple[int, int, np.ndarray]]):
         name = f"{node.name or node.output[0]}.constant_branch"
         out.graph.initializer.append(numpy_helper.from_array(np.ascontiguousarray(constant), name))
         node.input[position] = name
-    for node in dropped:
-        out.graph.node.remove(node)
-    for node in out.graph.node:
-        for i, name in enumerate(node.input):
-            while name in renames:
-                name = renames[name]
-            node.input[i] = name
+    bypass(out, dropped, renames)
     return remove_unused(out)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from lit.onnx.access import STANDARD_DOMAINS, OnnxGraph, attributes
-from lit.onnx.rewrites import copy_model, remove_unused
+from lit.onnx.rewrites import bypass, copy_model, remove_unused
 
 
 def fold_channel_scales(proto) -> tuple[object, int]:
@@ -38,12 +38,7 @@ def fold_channel_scales(proto) -> tuple[object, int]:
             node.input[position] = _scaled_copy(out, node.input[position], constants[node.input[position]], scale,
                                                 axis)
         renames[out.graph.node[k].output[0]] = chain_end
-    dropped = [out.graph.node[k] for k, *_ in folds]
-    for node in dropped:
-        out.graph.node.remove(node)
-    for node in out.graph.node:
-        for i, name in enumerate(node.input):
-            node.input[i] = renames.get(name, name)
+    bypass(out, [out.graph.node[k] for k, *_ in folds], renames)
     return remove_unused(out), len(folds)
 
 

@@ -19,6 +19,7 @@ from lit.errors import CheckFailed, LitError, first_line
 from lit.formats.atomic import atomic_write
 from lit.modes import evaluating
 from lit.onnx.access import attributes
+from lit.onnx.rewrites import bypass
 from lit.onnx.runtime import ort_session
 
 # --- export ------------------------------------------------------------------------------
@@ -54,13 +55,7 @@ def drop_identity_batchnorms(proto) -> int:
         if (scale == 1).all() and (bias == 0).all() and (mean == 0).all() and (var == 1).all():
             renames[node.output[0]] = node.input[0]
             dropped.append(node)
-    for node in dropped:
-        proto.graph.node.remove(node)
-    for node in proto.graph.node:
-        for i, name in enumerate(node.input):
-            while name in renames:
-                name = renames[name]
-            node.input[i] = name
+    bypass(proto, dropped, renames)
     return len(dropped)
 
 

@@ -337,6 +337,18 @@ def _is_flatten(before: tuple, after: tuple, batch: int) -> bool:
     return len(before) >= 2 and before[0] == batch and tuple(after) == (batch, math.prod(before[1:]))
 
 
+def bypass(proto, dropped: list, renames: dict[str, str]) -> None:
+    """Drop the nodes ``dropped`` from ``proto`` (in place); every node that read a value of ``renames`` reads what
+    it maps to instead (followed through chains of renames)."""
+    for node in dropped:
+        proto.graph.node.remove(node)
+    for node in proto.graph.node:
+        for i, name in enumerate(node.input):
+            while name in renames:
+                name = renames[name]
+            node.input[i] = name
+
+
 def remove_unused(proto):
     """Pattern: nodes none of whose outputs is read, initializers nobody reads. Rewrite: gone (ONNX's
     standard ops have no side effects)."""
