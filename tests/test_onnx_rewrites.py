@@ -446,10 +446,10 @@ def test_a_view_computed_from_the_dynamic_dims_becomes_constant_sizes():
     view). Check: at the planned sizes and with each dynamic dim one larger, the sizes are x's own dims 0 and 1 and
     the literals. Rewrite: the constant [0, 0, 4, 8] (and the computing nodes go); the same outputs at other
     sizes. Two entries that follow neither (N*4, S*4) stay computed."""
-    from lit.onnx.rewrites import batch_following_reshapes
+    from lit.onnx.rewrites import computed_sizes_as_constants
 
     model = _computed_view("shape = Concat <axis = 0> (n, l, four, eight)")
-    rewritten = batch_following_reshapes(model, [(1, 5, 32)])
+    rewritten = computed_sizes_as_constants(model, [(1, 5, 32)])
     assert ops(rewritten) == ["Reshape"]
     assert OnnxGraph(rewritten).constants[rewritten.graph.node[0].input[1]].tolist() == [0, 0, 4, 8]
     for shape in ((1, 5, 32), (3, 7, 32)):
@@ -459,7 +459,7 @@ def test_a_view_computed_from_the_dynamic_dims_becomes_constant_sizes():
                           "pair = Constant <value_ints = [2]> () shape = Concat <axis = 0> (n4, l4, unit, pair)")
     x = rng.standard_normal((3, 7, 32)).astype(np.float32)
     assert outputs(both, x)[0].shape == (12, 28, 1, 2)  # a valid view, whose sizes follow neither dim
-    assert batch_following_reshapes(both, [(1, 5, 32)]) is both
+    assert computed_sizes_as_constants(both, [(1, 5, 32)]) is both
 
 
 def test_a_per_channel_scale_after_a_layer_is_folded_into_it():
@@ -508,3 +508,20 @@ def test_a_bias_that_is_not_per_channel_keeps_the_scale_out_of_the_layer():
     assert count == 1 and ops(folded) == ["Conv", "Add", "Relu"]
     x = rng.standard_normal((2, 4, 4, 4)).astype(np.float32)
     assert np.allclose(outputs(per_channel, x)[0], outputs(folded, x)[0], atol=1e-5)
+
+
+def test_a_gemm_bias_that_varies_along_the_rows_is_neither_scaled_nor_taken_for_a_constant_branch():
+    """Check: a Gemm's C of shape (4, 1) (or the output's full shape) is not one number per output channel: the
+    scale after it stays a Mul, and a zero-weight Gemm with such a C is not read as a per-channel constant (it was
+    an internal error in the export)."""
+    from lit.onnx.constant_branches import drop_constant_branches
+    from lit.onnx.fusion import fold_channel_scales
+
+    text = (f"{HEADER} g (float[4, 4] x) => (float[4, 4] y) {{ m = Gemm(x, w, c) s = Mul(m, k) r = Relu(s) "
+            "y = Add(r, x) }")
+    scale = np.array([2.0, -1.0, 0.5, 3.0], np.float32)
+    rows = parse(text, w=rng.standard_normal((4, 4)).astype(np.float32),
+                 c=rng.standard_normal((4, 1)).astype(np.float32), k=scale)
+    assert fold_channel_scales(rows) == (rows, 0)
+    full = parse(text, w=np.zeros((4, 4), np.float32), c=rng.standard_normal((4, 4)).astype(np.float32), k=scale)
+    assert drop_constant_branches(full) == (full, 0)

@@ -89,10 +89,10 @@ def _source(node, constants: dict, known: dict, shapes: dict) -> np.ndarray | No
     else:
         attrs = attributes(node)
         width, last = weight.shape[0 if attrs.get("transB", 0) else 1], True
-        bias = None if bias is None else attrs.get("beta", 1.0) * np.broadcast_to(bias, (1, width))
+        bias = None if bias is None else attrs.get("beta", 1.0) * bias
+    if bias is not None and (bias.size != width or (bias.ndim and bias.shape[-1] != width)):
+        return None  # not one number per output channel (a Gemm's C of the output's full shape)
     constant = np.zeros(width, dtype) if bias is None else np.asarray(bias, dtype).reshape(-1)
-    if constant.size != width:
-        return None
     return constant.reshape(_channel_shape(rank, width, last))
 
 

@@ -4,10 +4,10 @@ Pattern: ``Mul(y, c)`` with ``c`` a constant holding one number per channel of `
 Conv or ConvTranspose (channels on dim 1), or by a MatMul/Gemm by a constant (channels last), optionally through
 the Add of its constant bias and a Transpose (ConvNeXt's layer scale after its channels-last Linear and the
 permute back).
-Check: every op on the way has that one reader, the layer's weight and bias are constants nothing else reads, and
-``c`` varies along the one axis that holds the layer's output channels.
-Rewrite: the layer's weight (its output-channel rows or columns) and bias are multiplied by ``c``; the Mul goes,
-its readers read the layer's chain instead. Same outputs up to float rounding (``lit check`` proves the export).
+Check: every op on the way has that one reader, the layer's weight and bias are constants, ``c`` varies along the
+one axis that holds the layer's output channels, and so does the bias.
+Rewrite: the layer reads copies of its weight (its output-channel rows or columns) and bias multiplied by ``c`` (a
+tensor other nodes share stays as it is for them); the Mul goes, its readers read the layer's chain instead. Same outputs up to float rounding (``lit check`` proves the export).
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ def fold_channel_scales(proto) -> tuple[object, int]:
         return proto, 0
     out = copy_model(proto)
     renames: dict[str, str] = {}
-    constants = OnnxGraph(proto).constants
+    constants = graph.constants
     for k, tensors, scale, chain_end in folds:
         for reader, position, axis in tensors:  # fresh copies: a shared initializer stays as it is for the others
             node = out.graph.node[reader]
@@ -42,7 +42,7 @@ def fold_channel_scales(proto) -> tuple[object, int]:
     return remove_unused(out), len(folds)
 
 
-def _fold(graph: OnnxGraph, mul) -> tuple[list[tuple[str, int]], np.ndarray, str] | None:
+def _fold(graph: OnnxGraph, mul) -> tuple[list[tuple[int, int, int | None]], np.ndarray, str] | None:
     """(the layer's tensors, each as (node index, input position, axis of its output channels), the per-channel
     scale, the value the Mul's readers read instead), or None where the pattern or its check fails."""
     constants, producer, uses = graph.constants, graph.producer, graph.uses
@@ -63,7 +63,7 @@ def _fold(graph: OnnxGraph, mul) -> tuple[list[tuple[str, int]], np.ndarray, str
     if node is not None and node.op_type == "Add" and uses.get(chain) == 1 and \
             sum(n in constants for n in node.input) == 1:
         position = next(p for p, n in enumerate(node.input) if n in constants)
-        bias = (_index_of(graph, node), position, node.input[position])
+        bias = (graph.node_index[node.output[0]], position, node.input[position])
         chain = node.input[1 - position]
         node = producer.get(chain)
     if node is None or uses.get(chain) != 1 or node.domain not in STANDARD_DOMAINS:
@@ -82,10 +82,10 @@ def _fold(graph: OnnxGraph, mul) -> tuple[list[tuple[str, int]], np.ndarray, str
     return tensors, scale.reshape(-1), value
 
 
-def _layer_tensors(graph: OnnxGraph, node) -> tuple[list[tuple[str, int]], int, bool] | None:
+def _layer_tensors(graph: OnnxGraph, node) -> tuple[list[tuple[int, int, int | None]], int, bool] | None:
     """The constant weight (and bias) of a layer node, each as (node index, input position, output-channel axis),
     its output width, and whether its output holds the channels last."""
-    constants, at = graph.constants, _index_of(graph, node)
+    constants, at = graph.constants, graph.node_index[node.output[0]]
     ins = list(node.input)
     if len(ins) < 2 or ins[1] not in constants or ins[0] in constants:
         return None
@@ -103,16 +103,12 @@ def _layer_tensors(graph: OnnxGraph, node) -> tuple[list[tuple[str, int]], int, 
     else:
         return None
     tensors = [(at, 1, axis)]
-    if len(ins) > 2 and ins[2]:
-        if ins[2] not in constants or constants[ins[2]].size != width:
+    if len(ins) > 2 and ins[2]:  # a Conv's B is (F,); a Gemm's C broadcasts: it must vary along the columns
+        bias = constants.get(ins[2])
+        if bias is None or bias.size != width or (bias.ndim and bias.shape[-1] != width):
             return None
         tensors.append((at, 2, None))
     return tensors, width, last
-
-
-def _index_of(graph: OnnxGraph, node) -> int:
-    """The position in the graph of the node that makes ``node``'s first output."""
-    return graph.node_index[node.output[0]]
 
 
 def _scales_channels(scale: np.ndarray, width: int, out_rank: int | None, last: bool, perm) -> bool:
