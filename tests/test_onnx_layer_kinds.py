@@ -298,6 +298,7 @@ def test_an_integer_input_is_drawn_within_the_table_it_indexes():
     Cast, stay below 50; an integer input no Gather reads (a mask) is 0/1; a float input is a normal draw."""
     from onnx import TensorProto, helper, numpy_helper
 
+    from lit.onnx.access import OnnxGraph
     from lit.onnx.file_inputs import feeds, index_bound
 
     table = numpy_helper.from_array(np.ones((50, 4), np.float32), "table")
@@ -313,7 +314,7 @@ def test_an_integer_input_is_drawn_within_the_table_it_indexes():
                               [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
                               [table, numpy_helper.from_array(np.array([2], np.int64), "axes")])
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    assert index_bound(proto, "ids") == 50 and index_bound(proto, "mask") is None
+    assert index_bound(OnnxGraph(proto), "ids") == 50 and index_bound(OnnxGraph(proto), "mask") is None
     for ids, mask, x in feeds(proto, [(2, 7), (2, 7), (2, 7, 4)]):
         assert ids.dtype == np.int32 and 0 <= ids.min() and ids.max() < 50 and len(np.unique(ids)) > 2
         assert mask.dtype == np.int64 and set(np.unique(mask)) <= {0, 1}

@@ -40,18 +40,18 @@ class NarrowingCeiling:
                 "machine; past that, only removing operators helps")
 
 
-def _narrowest_plans(model: nn.Module, example: torch.Tensor,
-                     roundings: tuple[int, ...]) -> tuple[fx.GraphModule, dict[int, PrunePlan], PrunePlan]:
+def _narrowest_plans(model: nn.Module, example: torch.Tensor, roundings: tuple[int, ...],
+                     depth: bool = False) -> tuple[fx.GraphModule, dict[int, PrunePlan], PrunePlan | None]:
     """One trace of ``model``; per rounding, the plan that removes every prunable channel class, each emptied group's
-    stub read as it is (narrowing only: every operator stays); and that plan at rounding 1 with the stubs silent
-    (``PrunePlan.silent``: what depth adds, `lit export` dropping the branches they leave constant)."""
+    stub read as it is (narrowing only: every operator stays); with ``depth``, that plan at rounding 1 with the stubs
+    silent (``PrunePlan.silent``: what depth adds, `lit export` dropping the branches they leave constant)."""
     from lit.graph.channel_graph import trace_for_channels
     from lit.plan.planner import Planner
 
     planner = Planner(trace_for_channels(model, example))
     every_class = set(planner.graph.prunable_classes())
     plans = {r: planner.plan_removing(every_class, {}, r, stubs=False) for r in roundings}
-    return planner.gm, plans, planner.plan_removing(every_class, {}, 1)
+    return planner.gm, plans, planner.plan_removing(every_class, {}, 1) if depth else None
 
 
 def narrowest(model: nn.Module, example: torch.Tensor, round_to: int = 1) -> nn.Module:
@@ -78,10 +78,10 @@ def narrowing_ceiling(model: nn.Module, example: torch.Tensor, threads: int | No
 
     threads = timing_threads(threads)
     with evaluating(model), tempfile.TemporaryDirectory() as tmp:
-        gm, plans, deepest = _narrowest_plans(model, example, CEILING_ROUNDINGS)
+        gm, plans, deepest = _narrowest_plans(model, example, CEILING_ROUNDINGS, depth)
         paths = {"model": Path(tmp) / "model.onnx"}
         export_deployed(model, example, paths["model"])
-        for round_to, the_plan in [*plans.items(), *([("depth", deepest)] if depth else [])]:
+        for round_to, the_plan in [*plans.items(), *([("depth", deepest)] if deepest else [])]:
             path = Path(tmp) / f"{round_to}.onnx"
             try:  # a network a few channels wide, its weights meaningless, can fail the merge's own check
                 export_deployed(apply(model, the_plan).eval(), example, path)

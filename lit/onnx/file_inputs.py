@@ -52,11 +52,10 @@ def file_inputs(proto) -> list[FileInput]:
     return found
 
 
-def index_bound(proto, name: str) -> int | None:
+def index_bound(graph: OnnxGraph, name: str) -> int | None:
     """For an integer input: the size of the smallest constant table a Gather looks its values up in (through ops
     that keep its values), or None where no Gather reads it so."""
-    graph = OnnxGraph(proto)
-    nodes, constants = proto.graph.node, graph.constants
+    nodes, constants = graph.graph.node, graph.constants
     bounds, seen, frontier = [], {name}, [name]
     while frontier:
         value = frontier.pop()
@@ -79,17 +78,18 @@ def feeds(proto, shapes: list[tuple[int, ...]], seed: int = 0) -> list[list[np.n
     """The two proof runs (see the module docstring): per run, one array per input, in the file's order."""
     inputs = file_inputs(proto)
     batch = 2 if inputs and all(i.dynamic_batch for i in inputs) else None
+    graph = OnnxGraph(proto) if any(i.dtype.kind in "iu" for i in inputs) else None
+    bounds = {i.name: index_bound(graph, i.name) for i in inputs if i.dtype.kind in "iu"}  # looked up once
     generator = np.random.default_rng(seed)
     runs = []
     for shaped in (list(shapes), [(batch, *s[1:]) if batch else s for s in shapes]):
-        runs.append([_draw(proto, given, shape, generator) for given, shape in zip(inputs, shaped)])
+        runs.append([_draw(given, shape, bounds.get(given.name), generator) for given, shape in zip(inputs, shaped)])
     return runs
 
 
-def _draw(proto, given: FileInput, shape: tuple[int, ...], generator) -> np.ndarray:
+def _draw(given: FileInput, shape: tuple[int, ...], bound: int | None, generator) -> np.ndarray:
     if given.is_float:
         return generator.standard_normal(shape).astype(given.dtype)
-    bound = index_bound(proto, given.name) if given.dtype.kind in "iu" else None
     return generator.integers(0, bound or 2, shape).astype(given.dtype)
 
 

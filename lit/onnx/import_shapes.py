@@ -114,9 +114,9 @@ _AXIS_KEEPING = {"Identity", "Cast"}
 
 
 def _selected_axis(imp, value: str, depth: int = 0) -> int | None:
-    """The axis of ``value`` whose entries its readers pick one by one (a Gather of one constant index, a Split
-    into ones), followed through Unsqueeze, Transpose and Squeeze: nn.MultiheadAttention's exports select q, k and v
-    so from (.., 3, E). None where no reader does."""
+    """The axis of ``value`` whose entries its readers pick one by one (a Gather of one constant index), followed
+    through Identity, Cast, Unsqueeze, Transpose and Squeeze: nn.MultiheadAttention's exports select q, k and v so
+    from (.., 3, E). None where no reader does."""
     if depth > 6:
         return None
     rank = imp.ranks.get(value)
@@ -127,6 +127,8 @@ def _selected_axis(imp, value: str, depth: int = 0) -> int | None:
         attrs, op = attributes(node), node.op_type
         if op == "Gather" and len(node.input) > 1 and getattr(imp.constants.get(node.input[1]), "ndim", 1) == 0:
             return attrs.get("axis", 0) % rank if rank else None
+        if op not in (*_AXIS_KEEPING, "Transpose", "Unsqueeze", "Squeeze"):
+            continue  # no other reader is followed
         axes = attrs.get("axes")
         if axes is None and len(node.input) > 1 and op in ("Squeeze", "Unsqueeze"):
             axes = imp.constants.get(node.input[1])
@@ -157,8 +159,7 @@ def _following_sizes(graph: fx.Graph, x: fx.Node, before: tuple[int, ...], after
     two, its second part: the heads a batch had folded in) the rest of the dim and the others literal; where the
     output dim ``parts_axis`` is a selector of parts (nn.MultiheadAttention's packed (3, E): q, k and v are picked
     from it), the innermost part. A dim of size 1 at the start of a run of several into several (a batch of 1) is
-    no part of it. Runs that
-    regroup several dims into several stay literal (LIT's reshape rule keeps them)."""
+    no part of it. Runs that regroup several dims into several stay literal (LIT's reshape rule keeps them)."""
     shape = graph.call_function(getattr, (x, "shape"))
 
     def dim(k: int):

@@ -32,7 +32,8 @@ from lit.onnx.ops import BINARY, ChannelPieces, OnnxOp, OnnxPointwise, OnnxShape
 
 POINTWISE = {"Relu", "Sigmoid", "Tanh", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",
              "Softplus", "Softsign", "Abs", "Neg", "Exp", "Log", "Sqrt", "Reciprocal", "Erf", "Floor", "Ceil",
-             "Round", "Sign", "Identity", "Dropout", "Cast", "Mish", "Gelu", "ThresholdedRelu", "Shrink", "IsNaN", "IsInf", "Not",
+             "Round", "Sign", "Identity", "Dropout", "Cast", "Mish", "Gelu", "ThresholdedRelu", "Shrink", "IsNaN",
+             "IsInf", "Not",
              "Add", "Sub", "Mul", "Div", "Pow", "Max", "Min"}  # the last ones with scalar constants only
 SPATIAL = {"MaxPool", "AveragePool", "LpPool", "Resize", "Upsample", "Pad", "GlobalMaxPool", "GlobalLpPool"}
 
@@ -169,7 +170,8 @@ class _Importer:
             return made
         if op in BINARY and len(variable) == 2 and len(ins) == 2:
             return self.graph.call_function(BINARY[op], (self.values[ins[0]], self.values[ins[1]]))
-        if op in BINARY and len(variable) == 1 == len(ins) - 1 and self.constants[_other(ins, variable)].size > 1:
+        if op in BINARY and len(variable) == 1 == len(ins) - 1 and \
+                self.constants[next(n for n in ins if n not in variable)].size > 1:
             # a constant that is not one per channel (the layer table takes those): a causal mask added to the
             # scores; LIT's rule keeps the channels it would have to slice
             return self.graph.call_function(BINARY[op], tuple(self.values[n] if n in variable else self.constant(n)
@@ -284,10 +286,6 @@ class _Importer:
                 axes = tuple(sorted(a % rank for a in axes))
                 return self.graph.call_function(torch.mean, (x, axes), {"keepdim": bool(attrs.get("keepdims", 1))})
         return None
-
-
-def _other(ins: list[str], variable: list[str]) -> str:
-    return next(n for n in ins if n not in variable)
 
 
 def _identifier(text: str) -> str:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from lit.onnx.rewrites import (
-    batch_following_reshapes,
+    computed_sizes_as_constants,
     flatten_computed_reshapes,
     fold_constants,
     sequence_splits,
@@ -17,4 +17,4 @@ def normalize(proto, input_shapes: list[tuple[int, ...]]):
     plain = plain_fused_ops(proto)
     folded = sequence_splits(fold_constants(static_shapes(plain)))
     flattened = flatten_computed_reshapes(folded, input_shapes)
-    return unshare_constants(gemm_over_last_axis(batch_following_reshapes(flattened, input_shapes)))
+    return unshare_constants(gemm_over_last_axis(computed_sizes_as_constants(flattened, input_shapes)))

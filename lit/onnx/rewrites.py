@@ -20,7 +20,7 @@ compares against the file as given.
   torch.export-based exporter's ``x.chunk(2, 1)``) is a plain ``Split`` with those outputs;
 - ``flatten_computed_reshapes``: ``Reshape(x, s)`` whose output is (N, everything else) at two batch
   sizes is ``Flatten(x, 1)``, which stays right when the channels of x change.
-- ``batch_following_reshapes``: ``Reshape(x, s)`` with ``s`` computed from the dynamic dims: ``s`` as constants,
+- ``computed_sizes_as_constants``: ``Reshape(x, s)`` with ``s`` computed from the dynamic dims: ``s`` as constants,
   copied dims (0) and one -1, where that gives the same shapes at every size (an attention's ``(L, N*heads, D)``).
 - ``remove_unused``: nodes and initializers nothing reads any more.
 """
@@ -250,7 +250,7 @@ def flatten_computed_reshapes(proto, input_shapes: list[tuple[int, ...]]):
     return remove_unused(out)
 
 
-def batch_following_reshapes(proto, input_shapes: list[tuple[int, ...]]):
+def computed_sizes_as_constants(proto, input_shapes: list[tuple[int, ...]]):
     """Pattern: ``Reshape(x, s)`` with ``s`` computed from the file's dynamic dims (its batch, a sequence length).
     Check: run once at every dynamic dim's planned size (at least 2) and once more with each dynamic dim (those of
     one name together) one larger: each entry of ``s`` is the same number every time (a literal), or x's own dim at
@@ -274,7 +274,7 @@ def batch_following_reshapes(proto, input_shapes: list[tuple[int, ...]]):
         return proto
     sizes: dict[int, list[int]] = {}
     for j, k in enumerate(candidates):
-        found = _batch_following(*[(run[2 * j].shape, run[2 * j + 1].shape) for run in runs])
+        found = _constant_sizes(*[(run[2 * j].shape, run[2 * j + 1].shape) for run in runs])
         if found is not None:
             sizes[k] = found
     if not sizes:
@@ -291,7 +291,7 @@ def batch_following_reshapes(proto, input_shapes: list[tuple[int, ...]]):
 def _dynamic_dim_feeds(proto, input_shapes: list[tuple[int, ...]]) -> list[list[np.ndarray]]:
     """Zeros at every dynamic dim's planned size (at least 2), then one run per dynamic dim (a name's dims
     together) one larger; nothing for a file without dynamic dims."""
-    from lit.onnx.file_inputs import file_inputs
+    from lit.onnx.file_inputs import file_inputs, zeros_feed
 
     inputs = file_inputs(proto)
     groups: dict[object, list[tuple[int, int]]] = {}
@@ -311,10 +311,10 @@ def _dynamic_dim_feeds(proto, input_shapes: list[tuple[int, ...]]) -> list[list[
         for i, d in members:
             grown[i][d] += 1
         variants.append(grown)
-    return [[np.zeros(shape, given.dtype) for given, shape in zip(inputs, shapes)] for shapes in variants]
+    return [zeros_feed(proto, [tuple(shape) for shape in shapes]) for shapes in variants]
 
 
-def _batch_following(*runs: tuple[tuple, tuple]) -> list[int] | None:
+def _constant_sizes(*runs: tuple[tuple, tuple]) -> list[int] | None:
     """The sizes (literals, 0 for a dim copied from the input, one -1) that give each run's output shape from its
     input shape; None where more than one entry is neither."""
     after, others = runs[0][1], runs[1:]

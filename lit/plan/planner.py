@@ -166,9 +166,10 @@ class Planner:
         keep_out = {n: [p for p, r in enumerate(outs) if r not in removed] for n, (_, outs) in roots.layers.items()}
         silent = {n: found for n, (ins, _) in roots.layers.items() if graph.layers[n].kind.reads_channels
                   and (found := [p for p, r in enumerate(ins) if r in stub_classes])}
-        read = {n: [p for p in kept if p not in silent.get(n, ())] for n, kept in keep_in.items()}  # a stub's
+        # a stub is read as removed: a constant it holds folds into its readers' biases as a removed channel's would
+        read = {n: [p for p in kept if p not in silent.get(n, ())] for n, kept in keep_in.items()}
         return PrunePlan(threshold, round_to, groups, graph.layers, keep_in, keep_out, self.criterion.name,
-                         self._sized_attributes(removed), *self._folds(read), silent)  # constant folds as removed
+                         self._sized_attributes(removed), *self._folds(read), silent)
 
     def _folds(self, keep_in: dict[str, list[int]]) -> tuple[dict[str, dict[int, float]], dict[str, str]]:
         """Per reader, the removed inputs that hold a non-zero constant it folds into its bias (the only readers
